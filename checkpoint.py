@@ -1,0 +1,218 @@
+"""Loading and saving policies: lerobot SmolVLA checkpoints and our own, from folders or the hub.
+
+Two checkpoint kinds, told apart by config.json:
+- lerobot (`"type": "smolvla"`): `model.safetensors` with lerobot's key names, mapped one by one through
+  backbone.LEROBOT_KEY_MAP; the VLM's config and tokenizer come from `vlm_model_name` (hub id or folder);
+  normalisation stats from the `normalize_inputs.*` buffers (lerobot <= 0.3) or from
+  `policy_preprocessor_step_*_normalizer_processor.safetensors` (lerobot >= 0.4).
+- ours (`"format": "vla-moe"`): our own names, the full VLAConfig (VLM config inline, so no hub access
+  is needed to reload), the tokenizer in `tokenizer/`, the stats as buffers. `weights="trainable"`
+  checkpoints store only what training changes and name the checkpoint they start from (`init_from`).
+
+Every load asserts that each tensor maps, fits its shape, and that the only parameters left
+uninitialised are the new LoRA/router ones; it prints `loaded N/N tensors`. It never falls back to
+random weights: an absent folder, an unreachable hub or a wrong key is an error saying what to change.
+"""
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from backbone import map_lerobot_key
+from policy import config_from_dict, config_to_dict
+
+FORMAT = "vla-moe"
+NEW_PARAM_MARKERS = (".lora_A_", ".lora_B_", "router.")  # what a pretrained SmolVLA cannot have
+
+
+def resolve(id_or_dir: str, what: str = "checkpoint") -> Path:
+    """A local folder as is, or a hub repo id downloaded with huggingface_hub; clear errors otherwise."""
+    p = Path(id_or_dir).expanduser()
+    if p.is_dir():
+        return p
+    looks_local = str(id_or_dir).startswith(("/", ".", "~")) or str(id_or_dir).count("/") != 1
+    if looks_local:
+        raise FileNotFoundError(f"{what} folder {str(p)!r} does not exist (and it is not a hub id 'owner/name')")
+    try:
+        from huggingface_hub import snapshot_download
+        return Path(snapshot_download(repo_id=str(id_or_dir)))
+    except Exception as e:  # offline, unknown repo, gated, ...: say so, never continue without weights
+        raise RuntimeError(
+            f"could not get {what} {id_or_dir!r} from the Hugging Face hub ({type(e).__name__}: {e}). "
+            f"If this machine is offline, download it elsewhere (`huggingface-cli download {id_or_dir} "
+            f"--local-dir DIR`), copy DIR here and pass its path instead.") from e
+
+
+def load_vlm_config_and_tokenizer(vlm_model_name: str):
+    """The SmolVLM config (as a dict) and its tokenizer, from a hub id or a local folder."""
+    from transformers import AutoConfig, AutoTokenizer
+    folder = resolve(vlm_model_name, what="VLM (vlm_model_name)")
+    try:
+        cfg = AutoConfig.from_pretrained(folder)
+        tokenizer = AutoTokenizer.from_pretrained(folder)
+    except Exception as e:
+        raise RuntimeError(f"cannot load the VLM config/tokenizer from {str(folder)!r} ({e}); vlm_model_name must "
+                           f"name a SmolVLM folder or hub id with config.json and tokenizer files") from e
+    if cfg.model_type != "smolvlm":
+        raise ValueError(f"vlm_model_name {vlm_model_name!r} is a {cfg.model_type!r} model, SmolVLA needs 'smolvlm'")
+    return cfg.to_dict(), tokenizer
+
+
+def read_json(path: Path) -> dict:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: a checkpoint folder needs config.json and model.safetensors")
+    return json.loads(path.read_text())
+
+
+def load_policy(cls, id_or_dir: str, **overrides):
+    folder = resolve(id_or_dir)
+    meta = read_json(folder / "config.json")
+    if meta.get("format") == FORMAT:
+        return _load_ours(cls, folder, meta, overrides)
+    if meta.get("type") == "smolvla":
+        return _load_lerobot(cls, folder, meta, overrides)
+    raise ValueError(f"{folder}/config.json is neither a lerobot SmolVLA config (type 'smolvla') nor ours "
+                     f"(format {FORMAT!r}); got type={meta.get('type')!r}")
+
+
+def _load_lerobot(cls, folder: Path, lc: dict, overrides: dict):
+    n_exp = lc.get("num_expert_layers", -1)
+    if (lc.get("attention_mode", "cross_attn") != "cross_attn" or lc.get("add_image_special_tokens", False)
+            or lc.get("prefix_length", -1) > 0 or n_exp not in (-1, 0, lc["num_vlm_layers"])):
+        raise NotImplementedError(f"{folder}: only the published SmolVLA layout is supported (attention_mode "
+                                  f"'cross_attn', no image special tokens, no prefix_length, one expert layer "
+                                  f"per VLM layer)")
+    feats_in, feats_out = lc.get("input_features", {}), lc.get("output_features", {})
+    cfg_fields = dict(
+        backbone="smolvla", vlm_model_name=lc["vlm_model_name"], num_vlm_layers=lc["num_vlm_layers"],
+        expert_width_multiplier=lc["expert_width_multiplier"], self_attn_every_n_layers=lc["self_attn_every_n_layers"],
+        image_size=lc["resize_imgs_with_padding"][0], tokenizer_max_length=lc["tokenizer_max_length"],
+        max_state_dim=lc["max_state_dim"], max_action_dim=lc["max_action_dim"], chunk_size=lc["chunk_size"],
+        num_steps=lc["num_steps"], min_period=lc.get("min_period", 4e-3), max_period=lc.get("max_period", 4.0))
+    if "observation.state" in feats_in:
+        cfg_fields["state_dim"] = feats_in["observation.state"]["shape"][0]
+    if "action" in feats_out:
+        cfg_fields["action_dim"] = feats_out["action"]["shape"][0]
+    cfg_fields.update(overrides)
+    vlm_config, tokenizer = load_vlm_config_and_tokenizer(cfg_fields["vlm_model_name"])
+    cfg = config_from_dict({**cfg_fields, "vlm_config": vlm_config})
+    policy = cls(cfg, tokenizer)
+    sd = load_file(folder / "model.safetensors")
+    mapped = {}
+    for key, t in sd.items():
+        ours = map_lerobot_key(key)
+        if ours is not None:
+            mapped[ours] = t
+    _assign(policy, mapped, folder, allow_missing_stats=True)
+    stats = _lerobot_stats(folder, sd)
+    _set_stats_if_fitting(policy, stats, folder)
+    return policy
+
+
+def _lerobot_stats(folder: Path, sd: dict) -> dict | None:
+    """Stats as {"observation.state": {"mean", "std"}, "action": {...}}, from either lerobot layout."""
+    flat = {}
+    for key, t in sd.items():  # lerobot <= 0.3: normalize_inputs.buffer_observation_state.mean
+        if key.startswith(("normalize_inputs.buffer_", "normalize_targets.buffer_")):
+            name, stat = key.split(".buffer_", 1)[1].rsplit(".", 1)
+            flat[(name.replace("observation_", "observation."), stat)] = t
+    for f in sorted(folder.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")):
+        for key, t in load_file(f).items():  # lerobot >= 0.4: observation.state.mean
+            name, stat = key.rsplit(".", 1)
+            flat[(name, stat)] = t
+    stats = {}
+    for (name, stat), t in flat.items():
+        stats.setdefault(name, {})[stat] = t
+    return stats if {"observation.state", "action"} <= set(stats) else None
+
+
+def _set_stats_if_fitting(policy, stats, folder):
+    cfg = policy.config
+    if stats is None:
+        print(f"{folder}: no normalisation stats found; set them from your dataset (policy.set_normalization)")
+        return
+    widths = (stats["observation.state"]["mean"].numel(), stats["action"]["mean"].numel())
+    if widths != (cfg.state_dim, cfg.action_dim):
+        print(f"{folder}: its stats are for state/action widths {widths}, the policy has "
+              f"{(cfg.state_dim, cfg.action_dim)}: not loaded; set them from your dataset")
+        return
+    policy.set_normalization(stats)
+
+
+def _assign(policy, tensors: dict, folder, allow_missing_stats=False, allow_missing_frozen=False):
+    """Copy tensors into the policy after checking names and shapes; print `loaded N/N tensors`."""
+    own = policy.state_dict()
+    unexpected = sorted(set(tensors) - set(own))
+    if unexpected:
+        raise KeyError(f"{folder}: {len(unexpected)} tensors have no place in the policy, e.g. {unexpected[:5]}")
+    bad = [(k, tuple(t.shape), tuple(own[k].shape)) for k, t in tensors.items() if t.shape != own[k].shape]
+    if bad:
+        raise ValueError(f"{folder}: shape mismatch (checkpoint vs policy) for {len(bad)} tensors, e.g. {bad[:3]}")
+    missing = set(own) - set(tensors)
+    new = {k for k in missing if any(m in k for m in NEW_PARAM_MARKERS)}
+    stats = {k for k in missing if k.split(".")[0] in ("state_mean", "state_std", "action_mean", "action_std")}
+    rest = sorted(missing - new - (stats if allow_missing_stats else set()))
+    if rest and not allow_missing_frozen:
+        raise KeyError(f"{folder}: checkpoint lacks {len(rest)} tensors the policy needs, e.g. {rest[:5]}")
+    with torch.no_grad():
+        for k, t in tensors.items():
+            own[k].copy_(t)
+    print(f"loaded {len(tensors)}/{len(tensors)} tensors from {folder}"
+          + (f"; {len(new)} new LoRA/router tensors initialised here" if new else ""))
+    return rest
+
+
+def _load_ours(cls, folder: Path, meta: dict, overrides: dict):
+    cfg_dict = {**meta["config"], **overrides}
+    base = None
+    if meta.get("init_from"):  # a trainable-only checkpoint: start from its base, then overwrite
+        base = load_policy(cls, meta["init_from"], **{k: cfg_dict[k] for k in MOE_KEYS if k in cfg_dict})
+    cfg = config_from_dict(cfg_dict)
+    from transformers import AutoTokenizer
+    tokenizer = AutoTokenizer.from_pretrained(folder / "tokenizer") if (folder / "tokenizer").is_dir() else None
+    if tokenizer is None:
+        raise FileNotFoundError(f"{folder}/tokenizer is missing: re-save the checkpoint with save_pretrained")
+    policy = cls(cfg, tokenizer)
+    if base is not None:
+        policy.load_state_dict(base.state_dict())
+    _assign(policy, load_file(folder / "model.safetensors"), folder, allow_missing_frozen=base is not None)
+    return policy
+
+
+MOE_KEYS = ("num_experts", "top_k", "lora_rank", "lora_alpha", "lora_targets", "router_hidden",
+            "router_sees_action", "state_dim", "action_dim")
+
+
+def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = None):
+    """Write config.json, model.safetensors and tokenizer/ atomically (a temp folder, then a rename).
+
+    weights="trainable" keeps only parameters with requires_grad plus the stats, and records
+    `init_from` (the checkpoint those frozen weights come from), for small training checkpoints.
+    """
+    out_dir = Path(out_dir)
+    sd = policy.state_dict()
+    if weights == "trainable":
+        if init_from is None:
+            raise ValueError("weights='trainable' needs init_from, the checkpoint holding the frozen weights")
+        keep = {n for n, p in policy.named_parameters() if p.requires_grad} | {n for n, _ in policy.named_buffers()}
+        sd = {k: v for k, v in sd.items() if k in keep}
+    meta = {"format": FORMAT, "config": config_to_dict(policy.config), "init_from": init_from}
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        save_file({k: v.detach().contiguous().cpu() for k, v in sd.items()}, tmp / "model.safetensors")
+        (tmp / "config.json").write_text(json.dumps(meta, indent=2))
+        policy.tokenizer.save_pretrained(tmp / "tokenizer")
+        old = out_dir.with_name(out_dir.name + ".old")
+        shutil.rmtree(old, ignore_errors=True)
+        if out_dir.exists():
+            os.replace(out_dir, old)  # keep the previous good copy until the new one is in place
+        os.replace(tmp, out_dir)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,250 @@
+"""VLAPolicy: the SmolVLA backbone + the paper's router + flow matching + normalisation.
+
+    batch (LeRobot keys) --prepare--> images in [-1, 1], tokens, normalised padded state
+        -> backbone.embed_prefix / prefix_forward      (K, V) per VLM layer, final prefix states
+        -> router(c = [MaskedMeanPool(final states) || W_s s])    one (indices, weights) per sample
+        -> training : one t per sample, x_t, v = suffix_forward(x_t, t, cache, routing)
+                      L = L_FM(v, noise - actions) + lb_coef * L_LB (+ z_coef * L_z)
+        -> inference: Euler from t = 1 to 0, reusing the cache and the one routing decision
+        -> actions un-normalised: a = a_norm * std + mean
+
+Normalisation (LeRobot MEAN_STD): x_norm = (x - mean) / (std + 1e-8) for state and action.
+The reported flow-matching loss averages over VALID entries only: unpadded time steps and the first
+action_dim of the max_action_dim model dims. (lerobot 0.3.2 instead averages over all B*H*32 entries,
+zeros included; tests/test_parity_lerobot.py recovers its number from our per-element errors.)
+Loading checkpoints (lerobot's and ours) lives in checkpoint.py.
+"""
+
+from dataclasses import asdict, fields
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import flow_matching as fm
+from backbone import PRESETS, SmolVLABackbone, VLAConfig, tiny_vlm_config
+from router import Router, load_balancing_loss, z_loss
+
+NORM_EPS = 1e-8
+
+
+def byte_tokenizer():
+    """An offline byte-level tokenizer (256 byte tokens + <pad>) for the smolvla-tiny preset only."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    alphabet = pre_tokenizers.ByteLevel.alphabet()  # the 256 printable stand-ins for bytes
+    vocab = {ch: i for i, ch in enumerate(sorted(alphabet))}
+    vocab["<pad>"] = len(vocab)
+    tok = Tokenizer(models.BPE(vocab=vocab, merges=[]))
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.decoder = decoders.ByteLevel()
+    return PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>")
+
+
+def resize_with_pad(img: torch.Tensor, size: int) -> torch.Tensor:
+    """Keep the aspect ratio, resize so the long side is `size` (bilinear), pad left/top with 0."""
+    h, w = img.shape[-2:]
+    ratio = max(w / size, h / size)
+    rh, rw = int(h / ratio), int(w / ratio)
+    img = F.interpolate(img, size=(rh, rw), mode="bilinear", align_corners=False)  # (B, 3, rh, rw)
+    return F.pad(img, (size - rw, 0, size - rh, 0), value=0.0)  # (B, 3, size, size)
+
+
+def pad_to(x: torch.Tensor, width: int) -> torch.Tensor:
+    """Zero-pad the last dim to `width`."""
+    return F.pad(x, (0, width - x.shape[-1]))
+
+
+class VLAPolicy(nn.Module):
+    def __init__(self, config: VLAConfig, tokenizer):
+        super().__init__()
+        if config.vlm_config is None:
+            raise ValueError("config.vlm_config is None: build policies with VLAPolicy.from_preset / from_pretrained")
+        self.config, self.tokenizer = config, tokenizer
+        self.backbone = SmolVLABackbone(config)
+        d_ctx = 2 * self.backbone.d_vlm + (self.backbone.d_exp if config.router_sees_action else 0)
+        self.router = (Router(d_ctx, config.num_experts, config.top_k, config.router_hidden)
+                       if config.num_experts > 0 else None)
+        # Normalisation stats, NaN until set: using a policy without stats is an error, not a guess.
+        for name, dim in (("state", config.state_dim), ("action", config.action_dim)):
+            self.register_buffer(f"{name}_mean", torch.full((dim,), float("nan")))
+            self.register_buffer(f"{name}_std", torch.full((dim,), float("nan")))
+
+    # ---- construction ----------------------------------------------------------------------------
+    @classmethod
+    def from_preset(cls, name: str, seed: int | None = 0, **overrides) -> "VLAPolicy":
+        """A randomly initialised policy of a preset. Only smolvla-tiny needs nothing from the hub."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown backbone preset {name!r}; choose from {sorted(PRESETS)}")
+        cfg = VLAConfig(backbone=name, **{**PRESETS[name], **overrides})
+        if name == "smolvla-tiny":
+            tokenizer = byte_tokenizer()
+            cfg.vlm_config = cfg.vlm_config or tiny_vlm_config(len(tokenizer))
+        else:
+            from checkpoint import load_vlm_config_and_tokenizer
+            vlm_config, tokenizer = load_vlm_config_and_tokenizer(cfg.vlm_model_name)
+            cfg.vlm_config = cfg.vlm_config or vlm_config
+        if seed is not None:
+            torch.manual_seed(seed)
+        policy = cls(cfg, tokenizer)
+        policy.set_normalization(None)  # identity stats until the dataset's are set
+        return policy
+
+    @classmethod
+    def from_pretrained(cls, id_or_dir: str, **overrides) -> "VLAPolicy":
+        """Load a lerobot SmolVLA checkpoint or one of ours (folder or hub id); see checkpoint.py."""
+        from checkpoint import load_policy
+        return load_policy(cls, id_or_dir, **overrides)
+
+    def save_pretrained(self, out_dir, weights: str = "all", init_from: str | None = None):
+        """Save to a folder from_pretrained reads; weights="trainable" + init_from for small checkpoints."""
+        from checkpoint import save_policy
+        save_policy(self, out_dir, weights=weights, init_from=init_from)
+
+    def set_normalization(self, stats: dict | None):
+        """stats in LeRobot stats.json form ({"observation.state": {"mean", "std"}, "action": ...}).
+
+        None sets identity stats (mean 0, std 1), for random-init smoke runs.
+        """
+        for name, key in (("state", "observation.state"), ("action", "action")):
+            buf_mean, buf_std = getattr(self, f"{name}_mean"), getattr(self, f"{name}_std")
+            if stats is None:
+                mean, std = torch.zeros_like(buf_mean), torch.ones_like(buf_std)
+            else:
+                if key not in stats:
+                    raise KeyError(f"normalisation stats lack {key!r}; they have {sorted(stats)}")
+                mean = torch.as_tensor(stats[key]["mean"], dtype=torch.float32).flatten()
+                std = torch.as_tensor(stats[key]["std"], dtype=torch.float32).flatten()
+                if mean.shape != buf_mean.shape or std.shape != buf_std.shape:
+                    raise ValueError(f"{key} stats have width {mean.numel()}, the policy expects "
+                                     f"{buf_mean.numel()}: set {name}_dim or use the matching dataset's stats")
+            buf_mean.copy_(mean)
+            buf_std.copy_(std)
+
+    # ---- inputs ----------------------------------------------------------------------------------
+    def prepare(self, batch: dict, train: bool = False):
+        """Validate a LeRobot batch and turn it into model inputs (see the module docstring)."""
+        cfg = self.config
+        need = list(cfg.image_keys) + ["observation.state", "task"] + (["action", "action_is_pad"] if train else [])
+        missing = [k for k in need if k not in batch]
+        if missing:
+            raise KeyError(f"batch lacks {missing}; a batch needs {need} (has {sorted(batch)})")
+        if torch.isnan(self.state_mean).any():
+            raise RuntimeError("the policy has no normalisation stats: call policy.set_normalization(stats)")
+        device = self.state_mean.device
+        state = batch["observation.state"].to(device, torch.float32)
+        if state.ndim != 2 or state.shape[1] != cfg.state_dim:
+            raise ValueError(f"observation.state has shape {tuple(state.shape)}, expected (B, {cfg.state_dim})")
+        B = state.shape[0]
+        images = []
+        for key in cfg.image_keys:
+            img = batch[key].to(device, torch.float32)
+            if img.ndim != 4 or img.shape[:2] != (B, 3):
+                raise ValueError(f"{key} has shape {tuple(img.shape)}, expected (B={B}, 3, H, W) in [0, 1]")
+            images.append(resize_with_pad(img, cfg.image_size) * 2.0 - 1.0)  # (B, 3, S, S) in [-1, 1]
+        tasks = list(batch["task"])
+        if len(tasks) != B:
+            raise ValueError(f"batch has {len(tasks)} task strings for {B} states")
+        tok = self.tokenizer([t if t.endswith("\n") else t + "\n" for t in tasks], padding="longest",
+                             padding_side="right", max_length=cfg.tokenizer_max_length, truncation=True,
+                             return_tensors="pt")
+        state = (state - self.state_mean) / (self.state_std + NORM_EPS)  # (B, state_dim)
+        inputs = dict(images=images, lang_tokens=tok["input_ids"].to(device),
+                      lang_mask=tok["attention_mask"].to(device).bool(), state=pad_to(state, cfg.max_state_dim))
+        if train:
+            action = batch["action"].to(device, torch.float32)
+            if action.shape[1:] != (cfg.chunk_size, cfg.action_dim):
+                raise ValueError(f"action has shape {tuple(action.shape)}, expected (B, {cfg.chunk_size}, "
+                                 f"{cfg.action_dim})")
+            action = (action - self.action_mean) / (self.action_std + NORM_EPS)
+            inputs["actions"] = pad_to(action, cfg.max_action_dim)  # (B, H, max_action_dim)
+            inputs["is_pad"] = batch["action_is_pad"].to(device).bool()  # (B, H)
+        return inputs
+
+    def encode(self, inputs):
+        """Prefix pass: returns the per-layer K/V cache, the prefix pad mask and the router context."""
+        bb = self.backbone
+        emb, pad, flags = bb.embed_prefix(inputs["images"], inputs["lang_tokens"], inputs["lang_mask"],
+                                          inputs["state"])
+        cache, final = bb.prefix_forward(emb, pad, flags)
+        m = pad[:, :, None].to(final.dtype)  # (B, Lp, 1)
+        pooled = (final * m).sum(dim=1) / m.sum(dim=1)  # (B, D_vlm): mean over real tokens only
+        context = torch.cat([pooled, bb.state_proj(inputs["state"])], dim=-1)  # (B, 2 D_vlm), eq. (2)
+        return cache, pad, context
+
+    def route(self, context, suffix, force_expert=None):
+        if self.router is None:
+            if force_expert is not None:
+                raise ValueError("force_expert needs a MoE policy (num_experts > 0)")
+            return None
+        if self.config.router_sees_action:
+            context = torch.cat([context, suffix.mean(dim=1).to(context.dtype)], dim=-1)  # + pooled a_t, t
+        return self.router(context, force_expert)
+
+    # ---- training --------------------------------------------------------------------------------
+    def forward(self, batch: dict, noise: torch.Tensor | None = None, time: torch.Tensor | None = None) -> dict:
+        cfg = self.config
+        inp = self.prepare(batch, train=True)
+        actions = inp["actions"]  # (B, H, D)
+        B = actions.shape[0]
+        noise = torch.randn_like(actions) if noise is None else noise.to(actions)
+        time = fm.sample_time(B, device=actions.device) if time is None else time.to(actions)
+        x_t = fm.interpolate(actions, noise, time)  # (B, H, D)
+        u = fm.velocity_target(actions, noise)  # (B, H, D)
+        cache, pad, context = self.encode(inp)
+        suffix = self.backbone.embed_suffix(x_t, time)  # (B, H, D_exp)
+        routing = self.route(context, suffix)
+        v = self.backbone.suffix_forward(suffix, cache, pad, routing[:2] if routing else None).float()
+        valid_dim = torch.arange(cfg.max_action_dim, device=v.device) < cfg.action_dim  # (D,)
+        valid = ~inp["is_pad"][:, :, None] & valid_dim  # (B, H, D)
+        out = {"fm_loss": fm.masked_mse(v, u, valid), "routing": routing,
+               "per_element": (v - u).pow(2).detach()}  # (B, H, D), for parity checks
+        zero = out["fm_loss"].new_zeros(())
+        out["lb_loss"] = load_balancing_loss(routing) if routing else zero
+        out["z_loss"] = z_loss(routing) if routing else zero
+        out["loss"] = out["fm_loss"] + cfg.lb_coef * out["lb_loss"] + cfg.z_coef * out["z_loss"]
+        return out
+
+    # ---- inference -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample_actions(self, batch: dict, noise=None, force_expert=None, num_steps: int | None = None):
+        """-> actions (B, H, action_dim) in env units, Routing (None for dense).
+
+        The router fires once per chunk (its context does not change across Euler steps); with
+        router_sees_action it fires at every step and the first step's decision is returned.
+        """
+        cfg = self.config
+        inp = self.prepare(batch)
+        B = inp["state"].shape[0]
+        shape = (B, cfg.chunk_size, cfg.max_action_dim)
+        noise = torch.randn(shape, device=inp["state"].device) if noise is None else noise.to(inp["state"])
+        if noise.shape != shape:
+            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {shape}")
+        cache, pad, context = self.encode(inp)
+        decisions = []
+
+        def velocity(x_t, t):
+            suffix = self.backbone.embed_suffix(x_t, t)
+            if not decisions or cfg.router_sees_action:
+                decisions.append(self.route(context, suffix, force_expert))
+            routing = decisions[-1]
+            return self.backbone.suffix_forward(suffix, cache, pad, routing[:2] if routing else None).float()
+
+        x0 = fm.euler_sample(velocity, noise, num_steps or cfg.num_steps)  # (B, H, max_action_dim)
+        actions = x0[:, :, : cfg.action_dim] * (self.action_std + NORM_EPS) + self.action_mean
+        return actions, decisions[0]
+
+
+def config_from_dict(d: dict) -> VLAConfig:
+    """A saved config.json -> VLAConfig (tuples restored, unknown keys an error)."""
+    names = {f.name for f in fields(VLAConfig)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(f"config has unknown fields {sorted(unknown)}; known: {sorted(names)}")
+    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    return VLAConfig(**d)
+
+
+def config_to_dict(cfg: VLAConfig) -> dict:
+    return asdict(cfg)
