@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from backbone import map_lerobot_key
+from backbone import VLAConfig, map_lerobot_key
 from policy import config_from_dict, config_to_dict
 
 FORMAT = "vla-moe"
@@ -83,23 +83,27 @@ def load_policy(cls, id_or_dir: str, **overrides):
 def _load_lerobot(cls, folder: Path, lc: dict, overrides: dict):
     n_exp = lc.get("num_expert_layers", -1)
     if (lc.get("attention_mode", "cross_attn") != "cross_attn" or lc.get("add_image_special_tokens", False)
-            or lc.get("prefix_length", -1) > 0 or n_exp not in (-1, 0, lc["num_vlm_layers"])):
+            or lc.get("prefix_length", -1) > 0 or n_exp not in (-1, 0, lc.get("num_vlm_layers", 16))):
         raise NotImplementedError(f"{folder}: only the published SmolVLA layout is supported (attention_mode "
                                   f"'cross_attn', no image special tokens, no prefix_length, one expert layer "
                                   f"per VLM layer)")
     feats_in, feats_out = lc.get("input_features", {}), lc.get("output_features", {})
-    cfg_fields = dict(
-        backbone="smolvla", vlm_model_name=lc["vlm_model_name"], num_vlm_layers=lc["num_vlm_layers"],
-        expert_width_multiplier=lc["expert_width_multiplier"], self_attn_every_n_layers=lc["self_attn_every_n_layers"],
-        image_size=lc["resize_imgs_with_padding"][0], tokenizer_max_length=lc["tokenizer_max_length"],
-        max_state_dim=lc["max_state_dim"], max_action_dim=lc["max_action_dim"], chunk_size=lc["chunk_size"],
-        num_steps=lc["num_steps"], min_period=lc.get("min_period", 4e-3), max_period=lc.get("max_period", 4.0))
+    # lerobot config name -> ours (same meaning); absent ones keep VLAConfig's SmolVLA defaults
+    names = dict(vlm_model_name="vlm_model_name", num_vlm_layers="num_vlm_layers",
+                 expert_width_multiplier="expert_width_multiplier", self_attn_every_n_layers="self_attn_every_n_layers",
+                 tokenizer_max_length="tokenizer_max_length", max_state_dim="max_state_dim",
+                 max_action_dim="max_action_dim", chunk_size="chunk_size", num_steps="num_steps",
+                 min_period="min_period", max_period="max_period")
+    cfg_fields = {ours: lc[theirs] for ours, theirs in names.items() if theirs in lc}
+    cfg_fields["backbone"] = "smolvla"
+    if "resize_imgs_with_padding" in lc:
+        cfg_fields["image_size"] = lc["resize_imgs_with_padding"][0]
     if "observation.state" in feats_in:
         cfg_fields["state_dim"] = feats_in["observation.state"]["shape"][0]
     if "action" in feats_out:
         cfg_fields["action_dim"] = feats_out["action"]["shape"][0]
     cfg_fields.update(overrides)
-    vlm_config, tokenizer = load_vlm_config_and_tokenizer(cfg_fields["vlm_model_name"])
+    vlm_config, tokenizer = load_vlm_config_and_tokenizer(cfg_fields.get("vlm_model_name", VLAConfig.vlm_model_name))
     cfg = config_from_dict({**cfg_fields, "vlm_config": vlm_config})
     policy = cls(cfg, tokenizer)
     sd = load_file(folder / "model.safetensors")

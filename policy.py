@@ -15,6 +15,7 @@ zeros included; tests/test_parity_lerobot.py recovers its number from our per-el
 Loading checkpoints (lerobot's and ours) lives in checkpoint.py.
 """
 
+import json
 from dataclasses import asdict, fields
 
 import torch
@@ -61,6 +62,7 @@ class VLAPolicy(nn.Module):
         super().__init__()
         if config.vlm_config is None:
             raise ValueError("config.vlm_config is None: build policies with VLAPolicy.from_preset / from_pretrained")
+        config.vlm_config = json.loads(json.dumps(config.vlm_config))  # plain JSON types, as saved
         self.config, self.tokenizer = config, tokenizer
         self.backbone = SmolVLABackbone(config)
         d_ctx = 2 * self.backbone.d_vlm + (self.backbone.d_exp if config.router_sees_action else 0)

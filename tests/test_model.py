@@ -1,0 +1,197 @@
+"""The policy on the smolvla-tiny preset: zero-init MoE == dense, cache == joint pass, save/load, errors."""
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from backbone import attend, attention_mask, rope
+from conftest import make_batch
+from policy import VLAPolicy
+
+
+def tiny(num_experts=4, top_k=1, **kw):
+    return VLAPolicy.from_preset("smolvla-tiny", num_experts=num_experts, top_k=top_k, **kw)
+
+
+def same_weights_moe(dense, **kw):
+    """A MoE policy holding the dense policy's weights (LoRA B = 0, fresh router)."""
+    moe = tiny(**kw)
+    missing, unexpected = moe.load_state_dict(dense.state_dict(), strict=False)
+    assert not unexpected and all(".lora_" in k or k.startswith("router.") for k in missing)
+    return moe
+
+
+def fixed_noise_time(B=2, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(B, 50, 32, generator=g), torch.rand(B, generator=g)
+
+
+@pytest.mark.parametrize("top_k", [1, 2])
+def test_zero_init_moe_reproduces_dense_exactly(batch, top_k):
+    dense = tiny(num_experts=0)
+    moe = same_weights_moe(dense, top_k=top_k)
+    noise, time = fixed_noise_time()
+    a_dense, r_dense = dense.sample_actions(batch, noise=noise)
+    a_moe, r_moe = moe.sample_actions(batch, noise=noise)
+    assert r_dense is None and r_moe.indices.shape == (2, top_k)
+    torch.testing.assert_close(a_moe, a_dense, atol=1e-6, rtol=0)
+    l_dense, l_moe = dense(batch, noise, time), moe(batch, noise, time)
+    torch.testing.assert_close(l_moe["fm_loss"], l_dense["fm_loss"], atol=1e-6, rtol=0)
+    # and not trivially: actions depend on the weights, so a non-zero B moves them
+    torch.nn.init.normal_(moe.backbone.expert.layers[0].mlp.lora_B_up, std=1.0)
+    assert (moe.sample_actions(batch, noise=noise)[0] - a_dense).abs().max() > 1e-4
+
+
+def joint_velocity(policy, batch, x_t, t, routing):
+    """The reference computation: one joint pass over [prefix; suffix] with the full cumsum mask."""
+    bb, hd = policy.backbone, policy.backbone.text_cfg["head_dim"]
+    inp = policy.prepare(batch)
+    emb, pad, flags = bb.embed_prefix(inp["images"], inp["lang_tokens"], inp["lang_mask"], inp["state"])
+    xs = bb.embed_suffix(x_t, t)
+    B, Lp, H = emb.shape[0], emb.shape[1], xs.shape[1]
+    pad_all = torch.cat([pad, torch.ones(B, H, dtype=torch.bool)], 1)
+    mask = attention_mask(pad_all, torch.cat([flags, torch.ones(B, H, dtype=torch.bool)], 1))  # (B, L, L)
+    pos = pad_all.long().cumsum(1) - 1
+    pp, ps = pos[:, :Lp], pos[:, Lp:]
+    xp = emb
+    for vl, el in zip(bb.vlm.text_model.layers, bb.expert.layers):
+        va, ea = vl.self_attn, el.self_attn
+        hp, hs = vl.input_layernorm(xp), el.input_layernorm(xs)
+        qp = rope(va.q_proj(hp).view(B, Lp, -1, hd), pp, 1e4)
+        kp = rope(va.k_proj(hp).view(B, Lp, -1, hd), pp, 1e4)
+        vp = va.v_proj(hp).view(B, Lp, -1, hd)
+        if el.cross:
+            op = attend(qp, kp, vp, mask[:, :Lp, :Lp])
+            qs = rope(ea.q_proj(hs).view(B, H, -1, hd), ps - ps.min(1, keepdim=True).values, 1e4)
+            ks = ea.k_proj(kp.flatten(2)).view(B, Lp, -1, hd)
+            vs = ea.v_proj(vp.flatten(2)).view(B, Lp, -1, hd)
+            os_ = attend(qs, ks, vs, mask[:, Lp:, :Lp])
+        else:
+            qs = rope(ea.q_proj(hs).view(B, H, -1, hd), ps, 1e4)
+            ks = rope(ea.k_proj(hs).view(B, H, -1, hd), ps, 1e4)
+            vs = ea.v_proj(hs).view(B, H, -1, hd)
+            out = attend(torch.cat([qp, qs], 1), torch.cat([kp, ks], 1), torch.cat([vp, vs], 1), mask)
+            op, os_ = out[:, :Lp], out[:, Lp:]
+        xp = xp + va.o_proj(op)
+        xp = xp + vl.mlp(vl.post_attention_layernorm(xp))
+        xs = xs + ea.o_proj(os_)
+        xs = xs + el.mlp(el.post_attention_layernorm(xs), *(routing or (None, None)))
+    return bb.action_out_proj(bb.expert.norm(xs))
+
+
+def test_prefix_cache_equals_joint_pass(batch):
+    policy = tiny(num_experts=4, top_k=2)
+    for p in policy.parameters():  # make every weight matter (LoRA B included)
+        torch.nn.init.normal_(p, std=0.2) if p.dim() > 1 else None
+    noise, t = fixed_noise_time()
+    with torch.no_grad():
+        inp = policy.prepare(batch)
+        cache, pad, context = policy.encode(inp)
+        suffix = policy.backbone.embed_suffix(noise, t)
+        routing = policy.route(context, suffix)[:2]
+        two_pass = policy.backbone.suffix_forward(suffix, cache, pad, routing)
+        joint = joint_velocity(policy, batch, noise, t, routing)
+    assert pad.sum(1)[0] != pad.sum(1)[1]  # different instruction lengths: padding is exercised
+    torch.testing.assert_close(two_pass, joint, atol=1e-5, rtol=1e-5)
+    assert two_pass.abs().mean() > 1e-2
+
+
+def test_prefix_padding_is_ignored(batch):
+    """Padding an instruction longer must not change anything (positions and masks handle it)."""
+    policy = tiny()
+    noise, _ = fixed_noise_time()
+    a, _ = policy.sample_actions(batch, noise=noise)
+    single = {k: (v[:1] if not isinstance(v, list) else v[:1]) for k, v in batch.items()}
+    a1, _ = policy.sample_actions(single, noise=noise[:1])  # no padding at all for sample 0 alone
+    torch.testing.assert_close(a[:1], a1, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("top_k", [1, 2])
+def test_flow_matching_loss_reaches_the_router(batch, top_k):
+    policy = tiny(num_experts=4, top_k=top_k)
+    for layer in policy.backbone.expert.layers:  # trained experts differ from the base
+        torch.nn.init.normal_(layer.mlp.lora_B_up, std=0.5)
+    noise, time = fixed_noise_time()
+    out = policy(batch, noise, time)
+    out["fm_loss"].backward()  # the task loss only, no balancing term
+    g = policy.router.mlp[0].weight.grad
+    assert g is not None and g.abs().sum() > 0
+
+
+def test_force_expert_changes_routing_and_actions(batch):
+    policy = tiny(num_experts=4)
+    for layer in policy.backbone.expert.layers:
+        torch.nn.init.normal_(layer.mlp.lora_B_up, std=0.5)
+    noise, _ = fixed_noise_time()
+    a_free, r_free = policy.sample_actions(batch, noise=noise)
+    other = (r_free.indices[0, 0] + 1) % 4
+    a_forced, r_forced = policy.sample_actions(batch, noise=noise, force_expert=torch.tensor([other, -1]))
+    assert r_forced.indices[0, 0] == other and r_forced.indices[1, 0] == r_free.indices[1, 0]
+    assert (a_forced[0] - a_free[0]).abs().max() > 1e-4
+    torch.testing.assert_close(a_forced[1], a_free[1])
+
+
+def test_save_load_round_trip(tmp_path, batch):
+    policy = tiny(num_experts=4, top_k=2)
+    torch.nn.init.normal_(policy.backbone.expert.layers[1].mlp.lora_B_gate, std=0.5)
+    policy.set_normalization({"observation.state": {"mean": torch.randn(8), "std": torch.rand(8) + 0.5},
+                              "action": {"mean": torch.randn(7), "std": torch.rand(7) + 0.5}})
+    noise, _ = fixed_noise_time()
+    want, _ = policy.sample_actions(batch, noise=noise)
+    policy.save_pretrained(tmp_path / "full")
+    loaded = VLAPolicy.from_pretrained(str(tmp_path / "full"))
+    assert loaded.config == policy.config
+    torch.testing.assert_close(loaded.sample_actions(batch, noise=noise)[0], want, atol=0, rtol=0)
+    # a small checkpoint: trainable weights only, frozen ones from init_from
+    for p in policy.backbone.vlm.parameters():
+        p.requires_grad_(False)
+    policy.save_pretrained(tmp_path / "small", weights="trainable", init_from=str(tmp_path / "full"))
+    small = load_file(tmp_path / "small" / "model.safetensors")
+    assert not any(k.startswith("backbone.vlm.") for k in small)
+    loaded = VLAPolicy.from_pretrained(str(tmp_path / "small"))
+    torch.testing.assert_close(loaded.sample_actions(batch, noise=noise)[0], want, atol=0, rtol=0)
+
+
+def test_bad_batches_say_what_is_wrong(batch):
+    policy = tiny()
+    with pytest.raises(KeyError, match="observation.images.image2"):
+        policy.sample_actions({k: v for k, v in batch.items() if k != "observation.images.image2"})
+    with pytest.raises(ValueError, match=r"expected \(B, 8\)"):
+        policy.sample_actions({**batch, "observation.state": torch.zeros(2, 6)})
+    with pytest.raises(ValueError, match=r"expected \(B, 50, 7\)"):
+        policy({**batch, "action": torch.zeros(2, 50, 6)})
+    with pytest.raises(KeyError, match="action_is_pad"):
+        policy({k: v for k, v in batch.items() if k != "action_is_pad"})
+    policy.state_mean.fill_(float("nan"))
+    with pytest.raises(RuntimeError, match="set_normalization"):
+        policy.sample_actions(batch)
+    with pytest.raises(ValueError, match="width 6"):
+        policy.set_normalization({"observation.state": {"mean": [0] * 6, "std": [1] * 6},
+                                  "action": {"mean": [0] * 7, "std": [1] * 7}})
+
+
+def test_bad_checkpoints_say_what_to_change(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        VLAPolicy.from_pretrained(str(tmp_path / "nope"))
+    with pytest.raises(RuntimeError, match="huggingface-cli download"):  # HF_HUB_OFFLINE=1 in conftest
+        VLAPolicy.from_pretrained("lerobot/smolvla_base")
+    policy = tiny()
+    policy.save_pretrained(tmp_path / "ck")
+    sd = load_file(tmp_path / "ck" / "model.safetensors")
+    key = "backbone.state_proj.weight"
+    save_file({**sd, key: torch.zeros(3, 3)}, tmp_path / "ck" / "model.safetensors")
+    with pytest.raises(ValueError, match="shape mismatch"):
+        VLAPolicy.from_pretrained(str(tmp_path / "ck"))
+    save_file({k: v for k, v in sd.items() if k != key}, tmp_path / "ck" / "model.safetensors")
+    with pytest.raises(KeyError, match="lacks 1 tensors"):
+        VLAPolicy.from_pretrained(str(tmp_path / "ck"))
+    # a lerobot config whose VLM folder has no tokenizer
+    lerobot_dir, vlm_dir = tmp_path / "lr", tmp_path / "vlm"
+    lerobot_dir.mkdir(), vlm_dir.mkdir()
+    (vlm_dir / "config.json").write_text(json.dumps(policy.config.vlm_config))
+    (lerobot_dir / "config.json").write_text(json.dumps({"type": "smolvla", "vlm_model_name": str(vlm_dir),
+                                                         "num_vlm_layers": 2}))
+    with pytest.raises(RuntimeError, match="tokenizer"):
+        VLAPolicy.from_pretrained(str(lerobot_dir))
