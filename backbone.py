@@ -194,12 +194,24 @@ class SmolVLABackbone(nn.Module):
         self.d_vlm, self.d_exp = d_vlm, d_exp
 
     # ---- prefix: images, language, state -> per-layer K/V ---------------------------------------
+    def vision_features(self, img):
+        """SigLIP on a full (unpadded) image: (B, 3, S, S) -> (B, (S/patch)^2, D_vis).
+
+        We add the position embeddings ourselves: patch i has position i. transformers >= 4.5x's
+        bucketing (`i / n * (1 - 1e-6)` against boundaries k / n) maps patch 1 of every row to position
+        0, which is not what the published SmolVLA weights were trained with (transformers 4.51).
+        """
+        vm = self.vlm.vision_model
+        x = vm.embeddings.patch_embedding(img.to(vm.embeddings.patch_embedding.weight.dtype))  # (B, D, n, n)
+        x = x.flatten(2).transpose(1, 2)  # (B, n*n, D_vis)
+        x = x + vm.embeddings.position_embedding(torch.arange(x.shape[1], device=x.device))[None]
+        return vm.post_layernorm(vm.encoder(inputs_embeds=x).last_hidden_state)
+
     def embed_prefix(self, images, lang_tokens, lang_mask, state):
         """images: list of (B, 3, S, S) in [-1, 1]; lang (B, Lt); state (B, 32) -> emb, pad, flags."""
         embs, pads = [], []
         for img in images:
-            feats = self.vlm.vision_model(pixel_values=img).last_hidden_state  # (B, patches, D_vis)
-            tok = self.vlm.connector(feats)  # (B, n_img, D_vlm)
+            tok = self.vlm.connector(self.vision_features(img))  # (B, n_img, D_vlm)
             embs.append(tok * math.sqrt(tok.shape[-1]))
             pads.append(torch.ones(tok.shape[:2], dtype=torch.bool, device=tok.device))
         lang = self.vlm.text_model.embed_tokens(lang_tokens)  # (B, Lt, D_vlm)

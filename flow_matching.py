@@ -53,8 +53,10 @@ def euler_sample(velocity_fn, noise: torch.Tensor, num_steps: int) -> torch.Tens
     """
     dt = -1.0 / num_steps
     x = noise
-    for i in range(num_steps):
-        # t_i = 1 + i * dt exactly (not accumulated), so step i sees the same t as training's grid.
-        t = torch.full((x.shape[0],), 1.0 + i * dt, device=x.device, dtype=torch.float32)  # (B,)
+    t = torch.ones((x.shape[0],), device=x.device, dtype=torch.float32)  # (B,)
+    for _ in range(num_steps):
         x = x + dt * velocity_fn(x, t)  # (B, H, D)
+        # t accumulates in fp32 (0.9, 0.79999995, ...), as in the reference implementations: the time
+        # embedding's shortest period is 4e-3, so even this 1e-7 drift moves the velocity by ~1e-4.
+        t = t + dt
     return x

@@ -1,0 +1,104 @@
+"""`--key=value` overrides for a dataclass config (nanoGPT's configurator, without exec).
+
+    cfg = parse(TrainConfig, sys.argv[1:], presets={"smolvla-tiny": {...}}, doc=__doc__)
+
+Accepted: `--key=value`, `--key value`, dashes or underscores (`--num-experts 16`), bare `--flag` for a
+bool. A preset (from `--backbone NAME` when presets are given) is applied first, then the overrides.
+Unknown keys are errors; every override is printed; `-h` lists every field with its comment.
+"""
+
+import ast
+import dataclasses
+import inspect
+import re
+import sys
+
+
+def field_comments(cls) -> dict:
+    """The `# comment` after each field in the dataclass source: the -h text."""
+    out = {}
+    for line in inspect.getsource(cls).splitlines():
+        m = re.match(r"\s+(\w+)\s*:.*?#\s*(.*)$", line)
+        if m:
+            out[m.group(1)] = m.group(2)
+    return out
+
+
+def convert(text: str, default):
+    """Parse text to the type of the default value (tuples from comma lists, bools from words)."""
+    if isinstance(default, bool):
+        if text.lower() in ("1", "true", "yes"):
+            return True
+        if text.lower() in ("0", "false", "no"):
+            return False
+        raise ValueError(f"expected true/false, got {text!r}")
+    if isinstance(default, tuple):
+        return tuple(convert(t, default[0]) if default else t for t in text.split(",") if t)
+    if isinstance(default, int):
+        return int(text)
+    if isinstance(default, float):
+        return float(text)
+    if default is None:
+        try:
+            return ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            return text
+    return text
+
+
+def usage(cls, doc: str | None) -> str:
+    comments = field_comments(cls)
+    lines = [doc.strip(), ""] if doc else []
+    lines.append("options (--key=value):")
+    for f in dataclasses.fields(cls):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        lines.append(f"  --{f.name.replace('_', '-'):<24} {comments.get(f.name, '')} [default: {default!r}]")
+    return "\n".join(lines)
+
+
+def parse(cls, argv, presets: dict | None = None, doc: str | None = None, preset_key: str = "backbone"):
+    """-> the config: field defaults, then the preset, then the command line."""
+    if any(a in ("-h", "--help") for a in argv):
+        print(usage(cls, doc))
+        sys.exit(0)
+    overrides, defaults = parse_overrides(cls, argv)
+    values = dict(defaults)
+    if presets is not None:
+        name = overrides.get(preset_key, defaults[preset_key])
+        if name not in presets:
+            raise SystemExit(f"unknown --{preset_key} {name!r}; choose from {sorted(presets)}")
+        values.update(presets[name])
+    values.update(overrides)
+    for key, value in overrides.items():
+        print(f"override: {key} = {value!r}")
+    return cls(**values)
+
+
+def parse_overrides(cls, argv) -> tuple[dict, dict]:
+    """-> ({field: value given on the command line}, {field: default})."""
+    defaults = {f.name: (f.default if f.default is not dataclasses.MISSING else f.default_factory())
+                for f in dataclasses.fields(cls)}
+    overrides, i = {}, 0
+    while i < len(argv):
+        arg = argv[i]
+        if not arg.startswith("--"):
+            raise SystemExit(f"unexpected argument {arg!r}: options look like --key=value (see -h)")
+        key, eq, value = arg[2:].partition("=")
+        key = key.replace("-", "_")
+        if key not in defaults:
+            close = [k for k in defaults if key in k or k in key]
+            raise SystemExit(f"unknown option --{key}" + (f"; did you mean {close}?" if close else "") + " (see -h)")
+        if not eq:  # `--key value`, or a bare `--flag` for a bool
+            nxt = argv[i + 1] if i + 1 < len(argv) else None
+            if isinstance(defaults[key], bool) and (nxt is None or nxt.startswith("--")):
+                value = "true"
+            elif nxt is None:
+                raise SystemExit(f"--{key} needs a value")
+            else:
+                value, i = nxt, i + 1
+        try:
+            overrides[key] = convert(value, defaults[key])
+        except ValueError as e:
+            raise SystemExit(f"--{key}={value}: {e}")
+        i += 1
+    return overrides, defaults

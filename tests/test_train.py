@@ -1,0 +1,83 @@
+"""train.py as a user runs it (a subprocess) on tiny datasets the tests write: it learns, resumes
+exactly, and MoE and dense start from the same loss."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from safetensors.torch import load_file
+
+from data import write_dataset
+from test_data import make_episodes, write_v21
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--backbone", "smolvla-tiny", "--batch-size=4", "--log-every=1", "--val-every=0", "--seed=3"]
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("datasets")
+    eps = make_episodes(lengths=(30, 20, 25), tasks=("pick up the bowl", "open the drawer", "pick up the bowl"))
+    return {"v3.0": write_dataset(root / "v30", eps), "v2.1": write_v21(root / "v21", eps)}
+
+
+def train(run_dir: Path, *args):
+    cmd = [sys.executable, "train.py", *TINY, f"--out-dir={run_dir.parent}", f"--run-name={run_dir.name}", *args]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    return p.stdout
+
+
+def records(run_dir: Path):
+    return [r for r in map(json.loads, (run_dir / "log.jsonl").read_text().splitlines()) if "fm_loss" in r]
+
+
+@pytest.mark.parametrize("layout", ["v3.0", "v2.1"])
+def test_loss_goes_down_on_a_fixed_batch(tmp_path, datasets, layout):
+    run = tmp_path / "fixed"
+    out = train(run, f"--dataset={datasets[layout]}", "--num-experts=4", "--fixed-batch", "--steps=30",
+                "--lr=2e-3", "--warmup-steps=3", "--save-every=1000")
+    recs = records(run)
+    first = sum(r["fm_loss"] for r in recs[:3]) / 3
+    last = sum(r["fm_loss"] for r in recs[-3:]) / 3
+    assert last < 0.6 * first, (first, last)
+    assert "experts" in out and {"experts_used", "route_entropy", "max_share", "grad_norm", "samples_per_s"} <= set(recs[0])
+    assert (run / "ckpt" / "model.safetensors").is_file() and (run / "ckpt" / "train_state.pt").is_file()
+
+
+def test_resume_matches_an_uninterrupted_run(tmp_path, datasets):
+    common = [f"--dataset={datasets['v3.0']}", "--num-experts=4", "--top-k=2", "--steps=8", "--lr=1e-3",
+              "--warmup-steps=2", "--save-every=1000"]
+    train(tmp_path / "straight", *common)
+    train(tmp_path / "split", *common, "--stop-at=4")
+    assert records(tmp_path / "split")[-1]["step"] == 3
+    train(tmp_path / "split", "--resume", str(tmp_path / "split"))
+    a, b = records(tmp_path / "straight"), records(tmp_path / "split")
+    assert [r["step"] for r in b] == list(range(8))
+    for ra, rb in zip(a, b):  # the same batches, noise and time; equal up to fp32 reduction order
+        assert ra["fm_loss"] == pytest.approx(rb["fm_loss"], rel=1e-6) and ra["lr"] == rb["lr"]
+    wa = load_file(tmp_path / "straight" / "ckpt" / "model.safetensors")
+    wb = load_file(tmp_path / "split" / "ckpt" / "model.safetensors")
+    assert wa.keys() == wb.keys()
+    assert max((wa[k] - wb[k]).abs().max().item() for k in wa) < 1e-6
+
+
+def test_moe_and_dense_start_from_the_same_loss(tmp_path, datasets):
+    common = [f"--dataset={datasets['v3.0']}", "--steps=1", "--save-every=1000"]
+    train(tmp_path / "dense", *common, "--num-experts=0")
+    train(tmp_path / "moe", *common, "--num-experts=8", "--top-k=2")
+    dense, moe = records(tmp_path / "dense")[0], records(tmp_path / "moe")[0]
+    assert abs(dense["fm_loss"] - moe["fm_loss"]) < 1e-6
+    assert moe["lb_loss"] > 0 and dense["lb_loss"] == 0
+
+
+def test_bad_dataset_and_options_are_clear_errors(tmp_path, datasets):
+    p = subprocess.run([sys.executable, "train.py", *TINY, "--dataset", str(tmp_path / "missing")], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert p.returncode != 0 and "is not a LeRobot dataset folder" in p.stderr
+    p = subprocess.run([sys.executable, "train.py", "--num-expert=3"], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode != 0 and "unknown option --num_expert" in p.stderr
+    p = subprocess.run([sys.executable, "train.py", "-h"], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 0 and "--lb-coef" in p.stdout and "Switch balancing loss" in p.stdout

@@ -1,0 +1,304 @@
+"""Fine-tune a VLA on a LeRobot dataset: the paper's MoE and its dense baseline through one plain loop.
+
+CPU toy run (random-init tiny model, a local dataset, e.g. one demos.py wrote):
+    python train.py --backbone smolvla-tiny --dataset=outputs/demos --steps=300 --batch-size=8
+The paper's runs (one GPU, hub reachable; same start, same optimisation, only the FFN differs):
+    python train.py --backbone smolvla --dataset=HuggingFaceVLA/libero --num-experts 16 --top-k 1 --run-name=moe
+    python train.py --backbone smolvla --dataset=HuggingFaceVLA/libero --num-experts 0 --run-name=dense
+Several GPUs (PyTorch DDP; --batch-size is per GPU):
+    torchrun --nproc_per_node=4 train.py --backbone smolvla --dataset=HuggingFaceVLA/libero
+Resume an interrupted run exactly where its last checkpoint stopped:
+    python train.py --resume runs/moe
+
+What is trained (--train): "expert" (default) = the action expert, its five projections (incl. the
+state projection W_s), LoRA experts and router, the VLM frozen: the paper's baseline finetunes the
+action expert and the MoE adds experts + router on top. "lora" = LoRA experts + router only.
+"all" = everything, the VLM too.
+"""
+
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import cli
+import flow_matching as fm
+from data import DatasetError, LeRobotDataset
+from policy import VLAPolicy
+from router import routing_stats
+
+
+@dataclass
+class TrainConfig:
+    backbone: str = "smolvla"  # preset: smolvla (starts from init_from) or smolvla-tiny (random init, CPU)
+    init_from: str = "lerobot/smolvla_base"  # pretrained checkpoint (folder or hub id); "" = random init
+    dataset: str = "HuggingFaceVLA/libero"  # LeRobot dataset folder or hub id (v3.0 or v2.1)
+    out_dir: str = "runs"  # runs are written to out_dir/run_name
+    run_name: str = ""  # default: <backbone>-moe<E> or <backbone>-dense
+    resume: str = ""  # a run folder to continue from its last checkpoint (its saved config is used)
+    stop_at: int = 0  # stop, checkpointed, after this step (split a run across jobs); 0 = run to `steps`
+    num_experts: int = 16  # E; 0 = the dense baseline through the same code
+    top_k: int = 1  # experts mixed per forward pass
+    lora_rank: int = 16  # r of every expert's LoRA deltas
+    lora_alpha: float = 16.0  # LoRA scale is alpha / r
+    lb_coef: float = 0.01  # lambda_LB on the Switch balancing loss
+    z_coef: float = 0.0  # router z-loss weight
+    router_sees_action: bool = False  # router also sees the pooled noised chunk and flow time
+    train: str = "expert"  # what is trained: expert | lora | all (see the docstring)
+    steps: int = 20000  # optimiser steps (paper: 20K)
+    batch_size: int = 32  # samples per GPU per micro-step
+    grad_accum: int = 1  # micro-steps per optimiser step
+    lr: float = 1e-4  # peak learning rate (lerobot SmolVLA recipe)
+    min_lr: float = 2.5e-6  # cosine floor
+    warmup_steps: int = 1000  # linear warmup
+    weight_decay: float = 1e-10  # AdamW weight decay (lerobot SmolVLA recipe)
+    grad_clip: float = 10.0  # clip the global grad norm to this
+    val_fraction: float = 0.05  # episodes held out for validation
+    val_every: int = 500  # validation flow-matching loss every N steps (0 = never)
+    val_batches: int = 8  # batches per validation
+    log_every: int = 10  # one log line (and JSONL record) every N steps
+    save_every: int = 1000  # checkpoint every N steps (and at the end)
+    num_workers: int = 4  # DataLoader worker processes
+    fixed_batch: bool = False  # overfit one batch with fixed noise and time: a learning check, not training
+    seed: int = 0  # one seed for init, data order, noise and time
+    device: str = "auto"  # auto = cuda > mps > cpu
+
+
+RESUME_OVERRIDES = ("stop_at", "num_workers", "device", "log_every", "val_every", "save_every")
+PRESETS = {"smolvla": {}, "smolvla-tiny": {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-4,
+                                           "num_workers": 0, "log_every": 5, "val_every": 50, "save_every": 100}}
+
+
+def get_lr(step: int, c: TrainConfig) -> float:
+    """Linear warmup, then cosine to min_lr. A pure function of step: the step is the scheduler state."""
+    if step < c.warmup_steps:
+        return c.lr * (step + 1) / c.warmup_steps
+    progress = min(1.0, (step - c.warmup_steps) / max(1, c.steps - c.warmup_steps))
+    return c.min_lr + 0.5 * (c.lr - c.min_lr) * (1 + math.cos(math.pi * progress))
+
+
+class BatchStream(torch.utils.data.Sampler):
+    """An endless stream of batches, epoch e shuffled by seed + e; starts at batch `start`.
+
+    Batch b holds stream positions [b*B, (b+1)*B): a pure function of (seed, b), so a resumed run
+    sees exactly the batches the uninterrupted run would have. Under DDP each rank takes its slice.
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int, start: int = 0, rank: int = 0, world: int = 1,
+                 fixed: bool = False):
+        self.n, self.B, self.seed, self.start, self.rank, self.world, self.fixed = n, batch_size, seed, start, rank, world, fixed
+
+    def indices(self, b: int) -> list:
+        b = 0 if self.fixed else b
+        pos = np.arange(b * self.B * self.world, (b + 1) * self.B * self.world)
+        epochs = {e: torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed + int(e))).numpy()
+                  for e in np.unique(pos // self.n)}
+        out = [int(epochs[p // self.n][p % self.n]) for p in pos]
+        return out[self.rank::self.world]
+
+    def __iter__(self):
+        b = self.start
+        while True:
+            yield self.indices(b)
+            b += 1
+
+
+def build(c: TrainConfig, ds: LeRobotDataset) -> VLAPolicy:
+    feats = ds.info["features"]
+    dims = dict(state_dim=feats["observation.state"]["shape"][0], action_dim=feats["action"]["shape"][0])
+    moe = dict(num_experts=c.num_experts, top_k=c.top_k, lora_rank=c.lora_rank, lora_alpha=c.lora_alpha,
+               lb_coef=c.lb_coef, z_coef=c.z_coef, router_sees_action=c.router_sees_action, **dims)
+    if c.init_from:
+        policy = VLAPolicy.from_pretrained(c.init_from, **moe)
+    else:
+        print(f"init_from is empty: {c.backbone} starts from RANDOM weights (seed {c.seed})")
+        policy = VLAPolicy.from_preset(c.backbone, seed=c.seed, **moe)
+    policy.set_normalization(ds.stats)  # the dataset's stats, saved with every checkpoint
+    if c.train not in ("expert", "lora", "all"):
+        raise SystemExit(f"--train must be expert, lora or all, not {c.train!r}")
+    for name, p in policy.named_parameters():
+        new = ".lora_" in name or name.startswith("router.")
+        p.requires_grad_(c.train == "all" or new or (c.train == "expert" and not name.startswith("backbone.vlm.")))
+    return policy
+
+
+def save_checkpoint(run: Path, policy, opt, step: int, c: TrainConfig, gen: torch.Generator):
+    """run/ckpt: the policy (trainable weights + init_from, or all when random-init) and train_state.pt.
+
+    save_pretrained swaps folders atomically; train_state.pt goes inside the new folder before the swap,
+    so a kill at any moment leaves the previous complete checkpoint.
+    """
+    weights = "trainable" if c.init_from else "all"
+    tmp = run / "ckpt.incoming"
+    policy.save_pretrained(tmp, weights=weights, init_from=c.init_from or None)
+    torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(c), "noise_rng": gen.get_state(),
+                "torch_rng": torch.get_rng_state()}, tmp / "train_state.pt")
+    old = run / "ckpt.old"
+    shutil.rmtree(old, ignore_errors=True)
+    if (run / "ckpt").exists():
+        os.replace(run / "ckpt", old)
+    os.replace(tmp, run / "ckpt")
+    shutil.rmtree(old, ignore_errors=True)
+
+
+@torch.no_grad()
+def validate(model, val_loader, c, device, amp):
+    """Mean flow-matching loss on held-out episodes, with fixed noise/time so runs are comparable."""
+    model.eval()
+    g, losses = torch.Generator().manual_seed(1234), []
+    for i, batch in zip(range(c.val_batches), val_loader):
+        B, H = batch["action"].shape[:2]
+        noise = torch.randn(B, H, model.config.max_action_dim, generator=g)
+        t = torch.rand(B, generator=g) * 0.999 + 0.001
+        with amp:
+            losses.append(model(batch, noise.to(device), t.to(device))["fm_loss"].item())
+    model.train()
+    return float(np.mean(losses))
+
+
+def main(argv):
+    c = cli.parse(TrainConfig, argv, presets=PRESETS, doc=__doc__)
+    if c.resume:
+        run = Path(c.resume)
+        ckpt = run / "ckpt" if (run / "ckpt").is_dir() else run / "ckpt.old"  # killed mid-swap: the older one
+        if not (ckpt / "train_state.pt").is_file():
+            raise SystemExit(f"--resume {run}: no checkpoint at {run / 'ckpt' / 'train_state.pt'}")
+        state = torch.load(ckpt / "train_state.pt", weights_only=False)
+        given = cli.parse_overrides(TrainConfig, argv)[0]
+        allowed = {k: v for k, v in given.items() if k in RESUME_OVERRIDES}
+        changed = [k for k, v in given.items() if k not in allowed and k != "resume" and state["config"][k] != v]
+        if changed:
+            raise SystemExit(f"--resume uses the run's saved config, but {changed} differ from it; only "
+                             f"{RESUME_OVERRIDES} may change")
+        c = TrainConfig(**{**state["config"], "stop_at": 0, **allowed, "resume": str(run)})
+    ddp = "RANK" in os.environ
+    rank, world = (int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])) if ddp else (0, 1)
+    if ddp:
+        torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    if c.device == "auto":
+        device = (f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available()
+                  else "mps" if torch.backends.mps.is_available() else "cpu")
+    else:
+        device = c.device
+    if device.startswith("cuda"):
+        torch.cuda.set_device(device)
+    # bf16 autocast on CUDA (weights stay fp32 for the optimiser); fp32 elsewhere, where bf16 is slow/unsupported
+    amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.startswith("cuda") else nullcontext()
+    torch.manual_seed(c.seed)
+
+    try:
+        ds = LeRobotDataset(c.dataset, chunk_size=50)
+        policy = build(c, ds)
+        if ds.image_keys != policy.config.image_keys:  # decode only the cameras the policy uses
+            ds = LeRobotDataset(c.dataset, chunk_size=policy.config.chunk_size, image_keys=policy.config.image_keys,
+                                state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
+    except DatasetError as e:
+        raise SystemExit(f"dataset error: {e}")
+    train_ds, val_ds = ds.split(c.val_fraction, seed=c.seed)
+    run = Path(c.resume) if c.resume else Path(c.out_dir) / (c.run_name or (
+        f"{c.backbone}-moe{c.num_experts}" if c.num_experts else f"{c.backbone}-dense"))
+    run.mkdir(parents=True, exist_ok=True)
+    policy.to(device).train()
+    params = [p for p in policy.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=c.lr, betas=(0.9, 0.95), eps=1e-8, weight_decay=c.weight_decay)
+    gen = torch.Generator().manual_seed(c.seed + 1)  # noise and flow time, independent of the loaders
+    start = 0
+    if c.resume:
+        ck = VLAPolicy.from_pretrained(str(ckpt))
+        policy.load_state_dict(ck.state_dict())
+        opt.load_state_dict(state["optimizer"])
+        gen.set_state(state["noise_rng"])
+        torch.set_rng_state(state["torch_rng"])
+        start = state["step"]
+        print(f"resumed {run} at step {start}")
+    model = torch.nn.parallel.DistributedDataParallel(policy, device_ids=[device] if device.startswith("cuda") else None) if ddp else policy
+
+    n_train = sum(p.numel() for p in params)
+    n_all = sum(p.numel() for p in policy.parameters())
+    eff = c.batch_size * c.grad_accum * world
+    if rank == 0:
+        print(f"run {run} | train {len(train_ds)} frames / {len(train_ds.episode_ids)} episodes, val "
+              f"{len(val_ds) if val_ds else 0} frames | device {device} x{world}")
+        print(f"params: trainable {n_train:,} / {n_all:,} (frozen {n_all - n_train:,}) | experts "
+              f"{c.num_experts} x rank {c.lora_rank}, top-{c.top_k} | effective batch {eff}")
+        (run / "train_config.json").write_text(json.dumps(asdict(c), indent=2))
+
+    loader = torch.utils.data.DataLoader(
+        train_ds, batch_sampler=BatchStream(len(train_ds), c.batch_size, c.seed, start * c.grad_accum, rank, world,
+                                            c.fixed_batch),
+        num_workers=c.num_workers, persistent_workers=c.num_workers > 0, pin_memory=device.startswith("cuda"))
+    val_loader = (torch.utils.data.DataLoader(val_ds, batch_size=c.batch_size, shuffle=False, num_workers=0)
+                  if val_ds and c.val_every else None)
+    batches = iter(loader)
+    bar = tqdm(total=c.steps, initial=start, disable=rank != 0 or not sys.stdout.isatty(), dynamic_ncols=True)
+    log = open(run / "log.jsonl", "a") if rank == 0 else None
+    window, t0 = [], time.time()
+    for step in range(start, c.steps):
+        lr = get_lr(step, c)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        sums = {"loss": 0.0, "fm_loss": 0.0, "lb_loss": 0.0}
+        for micro in range(c.grad_accum):
+            batch = next(batches)
+            B, H = batch["action"].shape[:2]
+            if c.fixed_batch:
+                gen.manual_seed(c.seed + 1)
+            noise = torch.randn(B, H, policy.config.max_action_dim, generator=gen).to(device)
+            t = fm.sample_time(B, generator=gen).to(device)  # (B,) Beta(1.5, 1) * 0.999 + 0.001
+            sync = nullcontext() if not ddp or micro == c.grad_accum - 1 else model.no_sync()
+            with sync, amp:
+                out = model(batch, noise, t)
+                (out["loss"] / c.grad_accum).backward()
+            for k in sums:
+                sums[k] += out[k].item() / c.grad_accum
+            if out["routing"] is not None:
+                window.append(out["routing"].indices.detach().cpu())
+        if not all(math.isfinite(v) for v in sums.values()):
+            raise SystemExit(f"step {step}: non-finite loss {sums}; stopping. The last good checkpoint is "
+                             f"{run / 'ckpt'} (resume with --resume {run} after lowering --lr)")
+        norm = torch.nn.utils.clip_grad_norm_(params, c.grad_clip).item()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        if rank == 0 and (step % c.log_every == 0 or step == c.steps - 1):
+            dt = (time.time() - t0) / (1 if step == start else min(c.log_every, step - start))
+            rec = {"step": step, **sums, "lr": lr, "grad_norm": norm, "dt_ms": 1000 * dt, "samples_per_s": eff / dt}
+            if window:
+                rec.update(routing_stats(torch.cat(window), c.num_experts))
+            line = (f"step {step:05d}/{c.steps} | loss {sums['fm_loss']:.4f} | lb {sums['lb_loss']:.3f} | lr {lr:.1e} "
+                    f"| norm {norm:.2f} | dt {1000 * dt:.0f}ms | samples/s {eff / dt:.1f}")
+            if window:
+                line += f" | experts {rec['experts_used']}/{c.num_experts} H {rec['route_entropy']:.2f} max {rec['max_share']:.2f}"
+            bar.write(line) if not bar.disable else print(line, flush=True)
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            window, t0 = [], time.time()
+        done = step + 1
+        if val_loader is not None and rank == 0 and (done % c.val_every == 0 or done == c.steps):
+            v = validate(policy, val_loader, c, device, amp)
+            print(f"step {done:05d} | val fm_loss {v:.4f}", flush=True)
+            log.write(json.dumps({"step": done, "val_fm_loss": v}) + "\n")
+        stop = done == c.stop_at
+        if rank == 0 and (done % c.save_every == 0 or done == c.steps or stop):
+            save_checkpoint(run, policy, opt, done, c, gen)
+        bar.update(1)
+        if stop:
+            print(f"stopped at step {done} (--stop-at); continue with: python train.py --resume {run}")
+            break
+    bar.close()
+    if rank == 0 and done == c.steps:
+        print(f"done: {run / 'ckpt'} (python eval_libero.py --policy={run / 'ckpt'})")
+    if ddp:
+        torch.distributed.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
