@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 import cli
 import flow_matching as fm
-from data import DatasetError, LeRobotDataset
+from data import DatasetError, LeRobotDataset, resolve_dataset
 from policy import VLAPolicy
 from router import routing_stats
 
@@ -112,8 +112,7 @@ class BatchStream(torch.utils.data.Sampler):
             b += 1
 
 
-def build(c: TrainConfig, ds: LeRobotDataset) -> VLAPolicy:
-    feats = ds.info["features"]
+def build(c: TrainConfig, feats: dict) -> VLAPolicy:
     dims = dict(state_dim=feats["observation.state"]["shape"][0], action_dim=feats["action"]["shape"][0])
     moe = dict(num_experts=c.num_experts, top_k=c.top_k, lora_rank=c.lora_rank, lora_alpha=c.lora_alpha,
                lb_coef=c.lb_coef, z_coef=c.z_coef, router_sees_action=c.router_sees_action, **dims)
@@ -122,7 +121,6 @@ def build(c: TrainConfig, ds: LeRobotDataset) -> VLAPolicy:
     else:
         print(f"init_from is empty: {c.backbone} starts from RANDOM weights (seed {c.seed})")
         policy = VLAPolicy.from_preset(c.backbone, seed=c.seed, **moe)
-    policy.set_normalization(ds.stats)  # the dataset's stats, saved with every checkpoint
     if c.train not in ("expert", "lora", "all"):
         raise SystemExit(f"--train must be expert, lora or all, not {c.train!r}")
     for name, p in policy.named_parameters():
@@ -195,14 +193,14 @@ def main(argv):
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.startswith("cuda") else nullcontext()
     torch.manual_seed(c.seed)
 
-    try:
-        ds = LeRobotDataset(c.dataset, chunk_size=50)
-        policy = build(c, ds)
-        if ds.image_keys != policy.config.image_keys:  # decode only the cameras the policy uses
-            ds = LeRobotDataset(c.dataset, chunk_size=policy.config.chunk_size, image_keys=policy.config.image_keys,
-                                state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
-    except DatasetError as e:
-        raise SystemExit(f"dataset error: {e}")
+    try:  # the dataset's widths pick the policy's; then only the policy's cameras are read
+        info = json.loads((resolve_dataset(c.dataset) / "meta" / "info.json").read_text())
+        policy = build(c, info["features"])
+        ds = LeRobotDataset(c.dataset, chunk_size=policy.config.chunk_size, image_keys=policy.config.image_keys,
+                            state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
+    except (DatasetError, KeyError) as e:
+        raise SystemExit(f"dataset error: {e!r} in {c.dataset}")
+    policy.set_normalization(ds.stats)  # the dataset's stats, saved with every checkpoint
     train_ds, val_ds = ds.split(c.val_fraction, seed=c.seed)
     run = Path(c.resume) if c.resume else Path(c.out_dir) / (c.run_name or (
         f"{c.backbone}-moe{c.num_experts}" if c.num_experts else f"{c.backbone}-dense"))

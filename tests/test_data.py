@@ -212,40 +212,51 @@ def test_offline_hub_id_is_a_clear_error(tmp_path, monkeypatch):
 
     monkeypatch.setattr(hf, "HF_HUB_OFFLINE", True)  # as HF_HUB_OFFLINE=1 does
     monkeypatch.setattr(hf, "HF_HUB_CACHE", str(tmp_path / "hub"))  # and nothing cached
-    with pytest.raises(DatasetError, match="'someone/libero-missing' from the Hugging Face hub.*huggingface-cli download"):
+    with pytest.raises(DatasetError, match="dataset 'someone/libero-missing' from the Hugging Face hub.*huggingface-cli download"):
         LeRobotDataset("someone/libero-missing")
 
 
-def write_mp4_v30(root: Path, episodes, fps=20) -> Path:
-    """Turn a v3.0 image dataset into a video one: every episode of a camera in one MP4, as lerobot does,
-    with each episode's start time in the episodes table."""
+def encode_mp4(path: Path, frames: np.ndarray, fps=20):
     import av
 
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream("libx264", rate=fps, options={"crf": "0", "g": "4"})  # keyframe every 4
+        stream.width, stream.height, stream.pix_fmt = frames.shape[2], frames.shape[1], "yuv444p"
+        for frame in frames:
+            out.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
+        out.mux(stream.encode())
+
+
+def to_video(root: Path, episodes, fps=20) -> Path:
+    """Turn an image dataset into a video one, in its own layout: v3.0 puts every episode of a camera in
+    one MP4 with each episode's start time in the episodes table; v2.1 has one MP4 per episode."""
     info = json.loads((root / "meta/info.json").read_text())
-    eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
-    info["video_path"] = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    v3 = info["codebase_version"] == "v3.0"
+    info["video_path"] = ("videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4" if v3 else
+                          "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4")
     for key in CAMS:
         info["features"][key]["dtype"] = "video"
-        path = root / info["video_path"].format(video_key=key, chunk_index=0, file_index=0)
-        path.parent.mkdir(parents=True)
-        with av.open(str(path), "w") as out:
-            stream = out.add_stream("libx264", rate=fps, options={"crf": "0", "g": "4"})
-            stream.width, stream.height, stream.pix_fmt = 16, 16, "yuv444p"
-            for frame in np.concatenate([e[key] for e in episodes]):
-                out.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
-            out.mux(stream.encode())
-        starts = np.cumsum([0] + [len(e["action"]) for e in episodes[:-1]]) / fps
-        for col, values in (("chunk_index", [0] * len(episodes)), ("file_index", [0] * len(episodes)),
-                            ("from_timestamp", starts.tolist())):
-            eps = eps.append_column(f"videos/{key}/{col}", pa.array(values))
-    pq.write_table(eps, root / "meta/episodes/chunk-000/file-000.parquet")
-    data_path = root / "data/chunk-000/file-000.parquet"
-    pq.write_table(pq.read_table(data_path).drop_columns(list(CAMS)), data_path)
+        if v3:
+            encode_mp4(root / info["video_path"].format(video_key=key, chunk_index=0, file_index=0),
+                       np.concatenate([e[key] for e in episodes]), fps)
+            eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
+            starts = np.cumsum([0] + [len(e["action"]) for e in episodes[:-1]]) / fps
+            for col, values in (("chunk_index", [0] * len(episodes)), ("file_index", [0] * len(episodes)),
+                                ("from_timestamp", starts.tolist())):
+                eps = eps.append_column(f"videos/{key}/{col}", pa.array(values))
+            pq.write_table(eps, root / "meta/episodes/chunk-000/file-000.parquet")
+        else:
+            for e, ep in enumerate(episodes):
+                encode_mp4(root / info["video_path"].format(episode_chunk=0, video_key=key, episode_index=e), ep[key], fps)
+    for path in (root / "data").glob("*/*.parquet"):
+        pq.write_table(pq.read_table(path).drop_columns(list(CAMS)), path)
     (root / "meta/info.json").write_text(json.dumps(info))
     return root
 
 
-def test_mp4_cameras(tmp_path, monkeypatch):
+@pytest.mark.parametrize("layout", ["v3.0", "v2.1"])
+def test_mp4_cameras(tmp_path, monkeypatch, layout):
     pytest.importorskip("av")
     # Flat-colour frames survive yuv conversion almost exactly, and each frame's colour is its global index.
     episodes = make_episodes(lengths=(7, 5))
@@ -253,14 +264,14 @@ def test_mp4_cameras(tmp_path, monkeypatch):
         for k in CAMS:
             ep[k] = np.repeat(((np.arange(len(ep["action"])) + 7 * e) * 16 + (k == CAMS[1]) * 8).astype(np.uint8),
                               16 * 16 * 3).reshape(-1, 16, 16, 3)
-    root = write_mp4_v30(write_dataset(tmp_path / "ds", episodes), episodes)
-    ds = LeRobotDataset(root)
+    write = write_dataset if layout == "v3.0" else write_v21
+    ds = LeRobotDataset(to_video(write(tmp_path / "ds", episodes), episodes))
     for i in (0, 6, 7, 11, 3):  # both episodes, out of order (forces seeks)
         ep, t = (0, i) if i < 7 else (1, i - 7)
         for k in CAMS:
             got = ds[i][k]
-            assert got.shape == (3, 16, 16)
+            assert got.shape == (3, 16, 16) and got.dtype == torch.float32
             assert abs(got.mean().item() * 255 - episodes[ep][k][t].mean()) < 2, (i, k)
     monkeypatch.setitem(sys.modules, "av", None)  # as if PyAV were not installed
     with pytest.raises(DatasetError, match=r"MP4 video.*pip install -e \.\[video\]"):
-        LeRobotDataset(root)
+        LeRobotDataset(tmp_path / "ds")

@@ -1,0 +1,441 @@
+"""LeRobot datasets -> training samples, and a writer for our own demonstrations.
+
+Two on-disk layouts are read (both are what huggingface/lerobot writes; we share no code with it):
+
+    v3.0 (lerobot >= 0.4)                         v2.1 (lerobot 0.3.x)
+    meta/info.json      features, fps, paths      meta/info.json      same idea, per-episode paths
+    meta/stats.json     dataset-wide stats        meta/stats.json     (or only episodes_stats.jsonl)
+    meta/tasks.parquet  a pandas frame: index =   meta/tasks.jsonl    {"task_index", "task"} per line
+                        the text, column task_index
+    meta/episodes/chunk-000/file-000.parquet      meta/episodes.jsonl {"episode_index", "tasks", "length"}
+        one row per episode: length, tasks, data/chunk_index, data/file_index,
+        dataset_from_index, dataset_to_index, videos/{key}/{chunk_index,file_index,from_timestamp}
+    data/chunk-000/file-000.parquet  many episodes data/chunk-000/episode_000000.parquet  one episode
+    videos/{key}/chunk-000/file-000.mp4           videos/chunk-000/{key}/episode_000000.mp4
+
+A data parquet has one row per frame: every feature of info.json (vectors as fixed-size lists, camera
+images of dtype "image" as {bytes: PNG, path} structs) plus timestamp, frame_index, episode_index,
+index (global frame number) and task_index. Cameras of dtype "video" live in the MP4 files instead;
+decoding them needs PyAV (`pip install -e .[video]`). Images in parquet need only pyarrow + pillow.
+
+One sample (LeRobot conventions, what policy.py consumes after torch's default collate):
+    "observation.images.image", "observation.images.image2": (3, H, W) float32 in [0, 1]
+    "observation.state": (8,) float32           "task": str, the instruction from the task table
+    "action": (chunk_size, 7) float32, the actions of frames t .. t+chunk_size-1
+    "action_is_pad": (chunk_size,) bool, True past the episode end (that action repeats the last one)
+    "episode_index", "frame_index", "task_index", "index", "timestamp" and any other per-frame
+    scalar column (e.g. "skill" from demos.py) as 0-d tensors.
+
+    ds = LeRobotDataset("path/to/dataset", state_dim=8, action_dim=7)   # or a hub repo id
+    train, val = ds.split(val_fraction=0.1, seed=0)                     # by episode
+    loader = torch.utils.data.DataLoader(train, batch_size=32, shuffle=True, num_workers=4)
+    policy.set_normalization(ds.stats)
+
+Checked against lerobot itself (scripts kept outside the repo): lerobot 0.3.2's own v2.1 output and
+lerobot 0.4.4's own v3.0 output read here sample-for-sample equal to lerobot's __getitem__ (images,
+state, 50-action chunk, padding, task), and lerobot 0.4.4 reads write_dataset's output the same way.
+
+Speed: all numeric columns are read once into numpy; the PNG bytes of image columns are read once
+into pyarrow buffers (RAM: the size of the PNGs, shared copy-on-write with forked DataLoader workers)
+and only the requested frame's images are decoded.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from PIL import Image
+
+# Columns every LeRobot frame table carries besides the features; the writer makes them itself.
+INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+INDEX_FEATURES = {k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+                  for k in INDEX_COLUMNS}
+REQUIRED = ("observation.state", "action", "episode_index", "frame_index", "task_index")
+IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])  # HF datasets' Image()
+
+
+class DatasetError(ValueError):
+    """A dataset that cannot be used as asked; the message says what to change."""
+
+
+# ----------------------------------------------------------------------------------- where it lives
+def resolve_dataset(source: str | os.PathLike, revision: str | None = None) -> Path:
+    """A local dataset folder, or a hub repo id ("HuggingFaceVLA/libero") fetched with snapshot_download."""
+    path, text = Path(source).expanduser(), str(source)
+    if path.exists() or os.path.isabs(text) or text.startswith((".", "~")) or text.count("/") != 1:
+        if not (path / "meta" / "info.json").exists():
+            raise DatasetError(f"{path} is not a LeRobot dataset folder (no meta/info.json); "
+                               "pass the folder that contains meta/ and data/, or a hub repo id")
+        return path
+    from huggingface_hub import snapshot_download  # imported here: only hub ids need it
+    try:
+        return Path(snapshot_download(repo_id=str(source), repo_type="dataset", revision=revision))
+    except Exception as e:  # offline, unknown repo, no permission: all end the same way, loudly
+        raise DatasetError(
+            f"no local folder {text!r}, and could not fetch the dataset {text!r} from the Hugging Face hub "
+            f"({type(e).__name__}: {e}). On a machine with internet run `huggingface-cli download {text} "
+            "--repo-type dataset --local-dir DIR`, copy DIR here and pass its path instead") from e
+
+
+# ------------------------------------------------------------------------------------ small helpers
+def _column_to_numpy(col: pa.ChunkedArray) -> np.ndarray:
+    """A frame column -> (N,) or (N, d) numpy; lists may be list<> (v3) or fixed_size_list<> (v2.1)."""
+    arr = col.combine_chunks()
+    if pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type):
+        return arr.flatten().to_numpy(zero_copy_only=False).reshape(len(arr), -1)  # (N, d)
+    return arr.to_numpy(zero_copy_only=False)  # (N,)
+
+
+def _read_tasks(root: Path) -> dict[int, str]:
+    """task_index -> instruction text, from tasks.parquet (v3.0) or tasks.jsonl (v2.1)."""
+    if (root / "meta" / "tasks.parquet").exists():
+        t = pq.read_table(root / "meta" / "tasks.parquet")
+        text = "task" if "task" in t.column_names else "__index_level_0__"  # the pandas index column
+        return dict(zip(t.column("task_index").to_pylist(), t.column(text).to_pylist()))
+    if (root / "meta" / "tasks.jsonl").exists():
+        rows = [json.loads(line) for line in (root / "meta" / "tasks.jsonl").read_text().splitlines() if line]
+        return {r["task_index"]: r["task"] for r in rows}
+    raise DatasetError(f"{root}/meta has neither tasks.parquet (v3.0) nor tasks.jsonl (v2.1)")
+
+
+def _decode_png(data: bytes | None, path: str | None, root: Path) -> torch.Tensor:
+    """PNG bytes (or, rarely, a path relative to the dataset) -> (3, H, W) float in [0, 1]."""
+    img = Image.open(io.BytesIO(data) if data is not None else root / path).convert("RGB")
+    return _to_chw_float(np.asarray(img))
+
+
+def _to_chw_float(hwc: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 -> (3, H, W) float32 in [0, 1]. In numpy: torch's threaded kernels on a permuted
+    view were 20x slower here on a busy 2-core machine (a loader with num_workers=0 runs in the trainer)."""
+    chw = np.ascontiguousarray(hwc.transpose(2, 0, 1), dtype=np.float32)  # (3, H, W)
+    return torch.from_numpy(np.divide(chw, 255, out=chw))  # divide, not * 1/255: bit-equal to lerobot
+
+
+def compute_stats(x: np.ndarray) -> dict[str, list]:
+    """stats.json entry of one feature: mean/std/min/max over frames (axis 0) and the frame count."""
+    x = x.astype(np.float64).reshape(len(x), -1)  # (N, d)
+    return {"mean": x.mean(0).tolist(), "std": x.std(0).tolist(), "min": x.min(0).tolist(),
+            "max": x.max(0).tolist(), "count": [len(x)]}
+
+
+def split_episodes(episode_ids, val_fraction: float = 0.1, seed: int = 0) -> tuple[list[int], list[int]]:
+    """Deterministic train/validation split of episode ids (never of frames: neighbouring frames of one
+    episode are near-copies, so a frame split would leak). At least one val episode if val_fraction > 0."""
+    ids = sorted({int(e) for e in episode_ids})
+    n_val = round(len(ids) * val_fraction)
+    n_val = min(max(n_val, 1 if val_fraction > 0 else 0), len(ids) - 1)  # train keeps at least one
+    perm = np.random.default_rng(seed).permutation(ids).tolist()
+    return sorted(perm[n_val:]), sorted(perm[:n_val])
+
+
+# ------------------------------------------------------------------------------------------ reading
+class LeRobotDataset(torch.utils.data.Dataset):
+    """Frames of a LeRobot v3.0 / v2.1 dataset as training samples (see the module docstring).
+
+    source: local folder or hub repo id. chunk_size: actions per sample (policy.config.chunk_size).
+    image_keys: cameras to decode (default: every image/video feature). state_dim / action_dim: the
+    widths the policy expects; None skips the check. episodes: keep only these episode ids.
+    """
+
+    def __init__(self, source, *, chunk_size: int = 50, image_keys=None, state_dim: int | None = None,
+                 action_dim: int | None = None, episodes=None, revision: str | None = None):
+        self.root = resolve_dataset(source, revision)
+        self.info = json.loads((self.root / "meta" / "info.json").read_text())
+        self.fps, self.chunk_size = self.info["fps"], chunk_size
+        features = self.info.get("features", {})
+        cameras = [k for k, f in features.items() if f["dtype"] in ("image", "video")]
+        self.image_keys = tuple(cameras if image_keys is None else image_keys)
+        missing = [k for k in (*REQUIRED, *self.image_keys) if k not in features]
+        if missing:
+            raise DatasetError(f"dataset {self.root} lacks {missing} (its features: {sorted(features)}); "
+                               "write the dataset with these keys, or pass image_keys= naming its cameras")
+        self.tasks = _read_tasks(self.root)
+
+        files = sorted((self.root / "data").glob("*/*.parquet"))  # chunk order, then file/episode order
+        if not files:
+            raise DatasetError(f"dataset {self.root} is empty: no data/*/*.parquet files")
+        # Every numeric column, once, into numpy: state, action, indices and extras such as "skill".
+        numeric = [k for k, f in features.items() if f["dtype"] not in ("image", "video", "string")]
+        pngs = [k for k in self.image_keys if features[k]["dtype"] == "image"]
+        table = pa.concat_tables([pq.read_table(f, columns=numeric + pngs) for f in files])
+        if table.num_rows == 0:
+            raise DatasetError(f"dataset {self.root} is empty: its data files hold no frames")
+        self.columns = {k: _column_to_numpy(table.column(k)) for k in numeric}
+        for key, want in (("observation.state", state_dim), ("action", action_dim)):
+            got = self.columns[key].reshape(table.num_rows, -1).shape[1]
+            if want is not None and got != want:
+                raise DatasetError(f"{key} in {self.root} is {got} wide but the policy expects {want}; "
+                                   f"use a dataset with {want}-dim {key} or build the policy for {got}")
+        # PNG bytes stay in pyarrow buffers (no Python object per frame); one image is decoded per call.
+        self._png = {k: [pa.chunked_array([c.field(f) for c in table.column(k).chunks], type=t)
+                         for f, t in (("bytes", pa.binary()), ("path", pa.string()))] for k in pngs}
+        self._videos = {k: self._video_index(k) for k in self.image_keys if features[k]["dtype"] == "video"}
+        self._containers, self._pid = {}, None  # open MP4 files, per worker process
+
+        # Episode bounds per frame: the action chunk of frame t stops at its episode's last frame.
+        ep = self.columns["episode_index"].astype(np.int64)  # (N,)
+        starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
+        if len(starts) != len(np.unique(ep)):
+            raise DatasetError(f"frames of one episode are not contiguous in {self.root}/data; "
+                               "rewrite the dataset with each episode's frames in order")
+        ends = np.r_[starts[1:], len(ep)]
+        self._end = np.repeat(ends, ends - starts)  # (N,) one past the frame's episode end
+        self._rows = np.arange(len(ep))  # the frames this view serves
+        self._stats = None
+        if episodes is not None:
+            self._rows = self._select(episodes)
+
+    # --- episode views: train/val share the loaded columns, only the row list differs
+    @property
+    def episode_ids(self) -> list[int]:
+        return sorted(np.unique(self.columns["episode_index"][self._rows]).tolist())
+
+    def _select(self, episodes) -> np.ndarray:
+        rows = np.flatnonzero(np.isin(self.columns["episode_index"], np.asarray(list(episodes), dtype=np.int64)))
+        if len(rows) == 0:
+            raise DatasetError(f"none of the episodes {list(episodes)[:10]} is in {self.root}")
+        return rows
+
+    def select_episodes(self, episodes) -> "LeRobotDataset":
+        view = copy.copy(self)
+        view._rows = self._select(episodes)
+        return view
+
+    def split(self, val_fraction: float = 0.1, seed: int = 0):
+        """(train, val) views split by episode; val is None when val_fraction gives no episode."""
+        train_ids, val_ids = split_episodes(self.episode_ids, val_fraction, seed)
+        return self.select_episodes(train_ids), (self.select_episodes(val_ids) if val_ids else None)
+
+    @property
+    def stats(self) -> dict:
+        """Normalisation stats in stats.json form; state/action computed from the data when absent
+        (v2.1 datasets may keep only episodes_stats.jsonl). Over the whole dataset, as lerobot does."""
+        if self._stats is None:
+            path = self.root / "meta" / "stats.json"
+            self._stats = json.loads(path.read_text()) if path.exists() else {}
+            for key in ("observation.state", "action"):
+                if "mean" not in self._stats.get(key, {}):
+                    self._stats[key] = compute_stats(self.columns[key])
+        return self._stats
+
+    # --- samples
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def __getitem__(self, i: int) -> dict:
+        row = int(self._rows[i])
+        end = int(self._end[row])
+        idx = np.arange(row, row + self.chunk_size)  # (H,) frames t .. t+H-1
+        pad = idx >= end  # (H,) past the episode's last frame
+        idx = np.minimum(idx, end - 1)  # padding repeats the last action (as lerobot does)
+        sample = {}
+        for key, col in self.columns.items():  # scalar columns: indices, skill, ...; vectors: state
+            sample[key] = torch.as_tensor(col[row].astype(np.float32) if col.dtype.kind == "f" else col[row])
+        sample["action"] = torch.from_numpy(self.columns["action"][idx].astype(np.float32))  # (H, A)
+        sample["action_is_pad"] = torch.from_numpy(pad)  # (H,)
+        sample["task"] = self.tasks[int(self.columns["task_index"][row])]
+        for key in self.image_keys:
+            sample[key] = self._video_frame(key, row) if key in self._videos else self._png_frame(key, row)
+        return sample
+
+    def _png_frame(self, key: str, row: int) -> torch.Tensor:
+        data, path = self._png[key]
+        return _decode_png(data[row].as_py(), path[row].as_py(), self.root)  # (3, H, W)
+
+    # --- MP4 cameras (optional extra)
+    def _video_index(self, key: str) -> dict[int, tuple[Path, float]]:
+        """episode -> (mp4 file, time of the episode's first frame in that file)."""
+        try:
+            import av  # noqa: F401  PyAV: the `video` extra
+        except ImportError as e:
+            raise DatasetError(f"camera {key!r} of {self.root} is stored as MP4 video; decoding it needs "
+                               "PyAV: pip install -e .[video]   (or pip install av)") from e
+        fmt = self.info["video_path"]
+        if (self.root / "meta" / "episodes").exists():  # v3.0: episodes share files, with an offset
+            cols = ["episode_index"] + [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp")]
+            files = sorted((self.root / "meta" / "episodes").glob("*/*.parquet"))
+            rows = pa.concat_tables([pq.read_table(f, columns=cols) for f in files]).to_pylist()
+            return {r[cols[0]]: (self.root / fmt.format(video_key=key, chunk_index=r[cols[1]], file_index=r[cols[2]]),
+                                 float(r[cols[3]])) for r in rows}
+        chunks = self.info.get("chunks_size", 1000)  # v2.1: one file per episode, starting at 0 s
+        return {e: (self.root / fmt.format(episode_chunk=e // chunks, video_key=key, episode_index=e), 0.0)
+                for e in np.unique(self.columns["episode_index"]).tolist()}
+
+    def _video_frame(self, key: str, row: int) -> torch.Tensor:
+        import av
+
+        if self._pid != os.getpid():  # a forked worker must not share the parent's file handles
+            self._containers, self._pid = {}, os.getpid()
+        path, offset = self._videos[key][int(self.columns["episode_index"][row])]
+        if path not in self._containers:
+            self._containers[path] = av.open(str(path))
+        container = self._containers[path]
+        stream = container.streams.video[0]
+        t = offset + float(self.columns["timestamp"][row])
+        container.seek(int(t / stream.time_base), stream=stream, backward=True)  # keyframe at or before t
+        for frame in container.decode(stream):  # decode forward to the frame shown at time t
+            if frame.time is not None and frame.time >= t - 0.5 / self.fps:
+                return _to_chw_float(frame.to_ndarray(format="rgb24"))  # (3, H, W)
+        raise DatasetError(f"{path} has no frame at {t:.3f} s (frame {int(self.columns['frame_index'][row])}); "
+                           "the video is shorter than its parquet data: re-encode or re-download the dataset")
+
+    def __getstate__(self):  # picklable for spawn-started workers: open MP4 files are not
+        state = self.__dict__.copy()
+        state["_containers"], state["_pid"] = {}, None
+        return state
+
+
+# ------------------------------------------------------------------------------------------ writing
+def _png_bytes(frame: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="PNG", compress_level=1)  # level 1: 5x faster, ~20% larger
+    return buf.getvalue()
+
+
+def _feature(arr: np.ndarray) -> dict:
+    """info.json feature of a per-frame array (T, ...): a camera if uint8 (T, H, W, 3), else numeric."""
+    if arr.dtype == np.uint8 and arr.ndim == 4 and arr.shape[-1] == 3:
+        return {"dtype": "image", "shape": list(arr.shape[1:]), "names": ["height", "width", "channel"]}
+    if arr.ndim not in (1, 2) or arr.dtype.kind not in "biuf":
+        raise DatasetError(f"per-frame arrays must be (T,) or (T, d) numbers or (T, H, W, 3) uint8, got "
+                           f"{arr.dtype} {arr.shape}")
+    dtype = {"b": "bool", "i": "int64", "u": "int64", "f": "float32"}[arr.dtype.kind]
+    return {"dtype": dtype, "shape": [1] if arr.ndim == 1 else [arr.shape[1]], "names": None}
+
+
+def _arrow(arr: np.ndarray, ft: dict) -> pa.Array:
+    if ft["dtype"] == "image":
+        return pa.array([{"bytes": _png_bytes(f), "path": None} for f in arr], type=IMAGE_TYPE)
+    if arr.ndim == 2:  # (T, d) -> fixed_size_list<d>, what `datasets` makes of lerobot's (d,) features
+        return pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1).astype(ft["dtype"])), arr.shape[1])
+    return pa.array(arr.astype(ft["dtype"]))
+
+
+def _hf_feature(ft: dict) -> dict:
+    """The `datasets` library's feature description, stored in the parquet schema so it decodes PNGs."""
+    if ft["dtype"] == "image":
+        return {"_type": "Image"}
+    value = {"dtype": ft["dtype"], "_type": "Value"}
+    return value if ft["shape"] == [1] else {"feature": value, "length": ft["shape"][0], "_type": "Sequence"}
+
+
+class _Moments:
+    """Running count/sum/sum-of-squares/min/max per channel, so stats never need all frames at once."""
+
+    def __init__(self):
+        self.n, self.s, self.ss, self.lo, self.hi = 0, 0.0, 0.0, np.inf, -np.inf
+
+    def add(self, x: np.ndarray, image: bool):  # x: (T, d) numbers or (T, H, W, 3) uint8
+        if image:  # one row per pixel, in [0, 1]; every 4th pixel each way: 16x cheaper, nearly the same
+            x = x[:, ::4, ::4].reshape(-1, 3) / 255
+        x = x.reshape(len(x), -1).astype(np.float64)
+        self.n += len(x)
+        self.s, self.ss = self.s + x.sum(0), self.ss + (x * x).sum(0)
+        self.lo, self.hi = np.minimum(self.lo, x.min(0)), np.maximum(self.hi, x.max(0))
+
+    def stats(self, image: bool) -> dict:
+        mean = self.s / self.n
+        out = {"mean": mean, "std": np.sqrt(np.maximum(self.ss / self.n - mean**2, 0)), "min": self.lo, "max": self.hi}
+        shape = (3, 1, 1) if image else (-1,)  # lerobot keeps image stats per channel as (3, 1, 1)
+        return {**{k: np.asarray(v).reshape(shape).tolist() for k, v in out.items()}, "count": [int(self.n)]}
+
+
+def write_dataset(root, episodes, fps: int = 20, *, robot_type: str | None = None,
+                  extra_info: dict | None = None, overwrite: bool = False) -> Path:
+    """Write episodes as a LeRobot v3.0 dataset (images as PNG in parquet, one data file) and return root.
+
+    episodes: an iterable (a generator is fine: one episode is held at a time) of dicts with
+      "task": the instruction text, and per-frame numpy arrays of one length T > 0:
+      uint8 (T, H, W, 3) -> a camera; (T, d) numbers -> a vector; (T,) numbers -> a scalar column.
+      The first episode fixes the keys and shapes. timestamp/frame_index/episode_index/index/task_index
+      are made here. extra_info: fields added to meta/info.json (e.g. {"skill_names": [...]}).
+
+    Example:
+        write_dataset("runs/demos", [{
+            "task": "put the bowl on the plate",
+            "observation.images.image": agentview,     # (T, 256, 256, 3) uint8, already rotated 180 deg
+            "observation.images.image2": wrist,        # (T, 256, 256, 3) uint8
+            "observation.state": state,                # (T, 8) float
+            "action": action,                          # (T, 7) float
+            "skill": skill,                            # (T,) int, index into skill_names
+        }], fps=20, extra_info={"skill_names": ["reach", "grasp", "lift"]})
+    """
+    root, extra_info = Path(root), dict(extra_info or {})
+    clash = set(extra_info) & {"codebase_version", "fps", "features", "total_frames", "total_episodes", "data_path"}
+    if clash:
+        raise DatasetError(f"extra_info may not replace the standard info.json fields {sorted(clash)}")
+    if root.exists() and any(root.iterdir()):
+        if not overwrite:
+            raise DatasetError(f"{root} exists and is not empty; pass overwrite=True or another folder")
+        shutil.rmtree(root)
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    features, writer, tasks, ep_rows, moments, total = None, None, {}, [], {}, 0
+    for e, ep in enumerate(episodes):
+        ep = dict(ep)
+        task = ep.pop("task", None)
+        if not isinstance(task, str):
+            raise DatasetError(f"episode {e} needs a 'task' string (the instruction), got {task!r}")
+        arrays = {k: np.asarray(v) for k, v in ep.items()}
+        lengths = {k: len(v) for k, v in arrays.items()}
+        if not arrays or len(set(lengths.values())) != 1 or 0 in lengths.values():
+            raise DatasetError(f"episode {e}: per-frame arrays need one common length T > 0, got {lengths}")
+        reserved = set(arrays) & set(INDEX_COLUMNS)
+        if reserved:
+            raise DatasetError(f"episode {e}: {sorted(reserved)} are written by write_dataset; drop them")
+        T = next(iter(lengths.values()))
+        ep_feats = {k: _feature(v) for k, v in arrays.items()}
+        if features is None:
+            features = ep_feats
+        elif ep_feats != features:
+            raise DatasetError(f"episode {e} has features {ep_feats}, unlike episode 0's {features}")
+        tasks.setdefault(task, len(tasks))
+        arrays.update(timestamp=np.arange(T) / fps, frame_index=np.arange(T), episode_index=np.full(T, e),
+                      index=np.arange(total, total + T), task_index=np.full(T, tasks[task]))
+        all_feats = {**features, **INDEX_FEATURES}
+        table = pa.table({k: _arrow(arrays[k], ft) for k, ft in all_feats.items()})
+        if writer is None:
+            hf = {"info": {"features": {k: _hf_feature(ft) for k, ft in all_feats.items()}}}
+            schema = table.schema.with_metadata({"huggingface": json.dumps(hf)})
+            writer = pq.ParquetWriter(root / "data" / "chunk-000" / "file-000.parquet", schema)
+        writer.write_table(table.cast(writer.schema))
+        # Per-episode stats go into the episodes table (as lerobot keeps them); running sums give stats.json.
+        row = {"episode_index": e, "tasks": [task], "length": T, "data/chunk_index": 0, "data/file_index": 0,
+               "dataset_from_index": total, "dataset_to_index": total + T,
+               "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}
+        for k, ft in all_feats.items():
+            image, m = ft["dtype"] == "image", _Moments()
+            m.add(arrays[k], image)
+            moments.setdefault(k, _Moments()).add(arrays[k], image)
+            row.update({f"stats/{k}/{s}": v for s, v in m.stats(image).items()})
+        ep_rows.append(row)
+        total += T
+    if writer is None:
+        raise DatasetError(f"no episodes given for {root}; a dataset needs at least one")
+    writer.close()
+
+    pq.write_table(pa.Table.from_pylist(ep_rows), root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    # tasks.parquet is a pandas frame indexed by the task text; the pandas metadata keeps that index.
+    pandas_meta = {"index_columns": ["task"], "column_indexes": [], "pandas_version": "2.2.3", "columns": [
+        {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
+        {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None}]}
+    task_table = pa.table({"task_index": pa.array(list(tasks.values()), pa.int64()), "task": list(tasks)})
+    pq.write_table(task_table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)}), root / "meta" / "tasks.parquet")
+    stats = {k: m.stats(all_feats[k]["dtype"] == "image") for k, m in moments.items()}
+    (root / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
+    info = {"codebase_version": "v3.0", "robot_type": robot_type, "total_episodes": len(ep_rows),
+            "total_frames": total, "total_tasks": len(tasks), "chunks_size": 1000, "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 200, "fps": fps, "splits": {"train": f"0:{len(ep_rows)}"},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "video_path": None,
+            "features": all_feats, **extra_info}
+    (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    return root
