@@ -195,3 +195,24 @@ def test_bad_checkpoints_say_what_to_change(tmp_path):
                                                          "num_vlm_layers": 2}))
     with pytest.raises(RuntimeError, match="tokenizer"):
         VLAPolicy.from_pretrained(str(lerobot_dir))
+
+
+def test_published_smolvla_shapes_give_the_published_trainable_count():
+    """The smolvla preset at SmolVLM2-500M's sizes (built on the meta device: no memory, no hub)."""
+    from transformers import SmolVLMConfig
+    from backbone import SmolVLABackbone, VLAConfig
+    vlm = SmolVLMConfig(
+        vision_config=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
+                           image_size=512, patch_size=16),
+        text_config=dict(model_type="llama", hidden_size=960, intermediate_size=2560, num_hidden_layers=32,
+                         num_attention_heads=15, num_key_value_heads=5, head_dim=64, vocab_size=49280),
+        scale_factor=4).to_dict()
+    with torch.device("meta"):
+        bb = SmolVLABackbone(VLAConfig(vlm_config=vlm, num_experts=16, lora_rank=16))
+    trainable = sum(p.numel() for n, p in bb.named_parameters() if not n.startswith("vlm.") and ".lora_" not in n)
+    assert trainable == 99_880_992  # SmolVLA's expert + projections, as lerobot reports it
+    lora = sum(p.numel() for n, p in bb.named_parameters() if ".lora_" in n)
+    assert lora == 16 * 16 * 16 * 3 * (720 + 2048)  # layers x experts x rank x (gate, up, down) x (in + out)
+    assert bb.vlm.connector.modality_projection.proj.weight.shape == (960, 12288)
+    assert bb.expert.layers[1].self_attn.k_proj.weight.shape == (320, 320)  # cross-attn: VLM K -> expert K
+    assert bb.expert.layers[0].self_attn.k_proj.weight.shape == (320, 720)
