@@ -216,3 +216,69 @@ def test_published_smolvla_shapes_give_the_published_trainable_count():
     assert bb.vlm.connector.modality_projection.proj.weight.shape == (960, 12288)
     assert bb.expert.layers[1].self_attn.k_proj.weight.shape == (320, 320)  # cross-attn: VLM K -> expert K
     assert bb.expert.layers[0].self_attn.k_proj.weight.shape == (320, 720)
+
+
+def write_lerobot_layout(policy, root, stats_layout="buffers", compiled=False):
+    """Our tiny policy written the way lerobot saves SmolVLA: its key names, its config, a VLM folder."""
+    from transformers import SmolVLMConfig
+    ours_to_theirs = (("backbone.vlm.", "model.vlm_with_expert.vlm.model."),
+                      ("backbone.expert.", "model.vlm_with_expert.lm_expert."), ("backbone.", "model."))
+    sd = {}
+    for k, v in policy.state_dict().items():
+        for ours, theirs in ours_to_theirs:
+            if k.startswith(ours):
+                sd[(theirs.replace("model.", "model._orig_mod.", 1) if compiled else theirs) + k[len(ours):]] = v
+                break
+    sd["model.vlm_with_expert.vlm.lm_head.weight"] = torch.zeros(3, 64)  # stored by lerobot, unused
+    stats = {"observation_state": (policy.state_mean, policy.state_std), "action": (policy.action_mean, policy.action_std)}
+    if stats_layout == "buffers":  # lerobot <= 0.3
+        for name, (m, s) in stats.items():
+            prefix = "normalize_inputs" if name.startswith("observation") else "normalize_targets"
+            sd[f"{prefix}.buffer_{name}.mean"], sd[f"{prefix}.buffer_{name}.std"] = m, s
+    root.mkdir()
+    save_file({k: v.contiguous() for k, v in sd.items()}, root / "model.safetensors")
+    if stats_layout == "processor":  # lerobot >= 0.4
+        save_file({f"{n.replace('_', '.', 1) if n.startswith('observation') else n}.{s}": t
+                   for n, (m, sd_) in stats.items() for s, t in (("mean", m), ("std", sd_))},
+                  root / "policy_preprocessor_step_3_normalizer_processor.safetensors")
+    vlm = root / "vlm"
+    SmolVLMConfig(**policy.config.vlm_config).save_pretrained(vlm)
+    policy.tokenizer.save_pretrained(vlm)
+    cfg = dict(type="smolvla", vlm_model_name=str(vlm), num_vlm_layers=2, resize_imgs_with_padding=[64, 64],
+               chunk_size=50, num_steps=10, max_state_dim=32, max_action_dim=32, tokenizer_max_length=48,
+               attention_mode="cross_attn", self_attn_every_n_layers=2, expert_width_multiplier=0.75,
+               input_features={"observation.state": {"type": "STATE", "shape": [8]}},
+               output_features={"action": {"type": "ACTION", "shape": [7]}})
+    (root / "config.json").write_text(json.dumps(cfg))
+
+
+@pytest.mark.parametrize("stats_layout,compiled", [("buffers", False), ("processor", True)])
+def test_loads_lerobot_checkpoint_layouts(tmp_path, batch, stats_layout, compiled, capsys):
+    policy = tiny(num_experts=0)
+    policy.set_normalization({"observation.state": {"mean": torch.randn(8), "std": torch.rand(8) + 0.5},
+                              "action": {"mean": torch.randn(7), "std": torch.rand(7) + 0.5}})
+    write_lerobot_layout(policy, tmp_path / "lr", stats_layout, compiled)
+    noise, _ = fixed_noise_time()
+    want, _ = policy.sample_actions(batch, noise=noise)
+    moe = VLAPolicy.from_pretrained(str(tmp_path / "lr"), num_experts=4, top_k=2)
+    n = len(policy.state_dict()) - 4  # every tensor but the 4 stats buffers, which load separately
+    assert f"loaded {n}/{n} tensors" in capsys.readouterr().out
+    got, routing = moe.sample_actions(batch, noise=noise)
+    assert routing.indices.shape == (2, 2)
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=0)  # zero-init experts: the published policy
+    sd = load_file(tmp_path / "lr" / "model.safetensors")
+    save_file({**sd, "model.vlm_with_expert.extra.weight": torch.zeros(1)}, tmp_path / "lr" / "model.safetensors")
+    with pytest.raises(KeyError, match="not in backbone.LEROBOT_KEY_MAP"):
+        VLAPolicy.from_pretrained(str(tmp_path / "lr"))
+
+
+def test_router_can_see_the_noised_chunk(batch):
+    policy = tiny(num_experts=4, router_sees_action=True)
+    assert policy.router.mlp[0].in_features == 2 * 64 + 48  # [pool(VLM) || W_s s || pool(a_t, t)]
+    torch.nn.init.normal_(policy.router.mlp[2].weight, std=5.0)
+    noise, time = fixed_noise_time()
+    out = policy(batch, noise, time)
+    out["loss"].backward()
+    assert policy.router.mlp[0].weight.grad[:, -48:].abs().sum() > 0  # the suffix part gets a gradient
+    actions, routing = policy.sample_actions(batch, noise=noise)
+    assert actions.shape == (2, 50, 7) and routing.indices.shape == (2, 1)
