@@ -6,7 +6,7 @@
         -> training : one t per sample, x_t, v = suffix_forward(x_t, t, cache, routing)
                       L = L_FM(v, noise - actions) + lb_coef * L_LB (+ z_coef * L_z)
         -> inference: Euler from t = 1 to 0, reusing the cache and the one routing decision
-        -> actions un-normalised: a = a_norm * std + mean
+        -> actions un-normalised: a = a_norm * std + mean  (no eps on the way out, as lerobot)
 
 Normalisation (LeRobot MEAN_STD): x_norm = (x - mean) / (std + 1e-8) for state and action.
 The reported flow-matching loss averages over VALID entries only: unpadded time steps and the first
@@ -90,6 +90,12 @@ class VLAPolicy(nn.Module):
         if seed is not None:
             torch.manual_seed(seed)
         policy = cls(cfg, tokenizer)
+        if cfg.num_experts > 0 and seed is not None:
+            # Base weights identical to the dense preset of the same seed (the paper's same-start
+            # comparison): LoRA/router creation would otherwise shift the random stream.
+            torch.manual_seed(seed)
+            dense = cls(VLAConfig(**{**asdict(cfg), "num_experts": 0}), tokenizer)
+            policy.load_state_dict(dense.state_dict(), strict=False)
         policy.set_normalization(None)  # identity stats until the dataset's are set
         return policy
 
@@ -234,7 +240,7 @@ class VLAPolicy(nn.Module):
             return self.backbone.suffix_forward(suffix, cache, pad, routing[:2] if routing else None).float()
 
         x0 = fm.euler_sample(velocity, noise, num_steps or cfg.num_steps)  # (B, H, max_action_dim)
-        actions = x0[:, :, : cfg.action_dim] * (self.action_std + NORM_EPS) + self.action_mean
+        actions = x0[:, :, : cfg.action_dim] * self.action_std + self.action_mean  # as lerobot: no eps out
         return actions, decisions[0]
 
 
