@@ -30,7 +30,7 @@ FORMAT = "vla-moe"
 NEW_PARAM_MARKERS = (".lora_A_", ".lora_B_", "router.")  # what a pretrained SmolVLA cannot have
 
 
-def resolve(id_or_dir: str, what: str = "checkpoint") -> Path:
+def resolve(id_or_dir: str, what: str = "checkpoint", allow_patterns=None) -> Path:
     """A local folder as is, or a hub repo id downloaded with huggingface_hub; clear errors otherwise."""
     p = Path(id_or_dir).expanduser()
     if p.is_dir():
@@ -40,7 +40,7 @@ def resolve(id_or_dir: str, what: str = "checkpoint") -> Path:
         raise FileNotFoundError(f"{what} folder {str(p)!r} does not exist (and it is not a hub id 'owner/name')")
     try:
         from huggingface_hub import snapshot_download
-        return Path(snapshot_download(repo_id=str(id_or_dir)))
+        return Path(snapshot_download(repo_id=str(id_or_dir), allow_patterns=allow_patterns))
     except Exception as e:  # offline, unknown repo, gated, ...: say so, never continue without weights
         raise RuntimeError(
             f"could not get {what} {id_or_dir!r} from the Hugging Face hub ({type(e).__name__}: {e}). "
@@ -51,7 +51,8 @@ def resolve(id_or_dir: str, what: str = "checkpoint") -> Path:
 def load_vlm_config_and_tokenizer(vlm_model_name: str):
     """The SmolVLM config (as a dict) and its tokenizer, from a hub id or a local folder."""
     from transformers import AutoConfig, AutoTokenizer
-    folder = resolve(vlm_model_name, what="VLM (vlm_model_name)")
+    # only config and tokenizer files: SmolVLA's weights come from its own checkpoint, not the VLM's
+    folder = resolve(vlm_model_name, what="VLM (vlm_model_name)", allow_patterns=["*.json", "*.txt", "*.model"])
     try:
         cfg = AutoConfig.from_pretrained(folder)
         tokenizer = AutoTokenizer.from_pretrained(folder)

@@ -178,7 +178,7 @@ class VLAPolicy(nn.Module):
         cache, final = bb.prefix_forward(emb, pad, flags)
         m = pad[:, :, None].to(final.dtype)  # (B, Lp, 1)
         pooled = (final * m).sum(dim=1) / m.sum(dim=1)  # (B, D_vlm): mean over real tokens only
-        context = torch.cat([pooled, bb.state_proj(inputs["state"])], dim=-1)  # (B, 2 D_vlm), eq. (2)
+        context = torch.cat([pooled, emb[:, -1]], dim=-1)  # (B, 2 D_vlm), eq. (2): emb[:, -1] is W_s s
         return cache, pad, context
 
     def route(self, context, suffix, force_expert=None):
