@@ -46,6 +46,7 @@ class TrainConfig:
     run_name: str = ""  # default: <backbone>-moe<E> or <backbone>-dense
     resume: str = ""  # a run folder to continue from its last checkpoint (its saved config is used)
     stop_at: int = 0  # stop, checkpointed, after this step (split a run across jobs); 0 = run to `steps`
+    max_minutes: float = 0.0  # stop, checkpointed, after this much wall time (CPU budgets); 0 = no limit
     num_experts: int = 16  # E; 0 = the dense baseline through the same code
     top_k: int = 1  # experts mixed per forward pass
     lora_rank: int = 16  # r of every expert's LoRA deltas
@@ -73,7 +74,7 @@ class TrainConfig:
     device: str = "auto"  # auto = cuda > mps > cpu
 
 
-RESUME_OVERRIDES = ("stop_at", "num_workers", "device", "log_every", "val_every", "save_every")
+RESUME_OVERRIDES = ("stop_at", "max_minutes", "num_workers", "device", "log_every", "val_every", "save_every")
 PRESETS = {"smolvla": {}, "smolvla-tiny": {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-4,
                                            "num_workers": 0, "log_every": 5, "val_every": 50, "save_every": 100}}
 
@@ -177,7 +178,7 @@ def main(argv):
         if changed:
             raise SystemExit(f"--resume uses the run's saved config, but {changed} differ from it; only "
                              f"{RESUME_OVERRIDES} may change")
-        c = TrainConfig(**{**state["config"], "stop_at": 0, **allowed, "resume": str(run)})
+        c = TrainConfig(**{**state["config"], "stop_at": 0, "max_minutes": 0.0, **allowed, "resume": str(run)})
     ddp = "RANK" in os.environ
     rank, world = (int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])) if ddp else (0, 1)
     if ddp:
@@ -240,6 +241,7 @@ def main(argv):
     bar = tqdm(total=c.steps, initial=start, disable=rank != 0 or not sys.stdout.isatty(), dynamic_ncols=True)
     log = open(run / "log.jsonl", "a") if rank == 0 else None
     window, t0 = [], time.time()
+    t_start = t0
     for step in range(start, c.steps):
         lr = get_lr(step, c)
         for group in opt.param_groups:
@@ -284,12 +286,16 @@ def main(argv):
             v = validate(policy, val_loader, c, device, amp)
             print(f"step {done:05d} | val fm_loss {v:.4f}", flush=True)
             log.write(json.dumps({"step": done, "val_fm_loss": v}) + "\n")
-        stop = done == c.stop_at
+        stop = done == c.stop_at or (c.max_minutes > 0 and time.time() - t_start > 60 * c.max_minutes)
+        if ddp and c.max_minutes > 0:  # every rank must stop at the same step
+            flag = torch.tensor(float(stop), device=device)
+            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+            stop = bool(flag.item())
         if rank == 0 and (done % c.save_every == 0 or done == c.steps or stop):
             save_checkpoint(run, policy, opt, done, c, gen)
         bar.update(1)
         if stop:
-            print(f"stopped at step {done} (--stop-at); continue with: python train.py --resume {run}")
+            print(f"stopped at step {done} (--stop-at / --max-minutes); continue with: python train.py --resume {run}")
             break
     bar.close()
     if rank == 0 and done == c.steps:
