@@ -1,0 +1,285 @@
+"""The paper's analyses (Sec. 4) from eval_libero.py results files; imports nothing of the model.
+
+    python analyze.py --results=outputs/eval/libero_10-moe.jsonl
+    python analyze.py --results=outputs/eval/libero_10-moe.jsonl,outputs/eval/libero_10-dense.jsonl
+    python analyze.py --results=outputs/eval/libero_10-moe-force3c4-6.jsonl --timelines=3
+
+Per MoE results file, in out_dir:
+    <name>_frequency.png   per-task selection frequency of every expert (Fig. 3 as a heatmap)
+    <name>_timelines.png   episodes drawn as expert timelines, one colour per expert (Fig. 2); a
+                           forced rollout is drawn under its free twin, forced chunks hatched (Sec. 4.4)
+and for all files together summary.md (printed too) + summary.json: the expert roles, the success
+table MoE vs dense per task and suite, and the manual-routing pairs.
+
+Definitions (thresholds are options; the paper gives no numbers, these are ours):
+    frequency f[t, e] = share of task t's routing decisions that picked expert e (top-k: each of the k
+        picks counts, so a row sums to k). Free chunks only: forced chunks and failed (error) episodes
+        are left out.
+    largely unused: f[t, e] < unused_threshold (0.05) on every task (paper: 6/16 largely unused)
+    fires on t: f[t, e] >= fire_threshold (0.15)
+    reusable: fires on >= reusable_min_tasks (3) tasks (paper: 35-45% on five tasks);
+    task-specific: fires on 1 or 2 tasks (paper: ~66% on one task); diffuse: used, fires nowhere.
+"""
+
+import json
+import os
+import sys
+from dataclasses import dataclass
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no display
+import matplotlib.pyplot as plt
+import numpy as np
+
+import cli
+
+
+@dataclass
+class AnalyzeConfig:
+    results: str = ""  # comma-separated eval_libero.py results files (MoE and dense runs alike)
+    out_dir: str = ""  # where figures and summary go; default: <first results file's folder>/analysis
+    unused_threshold: float = 0.05  # largely unused: selection frequency below this on every task
+    fire_threshold: float = 0.15  # an expert fires on a task when it takes at least this share of its decisions
+    reusable_min_tasks: int = 3  # firing on at least this many tasks = reusable; 1 to this-1 = task-specific
+    timelines: int = 1  # episodes per task drawn as timelines (forced/free pairs are all drawn)
+
+
+def load(path: str):
+    """-> (header, [episode records]) of one results file; a torn last line is skipped."""
+    header, episodes = None, []
+    with open(path) as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if rec.get("type") == "header":
+                header = header or rec
+            elif rec.get("type") == "episode":
+                episodes.append(rec)
+    if header is None:
+        raise SystemExit(f"{path} has no header line: is it an eval_libero.py results file?")
+    return header, episodes
+
+
+def label(header: dict) -> str:
+    p = header["protocol"]
+    kind = f"MoE E={p['num_experts']} k={p['top_k']}" if p["num_experts"] > 0 else "dense"
+    return f"{kind} ({p['policy']})"
+
+
+def selection_frequency(episodes: list, num_experts: int):
+    """-> (tasks [(suite, task_id)], f (T, E) share of decisions, decisions per task (T,))."""
+    tasks = sorted({(e["suite"], e["task_id"]) for e in episodes})
+    picks = np.zeros((len(tasks), num_experts))
+    decisions = np.zeros(len(tasks))
+    for e in episodes:
+        if e["error"] is not None or e["variant"] != "free":
+            continue
+        row = tasks.index((e["suite"], e["task_id"]))
+        for c in e["chunks"]:
+            if c["expert"] is None or c["forced"]:
+                continue
+            decisions[row] += 1
+            for x in c.get("experts", [c["expert"]]):
+                picks[row, x] += 1
+    return tasks, picks / np.maximum(decisions, 1)[:, None], decisions
+
+
+def expert_roles(freq: np.ndarray, tasks: list, cfg: AnalyzeConfig) -> list:
+    """One dict per expert: role, the tasks it fires on, its mean and max frequency."""
+    roles = []
+    for e in range(freq.shape[1]):
+        fires = [tasks[t][1] for t in np.flatnonzero(freq[:, e] >= cfg.fire_threshold)]
+        if freq[:, e].max(initial=0) < cfg.unused_threshold:
+            role = "largely unused"
+        elif len(fires) >= cfg.reusable_min_tasks:
+            role = "reusable"
+        elif fires:
+            role = "task-specific"
+        else:
+            role = "diffuse"
+        roles.append({"expert": e, "role": role, "fires_on_tasks": fires,
+                      "mean_freq": round(float(freq[:, e].mean()), 3), "max_freq": round(float(freq[:, e].max(initial=0)), 3)})
+    return roles
+
+
+def task_name(task, single_suite: bool) -> str:
+    suite, t = task
+    return f"T{t}" if single_suite else f"{suite.replace('libero_', '')}:T{t}"
+
+
+def plot_frequency(freq, tasks, decisions, path, title):
+    single = len({s for s, _ in tasks}) == 1
+    T, E = freq.shape
+    fig, ax = plt.subplots(figsize=(1.0 + 0.45 * E, 1.0 + 0.4 * T))
+    im = ax.imshow(freq, cmap="viridis", vmin=0, vmax=max(freq.max(initial=0), 1e-9), aspect="auto")
+    for t in range(T):
+        for e in range(E):
+            if freq[t, e] >= 0.01:  # label visible cells only; the colour says the rest
+                ax.text(e, t, f"{freq[t, e]:.2f}", ha="center", va="center", fontsize=7,
+                        color="white" if freq[t, e] < 0.6 * freq.max() else "black")
+    ax.set_xticks(range(E), [f"E{e}" for e in range(E)], fontsize=8)
+    ax.set_yticks(range(T), [f"{task_name(k, single)} (n={int(n)})" for k, n in zip(tasks, decisions)], fontsize=8)
+    ax.set_xlabel("expert")
+    ax.set_title(title, fontsize=9)
+    fig.colorbar(im, ax=ax, label="selection frequency")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def expert_color(e):
+    """The GIFs' colours (libero_env.expert_color): tab20's 10 dark hues for E0-E9, then its light ones."""
+    return "0.5" if e is None else matplotlib.colormaps["tab20"]((2 * e) % 20 + (e // 10) % 2)
+
+
+def ranges(ids: list) -> str:
+    """[1, 2, 3, 7] -> "1-3,7" (the --force-chunks syntax)."""
+    out, start = [], None
+    for i, x in enumerate(ids):
+        start = x if start is None else start
+        if i + 1 == len(ids) or ids[i + 1] != x + 1:
+            out.append(f"{start}-{x}" if x > start else str(x))
+            start = None
+    return ",".join(out)
+
+
+def pick_timelines(episodes: list, per_task: int) -> list:
+    """The first `per_task` free episodes of each task, plus every forced episode under its free twin."""
+    ok = [e for e in episodes if e["error"] is None]
+    forced = {(e["suite"], e["task_id"], e["trial"]) for e in ok if e["variant"] == "forced"}
+    rows, seen = [], {}
+    for e in sorted(ok, key=lambda e: (e["suite"], e["task_id"], e["trial"], e["variant"] != "free")):
+        key = (e["suite"], e["task_id"], e["trial"])
+        if key in forced or seen.setdefault(e["task_id"], 0) < per_task:
+            rows.append(e)
+            if key not in forced:
+                seen[e["task_id"]] += 1
+    return rows
+
+
+def plot_timelines(rows: list, path: str, title: str):
+    """Fig. 2 style: one horizontal bar per episode, chunk c spans [t_c, t_{c+1}) in env steps."""
+    fig, ax = plt.subplots(figsize=(10, 1.4 + 0.32 * len(rows)))
+    longest = max(ep["steps"] for ep in rows)
+    used = set()
+    for y, ep in enumerate(rows):
+        chunks = ep["chunks"]
+        for i, c in enumerate(chunks):
+            end = chunks[i + 1]["t"] if i + 1 < len(chunks) else ep["steps"]
+            ax.broken_barh([(c["t"], max(end - c["t"], 0.5))], (y - 0.4, 0.8), facecolors=expert_color(c["expert"]),
+                           edgecolor="black" if c["forced"] else "none", hatch="///" if c["forced"] else None,
+                           linewidth=0.6)
+            used.add(c["expert"])
+        ax.text(ep["steps"] + 0.01 * longest, y, "success" if ep["success"] else "fail", va="center", fontsize=7)
+    ax.set_yticks(range(len(rows)), [f"T{e['task_id']} trial {e['trial']} {e['variant']}" for e in rows], fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1.1 * longest)  # room for the success / fail labels
+    ax.set_xlabel("env step (after the settle steps)")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=expert_color(e)) for e in sorted(used, key=lambda x: (x is None, x))]
+    names = ["dense" if e is None else f"E{e}" for e in sorted(used, key=lambda x: (x is None, x))]
+    ax.legend(handles, names, loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=7, title="expert (hatched: forced)",
+              title_fontsize=7)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def success_table(runs: list) -> str:
+    """Markdown: one row per (suite, task) and one per suite mean; one column per results file.
+
+    Free episodes only (forced rollouts are an intervention, not the policy); errors are not counted.
+    """
+    cells, suites = {}, {}
+    for i, (header, episodes) in enumerate(runs):
+        for e in episodes:
+            if e["error"] is None and e["variant"] == "free":
+                cells.setdefault((e["suite"], e["task_id"], i), []).append(e["success"])
+                suites.setdefault(e["suite"], set()).add(e["task_id"])
+    names = [label(h) for h, _ in runs]
+    lines = ["| suite | task | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(runs)]
+
+    def cell(values):
+        return f"{100 * np.mean(values):.1f} ({sum(values)}/{len(values)})" if values else "-"
+
+    for suite in sorted(suites):
+        for t in sorted(suites[suite]):
+            lines.append(f"| {suite} | T{t} | " + " | ".join(cell(cells.get((suite, t, i), [])) for i in range(len(runs))) + " |")
+        pooled = [sum((cells.get((suite, t, i), []) for t in suites[suite]), []) for i in range(len(runs))]
+        lines.append(f"| **{suite}** | all | " + " | ".join(f"**{cell(v)}**" for v in pooled) + " |")
+    return "\n".join(lines)
+
+
+def manual_routing_pairs(episodes: list) -> list:
+    """Forced rollouts beside their free twins (same task, init state and noise)."""
+    free = {(e["suite"], e["task_id"], e["trial"]): e for e in episodes if e["variant"] == "free" and e["error"] is None}
+    pairs = []
+    for f in episodes:
+        twin = free.get((f["suite"], f["task_id"], f["trial"]))
+        if f["variant"] != "forced" or f["error"] is not None or twin is None:
+            continue
+        forced_ids = [c["chunk"] for c in f["chunks"] if c["forced"]]
+        pairs.append({"task_id": f["task_id"], "trial": f["trial"], "forced_chunks": forced_ids,
+                      "forced_expert": sorted({c["expert"] for c in f["chunks"] if c["forced"]}),
+                      "router_chose": [c["expert"] for c in twin["chunks"] if c["chunk"] in forced_ids],
+                      "free": {"success": twin["success"], "steps": twin["steps"]},
+                      "forced": {"success": f["success"], "steps": f["steps"]}})
+    return pairs
+
+
+def analyze(cfg: AnalyzeConfig) -> dict:
+    paths = [p for p in cfg.results.split(",") if p]
+    if not paths:
+        raise SystemExit("--results=FILE[,FILE...] is required (eval_libero.py results files)")
+    runs = [load(p) for p in paths]
+    out_dir = cfg.out_dir or os.path.join(os.path.dirname(os.path.abspath(paths[0])), "analysis")
+    os.makedirs(out_dir, exist_ok=True)
+    md, summary = [], {"runs": [], "success_table": success_table(runs)}
+    for path, (header, episodes) in zip(paths, runs):
+        stem, p = os.path.splitext(os.path.basename(path))[0], header["protocol"]
+        run = {"file": path, "label": label(header), "episodes": len(episodes),
+               "errors": sum(e["error"] is not None for e in episodes)}
+        rows = pick_timelines(episodes, cfg.timelines)
+        if rows:
+            run["timelines_png"] = os.path.join(out_dir, f"{stem}_timelines.png")
+            plot_timelines(rows, run["timelines_png"], f"{label(header)}: expert per chunk")
+        if p["num_experts"] > 0:
+            tasks, freq, decisions = selection_frequency(episodes, p["num_experts"])
+            roles = expert_roles(freq, tasks, cfg)
+            run["frequency_png"] = os.path.join(out_dir, f"{stem}_frequency.png")
+            plot_frequency(freq, tasks, decisions, run["frequency_png"], f"{label(header)}: selection frequency")
+            run.update(roles=roles, frequency=freq.round(4).tolist(), tasks=[list(t) for t in tasks])
+            count = {r: sum(x["role"] == r for x in roles) for r in ("reusable", "task-specific", "diffuse", "largely unused")}
+            md += [f"## {stem}: {label(header)}", "",
+                   f"{count['largely unused']}/{p['num_experts']} experts largely unused (below "
+                   f"{cfg.unused_threshold:.0%} of the decisions on every task); {count['reusable']} reusable (fire, "
+                   f">= {cfg.fire_threshold:.0%}, on >= {cfg.reusable_min_tasks} tasks), {count['task-specific']} "
+                   f"task-specific (fire on 1-{cfg.reusable_min_tasks - 1}), {count['diffuse']} diffuse.", "",
+                   "| expert | role | fires on tasks | mean freq | max freq |", "|---|---|---|---|---|"]
+            md += [f"| E{r['expert']} | {r['role']} | {', '.join(f'T{t}' for t in r['fires_on_tasks']) or '-'} | "
+                   f"{r['mean_freq']:.3f} | {r['max_freq']:.3f} |" for r in roles]
+            md.append("")
+        run["manual_routing"] = manual_routing_pairs(episodes)
+        if run["manual_routing"]:
+            md += [f"### manual routing ({stem})", "", "| task | trial | chunks | router chose | forced | free: success, steps | forced: success, steps |",
+                   "|---|---|---|---|---|---|---|"]
+            md += [f"| T{q['task_id']} | {q['trial']} | {ranges(q['forced_chunks'])} | {q['router_chose']} | {q['forced_expert']} | "
+                   f"{q['free']['success']}, {q['free']['steps']} | {q['forced']['success']}, {q['forced']['steps']} |"
+                   for q in run["manual_routing"]]
+            md.append("")
+        summary["runs"].append(run)
+    md += ["## Success rate (%, free episodes)", "", summary["success_table"], ""]
+    with open(os.path.join(out_dir, "summary.md"), "w") as f:
+        f.write("\n".join(md))
+    with open(os.path.join(out_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    print("\n".join(md))
+    print(f"wrote {out_dir}/summary.md, summary.json and the PNGs")
+    return summary
+
+
+if __name__ == "__main__":
+    analyze(cli.parse(AnalyzeConfig, sys.argv[1:], doc=__doc__))
