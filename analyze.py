@@ -45,8 +45,8 @@ class AnalyzeConfig:
     timelines: int = 1  # episodes per task drawn as timelines (forced/free pairs are all drawn)
 
 
-def load(path: str):
-    """-> (header, [episode records]) of one results file; a torn last line is skipped."""
+def read_results(path: str):
+    """-> (header dict or None, [episode records]); a torn last line (a killed run) is skipped."""
     header, episodes = None, []
     with open(path) as f:
         for line in f:
@@ -58,6 +58,12 @@ def load(path: str):
                 header = header or rec
             elif rec.get("type") == "episode":
                 episodes.append(rec)
+    return header, episodes
+
+
+def load(path: str):
+    """-> (header, [episode records]) of one results file, which must have a header."""
+    header, episodes = read_results(path)
     if header is None:
         raise SystemExit(f"{path} has no header line: is it an eval_libero.py results file?")
     return header, episodes

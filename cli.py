@@ -102,3 +102,16 @@ def parse_overrides(cls, argv) -> tuple[dict, dict]:
             raise SystemExit(f"--{key}={value}: {e}")
         i += 1
     return overrides, defaults
+
+
+def parse_ids(spec: str, n: int | None = None) -> list[int]:
+    """ "all" | "3" | "0,3" | "2-5" (inclusive) -> sorted ids; n bounds them (and gives "all")."""
+    if spec == "all":
+        return list(range(n))
+    ids = set()
+    for part in filter(None, str(spec).split(",")):
+        lo, _, hi = part.partition("-")
+        ids.update(range(int(lo), int(hi or lo) + 1))
+    if n is not None and any(i < 0 or i >= n for i in ids):
+        raise SystemExit(f"ids {sorted(ids)} out of range: this suite has tasks 0..{n - 1}")
+    return sorted(ids)
