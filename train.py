@@ -72,11 +72,12 @@ class TrainConfig:
     fixed_batch: bool = False  # overfit one batch with fixed noise and time: a learning check, not training
     seed: int = 0  # one seed for init, data order, noise and time
     device: str = "auto"  # auto = cuda > mps > cpu
+    threads: int = 0  # CPU torch threads; 0 = torch's default (all cores)
 
 
 RESUME_OVERRIDES = ("stop_at", "max_minutes", "num_workers", "device", "log_every", "val_every", "save_every")
 PRESETS = {"smolvla": {}, "smolvla-tiny": {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-4,
-                                           "num_workers": 0, "log_every": 5, "val_every": 50, "save_every": 100}}
+                                           "num_workers": 0, "threads": 1, "log_every": 5, "val_every": 50, "save_every": 100}}
 
 
 def get_lr(step: int, c: TrainConfig) -> float:
@@ -192,6 +193,8 @@ def main(argv):
         torch.cuda.set_device(device)
     # bf16 autocast on CUDA (weights stay fp32 for the optimiser); fp32 elsewhere, where bf16 is slow/unsupported
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.startswith("cuda") else nullcontext()
+    if c.threads:  # tiny models gain nothing from more threads, and on a busy machine each op stalls
+        torch.set_num_threads(c.threads)  # on the slowest thread (seen: 0.28 s/step with 1, 9 s with 2)
     torch.manual_seed(c.seed)
 
     try:  # the dataset's widths pick the policy's; then only the policy's cameras are read
