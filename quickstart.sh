@@ -2,7 +2,7 @@
 # Offline end to end on a CPU machine, no hub needed: install, record scripted LIBERO demonstrations,
 # train the MoE smolvla-tiny policy for ~15 minutes, evaluate it in LIBERO, write a short report.
 #
-#     bash quickstart.sh                      # everything under outputs/quickstart (about 45 min on 2 cores)
+#     bash quickstart.sh                      # everything under outputs/quickstart (~25 min on 2 cores + install)
 #     OUT=/tmp/qs MINUTES=5 bash quickstart.sh
 #
 # Each stage resumes: rerunning after an interruption keeps the finished demos, the last training
