@@ -16,7 +16,7 @@ export MUJOCO_GL=egl
 if [ ! -x .venv/bin/python ]; then
     python3 -m venv .venv
     .venv/bin/pip install -q torch==2.13.0
-    .venv/bin/pip install -q -e ".[test,libero]"
+    .venv/bin/pip install -q -e ".[test,libero,video]"
 fi
 . .venv/bin/activate
 mkdir -p "$OUT"

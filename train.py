@@ -267,7 +267,7 @@ def main(argv):
                 window.append(out["routing"].indices.detach().cpu())
         if not all(math.isfinite(v) for v in sums.values()):
             raise SystemExit(f"step {step}: non-finite loss {sums}; stopping. The last good checkpoint is "
-                             f"{run / 'ckpt'} (resume with --resume {run} after lowering --lr)")
+                             f"{run / 'ckpt'}; start a new run from it with a lower lr: --init-from={run / 'ckpt'} --lr=...")
         norm = torch.nn.utils.clip_grad_norm_(params, c.grad_clip).item()
         opt.step()
         opt.zero_grad(set_to_none=True)
