@@ -22,6 +22,19 @@ Action convention (robosuite OSC_POSE, the LIBERO datasets' [-1, 1]):
     action[6]   = gripper: +1 close, -1 open
 Each primitive servoes the eef to a waypoint with a proportional law, a = clip(dp / 0.05), holding a
 top-down orientation turned by a yaw; it ends at the waypoint or when the arm stops moving (blocked).
+Grasps, place points and wrist yaws are chosen among candidates by scene.hand_cost (what the hand would
+hit); placements onto regions and into slots are closed-loop on the held object's own position.
+
+Success over 10 fresh placements per task (demos.py --render=false; the env's own check):
+    libero_object   all 10 tasks 100%
+    libero_spatial  100% except task 4 (bowl in the open drawer, 60%) and task 6 (90%)
+    libero_goal     tasks 0 1 6 7 8 9 100%, 2 (wine bottle on the cabinet) 90%, 4 (bowl on the cabinet,
+                    a rim grip that swings on the long carry) 50%; not covered: 3 (the opened top drawer
+                    ends 1-2 cm from the bowl, no top-down rim grasp clears it), 5 (push: the fingertips
+                    ride over the plate's low rim, the hand meets the cabinet's handles behind it)
+    libero_10       tasks 0 2 3 6 7 100%, 4 90%, 1 80%, 5 (book into the caddy slot) 50%, 8 (two moka pots
+                    by the handle, 520-step budget) 30%; not covered: 9 (mug into the microwave: a roofed
+                    cavity needs a sideways insertion, and a door hinge to close)
 """
 
 import numpy as np
@@ -118,8 +131,8 @@ class Expert:
             boxes = self.scene.geom_boxes(obj)
             long_yaw, narrow, wide = self.scene.footprint(boxes)
             z = hi[2] - np.clip(0.5 * (hi[2] - lo[2]), 0.01, 0.035)
-            if hi[2] - lo[2] > 0.15:  # a wine bottle held by its neck slips out in transit: hold its body
-                z = lo[2] + 0.55 * (hi[2] - lo[2])
+            if hi[2] - lo[2] > 0.15:  # a wine bottle: as deep as the fingers reach (the hand is 4 cm up)
+                z = hi[2] - 0.04
             long_axis = np.array([np.cos(long_yaw), np.sin(long_yaw)])
             if wide > 1.25 * narrow:
                 yaws = [long_yaw + d for d in (0.0, -0.3, 0.3)]  # fingers along the narrow axis
@@ -157,12 +170,14 @@ class Expert:
         if safe > above[2] + 0.01:  # over the obstacles first, then straight down
             yield from self.move("approach", np.r_[g[:2], safe], -1, tol=0.02, yaw=yaw)
         yield from self.move("approach", above, -1, yaw=yaw)
-        yield from self.move("grasp", g, -1, tol=0.006, max_steps=40)
+        lo, hi = self.scene.box(obj)
+        tall = hi[2] - lo[2] > 0.15  # a wine bottle, held near its top: go down slowly, carry it slowly
+        yield from self.move("grasp", g, -1, tol=0.006, max_steps=40, speed=0.5 if tall else 1.0)
         yield from self.hold("grasp", 1)
         eef = self.obs["robot0_eef_pos"].copy()
         self.hang = eef[2] - self.scene.box(obj)[0][2]  # how far the object hangs below the eef
         self.offset = eef - self.scene.pos(obj)  # eef relative to the object's body
-        self.carry_speed = 0.6 if any(k in obj for k in RIM_OBJECTS) else 1.0  # a rim grip slips if jerked
+        self.carry_speed = 0.6 if any(k in obj for k in RIM_OBJECTS) or tall else 1.0  # these grips slip if jerked
         yield from self.move("lift", eef + [0, 0, self.rng.uniform(0.10, 0.14)], 1, tol=0.015, speed=self.carry_speed)
 
     def place_xy(self, obj, target, rest_z, inside):
