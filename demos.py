@@ -7,7 +7,7 @@ plus a per-frame integer column "skill" whose names are in meta/info.json ("skil
 
 Quick look (one task, 2 demos, one worker; ~2 min here):
     MUJOCO_GL=egl python demos.py --suites=libero_object --tasks=0 --episodes=2 --workers=1 --out=runs/demos_smoke
-Both suites the expert fully covers, 20 demos per task, 2 workers:
+The two suites the expert covers fully, 20 demos per task, 2 workers:
     MUJOCO_GL=egl python demos.py --suites=libero_object,libero_spatial --episodes=20 --out=runs/demos
 Interrupted? Run the same command again: finished episodes are kept in <out>_staging/ (one .npz each,
 failures as .json) and skipped; the dataset is assembled from the staging area at the end. Only assemble:
@@ -29,10 +29,14 @@ after the step's last physics sub-step, 2 ms after what a camera rendered inside
 (mean pixel difference ~0.2-0.9 of 255 at full speed, measured).
 Speed: physics ~0.03 s/step, rendering ~0.3 s/step here (Mesa EGL). The expert runs with the cameras
 off; only an episode the env's own success check accepts is rendered, by restoring each recorded
-simulator state (`regenerate_obs_from_state`), so failures cost physics only. Measured (libero_object,
-~125 steps): 34 CPU-seconds per demo, i.e. 3.5 demos/min on 2 free cores; on this shared 2-core machine
-(load ~5) 2 workers gave 1.5-1.6 demos/min. Disk: ~11 MB per episode in the dataset (PNG), ~24 MB per
-staged .npz (delete <out>_staging once the dataset is final, if space is short).
+simulator state (`regenerate_obs_from_state`), so failures cost physics only. Measured per demo (~125
+steps, 2 workers, this 2-core machine): libero_object 34 CPU-s (3.5 demos/min if both cores are free),
+libero_spatial 56 CPU-s (2.1/min); with other jobs on the cores (load ~5) 1.5-1.6 demos/min were seen.
+Disk: ~11 MB per episode in the dataset (PNG), ~24 MB per staged .npz (delete <out>_staging once the
+dataset is final, if space is short).
+Expert success per task (10 fresh placements each, --render=false): libero_object 10/10 tasks at 100%;
+libero_spatial 100% but task 4 (bowl in the drawer) 60% and task 6 90%; libero_goal and libero_10: see
+expert.py's docstring.
 """
 
 import dataclasses
