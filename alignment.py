@@ -174,7 +174,7 @@ def load_policy(spec, num_experts, top_k, ds, device):
 
 def chunk_rows(ds, n_action_steps, max_chunks):
     """Dataset positions of the frames where a chunk starts: frame_index % n_action_steps == 0."""
-    frame = ds.columns["frame_index"][ds._rows]
+    frame = ds.column("frame_index")
     pos = np.flatnonzero(frame % n_action_steps == 0)
     return pos[:max_chunks] if max_chunks else pos
 

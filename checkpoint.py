@@ -18,13 +18,14 @@ import json
 import os
 import shutil
 import tempfile
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 
 from backbone import VLAConfig, map_lerobot_key
-from policy import config_from_dict, config_to_dict
+from policy import config_from_dict
 
 FORMAT = "vla-moe"
 NEW_PARAM_MARKERS = (".lora_A_", ".lora_B_", "router.")  # what a pretrained SmolVLA cannot have
@@ -89,13 +90,11 @@ def _load_lerobot(cls, folder: Path, lc: dict, overrides: dict):
                                   f"'cross_attn', no image special tokens, no prefix_length, one expert layer "
                                   f"per VLM layer)")
     feats_in, feats_out = lc.get("input_features", {}), lc.get("output_features", {})
-    # lerobot config name -> ours (same meaning); absent ones keep VLAConfig's SmolVLA defaults
-    names = dict(vlm_model_name="vlm_model_name", num_vlm_layers="num_vlm_layers",
-                 expert_width_multiplier="expert_width_multiplier", self_attn_every_n_layers="self_attn_every_n_layers",
-                 tokenizer_max_length="tokenizer_max_length", max_state_dim="max_state_dim",
-                 max_action_dim="max_action_dim", chunk_size="chunk_size", num_steps="num_steps",
-                 min_period="min_period", max_period="max_period")
-    cfg_fields = {ours: lc[theirs] for ours, theirs in names.items() if theirs in lc}
+    # lerobot config fields with the same name and meaning as ours; absent ones keep VLAConfig's defaults
+    shared = ("vlm_model_name", "num_vlm_layers", "expert_width_multiplier", "self_attn_every_n_layers",
+              "tokenizer_max_length", "max_state_dim", "max_action_dim", "chunk_size", "num_steps",
+              "min_period", "max_period")
+    cfg_fields = {k: lc[k] for k in shared if k in lc}
     cfg_fields["backbone"] = "smolvla"
     if "resize_imgs_with_padding" in lc:
         cfg_fields["image_size"] = lc["resize_imgs_with_padding"][0]
@@ -172,6 +171,11 @@ def _assign(policy, tensors: dict, folder, allow_missing_stats=False, allow_miss
     return rest
 
 
+# the fields a trainable-only checkpoint passes on to its base checkpoint's loader
+MOE_KEYS = ("num_experts", "top_k", "lora_rank", "lora_alpha", "lora_targets", "router_hidden",
+            "router_sees_action", "state_dim", "action_dim")
+
+
 def _load_ours(cls, folder: Path, meta: dict, overrides: dict):
     cfg_dict = {**meta["config"], **overrides}
     base = None
@@ -179,18 +183,15 @@ def _load_ours(cls, folder: Path, meta: dict, overrides: dict):
         base = load_policy(cls, meta["init_from"], **{k: cfg_dict[k] for k in MOE_KEYS if k in cfg_dict})
     cfg = config_from_dict(cfg_dict)
     from transformers import AutoTokenizer
-    tokenizer = AutoTokenizer.from_pretrained(folder / "tokenizer") if (folder / "tokenizer").is_dir() else None
-    if tokenizer is None:
+    if not (folder / "tokenizer").is_dir():
         raise FileNotFoundError(f"{folder}/tokenizer is missing: re-save the checkpoint with save_pretrained")
+    tokenizer = AutoTokenizer.from_pretrained(folder / "tokenizer")
     policy = cls(cfg, tokenizer)
     if base is not None:
         policy.load_state_dict(base.state_dict())
     _assign(policy, load_file(folder / "model.safetensors"), folder, allow_missing_frozen=base is not None)
     return policy
 
-
-MOE_KEYS = ("num_experts", "top_k", "lora_rank", "lora_alpha", "lora_targets", "router_hidden",
-            "router_sees_action", "state_dim", "action_dim")
 
 
 def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = None):
@@ -206,7 +207,7 @@ def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = N
             raise ValueError("weights='trainable' needs init_from, the checkpoint holding the frozen weights")
         keep = {n for n, p in policy.named_parameters() if p.requires_grad} | {n for n, _ in policy.named_buffers()}
         sd = {k: v for k, v in sd.items() if k in keep}
-    meta = {"format": FORMAT, "config": config_to_dict(policy.config), "init_from": init_from}
+    meta = {"format": FORMAT, "config": asdict(policy.config), "init_from": init_from}
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:

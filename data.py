@@ -195,6 +195,10 @@ class LeRobotDataset(torch.utils.data.Dataset):
             self._rows = self._select(episodes)
 
     # --- episode views: train/val share the loaded columns, only the row list differs
+    def column(self, key: str) -> np.ndarray:
+        """A per-frame column for the frames this view serves, in sample order."""
+        return self.columns[key][self._rows]
+
     @property
     def episode_ids(self) -> list[int]:
         return sorted(np.unique(self.columns["episode_index"][self._rows]).tolist())

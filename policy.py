@@ -253,6 +253,3 @@ def config_from_dict(d: dict) -> VLAConfig:
     d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
     return VLAConfig(**d)
 
-
-def config_to_dict(cfg: VLAConfig) -> dict:
-    return asdict(cfg)
