@@ -1,27 +1,38 @@
 """Do the experts specialise by skill? Router choices vs the scripted expert's ground-truth skill labels.
 
-On held-out demonstrations (demos.py writes a per-frame "skill" column), teacher-forced: every
-n_action_steps frames of an episode (where closed-loop inference would replan), the policy encodes the
-dataset frame and its router picks an expert; that chunk's label is the skill at its first frame.
+On the held-out demonstrations of the training run (its run/split.json; another dataset is refused),
+teacher-forced: every n_action_steps frames of an episode (where closed-loop inference replans) the
+policy encodes the dataset frame and its router picks an expert. A chunk's skill is the majority skill
+over the frames it executes, [t, t + n_action_steps); the share of chunks whose frames cross a skill
+boundary is reported.
 
-    python alignment.py --policy=runs/moe/ckpt --dataset=runs/demos
+    python alignment.py --policy=runs/moe/ckpt --dataset=runs/demos --dense=runs/dense/ckpt
     python alignment.py --policy=smolvla-tiny --num-experts=4 --dataset=runs/demos_smoke --val-fraction=1  # smoke
-    python alignment.py --policy=runs/moe/ckpt --dataset=runs/demos --dense=runs/dense/ckpt   # + a dense floor
 
-Metrics, over chunks c with expert e_c and skill s_c (N chunks; C[e, s] = #{c : e_c = e, s_c = s}):
-    NMI     = I(E; S) / ((H(E) + H(S)) / 2)        arithmetic normalisation (sklearn's default), in [0, 1]
-    purity  = sum_e max_s C[e, s] / N              each expert counted as its majority skill
-    inverse purity = sum_s max_e C[e, s] / N       each skill counted as its majority expert
-Purity alone is 1 for one expert per chunk; NMI is the number to compare. Floors, so a value can be read:
-    random    experts drawn uniformly: the finite-sample NMI of no relation at all
-    shuffled  the policy's own choices permuted across chunks: same expert usage, association destroyed
-    init_router  the policy's own router-input features through a freshly initialised router: what the
-              inputs alone (eef height, gripper state, images) give a router that learned nothing
-    dense     (--dense) k-means (k = E) on a dense policy's router-input features: how much skill the
-              representation carries without any routing
-With top-k > 1 the top-1 expert is used. Writes <out>/alignment.json and <out>/contingency.png.
-Rollouts: eval_libero's results carry per-chunk experts but no skill labels (a rollout has no script);
-a results file whose chunks carry "skill" is scored too (--results).
+Metrics over chunks c with expert e_c and skill s_c (C[e, s] = #{c : e_c = e, s_c = s}, N chunks):
+    AMI   = (I - E[I]) / (mean(H(E), H(S)) - E[I])   the headline: 0 at chance whatever E, S and N;
+            E[I] under the hypergeometric (permutation) model, Vinh et al. 2010, as sklearn
+    NMI   = I / mean(H(E), H(S))                     beside it; NMI(expert, task) too, to tell task
+            experts (high) from phase or skill experts
+    CMI   = I(E; S | B), B = E bins of normalised episode time: what the expert says of the skill
+            that the clock does not
+    purity / inverse purity                          majority shares, for reading the heatmaps
+Nulls that keep the episode structure (p = (1 + #{null >= observed}) / (1 + draws); mean and p95):
+    circular shift  each episode's expert sequence rolled by its own random offset
+    task swap       each episode gets the sequence of an episode of the same task (a permutation within
+                    the task), read at equal normalised time: keeps task and phase, so a clock passes it
+    CMI's null      experts permuted within each time bin
+Baselines the router must beat (k = E labels each), with the paired bootstrap interval of the AMI margin:
+    time_quantile   E bins of normalised episode time (a pure clock)
+    state_kmeans    k-means of the z-scored 8-d state
+    dense_kmeans    (--dense) k-means of a dense policy's z-scored router-input features
+    init_router     the policy's router-input features through a freshly initialised router
+    random          uniform labels
+95% intervals: percentiles over bootstrap resamples of whole held-out episodes. Every number is
+reported for all held-out chunks and per suite (libero_10's two-object tasks are where skill is not
+time). Writes <out>/alignment.json and <out>/contingency_<group>.png (P(expert | skill)).
+With top-k > 1 the top-1 expert is used. Rollouts (--results) are scored only if their chunks carry
+"skill" labels (a rollout has no script).
 """
 
 import json
@@ -34,40 +45,89 @@ import numpy as np
 import cli
 
 
-# ------------------------------------------------------------------------------ pure metrics (numpy)
+# ------------------------------------------------------------------------------ information (numpy)
 def contingency(experts, skills, num_experts=None, num_skills=None):
     """(E, S) int table: C[e, s] = number of chunks routed to expert e whose skill is s."""
     experts, skills = np.asarray(experts, dtype=np.int64), np.asarray(skills, dtype=np.int64)
     E = int(num_experts if num_experts is not None else experts.max(initial=-1) + 1)
     S = int(num_skills if num_skills is not None else skills.max(initial=-1) + 1)
-    table = np.zeros((E, S), dtype=np.int64)
-    np.add.at(table, (experts, skills), 1)
-    return table
+    return np.bincount(experts * S + skills, minlength=E * S).reshape(E, S)
 
 
-def _entropy(p):
-    p = p[p > 0]
+def _entropy(counts):
+    p = np.asarray(counts, dtype=np.float64).ravel()
+    p = p[p > 0] / p.sum()
     return float(-(p * np.log(p)).sum())
 
 
+def mutual_info(table):
+    """I(E; S) in nats of the empirical joint distribution (the plug-in estimate)."""
+    t = np.asarray(table, dtype=np.float64)
+    n = t.sum()
+    if n == 0:
+        raise ValueError("empty contingency table: no chunks to score")
+    outer = np.outer(t.sum(1), t.sum(0))  # a_i b_j
+    nz = t > 0
+    return max(0.0, float((t[nz] / n * np.log(n * t[nz] / outer[nz])).sum()))
+
+
 def nmi(table):
-    """Normalised mutual information of a contingency table, I / mean(H(E), H(S)).
+    """Normalised mutual information I / mean(H(E), H(S)) (arithmetic, sklearn's default), in [0, 1].
 
     Both marginals constant (one expert, one skill) is perfect agreement: 1. One of them constant
     with the other not: 0 (knowing a constant tells nothing).
     """
-    table = np.asarray(table, dtype=np.float64)
-    n = table.sum()
-    if n == 0:
-        raise ValueError("empty contingency table: no chunks to score")
-    p = table / n
-    pe, ps = p.sum(1), p.sum(0)
-    he, hs = _entropy(pe), _entropy(ps)
-    if he == 0 and hs == 0:
+    t = np.asarray(table)
+    mi = mutual_info(t)  # raises on an empty table
+    he, hs = _entropy(t.sum(1)), _entropy(t.sum(0))
+    return 1.0 if he == 0 and hs == 0 else mi / ((he + hs) / 2)
+
+
+def expected_mutual_info(table):
+    """E[I] under the permutation (hypergeometric) model: marginals a_i, b_j fixed, pairing random.
+
+        E[I] = sum_ij sum_{n=max(1, a_i+b_j-N)}^{min(a_i, b_j)} n/N log(N n / (a_i b_j)) P(n | a_i, b_j, N)
+        P(n) = a_i! b_j! (N-a_i)! (N-b_j)! / (N! n! (a_i-n)! (b_j-n)! (N-a_i-b_j+n)!)
+    (Vinh, Epps & Bailey 2010; the n = 0 terms vanish). Log-factorials from a cumulative sum of logs.
+    """
+    t = np.asarray(table, dtype=np.int64)
+    N = int(t.sum())
+    a, b = t.sum(1), t.sum(0)
+    a, b = a[a > 0], b[b > 0]
+    lf = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, N + 1)))])  # lf[k] = log k!
+    A, B = np.repeat(a, len(b))[:, None], np.tile(b, len(a))[:, None]  # (P, 1) every (i, j) pair
+    n = np.arange(1, int(min(a.max(), b.max())) + 1)[None]  # (1, K)
+    ok = (n >= np.maximum(1, A + B - N)) & (n <= np.minimum(A, B))  # (P, K) the support of P(n)
+    m = np.where(ok, n, 1)  # keeps every log-factorial index in range; masked out below
+    logp = (lf[A] + lf[B] + lf[N - A] + lf[N - B] - lf[N] - lf[m] - lf[np.maximum(A - m, 0)]
+            - lf[np.maximum(B - m, 0)] - lf[np.clip(N - A - B + m, 0, N)])
+    term = m / N * (np.log(N) + np.log(m) - np.log(A) - np.log(B)) * np.exp(logp)
+    return float(np.where(ok, term, 0.0).sum())
+
+
+def ami(table):
+    """Adjusted mutual information (I - E[I]) / (mean(H(E), H(S)) - E[I]): 0 at chance, 1 when perfect.
+
+    sklearn's conventions: both labellings constant is perfect agreement (1); the denominator keeps its
+    sign but is at least 1e-16 in size.
+    """
+    t = np.asarray(table)
+    a, b = t.sum(1), t.sum(0)
+    if (a > 0).sum() == (b > 0).sum() <= 1:
         return 1.0
-    nz = p > 0
-    mi = float((p[nz] * np.log(p[nz] / np.outer(pe, ps)[nz])).sum())
-    return max(0.0, mi / ((he + hs) / 2))
+    mi, emi = mutual_info(t), expected_mutual_info(t)
+    den = (_entropy(a) + _entropy(b)) / 2 - emi
+    den = min(den, -1e-16) if den < 0 else max(den, 1e-16)
+    return (mi - emi) / den
+
+
+def conditional_mi(experts, skills, strata):
+    """I(E; S | B) = sum_b P(b) I(E; S | B = b): what the expert says of the skill beyond the stratum b
+    (here the time bin: the part of the alignment that is not phase). Plug-in, nats."""
+    experts, skills, strata = (np.asarray(x, dtype=np.int64) for x in (experts, skills, strata))
+    E, S = experts.max() + 1, skills.max() + 1
+    return float(sum((strata == b).mean() * mutual_info(contingency(experts[strata == b], skills[strata == b], E, S))
+                     for b in np.unique(strata)))
 
 
 def purity(table):
@@ -80,12 +140,6 @@ def inverse_purity(table):
     """Share of chunks whose skill's majority expert is their own expert."""
     table = np.asarray(table)
     return float(table.max(0).sum() / table.sum())
-
-
-def scores(experts, skills, num_experts, num_skills):
-    t = contingency(experts, skills, num_experts, num_skills)
-    return {"nmi": nmi(t), "purity": purity(t), "inverse_purity": inverse_purity(t), "chunks": int(t.sum()),
-            "contingency": t.tolist()}
 
 
 def kmeans(x, k, seed=0, iters=50):
@@ -103,6 +157,74 @@ def kmeans(x, k, seed=0, iters=50):
             break
         centres = new
     return labels
+
+
+# ------------------------------------------------------------------------------ chunks, nulls, intervals
+def chunk_labels(skill, episode, starts, n_action_steps):
+    """Majority skill over the frames each chunk executes, [start, start + n) within its episode, and
+    whether those frames hold more than one skill (the chunk crosses a skill boundary). Ties: lowest id."""
+    skill, episode = np.asarray(skill), np.asarray(episode)
+    labels, crosses = [], []
+    for p in starts:
+        window = skill[p:p + n_action_steps][episode[p:p + n_action_steps] == episode[p]]
+        labels.append(int(np.bincount(window).argmax()))
+        crosses.append(bool((window != window[0]).any()))
+    return np.asarray(labels, dtype=np.int64), np.asarray(crosses)
+
+
+def time_bins(frame, length, k):
+    """E bins of normalised episode time t = frame / length in [0, 1): the pure-clock labelling."""
+    return np.minimum((np.asarray(frame) / np.asarray(length) * k).astype(np.int64), k - 1)
+
+
+class Chunks:
+    """The held-out chunks, grouped by episode (chunks of an episode contiguous and in time order)."""
+
+    def __init__(self, skill, episode, task, frame, length):
+        self.skill, self.episode, self.task = (np.asarray(x, dtype=np.int64) for x in (skill, episode, task))
+        self.frame, self.length = np.asarray(frame), np.asarray(length)
+        ids, self.start, self.count = np.unique(self.episode, return_index=True, return_counts=True)
+        if (np.diff(self.episode) != 0).sum() != len(ids) - 1:  # as many changes as episode boundaries
+            raise ValueError("chunks of one episode must be contiguous")
+        self.ep_of = np.repeat(np.arange(len(ids)), self.count)  # (N,) episode number 0..n_ep-1
+        self.ep_task = self.task[self.start]  # (n_ep,)
+
+    def __len__(self):
+        return len(self.skill)
+
+    def circular_shifts(self, rng):
+        """Index array that rolls each episode's sequence by its own uniform offset (episode structure kept)."""
+        local = np.arange(len(self)) - self.start[self.ep_of]
+        off = rng.integers(0, self.count)[self.ep_of]
+        return self.start[self.ep_of] + (local + off) % self.count[self.ep_of]
+
+    def task_swaps(self, rng):
+        """Index array giving each episode the sequence of another episode of its task (a random permutation
+        within the task), read at the same normalised time: keeps task and phase, breaks the rest."""
+        donor = np.arange(len(self.start))
+        for t in np.unique(self.ep_task):
+            eps = np.flatnonzero(self.ep_task == t)
+            donor[eps] = rng.permutation(eps)
+        d = donor[self.ep_of]
+        local = np.arange(len(self)) - self.start[self.ep_of]
+        return self.start[d] + (local * self.count[d]) // self.count[self.ep_of]
+
+    def resample(self, rng):
+        """Chunk indices of a bootstrap resample of whole episodes (with replacement)."""
+        eps = rng.integers(0, len(self.start), len(self.start))
+        return np.concatenate([np.arange(self.start[e], self.start[e] + self.count[e]) for e in eps])
+
+
+def null_summary(observed, null):
+    """Mean, 95th percentile and the permutation p-value (1 + #{null >= observed}) / (1 + n)."""
+    null = np.asarray(null)
+    return {"observed": float(observed), "mean": float(null.mean()), "p95": float(np.percentile(null, 95)),
+            "p": float((1 + (null >= observed - 1e-12).sum()) / (1 + len(null))), "n": int(len(null))}
+
+
+def interval(values):
+    lo, hi = np.percentile(values, [2.5, 97.5])
+    return [float(lo), float(hi)]
 
 
 def plot_contingency(table, skill_names, path, title):
@@ -139,15 +261,17 @@ class AlignConfig:
     num_experts: int = 4  # presets only: E
     top_k: int = 1  # presets only: experts per chunk
     dataset: str = "runs/demos"  # a demos.py dataset (needs the "skill" column and info.json skill_names)
-    val_fraction: float = 0.05  # held-out episodes, as train.py splits them (1 = every episode)
-    split_seed: int = 0  # train.py's --seed, which picks its validation episodes
+    val_fraction: float = 0.0  # presets only: held-out share (1 = every episode); a checkpoint uses its run's split
+    split_seed: int = 0  # presets only: the seed that picks the held-out episodes
     n_action_steps: int = 10  # one routing decision per this many frames (eval_libero's replanning period)
     batch_size: int = 16  # frames per forward pass
     max_chunks: int = 0  # score at most this many chunks (0 = all): quick looks
     dense: str = ""  # optional dense checkpoint: its router-input features, k-means'd, as a floor
     results: str = ""  # optional eval_libero results .jsonl whose chunks carry "skill" labels
     out: str = "outputs/alignment"  # folder for alignment.json and the heatmaps
-    seed: int = 0  # random-routing floor, shuffling, noise for routers that see the noised chunk
+    seed: int = 0  # random-routing floor, nulls, bootstrap, noise for routers that see the noised chunk
+    permutations: int = 1000  # draws of each episode-preserving null
+    bootstrap: int = 1000  # resamples of held-out episodes for the 95% intervals
     device: str = "auto"  # auto = cuda > mps > cpu
 
 
@@ -180,11 +304,11 @@ def chunk_rows(ds, n_action_steps, max_chunks):
 
 
 def teacher_forced(policy, ds, positions, batch_size, seed, device):
-    """-> (top-1 expert per chunk (N,) or None for dense, router-input features (N, D), skill (N,))."""
+    """-> (top-1 expert per chunk (N,) or None for dense, router-input features (N, D))."""
     import torch
 
     g = torch.Generator().manual_seed(seed)
-    experts, feats, skills = [], [], []
+    experts, feats = [], []
     cfg = policy.config
     with torch.no_grad():
         for i in range(0, len(positions), batch_size):
@@ -194,14 +318,13 @@ def teacher_forced(policy, ds, positions, batch_size, seed, device):
             inp = policy.prepare(batch)
             _, _, context = policy.encode(inp)  # (B, 2 D_vlm): the router's input, eq. (2)
             feats.append(context.float().cpu().numpy())
-            skills += [int(s["skill"]) for s in samples]
             if policy.router is not None:
                 B = context.shape[0]
                 # a router that sees the noised chunk decides at t = 1 (pure noise), as sample_actions does
                 noise = torch.randn(B, cfg.chunk_size, cfg.max_action_dim, generator=g).to(device)
                 suffix = policy.backbone.embed_suffix(noise, torch.ones(B, device=device)) if cfg.router_sees_action else None
                 experts.append(policy.route(context, suffix).indices[:, 0].cpu().numpy())  # (B,) top-1
-    return (np.concatenate(experts) if experts else None), np.concatenate(feats), np.asarray(skills)
+    return (np.concatenate(experts) if experts else None), np.concatenate(feats)
 
 
 def rollout_pairs(path):
@@ -220,6 +343,84 @@ def rollout_pairs(path):
     return np.asarray(experts), np.asarray(skills)
 
 
+def held_out_episodes(cfg, ds):
+    """Validation episode ids: a checkpoint's from its training run's split.json (refused if the dataset
+    is not the one it was trained on); a preset's from --val-fraction and --split-seed."""
+    from data import split_episodes
+    from train import dataset_fingerprint
+
+    if not os.path.isdir(cfg.policy):
+        if cfg.val_fraction <= 0:
+            raise SystemExit(f"--policy={cfg.policy} is not a training run's checkpoint: give --val-fraction (1 = all)")
+        val = ds.episode_ids if cfg.val_fraction >= 1 else split_episodes(ds.episode_ids, cfg.val_fraction, cfg.split_seed)[1]
+        return val, {"source": f"--val-fraction={cfg.val_fraction} --split-seed={cfg.split_seed}"}
+    path = os.path.join(os.path.dirname(os.path.abspath(cfg.policy.rstrip("/"))), "split.json")
+    if not os.path.isfile(path):
+        raise SystemExit(f"{path} not found: alignment reads the held-out episodes from the training run's saved "
+                         "split (train.py writes run/split.json); retrain with this train.py")
+    split = json.load(open(path))
+    if split["fingerprint"] != dataset_fingerprint(ds):
+        raise SystemExit(f"{cfg.dataset} is not the dataset {cfg.policy} was trained on ({split['dataset']}: "
+                         f"{split['episodes']} episodes, fingerprint {split['fingerprint']}); its held-out "
+                         "episodes would be wrong. Pass the training dataset as --dataset")
+    if cfg.val_fraction and cfg.val_fraction != split["val_fraction"]:
+        raise SystemExit(f"--val-fraction={cfg.val_fraction} differs from the run's {split['val_fraction']}; "
+                         "leave it out (0 = the run's split)")
+    if not split["val_episodes"]:
+        raise SystemExit(f"{path} holds out no episode: train with --val-fraction > 0 to score alignment")
+    return split["val_episodes"], {"source": path, **{k: split[k] for k in ("dataset", "val_fraction", "seed", "fingerprint")}}
+
+
+# ------------------------------------------------------------------------------ scoring an assignment
+def within_strata(strata, rng):
+    """Index array permuting chunks only within each stratum (time bin): keeps P(expert | bin)."""
+    idx = np.arange(len(strata))
+    for b in np.unique(strata):
+        sel = np.flatnonzero(strata == b)
+        idx[sel] = rng.permutation(sel)
+    return idx
+
+
+def score(labels, ch, k, S, boot, perms, rng):
+    """One assignment (an expert, cluster or bin per chunk) against the chunks' skills.
+
+    -> (report, per-resample AMI (len(boot),)): the resamples are shared by every assignment, so
+    differences between assignments get paired intervals.
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    t = contingency(labels, ch.skill, k, S)
+    boot_ami = np.array([ami(contingency(labels[i], ch.skill[i], k, S)) for i in boot])
+    cmi, a = conditional_mi(labels, ch.skill, ch.tbin), ami(t)
+    rep = {"ami": a, "ami_ci": interval(boot_ami), "nmi": nmi(t),
+           "nmi_ci": interval([nmi(contingency(labels[i], ch.skill[i], k, S)) for i in boot]),
+           "nmi_task": nmi(contingency(labels, ch.task)), "purity": purity(t), "inverse_purity": inverse_purity(t),
+           "null_circular_shift": null_summary(a, [
+               ami(contingency(labels[ch.circular_shifts(rng)], ch.skill, k, S)) for _ in range(perms)]),
+           "null_task_swap": null_summary(a, [
+               ami(contingency(labels[ch.task_swaps(rng)], ch.skill, k, S)) for _ in range(perms)]),
+           "cmi_given_time": {"value": cmi, "ci": interval([conditional_mi(labels[i], ch.skill[i], ch.tbin[i]) for i in boot]),
+                              "null_within_time_bin": null_summary(cmi, [
+                                  conditional_mi(labels[within_strata(ch.tbin, rng)], ch.skill, ch.tbin) for _ in range(perms)])},
+           "chunks": len(ch), "contingency": t.tolist()}
+    return rep, boot_ami
+
+
+def score_group(ch, assignments, k, S, cfg):
+    """Every assignment of one group of chunks, and the router's paired AMI margin over each baseline."""
+    rng = np.random.default_rng(cfg.seed)
+    boot = [ch.resample(rng) for _ in range(cfg.bootstrap)]
+    out, boots = {}, {}
+    for name, labels in assignments.items():
+        out[name], boots[name] = score(labels, ch, k, S, boot, cfg.permutations, rng)
+    if "moe" in out:
+        out["moe"]["margin_over"] = {b: {"ami_diff": out["moe"]["ami"] - out[b]["ami"],
+                                         "ci": interval(boots["moe"] - boots[b]),
+                                         "beats": bool(np.percentile(boots["moe"] - boots[b], 2.5) > 0)}
+                                     for b in out if b != "moe"}
+    return out
+
+
+# ------------------------------------------------------------------------------ the run
 def align(cfg):
     from data import LeRobotDataset
 
@@ -229,24 +430,28 @@ def align(cfg):
     if names is None or "skill" not in ds_all.columns:
         raise SystemExit(f"{cfg.dataset} has no skill labels (a 'skill' column and info.json 'skill_names'); "
                          "make one with demos.py")
+    val_ids, split = held_out_episodes(cfg, ds_all)
     policy = load_policy(cfg.policy, cfg.num_experts, cfg.top_k, ds_all, device)
     ds_all.chunk_size = policy.config.chunk_size
-    ds = ds_all if cfg.val_fraction >= 1 else ds_all.split(cfg.val_fraction, seed=cfg.split_seed)[1]
-    if ds is None:
-        raise SystemExit(f"--val-fraction={cfg.val_fraction} holds out no episode of {cfg.dataset}; raise it (1 = all)")
+    ds = ds_all.select_episodes(val_ids)
     positions = chunk_rows(ds, cfg.n_action_steps, cfg.max_chunks)
     E, S = policy.config.num_experts, len(names)
-    print(f"{len(ds.episode_ids)} held-out episodes, {len(positions)} chunks (every {cfg.n_action_steps} frames), "
-          f"E={E}, {S} skills, device {device}")
-    experts, feats, skills = teacher_forced(policy, ds, positions, cfg.batch_size, cfg.seed, device)
-    rng = np.random.default_rng(cfg.seed)
     k = max(E, 2)
-    report = {"config": asdict(cfg), "skill_names": names, "num_experts": E,
-              "skill_counts": np.bincount(skills, minlength=S).tolist(),
-              "random": scores(rng.integers(k, size=len(skills)), skills, k, S)}
+    episode, frame = ds.column("episode_index"), ds.column("frame_index")
+    length = np.bincount(episode)[episode]  # (frames,) each frame's episode length
+    skill, crosses = chunk_labels(ds.column("skill"), episode, positions, cfg.n_action_steps)
+    ch = Chunks(skill, episode[positions], ds.column("task_index")[positions], frame[positions], length[positions])
+    ch.tbin = time_bins(ch.frame, ch.length, k)
+    print(f"{len(val_ids)} held-out episodes ({split['source']}), {len(ch)} chunks (every {cfg.n_action_steps} "
+          f"frames), E={E}, {S} skills, device {device}")
+    experts, feats = teacher_forced(policy, ds, positions, cfg.batch_size, cfg.seed, device)
+    state = ds.column("observation.state")[positions].astype(np.float64)  # (N, 8)
+    zscore = lambda x: (x - x.mean(0)) / (x.std(0) + 1e-8)  # k-means on comparable scales
+    rng = np.random.default_rng(cfg.seed)
+    assignments = {"time_quantile": ch.tbin, "state_kmeans": kmeans(zscore(state), k, cfg.seed),
+                   "random": rng.integers(k, size=len(ch))}
     if experts is not None:
-        report["moe"] = scores(experts, skills, E, S)
-        report["shuffled"] = scores(rng.permutation(experts), skills, E, S)
+        assignments["moe"] = experts
         if not policy.config.router_sees_action:  # the same features through a freshly initialised router
             import torch
             from router import Router
@@ -255,31 +460,58 @@ def align(cfg):
             torch.manual_seed(cfg.seed)
             fresh = Router(first.in_features, E, policy.config.top_k, first.out_features)
             with torch.no_grad():
-                report["init_router"] = scores(fresh(torch.from_numpy(feats)).indices[:, 0].numpy(), skills, E, S)
+                assignments["init_router"] = fresh(torch.from_numpy(feats)).indices[:, 0].numpy()
     else:
         print("the policy is dense (no router): scoring k-means of its router-input features instead")
-        report["features_kmeans"] = scores(kmeans(feats, k, cfg.seed), skills, k, S)
+        assignments["features_kmeans"] = kmeans(zscore(feats.astype(np.float64)), k, cfg.seed)
     if cfg.dense:
         dense = load_policy(cfg.dense, 0, 1, ds_all, device)
-        _, dfeats, _ = teacher_forced(dense, ds, positions, cfg.batch_size, cfg.seed, device)
-        report["dense_kmeans"] = scores(kmeans(dfeats, k, cfg.seed), skills, k, S)
+        _, dfeats = teacher_forced(dense, ds, positions, cfg.batch_size, cfg.seed, device)
+        assignments["dense_kmeans"] = kmeans(zscore(dfeats.astype(np.float64)), k, cfg.seed)
+    # groups: all chunks, and each suite alone (demos.py names every episode's source "<suite>_taskNN_...")
+    sources = ds_all.info.get("episode_sources")
+    suite = np.array([sources[e].split("_task")[0] if sources else "all" for e in ch.episode])
+    groups = {"all": np.ones(len(ch), bool), **{s: suite == s for s in np.unique(suite) if sources and len(set(suite)) > 1}}
+    report = {"config": asdict(cfg), "split": split, "skill_names": names, "num_experts": E,
+              "protocol": {"label": "majority skill over the chunk's executed frames", "time_bins": k,
+                           "bootstrap": f"{cfg.bootstrap} resamples of whole held-out episodes, 95% percentile intervals",
+                           "nulls": f"{cfg.permutations} circular shifts of each episode's sequence; as many swaps of "
+                                    "whole sequences between episodes of the same task at equal normalised time; "
+                                    "CMI: permutations within time bins"},
+              "groups": {}}
+    for g, sel in groups.items():
+        sub = Chunks(ch.skill[sel], ch.episode[sel], ch.task[sel], ch.frame[sel], ch.length[sel])
+        sub.tbin = ch.tbin[sel]
+        scored = score_group(sub, {n: a[sel] for n, a in assignments.items()}, k, S, cfg)
+        n_ep = len(np.unique(sub.episode))
+        report["groups"][g] = {"episodes": n_ep, "chunks": int(sel.sum()), "share_crossing_skill_boundary": float(crosses[sel].mean()),
+                               "meets_size_target": bool(sel.sum() >= 300 and n_ep >= 30),
+                               "skill_counts": np.bincount(sub.skill, minlength=S).tolist(), "scores": scored}
     if cfg.results:
         re, rs = rollout_pairs(cfg.results)
-        report["rollouts"] = scores(re, rs, E, S)
+        t = contingency(re, rs, E, S)
+        report["rollouts"] = {"ami": ami(t), "nmi": nmi(t), "chunks": int(t.sum()), "contingency": t.tolist()}
     os.makedirs(cfg.out, exist_ok=True)
-    keys = [k for k in ("moe", "rollouts", "features_kmeans", "dense_kmeans", "init_router", "random", "shuffled") if k in report]
-    report["summary"] = {k: {m: report[k][m] for m in ("nmi", "purity", "inverse_purity", "chunks")} for k in keys}
-    for key in keys:
-        r = report[key]
-        print(f"{key:<16} NMI {r['nmi']:.3f}  purity {r['purity']:.3f}  inverse purity {r['inverse_purity']:.3f}"
-              f"  ({r['chunks']} chunks)")
-    main_key = "moe" if "moe" in report else "features_kmeans"
-    floors = ", ".join(f"{k} {report[k]['nmi']:.2f}" for k in ("init_router", "dense_kmeans", "random") if k in report)
-    plot_contingency(report[main_key]["contingency"], names, os.path.join(cfg.out, "contingency.png"),
-                     f"{os.path.basename(cfg.policy.rstrip('/'))}: {main_key} NMI {report[main_key]['nmi']:.2f} ({floors})")
-    with open(os.path.join(cfg.out, "alignment.json"), "w") as f:
-        json.dump(report, f, indent=2)
-    print(f"wrote {cfg.out}/alignment.json and contingency.png")
+    main_key = "moe" if experts is not None else "features_kmeans"
+    report["summary"] = {g: {n: {m: r[m] for m in ("ami", "ami_ci", "nmi", "nmi_task")} | {
+        "p_shift": r["null_circular_shift"]["p"], "p_task_swap": r["null_task_swap"]["p"],
+        "cmi": r["cmi_given_time"]["value"], "cmi_ci": r["cmi_given_time"]["ci"]} for n, r in rg["scores"].items()}
+        for g, rg in report["groups"].items()}
+    for g, rg in report["groups"].items():
+        print(f"[{g}] {rg['episodes']} episodes, {rg['chunks']} chunks, {rg['share_crossing_skill_boundary']:.0%} cross a skill boundary")
+        for n, r in report["summary"][g].items():
+            print(f"  {n:<14} AMI {r['ami']:.3f} [{r['ami_ci'][0]:.3f}, {r['ami_ci'][1]:.3f}]  NMI {r['nmi']:.3f}  "
+                  f"NMI(task) {r['nmi_task']:.3f}  p_shift {r['p_shift']:.3f}  p_swap {r['p_task_swap']:.3f}  "
+                  f"CMI {r['cmi']:.3f} [{r['cmi_ci'][0]:.3f}, {r['cmi_ci'][1]:.3f}]")
+        r = rg["scores"][main_key]
+        plot_contingency(r["contingency"], names, os.path.join(cfg.out, f"contingency_{g}.png"),
+                         f"{os.path.basename(cfg.policy.rstrip('/'))} [{g}]: {main_key} AMI {r['ami']:.2f} "
+                         f"(time bins {rg['scores']['time_quantile']['ami']:.2f}), p_shift {r['null_circular_shift']['p']:.3f}")
+    tmp = os.path.join(cfg.out, "alignment.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(report, f, indent=1)
+    os.replace(tmp, os.path.join(cfg.out, "alignment.json"))  # atomic: no torn report
+    print(f"wrote {cfg.out}/alignment.json and contingency_*.png")
     return report
 
 

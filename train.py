@@ -131,6 +131,14 @@ def build(c: TrainConfig, feats: dict) -> VLAPolicy:
     return policy
 
 
+def dataset_fingerprint(ds) -> str:
+    """sha1 of the episode and task index of every frame: another dataset (or a rewritten one) differs."""
+    import hashlib
+
+    cols = [ds.columns[k].astype(np.int64).tobytes() for k in ("episode_index", "task_index")]
+    return hashlib.sha1(b"".join(cols)).hexdigest()[:16]
+
+
 def save_checkpoint(run: Path, policy, opt, step: int, c: TrainConfig, gen: torch.Generator):
     """run/ckpt: the policy (trainable weights + init_from, or all when random-init) and train_state.pt.
 
@@ -233,6 +241,11 @@ def main(argv):
         print(f"params: trainable {n_train:,} / {n_all:,} (frozen {n_all - n_train:,}) | experts "
               f"{c.num_experts} x rank {c.lora_rank}, top-{c.top_k} | effective batch {eff}")
         (run / "train_config.json").write_text(json.dumps(asdict(c), indent=2))
+        # the held-out episodes, for alignment.py (which refuses a dataset with another fingerprint)
+        (run / "split.json").write_text(json.dumps({
+            "dataset": c.dataset, "val_fraction": c.val_fraction, "seed": c.seed, "episodes": len(ds.episode_ids),
+            "fingerprint": dataset_fingerprint(ds), "train_episodes": train_ds.episode_ids,
+            "val_episodes": val_ds.episode_ids if val_ds else []}))
 
     loader = torch.utils.data.DataLoader(
         train_ds, batch_sampler=BatchStream(len(train_ds), c.batch_size, c.seed, start * c.grad_accum, rank, world,

@@ -1,5 +1,6 @@
 """alignment.py: the metrics on hand-made assignments, and the router run on a tiny synthetic dataset."""
 
+import itertools
 import json
 
 import numpy as np
@@ -48,26 +49,148 @@ def test_kmeans_separates_clusters():
     assert len(set(labels[:30])) == 1 and len(set(labels[30:])) == 1 and labels[0] != labels[-1]
 
 
-def test_align_runs_the_router_on_a_demo_dataset(tmp_path):
-    """Teacher-forced routing of smolvla-tiny (random init) on 2 synthetic episodes: the plumbing."""
-    pytest.importorskip("policy")
+def test_nmi_and_ami_of_a_hand_built_table():
+    t = np.array([[2, 0], [1, 1]])  # N = 4: P = [[1/2, 0], [1/4, 1/4]], P(e) = (1/2, 1/2), P(s) = (3/4, 1/4)
+    mi = 0.5 * np.log(0.5 / (0.5 * 0.75)) + 0.25 * np.log(0.25 / (0.5 * 0.75)) + 0.25 * np.log(0.25 / (0.5 * 0.25))
+    he, hs = np.log(2), -(0.75 * np.log(0.75) + 0.25 * np.log(0.25))
+    assert al.mutual_info(t) == pytest.approx(mi)
+    assert al.nmi(t) == pytest.approx(mi / ((he + hs) / 2))
+    # E[I]: with row 0 = {2 chunks}, the table is [[2,0],[1,1]] w.p. 1/2 (both skill-0 picks, 3 of 6 pairs)
+    # or [[1,1],[2,0]] w.p. 1/2: both have the same I, so E[I] = I and AMI = 0
+    assert al.expected_mutual_info(t) == pytest.approx(mi)
+    assert al.ami(t) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_ami_matches_sklearn_documented_values():
+    """sklearn's test_adjusted_mutual_info_score: MI 0.41022, EMI 0.15042, AMI 0.27821 (arithmetic)."""
+    a = np.array([1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 3, 3, 3, 3, 3]) - 1
+    b = np.array([1, 1, 1, 1, 2, 1, 2, 2, 2, 2, 3, 1, 3, 3, 3, 2, 2]) - 1
+    t = al.contingency(a, b)
+    assert al.mutual_info(t) == pytest.approx(0.41022, abs=5e-6)
+    assert al.expected_mutual_info(t) == pytest.approx(0.15042, abs=5e-6)
+    assert al.ami(t) == pytest.approx(0.27821, abs=5e-6)
+    assert al.ami(al.contingency(np.tile(a, 110), np.tile(b, 110))) == pytest.approx(0.38, abs=5e-3)
+    assert al.ami(al.contingency([0, 0, 1, 1], [1, 1, 2, 2])) == 1.0
+    assert al.ami(al.contingency([0, 0, 0, 0], [0, 1, 2, 3])) == 0.0
+
+
+def test_expected_mi_is_the_mean_over_all_pairings():
+    """The hypergeometric E[I] equals the exact average of I over every permutation of one labelling."""
+    experts, skills = np.array([0, 0, 0, 1, 1, 2, 2]), np.array([0, 0, 1, 1, 1, 1, 2])
+    mis = [al.mutual_info(al.contingency(np.array(p), skills)) for p in itertools.permutations(experts)]
+    assert al.expected_mutual_info(al.contingency(experts, skills)) == pytest.approx(np.mean(mis), rel=1e-9)
+
+
+def test_chunk_label_is_the_majority_over_executed_frames():
+    skill = np.array([0, 0, 1, 1, 1, 2, 2, 2, 2, 3])
+    episode = np.array([0, 0, 0, 0, 0, 0, 0, 0, 1, 1])
+    labels, crosses = al.chunk_labels(skill, episode, [0, 4, 8], 4)
+    # frames 0-3: 0 0 1 1 (tie: lowest id); 4-7: 1 2 2 2; 8-9 (episode 1 ends the chunk): 2 3
+    assert labels.tolist() == [0, 2, 2] and crosses.tolist() == [True, True, True]
+    labels, crosses = al.chunk_labels(skill, episode, [5], 3)
+    assert labels.tolist() == [2] and crosses.tolist() == [False]
+
+
+def two_object_episodes(rng, n_episodes=30, tasks=2):
+    """Skill sequences as in libero_10's two-object tasks: the same 4 skills twice, durations random,
+    so a skill's time in the episode varies. -> Chunks with 4 time bins."""
+    skill, episode, task, frame, length = [], [], [], [], []
+    for e in range(n_episodes):
+        durations = rng.integers(2, 9, size=8)
+        s = np.repeat(np.tile(np.arange(4), 2), durations)
+        skill += s.tolist()
+        episode += [e] * len(s)
+        task += [e % tasks] * len(s)
+        frame += list(range(len(s)))
+        length += [len(s)] * len(s)
+    ch = al.Chunks(skill, episode, task, frame, length)
+    ch.tbin = al.time_bins(ch.frame, ch.length, 4)
+    return ch
+
+
+def test_null_of_a_random_assignment_gives_uniform_p():
+    rng = np.random.default_rng(0)
+    ch = two_object_episodes(rng, n_episodes=10)
+    ps = []
+    for _ in range(150):
+        labels = rng.integers(4, size=len(ch))
+        t = al.contingency(labels, ch.skill, 4, 4)
+        null = [al.ami(al.contingency(labels[ch.circular_shifts(rng)], ch.skill, 4, 4)) for _ in range(49)]
+        ps.append(al.null_summary(al.ami(t), null)["p"])
+    ps = np.array(ps)
+    assert 0.42 < ps.mean() < 0.58  # uniform on {1/50, ..., 1}: mean 0.51
+    assert 0.04 < (ps <= 0.1).mean() < 0.18  # P(p <= 0.1) = 0.1
+
+
+def test_skill_aligned_router_passes_nulls_and_a_clock_has_no_conditional_mi():
+    rng = np.random.default_rng(1)
+    ch = two_object_episodes(rng)
+    cfg = al.AlignConfig(permutations=300, bootstrap=200, seed=0)
+    out = al.score_group(ch, {"moe": np.array([2, 0, 3, 1])[ch.skill], "time_quantile": ch.tbin}, 4, 4, cfg)
+    moe, clock = out["moe"], out["time_quantile"]
+    assert moe["ami"] == pytest.approx(1.0)
+    assert moe["null_circular_shift"]["p"] < 0.01 and moe["null_task_swap"]["p"] < 0.01
+    assert moe["null_circular_shift"]["p95"] < 0.5
+    assert moe["cmi_given_time"]["ci"][0] > 0.1 and moe["cmi_given_time"]["null_within_time_bin"]["p"] < 0.01
+    assert moe["margin_over"]["time_quantile"]["beats"] and moe["ami_ci"][0] > 0.99
+    assert clock["cmi_given_time"]["value"] == pytest.approx(0.0, abs=1e-12)  # a function of the bin
+    assert clock["ami"] > 0.05  # the clock does carry skill (skills come in order) ...
+    assert clock["null_task_swap"]["p"] > 0.05  # ... but no more than the same task's phase
+    assert moe["nmi_task"] < 0.05  # one skill per expert on both tasks: not a task expert
+
+
+def test_held_out_episodes_come_from_the_run_and_a_mismatch_is_refused(tmp_path):
+    pytest.importorskip("torch")
+    from data import LeRobotDataset, write_dataset
+    from train import dataset_fingerprint
+
+    ds_path = write_tiny_demos(tmp_path / "ds", episodes=3)
+    ds = LeRobotDataset(ds_path)
+    ckpt = tmp_path / "run" / "ckpt"
+    ckpt.mkdir(parents=True)
+    split = {"dataset": str(ds_path), "val_fraction": 0.3, "seed": 0, "episodes": 3,
+             "fingerprint": dataset_fingerprint(ds), "train_episodes": [0, 2], "val_episodes": [1]}
+    (tmp_path / "run" / "split.json").write_text(json.dumps(split))
+    cfg = al.AlignConfig(policy=str(ckpt), dataset=str(ds_path))
+    assert al.held_out_episodes(cfg, ds)[0] == [1]
+    with pytest.raises(SystemExit, match="differs from the run"):
+        al.held_out_episodes(al.AlignConfig(policy=str(ckpt), dataset=str(ds_path), val_fraction=0.5), ds)
+    other = LeRobotDataset(write_tiny_demos(tmp_path / "other", episodes=4))
+    with pytest.raises(SystemExit, match="not the dataset"):
+        al.held_out_episodes(cfg, other)
+    (tmp_path / "run" / "split.json").unlink()
+    with pytest.raises(SystemExit, match="split.json not found"):
+        al.held_out_episodes(cfg, ds)
+
+
+def write_tiny_demos(path, episodes=2, T=12):
     from data import write_dataset
 
     rng = np.random.default_rng(0)
-    T = 12
     eps = [{"task": f"task {i}", "observation.images.image": rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
             "observation.images.image2": rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
             "observation.state": rng.normal(size=(T, 8)).astype(np.float32),
             "action": rng.uniform(-1, 1, (T, 7)).astype(np.float32),
-            "skill": np.repeat([0, 1, 2], 4)} for i in range(2)]
-    write_dataset(tmp_path / "ds", eps, extra_info={"skill_names": ["approach", "grasp", "lift"]})
-    cfg = al.AlignConfig(policy="smolvla-tiny", num_experts=4, dataset=str(tmp_path / "ds"), val_fraction=1.0,
-                         n_action_steps=4, batch_size=4, out=str(tmp_path / "out"), device="cpu")
+            "skill": np.repeat([0, 1, 2], T // 3)} for i in range(episodes)]
+    write_dataset(path, eps, extra_info={"skill_names": ["approach", "grasp", "lift"]})
+    return path
+
+
+def test_align_runs_the_router_on_a_demo_dataset(tmp_path):
+    """Teacher-forced routing of smolvla-tiny (random init) on 2 synthetic episodes: the plumbing."""
+    pytest.importorskip("policy")
+    ds = write_tiny_demos(tmp_path / "ds")
+    cfg = al.AlignConfig(policy="smolvla-tiny", num_experts=4, dataset=str(ds), val_fraction=1.0,
+                         n_action_steps=4, batch_size=4, out=str(tmp_path / "out"), device="cpu",
+                         permutations=20, bootstrap=20)
     report = al.align(cfg)
-    assert report["moe"]["chunks"] == 6  # frames 0, 4, 8 of each episode
-    assert np.array(report["moe"]["contingency"]).sum(0).tolist() == [2, 2, 2]  # one chunk per skill per episode
-    for key in ("moe", "random", "shuffled", "init_router"):
-        assert 0.0 <= report[key]["nmi"] <= 1.0
+    scores = report["groups"]["all"]["scores"]
+    assert scores["moe"]["chunks"] == 6  # frames 0, 4, 8 of each episode
+    assert np.array(scores["moe"]["contingency"]).sum(0).tolist() == [2, 2, 2]  # one chunk per skill per episode
+    assert report["groups"]["all"]["share_crossing_skill_boundary"] == 0.0  # 4-frame chunks on 4-frame skills
+    for key in ("moe", "random", "time_quantile", "state_kmeans", "init_router"):
+        assert -1.0 <= scores[key]["ami"] <= 1.0 and 0.0 <= scores[key]["nmi"] <= 1.0
+    assert scores["time_quantile"]["ami"] == pytest.approx(1.0)  # 3 skills in equal thirds: the clock is exact
     saved = json.loads((tmp_path / "out" / "alignment.json").read_text())
     assert saved["skill_names"] == ["approach", "grasp", "lift"]
-    assert (tmp_path / "out" / "contingency.png").stat().st_size > 0
+    assert (tmp_path / "out" / "contingency_all.png").stat().st_size > 0
