@@ -28,7 +28,7 @@ Baselines the router must beat (k = E labels each), with the paired bootstrap in
     dense_kmeans    (--dense) k-means of a dense policy's z-scored router-input features
     init_router     the policy's router-input features through a freshly initialised router
     random          uniform labels
-95% intervals: percentiles over bootstrap resamples of whole held-out episodes. Every number is
+95% intervals: basic bootstrap over resamples of whole held-out episodes (see interval()). Every number is
 reported for all held-out chunks and per suite (libero_10's two-object tasks are where skill is not
 time). Writes <out>/alignment.json and <out>/contingency_<group>.png (P(expert | skill)).
 With top-k > 1 the top-1 expert is used. Rollouts (--results) are scored only if their chunks carry
@@ -222,9 +222,15 @@ def null_summary(observed, null):
             "p": float((1 + (null >= observed - 1e-12).sum()) / (1 + len(null))), "n": int(len(null))}
 
 
-def interval(values):
-    lo, hi = np.percentile(values, [2.5, 97.5])
-    return [float(lo), float(hi)]
+def interval(observed, resamples):
+    """Basic (reverse-percentile) bootstrap 95% interval [2x - q97.5, 2x - q2.5] and the resample mean.
+
+    Resampling whole episodes repeats some of them, and a repeated episode looks like association to
+    an information measure (N grows, the structure does not): the resamples sit above the estimate.
+    The basic interval subtracts that shift instead of inheriting it, as the percentile interval would.
+    """
+    lo, hi = np.percentile(resamples, [2.5, 97.5])
+    return {"ci": [float(2 * observed - hi), float(2 * observed - lo)], "resample_mean": float(np.mean(resamples))}
 
 
 def plot_contingency(table, skill_names, path, title):
@@ -390,15 +396,16 @@ def score(labels, ch, k, S, boot, perms, rng):
     labels = np.asarray(labels, dtype=np.int64)
     t = contingency(labels, ch.skill, k, S)
     boot_ami = np.array([ami(contingency(labels[i], ch.skill[i], k, S)) for i in boot])
-    cmi, a = conditional_mi(labels, ch.skill, ch.tbin), ami(t)
-    rep = {"ami": a, "ami_ci": interval(boot_ami), "nmi": nmi(t),
-           "nmi_ci": interval([nmi(contingency(labels[i], ch.skill[i], k, S)) for i in boot]),
+    cmi, a, n = conditional_mi(labels, ch.skill, ch.tbin), ami(t), nmi(t)
+    ami_iv, nmi_iv = interval(a, boot_ami), interval(n, [nmi(contingency(labels[i], ch.skill[i], k, S)) for i in boot])
+    cmi_iv = interval(cmi, [conditional_mi(labels[i], ch.skill[i], ch.tbin[i]) for i in boot])
+    rep = {"ami": a, "ami_ci": ami_iv["ci"], "ami_resample_mean": ami_iv["resample_mean"], "nmi": n, "nmi_ci": nmi_iv["ci"],
            "nmi_task": nmi(contingency(labels, ch.task)), "purity": purity(t), "inverse_purity": inverse_purity(t),
            "null_circular_shift": null_summary(a, [
                ami(contingency(labels[ch.circular_shifts(rng)], ch.skill, k, S)) for _ in range(perms)]),
            "null_task_swap": null_summary(a, [
                ami(contingency(labels[ch.task_swaps(rng)], ch.skill, k, S)) for _ in range(perms)]),
-           "cmi_given_time": {"value": cmi, "ci": interval([conditional_mi(labels[i], ch.skill[i], ch.tbin[i]) for i in boot]),
+           "cmi_given_time": {"value": cmi, "ci": cmi_iv["ci"], "resample_mean": cmi_iv["resample_mean"],
                               "null_within_time_bin": null_summary(cmi, [
                                   conditional_mi(labels[within_strata(ch.tbin, rng)], ch.skill, ch.tbin) for _ in range(perms)])},
            "chunks": len(ch), "contingency": t.tolist()}
@@ -413,10 +420,9 @@ def score_group(ch, assignments, k, S, cfg):
     for name, labels in assignments.items():
         out[name], boots[name] = score(labels, ch, k, S, boot, cfg.permutations, rng)
     if "moe" in out:
-        out["moe"]["margin_over"] = {b: {"ami_diff": out["moe"]["ami"] - out[b]["ami"],
-                                         "ci": interval(boots["moe"] - boots[b]),
-                                         "beats": bool(np.percentile(boots["moe"] - boots[b], 2.5) > 0)}
-                                     for b in out if b != "moe"}
+        margins = {b: interval(out["moe"]["ami"] - out[b]["ami"], boots["moe"] - boots[b]) for b in out if b != "moe"}
+        out["moe"]["margin_over"] = {b: {"ami_diff": out["moe"]["ami"] - out[b]["ami"], "ci": m["ci"], "beats": m["ci"][0] > 1e-9}
+                                     for b, m in margins.items()}
     return out
 
 
@@ -474,7 +480,7 @@ def align(cfg):
     groups = {"all": np.ones(len(ch), bool), **{s: suite == s for s in np.unique(suite) if sources and len(set(suite)) > 1}}
     report = {"config": asdict(cfg), "split": split, "skill_names": names, "num_experts": E,
               "protocol": {"label": "majority skill over the chunk's executed frames", "time_bins": k,
-                           "bootstrap": f"{cfg.bootstrap} resamples of whole held-out episodes, 95% percentile intervals",
+                           "bootstrap": f"{cfg.bootstrap} resamples of whole held-out episodes, basic 95% intervals",
                            "nulls": f"{cfg.permutations} circular shifts of each episode's sequence; as many swaps of "
                                     "whole sequences between episodes of the same task at equal normalised time; "
                                     "CMI: permutations within time bins"},

@@ -1,0 +1,234 @@
+"""The offline experiment, one resumable command: scripted demonstrations -> MoE and dense trained with
+identical optimisation from the same seed -> closed-loop LIBERO evaluation on the fixed init states ->
+expert/skill alignment on the held-out demonstrations -> docs/offline_results.json and docs/ figures.
+
+    MUJOCO_GL=egl python experiments/offline.py --preset=cpu       # the CPU recipe (see docs/offline.md)
+    MUJOCO_GL=egl python experiments/offline.py --preset=mini      # the reduced scale measured on a shared CPU
+    MUJOCO_GL=egl python experiments/offline.py --preset=gpu       # a larger preset where a GPU is free
+    nohup nice -n 19 python experiments/offline.py --preset=mini > runs/offline-mini.log 2>&1 &  # background
+
+Resume: run the same command again. Each stage skips what is complete: demos.py keeps its staged
+episodes, train.py resumes from its last checkpoint (or is skipped at its final step), eval_libero.py
+skips finished episodes, alignment and analysis rerun only when their outputs are older than their
+inputs. --stages=demos,train picks stages; --publish=false keeps docs/ untouched.
+
+Two task sets: `demo_sets` trains both policies (competence tasks + tasks where skill and time come
+apart); `eval_sets` are evaluated closed loop (fixed init states 0..trials-1, eval_libero's protocol).
+Alignment reads the held-out episodes from the MoE run's split.json and is reported per suite.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "experiments")]  # the project's modules, and publish.py beside this file
+
+import cli  # noqa: E402
+
+PY = sys.executable
+
+
+@dataclass
+class RecipeConfig:
+    preset: str = "mini"  # mini | cpu | gpu: the values below are the preset's unless given
+    out: str = ""  # run folder; default runs/offline-<preset>
+    demo_sets: str = "libero_10:0,7:6;libero_object:0,1:4"  # suite:tasks:demos per task; ';' between sets
+    eval_sets: str = "libero_object:0,1:3"  # suite:tasks:trials (fixed init states 0..trials-1)
+    num_experts: int = 4  # E of the MoE run (the dense run: 0); top-1
+    steps: int = 2000  # optimiser steps, both runs
+    batch_size: int = 8
+    lr: float = 5e-4
+    warmup_steps: int = 100
+    val_fraction: float = 0.25  # held-out episodes: validation loss and alignment
+    seed: int = 0  # one seed for both runs: init, data order, noise
+    n_action_steps: int = 10  # chunk actions executed before replanning (eval and alignment alike)
+    threads: int = 1  # torch threads per training process (the two trainings run side by side)
+    workers: int = 1  # simulator processes per demo / eval job
+    eval_max_steps: int = 0  # policy steps per evaluation episode; 0 = the suite's budget (smoke runs lower it)
+    device: str = "auto"
+    stages: str = "demos,train,eval,align,analyze,publish"
+    publish: bool = True  # write docs/offline_results.json and docs/offline_<preset>_*.png
+
+
+PRESETS = {
+    # what ran on the shared 2-core machine (5 jobs on it): a scale check, not the target
+    "mini": {},
+    # the CPU recipe: 10 libero_object tasks x 15 demos for competence, the five libero_10 tasks the expert
+    # solves every time (two objects, or stove + pot, drawer + close) for alignment; 10 init states per task
+    "cpu": dict(demo_sets="libero_object:all:15;libero_10:0,2,3,6,7:10", eval_sets="libero_object:all:10",
+                steps=8000, batch_size=8, workers=2, threads=1),
+    # one GPU: more demos and steps, and libero_10 evaluated too (simulation stays on the CPU)
+    "gpu": dict(demo_sets="libero_object:all:30;libero_10:0,2,3,6,7:20",
+                eval_sets="libero_object:all:20;libero_10:0,2,3,6,7:10", steps=20000, batch_size=32,
+                workers=8, threads=0, lr=3e-4, warmup_steps=500),
+}
+
+
+def parse_sets(spec):
+    """ "suite:tasks:n;..." -> [(suite, tasks, n)]"""
+    out = []
+    for part in filter(None, spec.split(";")):
+        bits = part.split(":")
+        if len(bits) != 3:
+            raise SystemExit(f"{part!r}: a set is suite:tasks:count, e.g. libero_object:0-4:10")
+        out.append((bits[0], bits[1], int(bits[2])))
+    return out
+
+
+def run(cmd, log):
+    """Run a stage's command (logged, its output appended to log); a failure stops the recipe."""
+    print("$ " + " ".join(cmd), flush=True)
+    with open(log, "a") as f:
+        f.write("$ " + " ".join(cmd) + "\n")
+        f.flush()
+        rc = subprocess.call(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
+    if rc:
+        raise SystemExit(f"stage failed (exit {rc}): {' '.join(cmd)}; see {log}; rerun to resume")
+
+
+def newer(outputs, inputs):
+    """All outputs exist and none is older than any input."""
+    outs = [Path(p) for p in outputs]
+    if not all(p.exists() for p in outs):
+        return False
+    ins = [Path(p).stat().st_mtime for p in inputs if Path(p).exists()]
+    return min(p.stat().st_mtime for p in outs) >= max(ins, default=0)
+
+
+# ------------------------------------------------------------------------------ stages
+def stage_demos(c, out, log):
+    """One dataset from every demo set: each set is recorded into one shared staging area (resumable),
+    then the dataset is assembled from all of it."""
+    import demos
+    import libero_env as le
+
+    sets = parse_sets(c.demo_sets)
+    path = out / "demos"
+    dc = demos.DemoConfig(suites=tuple(s for s, _, _ in sets), episodes=max(n for _, _, n in sets), out=str(path),
+                          workers=c.workers, seed=c.seed)
+    staging = str(path) + "_staging"
+    os.makedirs(staging, exist_ok=True)
+    keys, t0 = [], time.time()
+    for suite, tasks, n in sets:
+        ks = [(suite, t) for t in cli.parse_ids(tasks, le.get_suite(suite).get_num_tasks())]
+        keys += ks
+        demos.generate(demos.DemoConfig(**{**asdict(dc), "episodes": n}), {k: range(n * dc.max_attempts) for k in ks}, staging)
+    summary = demos.report(dc, keys, staging, time.time() - t0)
+    picked = []  # what assemble writes: the first dc.episodes staged successes of each task
+    for suite, t in keys:
+        ok = sorted(f.stem for f in Path(staging).glob(f"{suite}_task{t:02d}_seed*.npz") if not f.name.endswith(".tmp.npz"))
+        picked += ok[:dc.episodes]
+    info = path / "meta" / "info.json"
+    if not info.exists() or json.loads(info.read_text()).get("episode_sources") != picked:
+        demos.assemble(dc, keys, staging, summary)
+    return summary
+
+
+def train_cmd(c, out, name, num_experts):
+    run_dir = out / name
+    state = run_dir / "ckpt" / "train_state.pt"
+    if state.exists():
+        import torch
+
+        if torch.load(state, weights_only=False)["step"] >= c.steps:
+            return None  # finished
+        return [PY, "train.py", f"--resume={run_dir}"]
+    return [PY, "train.py", "--backbone=smolvla-tiny", f"--dataset={out / 'demos'}", f"--num-experts={num_experts}",
+            "--top-k=1", f"--steps={c.steps}", f"--batch-size={c.batch_size}", f"--lr={c.lr}",
+            f"--warmup-steps={c.warmup_steps}", f"--val-fraction={c.val_fraction}", "--val-every=250",
+            "--save-every=250", "--log-every=50", f"--seed={c.seed}", f"--threads={c.threads}",
+            f"--device={c.device}", f"--out-dir={out}", f"--run-name={name}"]
+
+
+def stage_train(c, out, log):
+    """MoE and dense side by side (one core each at --threads=1): same flags but the FFN."""
+    cmds = {name: train_cmd(c, out, name, e) for name, e in (("moe", c.num_experts), ("dense", 0))}
+    procs = {}
+    for name, cmd in cmds.items():
+        if cmd:
+            print("$ " + " ".join(cmd), flush=True)
+            procs[name] = subprocess.Popen(cmd, cwd=ROOT, stdout=open(out / f"train_{name}.log", "a"), stderr=subprocess.STDOUT)
+    bad = [n for n, p in procs.items() if p.wait()]
+    if bad:
+        raise SystemExit(f"training {bad} failed; see {[str(out / f'train_{n}.log') for n in bad]}; rerun to resume")
+
+
+def eval_jobs(c, out):
+    for name in ("moe", "dense"):
+        for suite, tasks, trials in parse_sets(c.eval_sets):
+            res = out / "eval" / f"{name}_{suite}.jsonl"
+            yield name, suite, tasks, trials, res
+
+
+def stage_eval(c, out, log):
+    import libero_env as le
+    from analyze import read_results
+
+    procs = []
+    for name, suite, tasks, trials, res in eval_jobs(c, out):
+        if res.exists():
+            done = {(e["task_id"], e["trial"]) for e in read_results(str(res))[1] if e["error"] is None}
+            if len(done) >= len(cli.parse_ids(tasks, le.get_suite(suite).get_num_tasks())) * trials:
+                continue
+        cmd = [PY, "eval_libero.py", f"--policy={out / name / 'ckpt'}", f"--suite={suite}", f"--tasks={tasks}",
+               f"--trials={trials}", f"--n-action-steps={c.n_action_steps}", f"--workers={c.workers}",
+               f"--device={c.device}", f"--out-dir={out / 'eval'}", f"--name={res.stem}", "--video=none"]
+        cmd += ["--resume"] if res.exists() else []
+        cmd += [f"--max-steps={c.eval_max_steps}"] if c.eval_max_steps else []
+        print("$ " + " ".join(cmd), flush=True)  # MoE and dense of a set side by side
+        procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=open(out / f"eval_{res.stem}.log", "a"), stderr=subprocess.STDOUT))
+        if len(procs) == 2:
+            [p.wait() for p in procs]
+            procs = []
+    if any(p.wait() for p in procs):
+        raise SystemExit(f"an evaluation failed; see {out}/eval_*.log; rerun to resume")
+
+
+def stage_align(c, out, log):
+    res = out / "alignment" / "alignment.json"
+    ckpts = [out / n / "ckpt" / "model.safetensors" for n in ("moe", "dense")]
+    if not newer([res], ckpts):
+        run([PY, "alignment.py", f"--policy={out / 'moe' / 'ckpt'}", f"--dataset={out / 'demos'}",
+             f"--dense={out / 'dense' / 'ckpt'}", f"--n-action-steps={c.n_action_steps}", f"--device={c.device}",
+             f"--out={out / 'alignment'}"], log)
+
+
+def stage_analyze(c, out, log):
+    files = [str(r) for *_, r in eval_jobs(c, out)]
+    if not newer([out / "analysis" / "summary.json"], files):
+        run([PY, "analyze.py", f"--results={','.join(files)}", f"--out-dir={out / 'analysis'}"], log)
+
+
+STAGES = {"demos": stage_demos, "train": stage_train, "eval": stage_eval, "align": stage_align, "analyze": stage_analyze}
+
+
+def main(argv):
+    c = cli.parse(RecipeConfig, argv, presets=PRESETS, doc=__doc__, preset_key="preset")
+    out = Path(c.out or ROOT / "runs" / f"offline-{c.preset}").resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    timing_path = out / "stage_seconds.json"
+    timing = json.loads(timing_path.read_text()) if timing_path.exists() else {}
+    for name in c.stages.split(","):
+        if name == "publish":
+            if c.publish:
+                from publish import publish
+
+                publish(c, out, argv, timing)
+            continue
+        if name not in STAGES:
+            raise SystemExit(f"unknown stage {name!r}; stages are {list(STAGES)} and publish")
+        print(f"== {name}", flush=True)
+        t0 = time.time()
+        STAGES[name](c, out, out / "recipe.log")
+        timing[name] = timing.get(name, 0.0) + time.time() - t0  # summed over resumed sessions
+        timing_path.write_text(json.dumps(timing, indent=1))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,183 @@
+"""The offline recipe's last stage: its run folder -> docs/offline_results.json and docs/offline_<preset>_*.png.
+
+Every number carries the command, the commit and the package versions that produced it. Success rates
+come with Wilson 95% intervals (k successes of n episodes):
+    centre = (k + z^2/2) / (n + z^2),  half = z / (n + z^2) * sqrt(k (n - k) / n + z^2 / 4),  z = 1.96
+"""
+
+import json
+import math
+import os
+import shutil
+import subprocess
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+
+
+def wilson(k, n, z=1.96):
+    """(low, high) Wilson score interval of a binomial proportion k/n."""
+    if n == 0:
+        return [0.0, 1.0]
+    centre = (k + z * z / 2) / (n + z * z)
+    half = z / (n + z * z) * math.sqrt(k * (n - k) / n + z * z / 4)
+    return [max(0.0, centre - half), min(1.0, centre + half)]
+
+
+def git_commit():
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
+                           text=True).stdout.strip()
+    return head + ("+uncommitted changes" if dirty else "")
+
+
+def success(results_files):
+    """{run: {suite: {"tasks": {task: {k, n, rate, wilson95}}, "pooled": {...}}}} of free, error-free episodes."""
+    from analyze import read_results
+
+    out = {}
+    for name, path in results_files:
+        if not Path(path).exists():
+            continue
+        header, episodes = read_results(str(path))
+        per = {}
+        for e in episodes:
+            if e["error"] is None and e["variant"] == "free":
+                per.setdefault(e["task_id"], []).append(bool(e["success"]))
+        cell = lambda v: {"k": int(sum(v)), "n": len(v), "rate": float(np.mean(v)) if v else 0.0, "wilson95": wilson(sum(v), len(v))}
+        suite = header["protocol"]["suite"]
+        out.setdefault(name, {})[suite] = {"tasks": {str(t): cell(v) for t, v in sorted(per.items())},
+                                           "pooled": cell(sum(per.values(), [])), "protocol": header["protocol"]}
+    return out
+
+
+def training(out):
+    runs = {}
+    for name in ("moe", "dense"):
+        log = out / name / "log.jsonl"
+        if not log.exists():
+            continue
+        recs = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        train = [r for r in recs if "fm_loss" in r]
+        val = [(r["step"], r["val_fm_loss"]) for r in recs if "val_fm_loss" in r]
+        runs[name] = {"steps": train[-1]["step"] + 1 if train else 0, "val_fm_loss": val,
+                      "train_fm_loss_last": train[-1]["fm_loss"] if train else None,
+                      "ms_per_step_median": float(np.median([r["dt_ms"] for r in train[1:]])) if len(train) > 1 else None,
+                      "train": [(r["step"], r["fm_loss"]) for r in train]}
+    return runs
+
+
+def plot(results, train_runs, out_png_success, out_png_curves, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3))
+    for i, (name, suites) in enumerate(sorted(results.items())):
+        for suite, s in suites.items():
+            tasks = list(s["tasks"]) + ["all"]
+            cells = [s["tasks"][t] for t in s["tasks"]] + [s["pooled"]]
+            x = np.arange(len(tasks)) + 0.2 * (2 * i - 1)
+            rate = np.array([c["rate"] for c in cells])
+            lo, hi = np.array([c["wilson95"] for c in cells]).T
+            ax.bar(x, rate, 0.4, label=f"{name} ({suite})", yerr=[rate - lo, hi - rate], capsize=3)
+            ax.set_xticks(np.arange(len(tasks)), [f"T{t}" if t != "all" else "all" for t in tasks])
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("success (Wilson 95%)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_png_success, dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 3))
+    for name, r in train_runs.items():
+        if r["train"]:
+            s, l = np.array(r["train"]).T
+            ax.plot(s, l, alpha=0.4, label=f"{name} train")
+        if r["val_fm_loss"]:
+            s, l = np.array(r["val_fm_loss"]).T
+            ax.plot(s, l, "o-", label=f"{name} val (held-out episodes)")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("flow-matching loss")
+    ax.set_yscale("log")
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out_png_curves, dpi=120)
+    plt.close(fig)
+
+
+def targets(res, align):
+    """The issue's targets, each with what was reached."""
+    moe = res.get("moe", {}).get("libero_object", {}).get("pooled")
+    dense = res.get("dense", {}).get("libero_object", {}).get("pooled")
+    t = {"competence": {"moe_libero_object": moe, "dense_libero_object": dense,
+                        "reached_50pct_over_100_episodes": bool(moe and moe["n"] >= 100 and moe["rate"] >= 0.5),
+                        "moe_within_10_points_of_dense": bool(moe and dense and moe["rate"] >= dense["rate"] - 0.10)}}
+    g = (align or {}).get("groups", {}).get("libero_10")
+    if g:
+        m = g["scores"]["moe"]
+        t["specialisation_libero_10"] = {
+            "ami": m["ami"], "ami_ci": m["ami_ci"], "p_circular_shift": m["null_circular_shift"]["p"],
+            "p_task_swap": m["null_task_swap"]["p"], "beats": {b: v["beats"] for b, v in m["margin_over"].items()},
+            "cmi": m["cmi_given_time"]["value"], "cmi_ci": m["cmi_given_time"]["ci"],
+            "reached": bool(m["null_circular_shift"]["p"] < 0.01 and all(v["beats"] for v in m["margin_over"].values())
+                            and m["cmi_given_time"]["ci"][0] > 0),
+            "size": {"episodes": g["episodes"], "chunks": g["chunks"], "meets_300_chunks_30_episodes": g["meets_size_target"]}}
+    return t
+
+
+def publish(c, out, argv, timing):
+    from eval_libero import package_versions
+
+    import offline
+
+    prefix = f"offline_{c.preset}"
+    res = success([(n, r) for n, _, _, _, r in offline.eval_jobs(c, out)])
+    train_runs = training(out)
+    align_path = out / "alignment" / "alignment.json"
+    align = json.loads(align_path.read_text()) if align_path.exists() else None
+    demos_report = out / "demos_report.json"
+    info = out / "demos" / "meta" / "info.json"
+    dataset = None
+    if info.exists():
+        i = json.loads(info.read_text())
+        dataset = {"episodes": i["total_episodes"], "frames": i["total_frames"],
+                   "image_size": i["features"]["observation.images.image"]["shape"][:2],
+                   "expert_success_rate": i.get("expert_success_rate")}
+        if demos_report.exists():
+            r = json.loads(demos_report.read_text())
+            dataset.update(cpu_seconds_per_demo=r["cpu_seconds_per_demo"], worker_wall_seconds_per_demo=r["worker_wall_seconds_per_demo"])
+    DOCS.mkdir(exist_ok=True)
+    figures = {}
+    if res or train_runs:
+        figures["success"], figures["curves"] = f"docs/{prefix}_success.png", f"docs/{prefix}_curves.png"
+        plot(res, train_runs, ROOT / figures["success"], ROOT / figures["curves"], f"offline recipe, preset {c.preset}")
+    for png in sorted((out / "alignment").glob("contingency_*.png")):
+        figures[png.stem] = f"docs/{prefix}_{png.name}"
+        shutil.copy(png, ROOT / figures[png.stem])
+    freq = out / "analysis" / "moe_libero_object_frequency.png"
+    if freq.exists():
+        figures["moe_expert_usage_per_task"] = f"docs/{prefix}_frequency.png"
+        shutil.copy(freq, ROOT / figures["moe_expert_usage_per_task"])
+    doc = {"what": "docs/offline.md", "preset": c.preset, "config": asdict(c),
+           "command": "python experiments/offline.py " + " ".join(argv), "commit": git_commit(),
+           "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
+           "stage_wall_seconds": timing, "dataset": dataset,
+           "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
+           "success": res, "alignment": align and {k: align[k] for k in ("split", "protocol", "skill_names", "num_experts", "summary")} | {
+               "groups": {g: {k: v for k, v in r.items() if k != "scores"} | {
+                   "margins_over_baselines": r["scores"].get("moe", {}).get("margin_over"),
+                   "nulls": {n: {k: s[k] for k in ("null_circular_shift", "null_task_swap", "cmi_given_time")} for n, s in r["scores"].items()}}
+                   for g, r in align["groups"].items()}},
+           "targets": targets(res, align), "figures": figures}
+    tmp = DOCS / "offline_results.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, DOCS / "offline_results.json")
+    print(f"wrote docs/offline_results.json and {len(figures)} figures")
+    return doc
