@@ -28,7 +28,7 @@ Baselines the router must beat (k = E labels each), with the paired bootstrap in
     dense_kmeans    (--dense) k-means of a dense policy's z-scored router-input features
     init_router     the policy's router-input features through a freshly initialised router
     random          uniform labels
-95% intervals: basic bootstrap over resamples of whole held-out episodes (see interval()). Every number is
+95% intervals: bootstrap over resamples of whole held-out episodes, centred on the estimate (interval()). Every number is
 reported for all held-out chunks and per suite (libero_10's two-object tasks are where skill is not
 time). Writes <out>/alignment.json and <out>/contingency_<group>.png (P(expert | skill)).
 With top-k > 1 the top-1 expert is used. Rollouts (--results) are scored only if their chunks carry
@@ -43,120 +43,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 import cli
-
-
-# ------------------------------------------------------------------------------ information (numpy)
-def contingency(experts, skills, num_experts=None, num_skills=None):
-    """(E, S) int table: C[e, s] = number of chunks routed to expert e whose skill is s."""
-    experts, skills = np.asarray(experts, dtype=np.int64), np.asarray(skills, dtype=np.int64)
-    E = int(num_experts if num_experts is not None else experts.max(initial=-1) + 1)
-    S = int(num_skills if num_skills is not None else skills.max(initial=-1) + 1)
-    return np.bincount(experts * S + skills, minlength=E * S).reshape(E, S)
-
-
-def _entropy(counts):
-    p = np.asarray(counts, dtype=np.float64).ravel()
-    p = p[p > 0] / p.sum()
-    return float(-(p * np.log(p)).sum())
-
-
-def mutual_info(table):
-    """I(E; S) in nats of the empirical joint distribution (the plug-in estimate)."""
-    t = np.asarray(table, dtype=np.float64)
-    n = t.sum()
-    if n == 0:
-        raise ValueError("empty contingency table: no chunks to score")
-    outer = np.outer(t.sum(1), t.sum(0))  # a_i b_j
-    nz = t > 0
-    return max(0.0, float((t[nz] / n * np.log(n * t[nz] / outer[nz])).sum()))
-
-
-def nmi(table):
-    """Normalised mutual information I / mean(H(E), H(S)) (arithmetic, sklearn's default), in [0, 1].
-
-    Both marginals constant (one expert, one skill) is perfect agreement: 1. One of them constant
-    with the other not: 0 (knowing a constant tells nothing).
-    """
-    t = np.asarray(table)
-    mi = mutual_info(t)  # raises on an empty table
-    he, hs = _entropy(t.sum(1)), _entropy(t.sum(0))
-    return 1.0 if he == 0 and hs == 0 else mi / ((he + hs) / 2)
-
-
-def expected_mutual_info(table):
-    """E[I] under the permutation (hypergeometric) model: marginals a_i, b_j fixed, pairing random.
-
-        E[I] = sum_ij sum_{n=max(1, a_i+b_j-N)}^{min(a_i, b_j)} n/N log(N n / (a_i b_j)) P(n | a_i, b_j, N)
-        P(n) = a_i! b_j! (N-a_i)! (N-b_j)! / (N! n! (a_i-n)! (b_j-n)! (N-a_i-b_j+n)!)
-    (Vinh, Epps & Bailey 2010; the n = 0 terms vanish). Log-factorials from a cumulative sum of logs.
-    """
-    t = np.asarray(table, dtype=np.int64)
-    N = int(t.sum())
-    a, b = t.sum(1), t.sum(0)
-    a, b = a[a > 0], b[b > 0]
-    lf = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, N + 1)))])  # lf[k] = log k!
-    A, B = np.repeat(a, len(b))[:, None], np.tile(b, len(a))[:, None]  # (P, 1) every (i, j) pair
-    n = np.arange(1, int(min(a.max(), b.max())) + 1)[None]  # (1, K)
-    ok = (n >= np.maximum(1, A + B - N)) & (n <= np.minimum(A, B))  # (P, K) the support of P(n)
-    m = np.where(ok, n, 1)  # keeps every log-factorial index in range; masked out below
-    logp = (lf[A] + lf[B] + lf[N - A] + lf[N - B] - lf[N] - lf[m] - lf[np.maximum(A - m, 0)]
-            - lf[np.maximum(B - m, 0)] - lf[np.clip(N - A - B + m, 0, N)])
-    term = m / N * (np.log(N) + np.log(m) - np.log(A) - np.log(B)) * np.exp(logp)
-    return float(np.where(ok, term, 0.0).sum())
-
-
-def ami(table):
-    """Adjusted mutual information (I - E[I]) / (mean(H(E), H(S)) - E[I]): 0 at chance, 1 when perfect.
-
-    sklearn's conventions: both labellings constant is perfect agreement (1); the denominator keeps its
-    sign but is at least 1e-16 in size.
-    """
-    t = np.asarray(table)
-    a, b = t.sum(1), t.sum(0)
-    if (a > 0).sum() == (b > 0).sum() <= 1:
-        return 1.0
-    mi, emi = mutual_info(t), expected_mutual_info(t)
-    den = (_entropy(a) + _entropy(b)) / 2 - emi
-    den = min(den, -1e-16) if den < 0 else max(den, 1e-16)
-    return (mi - emi) / den
-
-
-def conditional_mi(experts, skills, strata):
-    """I(E; S | B) = sum_b P(b) I(E; S | B = b): what the expert says of the skill beyond the stratum b
-    (here the time bin: the part of the alignment that is not phase). Plug-in, nats."""
-    experts, skills, strata = (np.asarray(x, dtype=np.int64) for x in (experts, skills, strata))
-    E, S = experts.max() + 1, skills.max() + 1
-    return float(sum((strata == b).mean() * mutual_info(contingency(experts[strata == b], skills[strata == b], E, S))
-                     for b in np.unique(strata)))
-
-
-def purity(table):
-    """Share of chunks whose expert's majority skill is their own skill."""
-    table = np.asarray(table)
-    return float(table.max(1).sum() / table.sum())
-
-
-def inverse_purity(table):
-    """Share of chunks whose skill's majority expert is their own expert."""
-    table = np.asarray(table)
-    return float(table.max(0).sum() / table.sum())
-
-
-def kmeans(x, k, seed=0, iters=50):
-    """Plain Lloyd's k-means (k-means++ start) on rows of x (N, D) -> labels (N,)."""
-    rng = np.random.default_rng(seed)
-    centres = [x[rng.integers(len(x))]]
-    for _ in range(1, k):
-        d = np.min([((x - c) ** 2).sum(1) for c in centres], axis=0)
-        centres.append(x[rng.choice(len(x), p=d / d.sum())] if d.sum() > 0 else x[rng.integers(len(x))])
-    centres = np.stack(centres)
-    for _ in range(iters):
-        labels = ((x[:, None] - centres[None]) ** 2).sum(-1).argmin(1)
-        new = np.stack([x[labels == j].mean(0) if (labels == j).any() else centres[j] for j in range(k)])
-        if np.allclose(new, centres):
-            break
-        centres = new
-    return labels
+from information import ami, conditional_mi, contingency, inverse_purity, kmeans, nmi, purity
 
 
 # ------------------------------------------------------------------------------ chunks, nulls, intervals
@@ -223,14 +110,17 @@ def null_summary(observed, null):
 
 
 def interval(observed, resamples):
-    """Basic (reverse-percentile) bootstrap 95% interval [2x - q97.5, 2x - q2.5] and the resample mean.
+    """95% bootstrap interval with the spread of the resamples around the estimate: x + (q - mean(x*)),
+    q the 2.5 and 97.5 percentiles of the resamples x*; their mean is reported too.
 
-    Resampling whole episodes repeats some of them, and a repeated episode looks like association to
-    an information measure (N grows, the structure does not): the resamples sit above the estimate.
-    The basic interval subtracts that shift instead of inheriting it, as the percentile interval would.
+    Resampling whole episodes repeats some of them, and a repeated episode looks like association to an
+    information measure (N grows, the structure does not), so the resamples sit above the estimate even
+    where it has no bias (AMI at chance; tests/test_alignment.py). The percentile interval would keep that
+    shift and the basic one (2x - q) double it in the other direction; this one only borrows the spread.
     """
     lo, hi = np.percentile(resamples, [2.5, 97.5])
-    return {"ci": [float(2 * observed - hi), float(2 * observed - lo)], "resample_mean": float(np.mean(resamples))}
+    m = float(np.mean(resamples))
+    return {"ci": [float(observed + lo - m), float(observed + hi - m)], "resample_mean": m}
 
 
 def plot_contingency(table, skill_names, path, title):
@@ -251,7 +141,7 @@ def plot_contingency(table, skill_names, path, title):
             ax.text(s, e, str(t[e, s]), ha="center", va="center", fontsize=7, color="w" if frac[e, s] < 0.6 else "k")
     ax.set_xticks(range(len(names)), names, rotation=45, ha="right")
     ax.set_yticks(range(t.shape[0]), [f"E{e}" for e in range(t.shape[0])])
-    ax.set_xlabel("skill (ground truth, chunk's first frame)")
+    ax.set_xlabel("skill (ground truth: majority over the chunk's frames)")
     ax.set_ylabel("expert")
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, label="P(expert | skill)")
@@ -480,7 +370,7 @@ def align(cfg):
     groups = {"all": np.ones(len(ch), bool), **{s: suite == s for s in np.unique(suite) if sources and len(set(suite)) > 1}}
     report = {"config": asdict(cfg), "split": split, "skill_names": names, "num_experts": E,
               "protocol": {"label": "majority skill over the chunk's executed frames", "time_bins": k,
-                           "bootstrap": f"{cfg.bootstrap} resamples of whole held-out episodes, basic 95% intervals",
+                           "bootstrap": f"{cfg.bootstrap} resamples of whole held-out episodes, 95% intervals centred on the estimate",
                            "nulls": f"{cfg.permutations} circular shifts of each episode's sequence; as many swaps of "
                                     "whole sequences between episodes of the same task at equal normalised time; "
                                     "CMI: permutations within time bins"},

@@ -1,4 +1,4 @@
-"""alignment.py: the metrics on hand-made assignments, and the router run on a tiny synthetic dataset."""
+"""alignment.py and information.py: the metrics on hand-made assignments, and the router run on a tiny synthetic dataset."""
 
 import itertools
 import json
@@ -7,45 +7,46 @@ import numpy as np
 import pytest
 
 import alignment as al
+import information as inf
 
 
 def test_contingency_counts_pairs():
-    t = al.contingency([0, 0, 1, 2, 2, 2], [1, 1, 0, 0, 2, 2], num_experts=4, num_skills=3)
+    t = inf.contingency([0, 0, 1, 2, 2, 2], [1, 1, 0, 0, 2, 2], num_experts=4, num_skills=3)
     np.testing.assert_array_equal(t, [[0, 2, 0], [1, 0, 0], [1, 0, 2], [0, 0, 0]])
     # purity: experts' majorities 2 + 1 + 2 of 6; inverse purity: skills' majorities 1 + 2 + 2 of 6
-    assert al.purity(t) == pytest.approx(5 / 6)
-    assert al.inverse_purity(t) == pytest.approx(5 / 6)
+    assert inf.purity(t) == pytest.approx(5 / 6)
+    assert inf.inverse_purity(t) == pytest.approx(5 / 6)
 
 
 def test_perfect_alignment_gives_nmi_one_under_any_relabelling():
     skills = np.repeat(np.arange(5), 40)
     experts = np.array([3, 0, 4, 1, 2])[skills]  # a permutation of the labels: still perfect
-    t = al.contingency(experts, skills)
-    assert al.nmi(t) == pytest.approx(1.0)
-    assert al.purity(t) == 1.0 and al.inverse_purity(t) == 1.0
+    t = inf.contingency(experts, skills)
+    assert inf.nmi(t) == pytest.approx(1.0)
+    assert inf.purity(t) == 1.0 and inf.inverse_purity(t) == 1.0
 
 
 def test_independent_assignment_gives_nmi_about_zero():
     rng = np.random.default_rng(0)
-    t = al.contingency(rng.integers(8, size=50_000), rng.integers(7, size=50_000))
-    assert al.nmi(t) < 0.002
+    t = inf.contingency(rng.integers(8, size=50_000), rng.integers(7, size=50_000))
+    assert inf.nmi(t) < 0.002
     # half the chunks aligned, half random: strictly between the two
     skills = rng.integers(4, size=4000)
     experts = np.where(rng.random(4000) < 0.5, skills, rng.integers(4, size=4000))
-    assert 0.1 < al.nmi(al.contingency(experts, skills)) < 0.9
+    assert 0.1 < inf.nmi(inf.contingency(experts, skills)) < 0.9
 
 
 def test_nmi_edge_cases():
-    assert al.nmi([[5]]) == 1.0  # one expert, one skill
-    assert al.nmi([[3, 4, 5]]) == 0.0  # one expert for three skills tells nothing
+    assert inf.nmi([[5]]) == 1.0  # one expert, one skill
+    assert inf.nmi([[3, 4, 5]]) == 0.0  # one expert for three skills tells nothing
     with pytest.raises(ValueError):
-        al.nmi([[0, 0]])
+        inf.nmi([[0, 0]])
 
 
 def test_kmeans_separates_clusters():
     rng = np.random.default_rng(0)
     x = np.concatenate([rng.normal(0, 0.1, (30, 3)), rng.normal(5, 0.1, (30, 3))])
-    labels = al.kmeans(x, 2)
+    labels = inf.kmeans(x, 2)
     assert len(set(labels[:30])) == 1 and len(set(labels[30:])) == 1 and labels[0] != labels[-1]
 
 
@@ -53,32 +54,32 @@ def test_nmi_and_ami_of_a_hand_built_table():
     t = np.array([[2, 0], [1, 1]])  # N = 4: P = [[1/2, 0], [1/4, 1/4]], P(e) = (1/2, 1/2), P(s) = (3/4, 1/4)
     mi = 0.5 * np.log(0.5 / (0.5 * 0.75)) + 0.25 * np.log(0.25 / (0.5 * 0.75)) + 0.25 * np.log(0.25 / (0.5 * 0.25))
     he, hs = np.log(2), -(0.75 * np.log(0.75) + 0.25 * np.log(0.25))
-    assert al.mutual_info(t) == pytest.approx(mi)
-    assert al.nmi(t) == pytest.approx(mi / ((he + hs) / 2))
+    assert inf.mutual_info(t) == pytest.approx(mi)
+    assert inf.nmi(t) == pytest.approx(mi / ((he + hs) / 2))
     # E[I]: with row 0 = {2 chunks}, the table is [[2,0],[1,1]] w.p. 1/2 (both skill-0 picks, 3 of 6 pairs)
     # or [[1,1],[2,0]] w.p. 1/2: both have the same I, so E[I] = I and AMI = 0
-    assert al.expected_mutual_info(t) == pytest.approx(mi)
-    assert al.ami(t) == pytest.approx(0.0, abs=1e-9)
+    assert inf.expected_mutual_info(t) == pytest.approx(mi)
+    assert inf.ami(t) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_ami_matches_sklearn_documented_values():
     """sklearn's test_adjusted_mutual_info_score: MI 0.41022, EMI 0.15042, AMI 0.27821 (arithmetic)."""
     a = np.array([1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 3, 3, 3, 3, 3]) - 1
     b = np.array([1, 1, 1, 1, 2, 1, 2, 2, 2, 2, 3, 1, 3, 3, 3, 2, 2]) - 1
-    t = al.contingency(a, b)
-    assert al.mutual_info(t) == pytest.approx(0.41022, abs=5e-6)
-    assert al.expected_mutual_info(t) == pytest.approx(0.15042, abs=5e-6)
-    assert al.ami(t) == pytest.approx(0.27821, abs=5e-6)
-    assert al.ami(al.contingency(np.tile(a, 110), np.tile(b, 110))) == pytest.approx(0.38, abs=5e-3)
-    assert al.ami(al.contingency([0, 0, 1, 1], [1, 1, 2, 2])) == 1.0
-    assert al.ami(al.contingency([0, 0, 0, 0], [0, 1, 2, 3])) == 0.0
+    t = inf.contingency(a, b)
+    assert inf.mutual_info(t) == pytest.approx(0.41022, abs=5e-6)
+    assert inf.expected_mutual_info(t) == pytest.approx(0.15042, abs=5e-6)
+    assert inf.ami(t) == pytest.approx(0.27821, abs=5e-6)
+    assert inf.ami(inf.contingency(np.tile(a, 110), np.tile(b, 110))) == pytest.approx(0.38, abs=5e-3)
+    assert inf.ami(inf.contingency([0, 0, 1, 1], [1, 1, 2, 2])) == 1.0
+    assert inf.ami(inf.contingency([0, 0, 0, 0], [0, 1, 2, 3])) == 0.0
 
 
 def test_expected_mi_is_the_mean_over_all_pairings():
     """The hypergeometric E[I] equals the exact average of I over every permutation of one labelling."""
     experts, skills = np.array([0, 0, 0, 1, 1, 2, 2]), np.array([0, 0, 1, 1, 1, 1, 2])
-    mis = [al.mutual_info(al.contingency(np.array(p), skills)) for p in itertools.permutations(experts)]
-    assert al.expected_mutual_info(al.contingency(experts, skills)) == pytest.approx(np.mean(mis), rel=1e-9)
+    mis = [inf.mutual_info(inf.contingency(np.array(p), skills)) for p in itertools.permutations(experts)]
+    assert inf.expected_mutual_info(inf.contingency(experts, skills)) == pytest.approx(np.mean(mis), rel=1e-9)
 
 
 def test_chunk_label_is_the_majority_over_executed_frames():
@@ -114,9 +115,9 @@ def test_null_of_a_random_assignment_gives_uniform_p():
     ps = []
     for _ in range(150):
         labels = rng.integers(4, size=len(ch))
-        t = al.contingency(labels, ch.skill, 4, 4)
-        null = [al.ami(al.contingency(labels[ch.circular_shifts(rng)], ch.skill, 4, 4)) for _ in range(49)]
-        ps.append(al.null_summary(al.ami(t), null)["p"])
+        t = inf.contingency(labels, ch.skill, 4, 4)
+        null = [inf.ami(inf.contingency(labels[ch.circular_shifts(rng)], ch.skill, 4, 4)) for _ in range(49)]
+        ps.append(al.null_summary(inf.ami(t), null)["p"])
     ps = np.array(ps)
     assert 0.42 < ps.mean() < 0.58  # uniform on {1/50, ..., 1}: mean 0.51
     assert 0.04 < (ps <= 0.1).mean() < 0.18  # P(p <= 0.1) = 0.1
@@ -194,3 +195,16 @@ def test_align_runs_the_router_on_a_demo_dataset(tmp_path):
     saved = json.loads((tmp_path / "out" / "alignment.json").read_text())
     assert saved["skill_names"] == ["approach", "grasp", "lift"]
     assert (tmp_path / "out" / "contingency_all.png").stat().st_size > 0
+
+
+def test_interval_of_a_random_assignment_covers_zero():
+    """Bootstrap intervals over episodes do not inherit the upward shift that repeated episodes give AMI."""
+    rng = np.random.default_rng(2)
+    cfg = al.AlignConfig(permutations=10, bootstrap=200, seed=0)
+    covered = []
+    for _ in range(10):
+        ch = two_object_episodes(rng, n_episodes=30)
+        rep = al.score_group(ch, {"random": rng.integers(4, size=len(ch))}, 4, 4, cfg)["random"]
+        assert rep["ami_resample_mean"] > rep["ami"]  # the shift the percentile interval would keep
+        covered.append(rep["ami_ci"][0] <= 0 <= rep["ami_ci"][1])
+    assert sum(covered) >= 8
