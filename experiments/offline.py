@@ -40,7 +40,7 @@ class RecipeConfig:
     demo_sets: str = "libero_10:0,7:6;libero_object:0,1:4"  # suite:tasks:demos per task; ';' between sets
     eval_sets: str = "libero_object:0,1:3"  # suite:tasks:trials (fixed init states 0..trials-1)
     num_experts: int = 4  # E of the MoE run (the dense run: 0); top-1
-    steps: int = 2000  # optimiser steps, both runs
+    steps: int = 4000  # optimiser steps, both runs
     batch_size: int = 8
     lr: float = 5e-4
     warmup_steps: int = 100
@@ -48,7 +48,7 @@ class RecipeConfig:
     seed: int = 0  # one seed for both runs: init, data order, noise
     n_action_steps: int = 10  # chunk actions executed before replanning (eval and alignment alike)
     threads: int = 1  # torch threads per training process (the two trainings run side by side)
-    workers: int = 1  # simulator processes per demo / eval job
+    workers: int = 2  # simulator processes for the demos; each of the two side-by-side evaluations gets half
     eval_max_steps: int = 0  # policy steps per evaluation episode; 0 = the suite's budget (smoke runs lower it)
     device: str = "auto"
     stages: str = "demos,train,eval,align,analyze,publish"
@@ -176,7 +176,7 @@ def stage_eval(c, out, log):
             if len(done) >= len(cli.parse_ids(tasks, le.get_suite(suite).get_num_tasks())) * trials:
                 continue
         cmd = [PY, "eval_libero.py", f"--policy={out / name / 'ckpt'}", f"--suite={suite}", f"--tasks={tasks}",
-               f"--trials={trials}", f"--n-action-steps={c.n_action_steps}", f"--workers={c.workers}",
+               f"--trials={trials}", f"--n-action-steps={c.n_action_steps}", f"--workers={max(1, c.workers // 2)}",
                f"--device={c.device}", f"--out-dir={out / 'eval'}", f"--name={res.stem}", "--video=none"]
         cmd += ["--resume"] if res.exists() else []
         cmd += [f"--max-steps={c.eval_max_steps}"] if c.eval_max_steps else []
