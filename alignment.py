@@ -30,7 +30,8 @@ Baselines the router must beat (k = E labels each), with the paired bootstrap in
     random          uniform labels
 95% intervals: bootstrap over resamples of whole held-out episodes, centred on the estimate (interval()). Every number is
 reported for all held-out chunks and per suite (libero_10's two-object tasks are where skill is not
-time). Writes <out>/alignment.json and <out>/contingency_<group>.png (P(expert | skill)).
+time). Writes <out>/alignment.json, <out>/contingency_<group>.png (P(expert | skill)) and
+<out>/usage_per_task.png (expert selection frequency per task on the held-out chunks).
 With top-k > 1 the top-1 expert is used. Rollouts (--results) are scored only if their chunks carry
 "skill" labels (a rollout has no script).
 """
@@ -367,6 +368,8 @@ def align(cfg):
     # groups: all chunks, and each suite alone (demos.py names every episode's source "<suite>_taskNN_...")
     sources = ds_all.info.get("episode_sources")
     suite = np.array([sources[e].split("_task")[0] if sources else "all" for e in ch.episode])
+    task_key = [(sources[e].split("_task")[0], int(sources[e].split("_task")[1][:2])) if sources else ("dataset", int(t))
+                for e, t in zip(ch.episode, ch.task)]  # (suite, task id in the suite) per chunk
     groups = {"all": np.ones(len(ch), bool), **{s: suite == s for s in np.unique(suite) if sources and len(set(suite)) > 1}}
     report = {"config": asdict(cfg), "split": split, "skill_names": names, "num_experts": E,
               "protocol": {"label": "majority skill over the chunk's executed frames", "time_bins": k,
@@ -383,6 +386,16 @@ def align(cfg):
         report["groups"][g] = {"episodes": n_ep, "chunks": int(sel.sum()), "share_crossing_skill_boundary": float(crosses[sel].mean()),
                                "meets_size_target": bool(sel.sum() >= 300 and n_ep >= 30),
                                "skill_counts": np.bincount(sub.skill, minlength=S).tolist(), "scores": scored}
+    if experts is not None:  # per-task expert usage on the held-out demonstrations (analyze.py's figure)
+        from analyze import plot_frequency
+
+        tasks = sorted(set(task_key))
+        row = np.array([tasks.index(t) for t in task_key])
+        picks = contingency(row, experts, len(tasks), E)  # (T, E) chunks
+        freq = picks / picks.sum(1, keepdims=True)
+        report["usage_per_task"] = {"tasks": [list(t) for t in tasks], "frequency": freq.round(4).tolist(), "chunks": picks.sum(1).tolist()}
+        plot_frequency(freq, tasks, picks.sum(1), os.path.join(cfg.out, "usage_per_task.png"),
+                       "held-out demos (teacher-forced): expert selection frequency per task")
     if cfg.results:
         re, rs = rollout_pairs(cfg.results)
         t = contingency(re, rs, E, S)

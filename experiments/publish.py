@@ -161,16 +161,19 @@ def publish(c, out, argv, timing):
     for png in sorted((out / "alignment").glob("contingency_*.png")):
         figures[png.stem] = f"docs/{prefix}_{png.name}"
         shutil.copy(png, ROOT / figures[png.stem])
+    if (out / "alignment" / "usage_per_task.png").exists():
+        figures["moe_expert_usage_per_task_heldout_demos"] = f"docs/{prefix}_usage_heldout.png"
+        shutil.copy(out / "alignment" / "usage_per_task.png", ROOT / figures["moe_expert_usage_per_task_heldout_demos"])
     freq = out / "analysis" / "moe_libero_object_frequency.png"
     if freq.exists():
-        figures["moe_expert_usage_per_task"] = f"docs/{prefix}_frequency.png"
-        shutil.copy(freq, ROOT / figures["moe_expert_usage_per_task"])
+        figures["moe_expert_usage_per_task_rollouts"] = f"docs/{prefix}_frequency.png"
+        shutil.copy(freq, ROOT / figures["moe_expert_usage_per_task_rollouts"])
     doc = {"what": "docs/offline.md", "preset": c.preset, "config": asdict(c),
            "command": "python experiments/offline.py " + " ".join(argv), "commit": git_commit(),
            "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
            "stage_wall_seconds": timing, "dataset": dataset,
            "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
-           "success": res, "alignment": align and {k: align[k] for k in ("split", "protocol", "skill_names", "num_experts", "summary")} | {
+           "success": res, "alignment": align and {k: align[k] for k in ("split", "protocol", "skill_names", "num_experts", "summary", "usage_per_task") if k in align} | {
                "groups": {g: {k: v for k, v in r.items() if k != "scores"} | {
                    "margins_over_baselines": r["scores"].get("moe", {}).get("margin_over"),
                    "nulls": {n: {k: s[k] for k in ("null_circular_shift", "null_task_swap", "cmi_given_time")} for n, s in r["scores"].items()}}

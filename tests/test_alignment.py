@@ -195,6 +195,9 @@ def test_align_runs_the_router_on_a_demo_dataset(tmp_path):
     saved = json.loads((tmp_path / "out" / "alignment.json").read_text())
     assert saved["skill_names"] == ["approach", "grasp", "lift"]
     assert (tmp_path / "out" / "contingency_all.png").stat().st_size > 0
+    usage = saved["usage_per_task"]  # no episode_sources: tasks by dataset task index
+    assert usage["tasks"] == [["dataset", 0], ["dataset", 1]] and usage["chunks"] == [3, 3]
+    assert np.allclose(np.sum(usage["frequency"], 1), 1.0)
 
 
 def test_interval_of_a_random_assignment_covers_zero():
