@@ -328,6 +328,7 @@ def align(cfg):
         raise SystemExit(f"{cfg.dataset} has no skill labels (a 'skill' column and info.json 'skill_names'); "
                          "make one with demos.py")
     val_ids, split = held_out_episodes(cfg, ds_all)
+    os.makedirs(cfg.out, exist_ok=True)
     policy = load_policy(cfg.policy, cfg.num_experts, cfg.top_k, ds_all, device)
     ds_all.chunk_size = policy.config.chunk_size
     ds = ds_all.select_episodes(val_ids)
@@ -400,7 +401,6 @@ def align(cfg):
         re, rs = rollout_pairs(cfg.results)
         t = contingency(re, rs, E, S)
         report["rollouts"] = {"ami": ami(t), "nmi": nmi(t), "chunks": int(t.sum()), "contingency": t.tolist()}
-    os.makedirs(cfg.out, exist_ok=True)
     main_key = "moe" if experts is not None else "features_kmeans"
     report["summary"] = {g: {n: {m: r[m] for m in ("ami", "ami_ci", "nmi", "nmi_task")} | {
         "p_shift": r["null_circular_shift"]["p"], "p_task_swap": r["null_task_swap"]["p"],
