@@ -197,7 +197,7 @@ def test_align_runs_the_router_on_a_demo_dataset(tmp_path):
     assert (tmp_path / "out" / "contingency_all.png").stat().st_size > 0
     usage = saved["usage_per_task"]  # no episode_sources: tasks by dataset task index
     assert usage["tasks"] == [["dataset", 0], ["dataset", 1]] and usage["chunks"] == [3, 3]
-    assert np.allclose(np.sum(usage["frequency"], 1), 1.0)
+    assert np.allclose(np.sum(usage["frequency"], 1), 1.0, atol=1e-3)  # rounded to 4 places
 
 
 def test_interval_of_a_random_assignment_covers_zero():
