@@ -66,16 +66,21 @@ def time_bins(frame, length, k):
 
 
 class Chunks:
-    """The held-out chunks, grouped by episode (chunks of an episode contiguous and in time order)."""
+    """The held-out chunks, grouped by episode (chunks of an episode contiguous and in time order), with
+    their skill, task, frame, episode length and time bin (`bins` bins of normalised episode time)."""
 
-    def __init__(self, skill, episode, task, frame, length):
+    def __init__(self, skill, episode, task, frame, length, bins):
         self.skill, self.episode, self.task = (np.asarray(x, dtype=np.int64) for x in (skill, episode, task))
-        self.frame, self.length = np.asarray(frame), np.asarray(length)
-        ids, self.start, self.count = np.unique(self.episode, return_index=True, return_counts=True)
+        self.frame, self.length, self.bins = np.asarray(frame), np.asarray(length), bins
+        self.tbin = time_bins(self.frame, self.length, bins)
+        ids, self.start, self.ep_of, self.count = np.unique(self.episode, return_index=True, return_inverse=True,
+                                                            return_counts=True)  # ep_of: (N,) episode number
         if (np.diff(self.episode) != 0).sum() != len(ids) - 1:  # as many changes as episode boundaries
             raise ValueError("chunks of one episode must be contiguous")
-        self.ep_of = np.repeat(np.arange(len(ids)), self.count)  # (N,) episode number 0..n_ep-1
         self.ep_task = self.task[self.start]  # (n_ep,)
+
+    def subset(self, sel):
+        return Chunks(self.skill[sel], self.episode[sel], self.task[sel], self.frame[sel], self.length[sel], self.bins)
 
     def __len__(self):
         return len(self.skill)
@@ -338,8 +343,7 @@ def align(cfg):
     episode, frame = ds.column("episode_index"), ds.column("frame_index")
     length = np.bincount(episode)[episode]  # (frames,) each frame's episode length
     skill, crosses = chunk_labels(ds.column("skill"), episode, positions, cfg.n_action_steps)
-    ch = Chunks(skill, episode[positions], ds.column("task_index")[positions], frame[positions], length[positions])
-    ch.tbin = time_bins(ch.frame, ch.length, k)
+    ch = Chunks(skill, episode[positions], ds.column("task_index")[positions], frame[positions], length[positions], k)
     print(f"{len(val_ids)} held-out episodes ({split['source']}), {len(ch)} chunks (every {cfg.n_action_steps} "
           f"frames), E={E}, {S} skills, device {device}")
     experts, feats = teacher_forced(policy, ds, positions, cfg.batch_size, cfg.seed, device)
@@ -380,8 +384,7 @@ def align(cfg):
                                     "CMI: permutations within time bins"},
               "groups": {}}
     for g, sel in groups.items():
-        sub = Chunks(ch.skill[sel], ch.episode[sel], ch.task[sel], ch.frame[sel], ch.length[sel])
-        sub.tbin = ch.tbin[sel]
+        sub = ch.subset(sel)
         scored = score_group(sub, {n: a[sel] for n, a in assignments.items()}, k, S, cfg)
         n_ep = len(np.unique(sub.episode))
         report["groups"][g] = {"episodes": n_ep, "chunks": int(sel.sum()), "share_crossing_skill_boundary": float(crosses[sel].mean()),
