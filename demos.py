@@ -27,11 +27,13 @@ Recording: frame t is the observation before action t. The state is the one env.
 images are rendered afterwards from the recorded simulator state (see below), which is where the arm is
 after the step's last physics sub-step, 2 ms after what a camera rendered inside env.step would show
 (mean pixel difference ~0.2-0.9 of 255 at full speed, measured).
-Speed: physics ~0.03 s/step, rendering ~0.3 s/step here (Mesa EGL). The expert runs with the cameras
-off; only an episode the env's own success check accepts is rendered, by restoring each recorded
-simulator state (`regenerate_obs_from_state`), so failures cost physics only. Measured per demo (~125
-steps, 2 workers, this 2-core machine): libero_object 34 CPU-s (3.5 demos/min if both cores are free),
-libero_spatial 56 CPU-s (2.1/min); with other jobs on the cores (load ~5) 1.5-1.6 demos/min were seen.
+Speed: physics ~0.013-0.03 s/step, rendering both cameras 0.12-0.15 s per frame on an idle core
+(Mesa EGL; the same at 256, 128 and 64 pixels: the cost is per frame, so a lower --image-size saves no
+time). The expert runs with the cameras off; only an episode the env's own success check accepts is
+rendered, by restoring each recorded simulator state (`regenerate_obs_from_state`), so failures cost
+physics only. Measured per demo (2 workers, this 2-core machine): libero_object (~125 steps) 34 CPU-s
+(3.5 demos/min if both cores are free), libero_spatial 56 CPU-s (2.1/min), libero_10 T0 (two objects,
+~230 steps) 48 CPU-s; with other jobs on the cores (load ~5) 1.5-1.6 demos/min were seen.
 Disk: ~11 MB per episode in the dataset (PNG), ~24 MB per staged .npz (delete <out>_staging once the
 dataset is final, if space is short).
 Expert success per task (10 fresh placements each, --render=false): libero_object 10/10 tasks at 100%;
