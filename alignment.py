@@ -165,6 +165,7 @@ class AlignConfig:
     dataset: str = "runs/demos"  # a demos.py dataset (needs the "skill" column and info.json skill_names)
     val_fraction: float = 0.0  # presets only: held-out share (1 = every episode); a checkpoint uses its run's split
     split_seed: int = 0  # presets only: the seed that picks the held-out episodes
+    episodes: str = "val"  # val: the held-out episodes (the result); train: the training episodes (in-sample, a diagnostic)
     n_action_steps: int = 10  # one routing decision per this many frames (eval_libero's replanning period)
     batch_size: int = 16  # frames per forward pass
     max_chunks: int = 0  # score at most this many chunks (0 = all): quick looks
@@ -270,7 +271,10 @@ def held_out_episodes(cfg, ds):
                          "leave it out (0 = the run's split)")
     if not split["val_episodes"]:
         raise SystemExit(f"{path} holds out no episode: train with --val-fraction > 0 to score alignment")
-    return split["val_episodes"], {"source": path, **{k: split[k] for k in ("dataset", "val_fraction", "seed", "fingerprint")}}
+    if cfg.episodes not in ("val", "train"):
+        raise SystemExit(f"--episodes must be val (held out) or train (in-sample), not {cfg.episodes!r}")
+    return split[f"{cfg.episodes}_episodes"], {"source": path, "episodes": cfg.episodes, **{
+        k: split[k] for k in ("dataset", "val_fraction", "seed", "fingerprint")}}
 
 
 # ------------------------------------------------------------------------------ scoring an assignment
@@ -344,7 +348,7 @@ def align(cfg):
     length = np.bincount(episode)[episode]  # (frames,) each frame's episode length
     skill, crosses = chunk_labels(ds.column("skill"), episode, positions, cfg.n_action_steps)
     ch = Chunks(skill, episode[positions], ds.column("task_index")[positions], frame[positions], length[positions], k)
-    print(f"{len(val_ids)} held-out episodes ({split['source']}), {len(ch)} chunks (every {cfg.n_action_steps} "
+    print(f"{len(val_ids)} {'training (in-sample)' if split.get('episodes') == 'train' else 'held-out'} episodes ({split['source']}), {len(ch)} chunks (every {cfg.n_action_steps} "
           f"frames), E={E}, {S} skills, device {device}")
     experts, feats = teacher_forced(policy, ds, positions, cfg.batch_size, cfg.seed, device)
     state = ds.column("observation.state")[positions].astype(np.float64)  # (N, 8)

@@ -190,12 +190,13 @@ def stage_eval(c, out, log):
 
 
 def stage_align(c, out, log):
-    res = out / "alignment" / "alignment.json"
+    """Held-out episodes (the result), and the training episodes in-sample (a diagnostic, labelled so)."""
     ckpts = [out / n / "ckpt" / "model.safetensors" for n in ("moe", "dense")]
-    if not newer([res], ckpts):
-        run([PY, "alignment.py", f"--policy={out / 'moe' / 'ckpt'}", f"--dataset={out / 'demos'}",
-             f"--dense={out / 'dense' / 'ckpt'}", f"--n-action-steps={c.n_action_steps}", f"--device={c.device}",
-             f"--out={out / 'alignment'}"], log)
+    for episodes, folder in (("val", "alignment"), ("train", "alignment_train")):
+        if not newer([out / folder / "alignment.json"], ckpts):
+            run([PY, "alignment.py", f"--policy={out / 'moe' / 'ckpt'}", f"--dataset={out / 'demos'}",
+                 f"--dense={out / 'dense' / 'ckpt'}", f"--n-action-steps={c.n_action_steps}", f"--device={c.device}",
+                 f"--episodes={episodes}", f"--out={out / folder}"], log)
 
 
 def stage_analyze(c, out, log):

@@ -140,8 +140,9 @@ def publish(c, out, argv, timing):
     prefix = f"offline_{c.preset}"
     res = success([(n, r) for n, _, _, _, r in offline.eval_jobs(c, out)])
     train_runs = training(out)
-    align_path = out / "alignment" / "alignment.json"
+    align_path, train_path = out / "alignment" / "alignment.json", out / "alignment_train" / "alignment.json"
     align = json.loads(align_path.read_text()) if align_path.exists() else None
+    in_sample = json.loads(train_path.read_text()) if train_path.exists() else None
     demos_report = out / "demos_report.json"
     info = out / "demos" / "meta" / "info.json"
     dataset = None
@@ -178,6 +179,8 @@ def publish(c, out, argv, timing):
                    "margins_over_baselines": r["scores"].get("moe", {}).get("margin_over"),
                    "nulls": {n: {k: s[k] for k in ("null_circular_shift", "null_task_swap", "cmi_given_time")} for n, s in r["scores"].items()}}
                    for g, r in align["groups"].items()}},
+           "alignment_in_sample_training_episodes": in_sample and {"note": "training episodes: in-sample, not a held-out result",
+                                                                   "summary": in_sample["summary"]},
            "targets": targets(res, align), "figures": figures}
     tmp = DOCS / "offline_results.json.tmp"
     tmp.write_text(json.dumps(doc, indent=1))

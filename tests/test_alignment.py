@@ -152,6 +152,7 @@ def test_held_out_episodes_come_from_the_run_and_a_mismatch_is_refused(tmp_path)
     (tmp_path / "run" / "split.json").write_text(json.dumps(split))
     cfg = al.AlignConfig(policy=str(ckpt), dataset=str(ds_path))
     assert al.held_out_episodes(cfg, ds)[0] == [1]
+    assert al.held_out_episodes(al.AlignConfig(policy=str(ckpt), dataset=str(ds_path), episodes="train"), ds)[0] == [0, 2]
     with pytest.raises(SystemExit, match="differs from the run"):
         al.held_out_episodes(al.AlignConfig(policy=str(ckpt), dataset=str(ds_path), val_fraction=0.5), ds)
     other = LeRobotDataset(write_tiny_demos(tmp_path / "other", episodes=4))
