@@ -14,8 +14,8 @@ Episode protocol (LIBERO / openpi / lerobot): build the env once per task; per e
 trial)`, `env.reset()` THEN `env.set_init_state(init_states[trial])` (the reverse order wipes the fixed
 start; the per-episode seed makes an episode independent of which worker ran what before it), then
 10 settle steps of [0,0,0,0,0,0,-1] while objects fall into place, then at most SUITE_MAX_STEPS policy
-steps; success is the env's own check. Rendering is the slow part here (~0.3 s per camera per step with
-Mesa's software EGL, physics ~0.05 s), so `EpisodeRunner` renders the cameras only on the steps whose
+steps; success is the env's own check. Rendering is the slow part here (0.06-0.07 s per camera per step
+with Mesa's software EGL on an idle core, physics 0.013-0.05 s), so `EpisodeRunner` renders the cameras only on the steps whose
 observation is read (the last step of each executed chunk); the images are bit-identical to rendering
 every step (tests/test_libero_env.py checks it), the physics never depends on rendering.
 

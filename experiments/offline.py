@@ -38,7 +38,7 @@ class RecipeConfig:
     preset: str = "mini"  # mini | cpu | gpu: the values below are the preset's unless given
     out: str = ""  # run folder; default runs/offline-<preset>
     demo_sets: str = "libero_10:0,7:6;libero_object:0,1:4"  # suite:tasks:demos per task; ';' between sets
-    eval_sets: str = "libero_object:0,1:3"  # suite:tasks:trials (fixed init states 0..trials-1)
+    eval_sets: str = "libero_object:0,1:10"  # suite:tasks:trials (fixed init states 0..trials-1)
     num_experts: int = 4  # E of the MoE run (the dense run: 0); top-1
     steps: int = 4000  # optimiser steps, both runs
     batch_size: int = 8
