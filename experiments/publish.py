@@ -51,7 +51,8 @@ def success(results_files):
         cell = lambda v: {"k": int(sum(v)), "n": len(v), "rate": float(np.mean(v)) if v else 0.0, "wilson95": wilson(sum(v), len(v))}
         suite = header["protocol"]["suite"]
         out.setdefault(name, {})[suite] = {"tasks": {str(t): cell(v) for t, v in sorted(per.items())},
-                                           "pooled": cell(sum(per.values(), [])), "protocol": header["protocol"]}
+                                           "pooled": cell(sum(per.values(), [])),  # tasks/trials: the first invocation's
+                                           "protocol": {k: v for k, v in header["protocol"].items() if k not in ("tasks", "trials")}}
     return out
 
 
