@@ -21,7 +21,9 @@ Nulls that keep the episode structure (p = (1 + #{null >= observed}) / (1 + draw
     circular shift  each episode's expert sequence rolled by its own random offset
     task swap       each episode gets the sequence of an episode of the same task (a permutation within
                     the task), read at equal normalised time: keeps task and phase, so a clock passes it
-    CMI's null      experts permuted within each time bin
+    CMI's null      experts permuted within each time bin. The plug-in CMI is biased upwards with few
+                    chunks per bin and cell (a random labelling scores well above 0), so its interval
+                    alone says little: read it against this null's mean (cmi_null_mean) and p (p_cmi)
 Baselines the router must beat (k = E labels each), with the paired bootstrap interval of the AMI margin:
     time_quantile   E bins of normalised episode time (a pure clock)
     state_kmeans    k-means of the z-scored 8-d state
@@ -411,14 +413,16 @@ def align(cfg):
     main_key = "moe" if experts is not None else "features_kmeans"
     report["summary"] = {g: {n: {m: r[m] for m in ("ami", "ami_ci", "nmi", "nmi_task")} | {
         "p_shift": r["null_circular_shift"]["p"], "p_task_swap": r["null_task_swap"]["p"],
-        "cmi": r["cmi_given_time"]["value"], "cmi_ci": r["cmi_given_time"]["ci"]} for n, r in rg["scores"].items()}
+        "cmi": r["cmi_given_time"]["value"], "cmi_ci": r["cmi_given_time"]["ci"],
+        "cmi_null_mean": r["cmi_given_time"]["null_within_time_bin"]["mean"], "p_cmi": r["cmi_given_time"]["null_within_time_bin"]["p"]}
+        for n, r in rg["scores"].items()}
         for g, rg in report["groups"].items()}
     for g, rg in report["groups"].items():
         print(f"[{g}] {rg['episodes']} episodes, {rg['chunks']} chunks, {rg['share_crossing_skill_boundary']:.0%} cross a skill boundary")
         for n, r in report["summary"][g].items():
             print(f"  {n:<14} AMI {r['ami']:.3f} [{r['ami_ci'][0]:.3f}, {r['ami_ci'][1]:.3f}]  NMI {r['nmi']:.3f}  "
                   f"NMI(task) {r['nmi_task']:.3f}  p_shift {r['p_shift']:.3f}  p_swap {r['p_task_swap']:.3f}  "
-                  f"CMI {r['cmi']:.3f} [{r['cmi_ci'][0]:.3f}, {r['cmi_ci'][1]:.3f}]")
+                  f"CMI {r['cmi']:.3f} [{r['cmi_ci'][0]:.3f}, {r['cmi_ci'][1]:.3f}] (null {r['cmi_null_mean']:.3f}, p {r['p_cmi']:.3f})")
         r = rg["scores"][main_key]
         plot_contingency(r["contingency"], names, os.path.join(cfg.out, f"contingency_{g}.png"),
                          f"{os.path.basename(cfg.policy.rstrip('/'))} [{g}]: {main_key} AMI {r['ami']:.2f} "

@@ -127,8 +127,12 @@ def targets(res, align):
             "ami": m["ami"], "ami_ci": m["ami_ci"], "p_circular_shift": m["null_circular_shift"]["p"],
             "p_task_swap": m["null_task_swap"]["p"], "beats": {b: v["beats"] for b, v in m["margin_over"].items()},
             "cmi": m["cmi_given_time"]["value"], "cmi_ci": m["cmi_given_time"]["ci"],
+            "cmi_null_within_time_bin": m["cmi_given_time"]["null_within_time_bin"],
+            # CMI counts as > 0 only above its null (the plug-in estimate is biased up), with p < 0.01
+            "cmi_excess_over_null_ci": [x - m["cmi_given_time"]["null_within_time_bin"]["mean"] for x in m["cmi_given_time"]["ci"]],
             "reached": bool(m["null_circular_shift"]["p"] < 0.01 and all(v["beats"] for v in m["margin_over"].values())
-                            and m["cmi_given_time"]["ci"][0] > 0),
+                            and m["cmi_given_time"]["ci"][0] > m["cmi_given_time"]["null_within_time_bin"]["mean"]
+                            and m["cmi_given_time"]["null_within_time_bin"]["p"] < 0.01),
             "size": {"episodes": g["episodes"], "chunks": g["chunks"], "meets_300_chunks_30_episodes": g["meets_size_target"]}}
     return t
 
@@ -149,9 +153,11 @@ def table_md(doc):
         for g, r in rows_["summary"].items():
             lines += ["", f"Alignment, {name}, group `{g}`" + (f" ({doc['alignment']['groups'][g]['episodes']} episodes, "
                       f"{doc['alignment']['groups'][g]['chunks']} chunks)" if name == "held-out" else ""), "",
-                      "| labels | AMI [95%] | NMI | NMI(task) | p shift | p task swap | CMI given time [95%] |", "|---|---|---|---|---|---|---|"]
+                      "| labels | AMI [95%] | NMI | NMI(task) | p shift | p task swap | CMI given time [95%] | CMI null mean, p |",
+                      "|---|---|---|---|---|---|---|---|"]
             lines += [f"| {n} | {v['ami']:.3f} [{v['ami_ci'][0]:.3f}, {v['ami_ci'][1]:.3f}] | {v['nmi']:.3f} | {v['nmi_task']:.3f} | "
-                      f"{v['p_shift']:.3f} | {v['p_task_swap']:.3f} | {v['cmi']:.3f} [{v['cmi_ci'][0]:.3f}, {v['cmi_ci'][1]:.3f}] |"
+                      f"{v['p_shift']:.3f} | {v['p_task_swap']:.3f} | {v['cmi']:.3f} [{v['cmi_ci'][0]:.3f}, {v['cmi_ci'][1]:.3f}] | "
+                      f"{v['cmi_null_mean']:.3f}, {v['p_cmi']:.3f} |"
                       for n, v in r.items()]
             margins = doc["alignment"]["groups"][g].get("margins_over_baselines") if name == "held-out" else None
             if margins:
