@@ -405,7 +405,7 @@ def align(cfg):
         freq = picks / picks.sum(1, keepdims=True)
         report["usage_per_task"] = {"tasks": [list(t) for t in tasks], "frequency": freq.round(4).tolist(), "chunks": picks.sum(1).tolist()}
         plot_frequency(freq, tasks, picks.sum(1), os.path.join(cfg.out, "usage_per_task.png"),
-                       "held-out demos (teacher-forced): expert selection frequency per task")
+                       "held-out demos: expert use")
     if cfg.results:
         re, rs = rollout_pairs(cfg.results)
         t = contingency(re, rs, E, S)
