@@ -172,6 +172,7 @@ def publish(c, out, argv, timing):
     import offline
 
     prefix = f"offline_{c.preset}"
+    commit = git_commit()  # before this stage rewrites the tracked figures
     res = success([(n, r) for n, _, _, _, r in offline.eval_jobs(c, out)])
     train_runs = training(out)
     align_path, train_path = out / "alignment" / "alignment.json", out / "alignment_train" / "alignment.json"
@@ -204,7 +205,7 @@ def publish(c, out, argv, timing):
         figures["moe_expert_usage_per_task_rollouts"] = f"docs/{prefix}_frequency.png"
         shutil.copy(freq, ROOT / figures["moe_expert_usage_per_task_rollouts"])
     doc = {"what": "docs/offline.md", "preset": c.preset, "config": asdict(c),
-           "command": "python experiments/offline.py " + " ".join(argv), "commit": git_commit(),
+           "command": "python experiments/offline.py " + " ".join(argv), "commit": commit,
            "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
            "stage_wall_seconds": timing, "dataset": dataset,
            "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
