@@ -167,6 +167,7 @@ def table_md(doc):
 
 
 def publish(c, out, argv, timing):
+    from analyze import read_results
     from eval_libero import package_versions
 
     import offline
@@ -205,7 +206,9 @@ def publish(c, out, argv, timing):
         figures["moe_expert_usage_per_task_rollouts"] = f"docs/{prefix}_frequency.png"
         shutil.copy(freq, ROOT / figures["moe_expert_usage_per_task_rollouts"])
     doc = {"what": "docs/offline.md", "preset": c.preset, "config": asdict(c),
-           "command": "python experiments/offline.py " + " ".join(argv), "commit": commit,
+           "command": "python experiments/offline.py " + " ".join(a for a in argv if not a.startswith("--stages")),
+           "published_by": "python experiments/offline.py " + " ".join(argv), "commit": commit,
+           "eval_commands": {n: read_results(str(r))[0]["command"] for n, _, _, _, r in offline.eval_jobs(c, out) if r.exists()},
            "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
            "stage_wall_seconds": timing, "dataset": dataset,
            "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
