@@ -208,7 +208,7 @@ def publish(c, out, argv, timing):
     doc = {"what": "docs/offline.md", "preset": c.preset, "config": asdict(c),
            "command": "python experiments/offline.py " + " ".join(a for a in argv if not a.startswith("--stages")),
            "published_by": "python experiments/offline.py " + " ".join(argv), "commit": commit,
-           "eval_commands": {n: read_results(str(r))[0]["command"] for n, _, _, _, r in offline.eval_jobs(c, out) if r.exists()},
+           "eval_commands_first_invocation": {n: read_results(str(r))[0]["command"] for n, _, _, _, r in offline.eval_jobs(c, out) if r.exists()},
            "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
            "stage_wall_seconds": timing, "dataset": dataset,
            "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
