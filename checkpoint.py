@@ -18,10 +18,12 @@ import json
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from backbone import VLAConfig, map_lerobot_key
@@ -37,8 +39,10 @@ def resolve(id_or_dir: str, what: str = "checkpoint", allow_patterns=None) -> Pa
     if p.is_dir():
         return p
     looks_local = str(id_or_dir).startswith(("/", ".", "~")) or str(id_or_dir).count("/") != 1
-    if looks_local:
-        raise FileNotFoundError(f"{what} folder {str(p)!r} does not exist (and it is not a hub id 'owner/name')")
+    if looks_local or p.exists():
+        kept = [str(q) for q in (p.with_name(p.name + ".incoming"), p.with_name(p.name + ".old")) if marker(q)]
+        hint = f"; a save was interrupted there: resume the run, or load {kept[0]}" if kept else ""
+        raise FileNotFoundError(f"{what} folder {str(p)!r} does not exist (and it is not a hub id 'owner/name'){hint}")
     try:
         from huggingface_hub import snapshot_download
         return Path(snapshot_download(repo_id=str(id_or_dir), allow_patterns=allow_patterns))
@@ -68,7 +72,22 @@ def load_vlm_config_and_tokenizer(vlm_model_name: str):
 def read_json(path: Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: a checkpoint folder needs config.json and model.safetensors")
-    return json.loads(path.read_text())
+    try:
+        return json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} is not valid JSON ({e}): the checkpoint is corrupt; re-save it or use "
+                         f"another checkpoint") from e
+
+
+def read_tensors(path: Path) -> dict:
+    """load_file with an error that names the file when it is missing, truncated or not safetensors."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: a checkpoint folder needs config.json and model.safetensors")
+    try:
+        return load_file(path)
+    except (SafetensorError, OSError, ValueError) as e:
+        raise ValueError(f"{path} is not a readable safetensors file ({e}): it is truncated or corrupt; re-save "
+                         f"or re-download the checkpoint (a training run keeps no other copy once a save is done)") from e
 
 
 def load_policy(cls, id_or_dir: str, **overrides):
@@ -106,7 +125,7 @@ def _load_lerobot(cls, folder: Path, lc: dict, overrides: dict):
     vlm_config, tokenizer = load_vlm_config_and_tokenizer(cfg_fields.get("vlm_model_name", VLAConfig.vlm_model_name))
     cfg = config_from_dict({**cfg_fields, "vlm_config": vlm_config})
     policy = cls(cfg, tokenizer)
-    sd = load_file(folder / "model.safetensors")
+    sd = read_tensors(folder / "model.safetensors")
     mapped = {}
     for key, t in sd.items():
         ours = map_lerobot_key(key)
@@ -126,7 +145,7 @@ def _lerobot_stats(folder: Path, sd: dict) -> dict | None:
             name, stat = key.split(".buffer_", 1)[1].rsplit(".", 1)
             flat[(name.replace("observation_", "observation."), stat)] = t
     for f in sorted(folder.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")):
-        for key, t in load_file(f).items():  # lerobot >= 0.4: observation.state.mean
+        for key, t in read_tensors(f).items():  # lerobot >= 0.4: observation.state.mean
             name, stat = key.rsplit(".", 1)
             flat[(name, stat)] = t
     stats = {}
@@ -148,9 +167,19 @@ def _set_stats_if_fitting(policy, stats, folder):
     policy.set_normalization(stats)
 
 
-def _assign(policy, tensors: dict, folder, allow_missing_stats=False, allow_missing_frozen=False):
-    """Copy tensors into the policy after checking names and shapes; print `loaded N/N tensors`."""
+def _assign(policy, tensors: dict, folder, allow_missing_stats=False, allow_missing_frozen=False, allow_new=True):
+    """Copy tensors into the policy after checking names, shapes and values; print `loaded N/N tensors`.
+
+    allow_new: the policy's LoRA/router tensors may be absent (and stay freshly initialised) only when
+    the checkpoint is a dense or lerobot one; a MoE checkpoint of ours must hold every one.
+    """
     own = policy.state_dict()
+    stat_names = ("state_mean", "state_std", "action_mean", "action_std")
+    bad_values = [k for k, t in tensors.items() if t.is_floating_point() and k not in stat_names
+                  and not torch.isfinite(t).all()]
+    if bad_values:
+        raise ValueError(f"{folder}: {len(bad_values)} tensors hold NaN or inf, e.g. {bad_values[:5]}: the checkpoint "
+                         f"is corrupt or its training diverged; use an earlier checkpoint")
     unexpected = sorted(set(tensors) - set(own))
     if unexpected:
         raise KeyError(f"{folder}: {len(unexpected)} tensors have no place in the policy, e.g. {unexpected[:5]}")
@@ -159,7 +188,10 @@ def _assign(policy, tensors: dict, folder, allow_missing_stats=False, allow_miss
         raise ValueError(f"{folder}: shape mismatch (checkpoint vs policy) for {len(bad)} tensors, e.g. {bad[:3]}")
     missing = set(own) - set(tensors)
     new = {k for k in missing if any(m in k for m in NEW_PARAM_MARKERS)}
-    stats = {k for k in missing if k.split(".")[0] in ("state_mean", "state_std", "action_mean", "action_std")}
+    if new and not allow_new:
+        raise KeyError(f"{folder}: this MoE checkpoint lacks {len(new)} of its LoRA/router tensors, e.g. "
+                       f"{sorted(new)[:5]}; it is incomplete (re-save it), they are never initialised silently")
+    stats = {k for k in missing if k.split(".")[0] in stat_names}
     rest = sorted(missing - new - (stats if allow_missing_stats else set()))
     if rest and not allow_missing_frozen:
         raise KeyError(f"{folder}: checkpoint lacks {len(rest)} tensors the policy needs, e.g. {rest[:5]}")
@@ -189,18 +221,22 @@ def _load_ours(cls, folder: Path, meta: dict, overrides: dict):
     policy = cls(cfg, tokenizer)
     if base is not None:
         policy.load_state_dict(base.state_dict())
-    _assign(policy, load_file(folder / "model.safetensors"), folder, allow_missing_frozen=base is not None)
+    # new LoRA/router tensors only when this checkpoint is dense and the caller asks for experts
+    dense = meta["config"].get("num_experts", 0) == 0
+    _assign(policy, read_tensors(folder / "model.safetensors"), folder, allow_missing_frozen=base is not None,
+            allow_new=dense)
     return policy
 
 
 
-def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = None):
-    """Write config.json, model.safetensors and tokenizer/ atomically (a temp folder, then a rename).
+def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = None, extra=None, step=None):
+    """Write config.json, model.safetensors and tokenizer/ as one atomic swap (see `swap_in`).
 
     weights="trainable" keeps only parameters with requires_grad plus the stats, and records
     `init_from` (the checkpoint those frozen weights come from), for small training checkpoints.
+    extra(folder) writes more files into the same checkpoint before it is marked complete (train.py:
+    train_state.pt), so the policy and its training state are swapped in together.
     """
-    out_dir = Path(out_dir)
     sd = policy.state_dict()
     if weights == "trainable":
         if init_from is None:
@@ -208,17 +244,89 @@ def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = N
         keep = {n for n, p in policy.named_parameters() if p.requires_grad} | {n for n, _ in policy.named_buffers()}
         sd = {k: v for k, v in sd.items() if k in keep}
     meta = {"format": FORMAT, "config": asdict(policy.config), "init_from": init_from}
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+
+    def write(tmp: Path):
         save_file({k: v.detach().contiguous().cpu() for k, v in sd.items()}, tmp / "model.safetensors")
         (tmp / "config.json").write_text(json.dumps(meta, indent=2))
         policy.tokenizer.save_pretrained(tmp / "tokenizer")
-        old = out_dir.with_name(out_dir.name + ".old")
-        shutil.rmtree(old, ignore_errors=True)
-        if out_dir.exists():
-            os.replace(out_dir, old)  # keep the previous good copy until the new one is in place
-        os.replace(tmp, out_dir)
-        shutil.rmtree(old, ignore_errors=True)
+        if extra is not None:
+            extra(tmp)
+
+    swap_in(Path(out_dir), write, step)
+
+
+# ---- one atomic swap -------------------------------------------------------------------------------
+# A checkpoint folder X is complete when X/COMPLETE exists; it is written last, after every other file
+# is flushed to disk. A save goes:   write .X.tmp.* -> mark COMPLETE -> rename to X.incoming
+#                                    -> rename X to X.old -> rename X.incoming to X -> drop X.old
+# so at every moment at least one of X, X.incoming, X.old is complete. `recover` (run first by every
+# save, and by train.py --resume) keeps the newest complete one as X and removes the others and any
+# stale .X.tmp.* / .X.trash.* folders. A folder is dropped by renaming it to .X.trash.* first, so a kill
+# during the deletion never leaves a partial folder under a checkpoint's name.
+MARKER = "COMPLETE"
+
+
+def marker(folder: Path) -> dict | None:
+    """The completeness marker ({"step", "written_ns"}) of a checkpoint folder, or None if incomplete."""
+    try:
+        return json.loads((folder / MARKER).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _drop(folder: Path):
+    if folder.exists():
+        trash = Path(tempfile.mkdtemp(prefix=f".{folder.name}.trash.", dir=folder.parent))
+        os.replace(folder, trash / folder.name)
+        shutil.rmtree(trash, ignore_errors=True)
+
+
+def recover(out_dir: Path) -> dict | None:
+    """Leave out_dir the newest complete checkpoint among out_dir, .incoming and .old; -> its marker."""
+    out_dir = Path(out_dir)
+    if not out_dir.parent.is_dir():
+        return None
+    for stale in out_dir.parent.glob(f".{out_dir.name}.*"):  # temp and trash folders of killed saves
+        if stale.name.startswith((f".{out_dir.name}.tmp.", f".{out_dir.name}.trash.")):
+            shutil.rmtree(stale, ignore_errors=True)
+    names = [out_dir, out_dir.with_name(out_dir.name + ".incoming"), out_dir.with_name(out_dir.name + ".old")]
+    complete = [(m["written_ns"], p) for p in names if (m := marker(p)) is not None]
+    if not complete:
+        return None
+    best = max(complete)[1]
+    if best != out_dir:
+        _drop(out_dir)  # older or incomplete; best stays complete under its own name meanwhile
+        os.replace(best, out_dir)
+    for p in names[1:]:
+        _drop(p)
+    return marker(out_dir)
+
+
+def _fsync(path: Path):
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def swap_in(out_dir: Path, write, step=None):
+    """write(tmp) fills a temp folder; it replaces out_dir in one swap, marked complete (see above)."""
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    recover(out_dir)
+    incoming, old = out_dir.with_name(out_dir.name + ".incoming"), out_dir.with_name(out_dir.name + ".old")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp.", dir=out_dir.parent))
+    try:
+        write(tmp)
+        for f in tmp.rglob("*"):  # on disk before the marker: a power cut cannot leave a marked partial
+            if f.is_file():
+                _fsync(f)
+        (tmp / MARKER).write_text(json.dumps({"step": step, "written_ns": time.time_ns()}))
+        _fsync(tmp / MARKER)
+        os.replace(tmp, incoming)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    if out_dir.exists():
+        os.replace(out_dir, old)
+    os.replace(incoming, out_dir)
+    _drop(old)

@@ -87,6 +87,23 @@ def resolve_dataset(source: str | os.PathLike, revision: str | None = None) -> P
 
 
 # ------------------------------------------------------------------------------------ small helpers
+def read_json(path: Path) -> dict:
+    """A dataset's JSON file; a corrupt one is a DatasetError naming it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path} is not valid JSON ({e}): the dataset is corrupt; re-download or re-write it") from e
+
+
+def read_parquet(path: Path, columns=None) -> pa.Table:
+    """pq.read_table; a truncated or corrupt file is a DatasetError naming it."""
+    try:
+        return pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError) as e:
+        raise DatasetError(f"{path} is not a readable parquet file ({type(e).__name__}: {e}): it is truncated or "
+                           "corrupt; re-download or re-write the dataset") from e
+
+
 def _column_to_numpy(col: pa.ChunkedArray) -> np.ndarray:
     """A frame column -> (N,) or (N, d) numpy; lists may be list<> (v3) or fixed_size_list<> (v2.1)."""
     arr = col.combine_chunks()
@@ -98,7 +115,7 @@ def _column_to_numpy(col: pa.ChunkedArray) -> np.ndarray:
 def _read_tasks(root: Path) -> dict[int, str]:
     """task_index -> instruction text, from tasks.parquet (v3.0) or tasks.jsonl (v2.1)."""
     if (root / "meta" / "tasks.parquet").exists():
-        t = pq.read_table(root / "meta" / "tasks.parquet")
+        t = read_parquet(root / "meta" / "tasks.parquet")
         text = "task" if "task" in t.column_names else "__index_level_0__"  # the pandas index column
         return dict(zip(t.column("task_index").to_pylist(), t.column(text).to_pylist()))
     if (root / "meta" / "tasks.jsonl").exists():
@@ -149,7 +166,7 @@ class LeRobotDataset(torch.utils.data.Dataset):
     def __init__(self, source, *, chunk_size: int = 50, image_keys=None, state_dim: int | None = None,
                  action_dim: int | None = None, episodes=None, revision: str | None = None):
         self.root = resolve_dataset(source, revision)
-        self.info = json.loads((self.root / "meta" / "info.json").read_text())
+        self.info = read_json(self.root / "meta" / "info.json")
         self.fps, self.chunk_size = self.info["fps"], chunk_size
         features = self.info.get("features", {})
         cameras = [k for k, f in features.items() if f["dtype"] in ("image", "video")]
@@ -166,7 +183,7 @@ class LeRobotDataset(torch.utils.data.Dataset):
         # Every numeric column, once, into numpy: state, action, indices and extras such as "skill".
         numeric = [k for k, f in features.items() if f["dtype"] not in ("image", "video", "string")]
         pngs = [k for k in self.image_keys if features[k]["dtype"] == "image"]
-        table = pa.concat_tables([pq.read_table(f, columns=numeric + pngs) for f in files])
+        table = pa.concat_tables([read_parquet(f, columns=numeric + pngs) for f in files])
         if table.num_rows == 0:
             raise DatasetError(f"dataset {self.root} is empty: its data files hold no frames")
         self.columns = {k: _column_to_numpy(table.column(k)) for k in numeric}
@@ -225,7 +242,7 @@ class LeRobotDataset(torch.utils.data.Dataset):
         (v2.1 datasets may keep only episodes_stats.jsonl). Over the whole dataset, as lerobot does."""
         if self._stats is None:
             path = self.root / "meta" / "stats.json"
-            self._stats = json.loads(path.read_text()) if path.exists() else {}
+            self._stats = read_json(path) if path.exists() else {}
             for key in ("observation.state", "action"):
                 if "mean" not in self._stats.get(key, {}):
                     self._stats[key] = compute_stats(self.columns[key])
@@ -267,7 +284,7 @@ class LeRobotDataset(torch.utils.data.Dataset):
         if (self.root / "meta" / "episodes").exists():  # v3.0: episodes share files, with an offset
             cols = ["episode_index"] + [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp")]
             files = sorted((self.root / "meta" / "episodes").glob("*/*.parquet"))
-            rows = pa.concat_tables([pq.read_table(f, columns=cols) for f in files]).to_pylist()
+            rows = pa.concat_tables([read_parquet(f, columns=cols) for f in files]).to_pylist()
             return {r[cols[0]]: (self.root / fmt.format(video_key=key, chunk_index=r[cols[1]], file_index=r[cols[2]]),
                                  float(r[cols[3]])) for r in rows}
         chunks = self.info.get("chunks_size", 1000)  # v2.1: one file per episode, starting at 0 s

@@ -19,7 +19,6 @@ action expert and the MoE adds experts + router on top. "lora" = LoRA experts + 
 import json
 import math
 import os
-import shutil
 import sys
 import time
 from contextlib import nullcontext
@@ -30,9 +29,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+import checkpoint
 import cli
 import flow_matching as fm
-from data import DatasetError, LeRobotDataset, resolve_dataset
+from data import DatasetError, LeRobotDataset, read_json, resolve_dataset
 from policy import VLAPolicy
 from router import routing_stats
 
@@ -123,8 +123,6 @@ def build(c: TrainConfig, feats: dict) -> VLAPolicy:
     else:
         print(f"init_from is empty: {c.backbone} starts from RANDOM weights (seed {c.seed})")
         policy = VLAPolicy.from_preset(c.backbone, seed=c.seed, **moe)
-    if c.train not in ("expert", "lora", "all"):
-        raise SystemExit(f"--train must be expert, lora or all, not {c.train!r}")
     for name, p in policy.named_parameters():
         new = ".lora_" in name or name.startswith("router.")
         p.requires_grad_(c.train == "all" or new or (c.train == "expert" and not name.startswith("backbone.vlm.")))
@@ -132,22 +130,52 @@ def build(c: TrainConfig, feats: dict) -> VLAPolicy:
 
 
 def save_checkpoint(run: Path, policy, opt, step: int, c: TrainConfig, gen: torch.Generator):
-    """run/ckpt: the policy (trainable weights + init_from, or all when random-init) and train_state.pt.
+    """run/ckpt: the policy (trainable weights + init_from, or all when random-init) and train_state.pt,
+    swapped in together as one complete checkpoint (checkpoint.swap_in): a kill at any moment leaves
+    the previous or the new one complete, and --resume finds it."""
+    def train_state(folder):
+        torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(c), "noise_rng": gen.get_state(),
+                    "torch_rng": torch.get_rng_state()}, folder / "train_state.pt")
+    try:
+        checkpoint.save_policy(policy, run / "ckpt", weights="trainable" if c.init_from else "all",
+                               init_from=c.init_from or None, extra=train_state, step=step)
+    except OSError as e:  # full disk, read-only, ...: the temp folder is gone, the previous checkpoint kept
+        raise SystemExit(f"could not save the step-{step} checkpoint in {run} ({e}); the previous checkpoint is "
+                         f"kept: free space or fix the folder, then: python train.py --resume {run}")
 
-    save_pretrained swaps folders atomically; train_state.pt goes inside the new folder before the swap,
-    so a kill at any moment leaves the previous complete checkpoint.
-    """
-    weights = "trainable" if c.init_from else "all"
-    tmp = run / "ckpt.incoming"
-    policy.save_pretrained(tmp, weights=weights, init_from=c.init_from or None)
-    torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(c), "noise_rng": gen.get_state(),
-                "torch_rng": torch.get_rng_state()}, tmp / "train_state.pt")
-    old = run / "ckpt.old"
-    shutil.rmtree(old, ignore_errors=True)
-    if (run / "ckpt").exists():
-        os.replace(run / "ckpt", old)
-    os.replace(tmp, run / "ckpt")
-    shutil.rmtree(old, ignore_errors=True)
+
+def check_config(c: TrainConfig):
+    """Refuse impossible values before any work starts; each message names the flag and the valid range."""
+    rules = [("num_experts", c.num_experts >= 0, ">= 0 (0 = dense)"), ("steps", c.steps >= 0, ">= 0"),
+             ("top_k", c.num_experts == 0 or 1 <= c.top_k <= c.num_experts, f"in 1..num_experts ({c.num_experts})"),
+             ("lora_rank", c.lora_rank >= 1, ">= 1"), ("batch_size", c.batch_size >= 1, ">= 1"),
+             ("grad_accum", c.grad_accum >= 1, ">= 1"), ("lr", c.lr > 0, "> 0"), ("min_lr", c.min_lr >= 0, ">= 0"),
+             ("warmup_steps", c.warmup_steps >= 0, ">= 0"), ("grad_clip", c.grad_clip > 0, "> 0"),
+             ("val_fraction", 0 <= c.val_fraction < 1, "in [0, 1): the share of episodes held out"),
+             ("val_every", c.val_every >= 0, ">= 0 (0 = never)"), ("val_batches", c.val_batches >= 1, ">= 1"),
+             ("log_every", c.log_every >= 1, ">= 1"), ("save_every", c.save_every >= 1, ">= 1"),
+             ("num_workers", c.num_workers >= 0, ">= 0"), ("stop_at", c.stop_at >= 0, ">= 0"),
+             ("max_minutes", c.max_minutes >= 0, ">= 0"), ("threads", c.threads >= 0, ">= 0"),
+             ("train", c.train in ("expert", "lora", "all"), "expert, lora or all"),
+             ("device", c.device in ("auto", "cpu", "cuda", "mps") or c.device.startswith("cuda:"),
+              "auto, cpu, cuda, cuda:N or mps")]
+    bad = [f"--{k.replace('_', '-')}={getattr(c, k)!r} must be {why}" for k, ok, why in rules if not ok]
+    if bad:
+        raise SystemExit("; ".join(bad))
+    if c.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit(f"--device={c.device}, but torch sees no CUDA GPU here; use --device=auto or cpu")
+
+
+def find_checkpoint(run: Path) -> dict:
+    """The run's newest complete checkpoint, left at run/ckpt (stale temp folders removed): its train_state."""
+    if checkpoint.recover(run / "ckpt") is None or not (run / "ckpt" / "train_state.pt").is_file():
+        raise SystemExit(f"--resume {run}: no complete checkpoint there (ckpt, ckpt.incoming, ckpt.old); the run "
+                         f"stopped before its first save: start it again without --resume")
+    try:
+        return torch.load(run / "ckpt" / "train_state.pt", weights_only=False)
+    except Exception as e:
+        raise SystemExit(f"--resume {run}: cannot read {run / 'ckpt' / 'train_state.pt'} ({e}); start a new run "
+                         f"from its weights instead: --init-from={run / 'ckpt'}")
 
 
 @torch.no_grad()
@@ -167,12 +195,10 @@ def validate(model, val_loader, c, device, amp):
 
 def main(argv):
     c = cli.parse(TrainConfig, argv, presets=PRESETS, doc=__doc__)
+    check_config(c)
     if c.resume:
         run = Path(c.resume)
-        ckpt = run / "ckpt" if (run / "ckpt").is_dir() else run / "ckpt.old"  # killed mid-swap: the older one
-        if not (ckpt / "train_state.pt").is_file():
-            raise SystemExit(f"--resume {run}: no checkpoint at {run / 'ckpt' / 'train_state.pt'}")
-        state = torch.load(ckpt / "train_state.pt", weights_only=False)
+        state = find_checkpoint(run)
         given = cli.parse_overrides(TrainConfig, argv)[0]
         allowed = {k: v for k, v in given.items() if k in RESUME_OVERRIDES}
         changed = [k for k, v in given.items() if k not in allowed and k != "resume" and state["config"][k] != v]
@@ -180,6 +206,23 @@ def main(argv):
             raise SystemExit(f"--resume uses the run's saved config, but {changed} differ from it; only "
                              f"{RESUME_OVERRIDES} may change")
         c = TrainConfig(**{**state["config"], "stop_at": 0, "max_minutes": 0.0, **allowed, "resume": str(run)})
+        check_config(c)
+        if state["step"] >= c.steps:  # also a kill during the last save: nothing left to do, and that is success
+            print(f"{run} is finished: step {state['step']}/{c.steps}, nothing to resume; its policy is "
+                  f"{run / 'ckpt'} (to train longer, start a new run with --init-from={run / 'ckpt'})")
+            return
+    elif c.steps == 0:
+        print("--steps=0: nothing to train")
+        return
+    run = Path(c.resume) if c.resume else Path(c.out_dir) / (c.run_name or (
+        f"{c.backbone}-moe{c.num_experts}" if c.num_experts else f"{c.backbone}-dense"))
+    try:  # before the dataset and the model: an unwritable output folder is a flag error
+        run.mkdir(parents=True, exist_ok=True)
+        probe = run / f".write-test.{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise SystemExit(f"cannot write the run folder {run} ({e.strerror or e}): choose a writable --out-dir")
     ddp = "RANK" in os.environ
     rank, world = (int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])) if ddp else (0, 1)
     if ddp:
@@ -189,6 +232,8 @@ def main(argv):
                   else "mps" if torch.backends.mps.is_available() else "cpu")
     else:
         device = c.device
+    if device == "cuda":  # set_device needs an index
+        device = "cuda:0"
     if device.startswith("cuda"):
         torch.cuda.set_device(device)
     # bf16 autocast on CUDA (weights stay fp32 for the optimiser); fp32 elsewhere, where bf16 is slow/unsupported
@@ -198,24 +243,38 @@ def main(argv):
     torch.manual_seed(c.seed)
 
     try:  # the dataset's widths pick the policy's; then only the policy's cameras are read
-        info = json.loads((resolve_dataset(c.dataset) / "meta" / "info.json").read_text())
+        info = read_json(resolve_dataset(c.dataset) / "meta" / "info.json")
+        if not {"observation.state", "action"} <= set(info.get("features", {})):
+            raise DatasetError(f"{c.dataset}/meta/info.json lists no observation.state and action features")
         policy = build(c, info["features"])
         ds = LeRobotDataset(c.dataset, chunk_size=policy.config.chunk_size, image_keys=policy.config.image_keys,
                             state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
-    except (DatasetError, KeyError) as e:
-        raise SystemExit(f"dataset error: {e!r} in {c.dataset}")
-    policy.set_normalization(ds.stats)  # the dataset's stats, saved with every checkpoint
+        stats = ds.stats
+        for key in ("observation.state", "action"):
+            if not all(np.isfinite(np.asarray(stats[key][s], dtype=np.float64)).all() for s in ("mean", "std")):
+                raise DatasetError(f"the {key} stats of {c.dataset} (meta/stats.json) hold NaN or inf: the data has "
+                                   "non-finite values; fix them and rewrite the stats, or delete meta/stats.json "
+                                   "to have them recomputed")
+    except DatasetError as e:
+        hub = not Path(c.dataset).exists() and str(c.dataset).count("/") == 1
+        raise SystemExit(f"dataset error: {e}" + (
+            "\nOffline? Train on local demonstrations instead: `bash quickstart.sh` records them and trains "
+            "--backbone smolvla-tiny on outputs/quickstart/demos (or: python train.py --backbone smolvla-tiny "
+            "--dataset=outputs/quickstart/demos)" if hub else ""))
+    except (FileNotFoundError, RuntimeError, ValueError, KeyError) as e:  # checkpoint.py's errors for --init-from
+        raise SystemExit(f"--init-from={c.init_from}: {e}")
+    policy.set_normalization(stats)  # the dataset's stats, saved with every checkpoint
     train_ds, val_ds = ds.split(c.val_fraction, seed=c.seed)
-    run = Path(c.resume) if c.resume else Path(c.out_dir) / (c.run_name or (
-        f"{c.backbone}-moe{c.num_experts}" if c.num_experts else f"{c.backbone}-dense"))
-    run.mkdir(parents=True, exist_ok=True)
     policy.to(device).train()
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=c.lr, betas=(0.9, 0.95), eps=1e-8, weight_decay=c.weight_decay)
     gen = torch.Generator().manual_seed(c.seed + 1)  # noise and flow time, independent of the loaders
     start = 0
     if c.resume:
-        ck = VLAPolicy.from_pretrained(str(ckpt))
+        try:
+            ck = VLAPolicy.from_pretrained(str(run / "ckpt"))
+        except (FileNotFoundError, RuntimeError, ValueError, KeyError) as e:
+            raise SystemExit(f"--resume {run}: its checkpoint does not load: {e}")
         policy.load_state_dict(ck.state_dict())
         opt.load_state_dict(state["optimizer"])
         gen.set_state(state["noise_rng"])
@@ -245,6 +304,7 @@ def main(argv):
     log = open(run / "log.jsonl", "a") if rank == 0 else None
     window, t0 = [], time.time()
     t_start = t0
+    done = start
     for step in range(start, c.steps):
         lr = get_lr(step, c)
         for group in opt.param_groups:
