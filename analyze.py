@@ -61,11 +61,32 @@ def read_results(path: str):
     return header, episodes
 
 
+PROTOCOL_FIELDS = ("policy", "num_experts", "top_k")
+CHUNK_FIELDS = ("chunk", "t", "forced", "expert")
+EPISODE_FIELDS = ("suite", "task_id", "trial", "variant", "success", "error", "steps", "chunks")
+
+
 def load(path: str):
-    """-> (header, [episode records]) of one results file, which must have a header."""
-    header, episodes = read_results(path)
+    """-> (header, [episode records]) of one results file: a header and at least one whole episode."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"--results: {path} " + ("is a folder" if os.path.isdir(path) else "does not exist")
+                         + "; pass eval_libero.py results files (outputs/eval/<name>.jsonl)")
+    try:
+        header, episodes = read_results(path)
+    except UnicodeDecodeError:
+        raise SystemExit(f"{path} is not text: is it an eval_libero.py results file (JSON lines)?") from None
     if header is None:
         raise SystemExit(f"{path} has no header line: is it an eval_libero.py results file?")
+    lacking = [k for k in PROTOCOL_FIELDS if k not in header.get("protocol", {})]
+    if lacking:
+        raise SystemExit(f"{path}: its header's protocol lacks {lacking}; rewrite it with eval_libero.py")
+    for i, e in enumerate(episodes):
+        lacking = [k for k in EPISODE_FIELDS if k not in e] or [
+            f"chunks[{j}].{k}" for j, c in enumerate(e.get("chunks", [])) for k in CHUNK_FIELDS if k not in c][:3]
+        if lacking:
+            raise SystemExit(f"{path}: episode record {i} lacks {lacking}; rewrite it with eval_libero.py")
+    if not episodes:
+        raise SystemExit(f"{path} holds no finished episodes yet: run (or --resume) its evaluation first")
     return header, episodes
 
 

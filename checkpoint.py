@@ -274,9 +274,9 @@ def marker(folder: Path) -> dict | None:
         return None
 
 
-def _drop(folder: Path):
+def _drop(folder: Path, out_dir: Path):
     if folder.exists():
-        trash = Path(tempfile.mkdtemp(prefix=f".{folder.name}.trash.", dir=folder.parent))
+        trash = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.trash.", dir=folder.parent))
         os.replace(folder, trash / folder.name)
         shutil.rmtree(trash, ignore_errors=True)
 
@@ -295,10 +295,10 @@ def recover(out_dir: Path) -> dict | None:
         return None
     best = max(complete)[1]
     if best != out_dir:
-        _drop(out_dir)  # older or incomplete; best stays complete under its own name meanwhile
+        _drop(out_dir, out_dir)  # older or incomplete; best stays complete under its own name meanwhile
         os.replace(best, out_dir)
     for p in names[1:]:
-        _drop(p)
+        _drop(p, out_dir)
     return marker(out_dir)
 
 
@@ -329,4 +329,4 @@ def swap_in(out_dir: Path, write, step=None):
     if out_dir.exists():
         os.replace(out_dir, old)
     os.replace(incoming, out_dir)
-    _drop(old)
+    _drop(old, out_dir)

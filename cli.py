@@ -111,7 +111,10 @@ def parse_ids(spec: str, n: int | None = None) -> list[int]:
     ids = set()
     for part in filter(None, str(spec).split(",")):
         lo, _, hi = part.partition("-")
-        ids.update(range(int(lo), int(hi or lo) + 1))
+        try:
+            ids.update(range(int(lo), int(hi or lo) + 1))
+        except ValueError:
+            raise SystemExit(f"{spec!r}: ids look like 3, 0,3 or 2-5 (inclusive){' or all' if n else ''}") from None
     if n is not None and any(i < 0 or i >= n for i in ids):
         raise SystemExit(f"ids {sorted(ids)} out of range: this suite has tasks 0..{n - 1}")
     return sorted(ids)

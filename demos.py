@@ -312,9 +312,16 @@ def main(argv):
     cfg = cli.parse(DemoConfig, argv, doc=__doc__)
     import libero_env as le
 
+    if not cfg.suites:
+        raise SystemExit(f"--suites is empty: name at least one of {SUITES}, e.g. --suites=libero_object")
     unknown = [s for s in cfg.suites if s not in SUITES]
     if unknown:
         raise SystemExit(f"unknown suites {unknown}; choose from {SUITES}")
+    for key, low in (("episodes", 1), ("max_attempts", 1), ("workers", 0), ("image_size", 16), ("max_steps", 0)):
+        if getattr(cfg, key) < low:
+            raise SystemExit(f"--{key.replace('_', '-')}={getattr(cfg, key)} must be >= {low}")
+    if cfg.noise < 0:
+        raise SystemExit(f"--noise={cfg.noise} must be >= 0 (metres)")
     keys = [(s, t) for s in cfg.suites for t in parse_ids(cfg.tasks, le.get_suite(s).get_num_tasks())]
     staging = cfg.out.rstrip("/") + ("_staging" if cfg.render else "_rates")  # rates: outcomes only
     os.makedirs(staging, exist_ok=True)

@@ -32,6 +32,7 @@ import time
 from contextlib import nullcontext
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -45,7 +46,7 @@ import libero_env as le
 
 @dataclass
 class EvalConfig:
-    policy: str = "smolvla-tiny"  # checkpoint folder / hub id, or a preset name (random init: smoke tests)
+    policy: str = ""  # checkpoint folder / hub id, or a preset name (random init: smoke tests); "" = newest under runs/
     num_experts: int = 4  # presets only: E (0 = dense); a checkpoint brings its own
     top_k: int = 1  # presets only: experts mixed per chunk
     suite: str = "libero_10"  # libero_spatial | libero_object | libero_goal | libero_10 | libero_90
@@ -82,6 +83,49 @@ def package_versions() -> dict:
         except PackageNotFoundError:
             out[pkg] = None
     return out
+
+
+TRAINED_ROOTS = ("runs", "outputs/quickstart")  # where train.py and quickstart.sh put their runs
+
+
+def newest_trained_checkpoint() -> str:
+    """The most recently saved complete run checkpoint under TRAINED_ROOTS (for a bare `python eval_libero.py`)."""
+    from checkpoint import marker
+    found = [(m["written_ns"], str(p)) for root in TRAINED_ROOTS for p in Path(root).glob("*/ckpt")
+             if (m := marker(p)) is not None]
+    if not found:
+        raise SystemExit(f"no trained checkpoint under {' or '.join(TRAINED_ROOTS)}/: train one (`bash quickstart.sh`, "
+                         "or python train.py ...) and pass --policy=RUN/ckpt; --policy=smolvla-tiny evaluates a "
+                         "RANDOM-init preset (a smoke test)")
+    return max(found)[1]
+
+
+def check_options(cfg: EvalConfig):
+    """Refuse impossible values before any policy or simulator starts; no --policy = the newest trained one."""
+    if cfg.suite not in le.SUITE_MAX_STEPS:
+        raise SystemExit(f"--suite={cfg.suite} is not one of {sorted(le.SUITE_MAX_STEPS)}")
+    if cfg.video not in ("none", "first", "all"):
+        raise SystemExit(f"--video={cfg.video}: choose none, first or all")
+    if not 1 <= cfg.trials <= 50:
+        raise SystemExit(f"--trials={cfg.trials}: each task has 50 fixed init states, so 1..50 trials")
+    if cfg.force_expert < -1:
+        raise SystemExit(f"--force-expert={cfg.force_expert}: an expert id >= 0, or -1 for the router's choice")
+    if cfg.force_expert >= 0 and not cfg.force_chunks:
+        raise SystemExit("--force-expert needs --force-chunks (e.g. --force-chunks=4-6)")
+    if cfg.force_chunks and cfg.force_expert < 0:
+        raise SystemExit(f"--force-chunks={cfg.force_chunks} needs --force-expert=E (the expert to force)")
+    parse_ids(cfg.force_chunks)
+    if cfg.tasks != "all":
+        parse_ids(cfg.tasks)
+    for key in ("n_action_steps", "workers", "max_steps", "num_steps", "bench_steps"):
+        low = 1 if key in ("n_action_steps", "bench_steps") else 0
+        if getattr(cfg, key) < low:
+            raise SystemExit(f"--{key.replace('_', '-')}={getattr(cfg, key)} must be >= {low}")
+    if cfg.worker_timeout <= 0:
+        raise SystemExit(f"--worker-timeout={cfg.worker_timeout} must be > 0 seconds")
+    if not cfg.policy:
+        cfg.policy = newest_trained_checkpoint()
+        print(f"no --policy given: evaluating the newest trained checkpoint, {cfg.policy}")
 
 
 def load_policy(cfg: EvalConfig, device: str):
@@ -218,14 +262,7 @@ def pick_device(name: str) -> str:
 
 def evaluate(cfg: EvalConfig) -> str:
     """Run the evaluation cfg describes; returns the results path."""
-    if cfg.suite not in le.SUITE_MAX_STEPS:
-        raise SystemExit(f"--suite={cfg.suite} is not one of {sorted(le.SUITE_MAX_STEPS)}")
-    if cfg.video not in ("none", "first", "all"):
-        raise SystemExit(f"--video={cfg.video}: choose none, first or all")
-    if not 1 <= cfg.trials <= 50:
-        raise SystemExit(f"--trials={cfg.trials}: each task has 50 fixed init states, so 1..50 trials")
-    if cfg.force_expert >= 0 and not cfg.force_chunks:
-        raise SystemExit("--force-expert needs --force-chunks (e.g. --force-chunks=4-6)")
+    check_options(cfg)
     device = pick_device(cfg.device)
     policy = load_policy(cfg, device)
     if not 1 <= cfg.n_action_steps <= policy.config.chunk_size:
@@ -274,7 +311,7 @@ def evaluate(cfg: EvalConfig) -> str:
                 video = os.path.join(cfg.out_dir, f"{name}_videos", f"t{t:02d}_trial{trial:02d}_{v}.gif")
                 jobs.append({"type": "episode", "suite": cfg.suite, "task_id": t, "task": suite.get_task(t).language,
                              "trial": trial, "variant": v, "video": video if film else None})
-    print(f"{len(jobs)} episodes ({len(tasks)} tasks x {cfg.trials} trials x {variants}) -> {path}")
+    print(f"policy {cfg.policy}: {len(jobs)} episodes ({len(tasks)} tasks x {cfg.trials} trials x {variants}) -> {path}")
 
     def write(rec):  # one line per finished episode, flushed: an interrupted run keeps what it did
         with open(path, "a") as f:
@@ -297,6 +334,7 @@ def bench_workers(cfg: EvalConfig, counts: list[int]) -> list[dict]:
     early). Each worker's first episode builds its env (~15 s, not what we measure); the window runs
     from the first start to the last end of the other n episodes. Env steps = settle + policy steps.
     """
+    check_options(cfg)
     device = pick_device(cfg.device)
     policy = load_policy(cfg, device)
     task = le.get_suite(cfg.suite).get_task(0).language
@@ -324,8 +362,13 @@ def bench_workers(cfg: EvalConfig, counts: list[int]) -> list[dict]:
 
 def main(argv):
     cfg = cli.parse(EvalConfig, argv, doc=__doc__)
+    check_options(cfg)
     if cfg.bench_workers:
-        bench_workers(cfg, [int(n) for n in cfg.bench_workers.split(",")])  # repeats allowed: 1,2,1,2
+        try:
+            counts = [int(n) for n in cfg.bench_workers.split(",")]  # repeats allowed: 1,2,1,2
+        except ValueError:
+            raise SystemExit(f"--bench-workers={cfg.bench_workers}: worker counts like 1,2") from None
+        bench_workers(cfg, counts)
     else:
         evaluate(cfg)
 

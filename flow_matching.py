@@ -51,6 +51,8 @@ def euler_sample(velocity_fn, noise: torch.Tensor, num_steps: int) -> torch.Tens
     velocity_fn(x_t (B, H, D), t (B,)) -> v (B, H, D). The prefix K/V cache lives inside velocity_fn,
     so each step costs only the action-expert (suffix) pass.
     """
+    if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
+        raise ValueError(f"num_steps={num_steps!r}: the Euler sampler needs an integer >= 1 (None = the policy's)")
     dt = -1.0 / num_steps
     x = noise
     t = torch.ones((x.shape[0],), device=x.device, dtype=torch.float32)  # (B,)

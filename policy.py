@@ -132,26 +132,59 @@ class VLAPolicy(nn.Module):
 
     # ---- inputs ----------------------------------------------------------------------------------
     def prepare(self, batch: dict, train: bool = False):
-        """Validate a LeRobot batch and turn it into model inputs (see the module docstring)."""
+        """Validate a LeRobot batch and turn it into model inputs (see the module docstring).
+
+        Images: (B, 3, H, W) float in [0, 1], or uint8 in 0..255, converted here by / 255 (what LIBERO
+        and the datasets hold); floats outside [0, 1] (e.g. 0..255 floats) and NaN are refused. State
+        (B, state_dim) finite; torch tensors or numpy arrays. task: B strings (one string when B = 1).
+        Every key must agree on B.
+        """
         cfg = self.config
         need = list(cfg.image_keys) + ["observation.state", "task"] + (["action", "action_is_pad"] if train else [])
         missing = [k for k in need if k not in batch]
         if missing:
             raise KeyError(f"batch lacks {missing}; a batch needs {need} (has {sorted(batch)})")
-        if torch.isnan(self.state_mean).any():
+        stats = torch.cat([self.state_mean, self.state_std, self.action_mean, self.action_std])
+        if torch.isnan(stats).all():
             raise RuntimeError("the policy has no normalisation stats: call policy.set_normalization(stats)")
+        if not torch.isfinite(stats).all():
+            raise RuntimeError("the policy's normalisation stats hold NaN or inf (from a dataset with non-finite "
+                               "values?): set finite ones with policy.set_normalization(stats)")
         device = self.state_mean.device
-        state = batch["observation.state"].to(device, torch.float32)
+
+        def tensor(key):
+            x = batch[key]
+            if not isinstance(x, torch.Tensor):
+                try:
+                    x = torch.as_tensor(x)
+                except (TypeError, ValueError, RuntimeError) as e:
+                    raise TypeError(f"{key} must be a torch tensor or numpy array, got {type(x).__name__}") from e
+            return x.to(device)
+
+        state = tensor("observation.state").float()
         if state.ndim != 2 or state.shape[1] != cfg.state_dim:
             raise ValueError(f"observation.state has shape {tuple(state.shape)}, expected (B, {cfg.state_dim})")
+        if not torch.isfinite(state).all():
+            raise ValueError("observation.state holds NaN or inf; the policy needs finite states")
         B = state.shape[0]
         images = []
         for key in cfg.image_keys:
-            img = batch[key].to(device, torch.float32)
+            img = tensor(key)
             if img.ndim != 4 or img.shape[:2] != (B, 3):
                 raise ValueError(f"{key} has shape {tuple(img.shape)}, expected (B={B}, 3, H, W) in [0, 1]")
+            if img.dtype == torch.uint8:
+                img = img.float() / 255.0  # 0..255 -> [0, 1], documented above
+            elif img.is_floating_point():
+                img = img.float()
+                if not ((img >= 0) & (img <= 1)).all():  # False for NaN too
+                    raise ValueError(f"{key} has values outside [0, 1] (min {img.min().item():.3g}, max "
+                                     f"{img.max().item():.3g}): pass floats in [0, 1] or uint8 0..255")
+            else:
+                raise TypeError(f"{key} has dtype {img.dtype}: pass float images in [0, 1] or uint8 0..255")
             images.append(resize_with_pad(img, cfg.image_size) * 2.0 - 1.0)  # (B, 3, S, S) in [-1, 1]
-        tasks = list(batch["task"])
+        tasks = [batch["task"]] if isinstance(batch["task"], str) else batch["task"]
+        if not isinstance(tasks, (list, tuple)) or not all(isinstance(t, str) for t in tasks):
+            raise TypeError(f"task must be a list of B={B} instruction strings, got {type(batch['task']).__name__}")
         if len(tasks) != B:
             raise ValueError(f"batch has {len(tasks)} task strings for {B} states")
         tok = self.tokenizer([t if t.endswith("\n") else t + "\n" for t in tasks], padding="longest",
@@ -161,13 +194,18 @@ class VLAPolicy(nn.Module):
         inputs = dict(images=images, lang_tokens=tok["input_ids"].to(device),
                       lang_mask=tok["attention_mask"].to(device).bool(), state=pad_to(state, cfg.max_state_dim))
         if train:
-            action = batch["action"].to(device, torch.float32)
-            if action.shape[1:] != (cfg.chunk_size, cfg.action_dim):
-                raise ValueError(f"action has shape {tuple(action.shape)}, expected (B, {cfg.chunk_size}, "
+            action = tensor("action").float()
+            if action.shape != (B, cfg.chunk_size, cfg.action_dim):
+                raise ValueError(f"action has shape {tuple(action.shape)}, expected (B={B}, {cfg.chunk_size}, "
                                  f"{cfg.action_dim})")
+            if not torch.isfinite(action).all():
+                raise ValueError("action holds NaN or inf; the training data must be finite")
+            is_pad = tensor("action_is_pad")
+            if is_pad.shape != (B, cfg.chunk_size):
+                raise ValueError(f"action_is_pad has shape {tuple(is_pad.shape)}, expected (B={B}, {cfg.chunk_size})")
             action = (action - self.action_mean) / (self.action_std + NORM_EPS)
             inputs["actions"] = pad_to(action, cfg.max_action_dim)  # (B, H, max_action_dim)
-            inputs["is_pad"] = batch["action_is_pad"].to(device).bool()  # (B, H)
+            inputs["is_pad"] = is_pad.bool()  # (B, H)
         return inputs
 
     def encode(self, inputs):

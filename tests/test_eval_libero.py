@@ -62,7 +62,7 @@ def test_real_episode_writes_results_and_resume_skips_it(tmp_path):
 
 def test_forcing_changes_the_expert_on_exactly_the_chosen_chunks(tmp_path):
     """Paired free and forced rollouts of one init state (in-process env): chunks 1-2 forced to E3."""
-    cfg = ev.EvalConfig(suite="libero_10", tasks="2", trials=1, max_steps=8, n_action_steps=2, workers=0,
+    cfg = ev.EvalConfig(policy="smolvla-tiny", suite="libero_10", tasks="2", trials=1, max_steps=8, n_action_steps=2, workers=0,
                         force_expert=3, force_chunks="1-2", out_dir=str(tmp_path), name="forced")
     _, episodes = read(ev.evaluate(cfg))
     by = {e["variant"]: e for e in episodes}
@@ -102,7 +102,7 @@ def test_env_crash_marks_the_episode_and_the_run_goes_on(tmp_path, monkeypatch):
             pass
 
     monkeypatch.setattr(le, "EpisodeRunner", FlakyRunner)
-    cfg = ev.EvalConfig(suite="libero_10", tasks="0", trials=3, max_steps=4, n_action_steps=2, workers=0,
+    cfg = ev.EvalConfig(policy="smolvla-tiny", suite="libero_10", tasks="0", trials=3, max_steps=4, n_action_steps=2, workers=0,
                         out_dir=str(tmp_path), name="flaky")
     path = ev.evaluate(cfg)
     episodes = read(path)[1]
