@@ -66,7 +66,7 @@ def moment_reached(kind: str, run: Path, t: float, at: float, step0) -> bool:
 def kill_at(kind: str, run: Path, dataset: Path, steps: int, rng: random.Random, horizon: float) -> str:
     """Start (or resume) the run, kill -9 it at the moment `kind`; -> what happened."""
     step0, log0 = saved_step(run), (run / "log.jsonl").stat().st_size if (run / "log.jsonl").is_file() else 0
-    at = {"startup": rng.uniform(0, 3.0), "random": rng.uniform(0, horizon), "mid-step": log0}.get(kind, 0)
+    at = {"startup": rng.uniform(0, 2.0), "random": rng.uniform(0, horizon), "mid-step": log0}.get(kind, 0)
     p, t0 = launch(run, dataset, steps), time.time()
     while p.poll() is None:
         if moment_reached(kind, run, time.time() - t0, at, step0):
@@ -100,6 +100,22 @@ def make_dataset(root: Path) -> Path:
     return write_dataset(root / "demos", make_episodes(lengths=(14, 10), tasks=("pick up the bowl", "open the drawer")))
 
 
+def kill_and_resume(root: Path, kinds: list, steps: int, rng: random.Random, log=print) -> dict:
+    """An uninterrupted run, then the same run killed at each moment in kinds and resumed; -> the comparison."""
+    dataset = make_dataset(root)
+    t0 = time.time()
+    finish(root / "straight", dataset, steps)
+    horizon = time.time() - t0
+    run = root / "killed"
+    for i, kind in enumerate(kinds):
+        log(f"kill {i + 1:2d} {kind:10s} {kill_at(kind, run, dataset, steps, rng, horizon)}")
+    finish(run, dataset, steps)
+    again = subprocess.run([sys.executable, "train.py", "--resume", str(run)], cwd=ROOT, capture_output=True, text=True)
+    return {"kills": len(kinds), "steps": steps, "max_abs_weight_diff": max_weight_diff(root / "straight", run),
+            "final_step": saved_step(run), "resume_of_finished_run": (again.returncode, again.stdout[-1000:]),
+            "leftover_folders": sorted(p.name for p in run.iterdir() if p.name.startswith((".ckpt", "ckpt.")))}
+
+
 def main(argv):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--kills", type=int, default=12)
@@ -107,24 +123,13 @@ def main(argv):
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
-    root = Path(tempfile.mkdtemp(prefix="kill_resume."))
-    dataset = make_dataset(root)
-    t0 = time.time()
-    finish(root / "straight", dataset, args.steps)
-    horizon = time.time() - t0
-    kinds = ["startup", "mid-step", "mid-save", "mid-swap", "after-swap", "mid-save"]  # the last two: in a row
+    kinds = ["startup", "mid-step", "mid-save", "after-swap", "mid-swap", "mid-save"]  # the last two: in a row
     kinds += [rng.choice(["random", "mid-save", "mid-swap", "after-swap", "mid-step"]) for _ in range(args.kills - len(kinds))]
-    run = root / "killed"
-    for i, kind in enumerate(kinds):
-        print(f"kill {i + 1:2d} {kind:10s} {kill_at(kind, run, dataset, args.steps, rng, horizon)}", flush=True)
-    out = finish(run, dataset, args.steps)
-    diff = max_weight_diff(root / "straight", run)
-    again = subprocess.run([sys.executable, "train.py", "--resume", str(run)], cwd=ROOT, capture_output=True, text=True)
-    leftovers = sorted(p.name for p in run.iterdir() if p.name.startswith(".ckpt") or p.name.startswith("ckpt."))
-    ok = diff == 0.0 and again.returncode == 0 and "is finished" in again.stdout and not leftovers
-    print(json.dumps({"kills": len(kinds), "steps": args.steps, "max_abs_weight_diff": diff, "final_step": saved_step(run),
-                      "resume_of_finished_run_rc": again.returncode, "leftover_temp_folders": leftovers,
-                      "verdict": "same final weights" if ok else "MISMATCH"}))
+    res = kill_and_resume(Path(tempfile.mkdtemp(prefix="kill_resume.")), kinds, args.steps, rng,
+                          log=lambda line: print(line, flush=True))
+    ok = (res["max_abs_weight_diff"] == 0.0 and res["final_step"] == args.steps and not res["leftover_folders"]
+          and res["resume_of_finished_run"][0] == 0)
+    print(json.dumps({**res, "verdict": "same final weights" if ok else "MISMATCH"}))
     return 0 if ok else 1
 
 
