@@ -9,9 +9,11 @@ Two checkpoint kinds, told apart by config.json:
   is needed to reload), the tokenizer in `tokenizer/`, the stats as buffers. `weights="trainable"`
   checkpoints store only what training changes and name the checkpoint they start from (`init_from`).
 
-Every load asserts that each tensor maps, fits its shape, and that the only parameters left
-uninitialised are the new LoRA/router ones; it prints `loaded N/N tensors`. It never falls back to
-random weights: an absent folder, an unreachable hub or a wrong key is an error saying what to change.
+Every load asserts that each tensor maps, fits its shape and is finite, and that the only parameters left
+uninitialised are new LoRA/router ones, which only a dense or lerobot start may lack (a MoE checkpoint of
+ours must hold them all); it prints `loaded N/N tensors`. It never falls back to random weights: an
+absent folder, an unreachable hub, a corrupt file or a wrong key is an error naming the file.
+Saving is one atomic swap with a completeness marker written last (`swap_in`, below).
 """
 
 import json

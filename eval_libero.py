@@ -2,7 +2,9 @@
 
 CPU smoke run (random-init tiny policy, 2 tasks x 1 trial, a short step budget):
     python eval_libero.py --policy=smolvla-tiny --suite=libero_10 --tasks=0,1 --trials=1 --max-steps=40
-A trained checkpoint, the full protocol (every task, 50 fixed init states each, in order):
+No --policy: the newest trained checkpoint under runs/ (or the quickstart's), named in the output; a
+random-init preset only when named (--policy=smolvla-tiny). A checkpoint, the full protocol (every task,
+50 fixed init states each, in order):
     python eval_libero.py --policy=runs/moe/ckpt --suite=libero_10 --workers=8
 Interrupted? Run the same command with --resume (finished episodes are skipped):
     python eval_libero.py --policy=runs/moe/ckpt --suite=libero_10 --workers=8 --resume

@@ -13,11 +13,7 @@ OUT=${OUT:-outputs/quickstart}
 MINUTES=${MINUTES:-15}
 export MUJOCO_GL=egl
 
-if [ ! -x .venv/bin/python ]; then
-    python3 -m venv .venv
-    .venv/bin/pip install -q torch==2.13.0
-    .venv/bin/pip install -q -e ".[test,libero,video]"
-fi
+bash install.sh .venv  # creates .venv if missing
 . .venv/bin/activate
 mkdir -p "$OUT"
 
@@ -25,8 +21,8 @@ echo "== 1/5 demonstrations: libero_object tasks 0-1, 6 each, fresh placements (
 python demos.py --suites=libero_object --tasks=0,1 --episodes=6 --workers=2 --out="$OUT/demos"
 
 echo "== 2/5 training: MoE smolvla-tiny, 4 experts top-1, $MINUTES minutes of CPU"
-if [ -f "$OUT/moe/ckpt/train_state.pt" ]; then
-    python train.py --resume "$OUT/moe" --max-minutes="$MINUTES" || true
+if ls "$OUT"/moe/ckpt*/COMPLETE >/dev/null 2>&1; then  # a complete checkpoint (ckpt, or a save cut short)
+    python train.py --resume "$OUT/moe" --max-minutes="$MINUTES"  # a finished run says so and exits 0
 else
     python train.py --backbone smolvla-tiny --dataset="$OUT/demos" --num-experts=4 --top-k=1 --steps=4000 \
         --warmup-steps=100 --lr=5e-4 --batch-size=8 --val-fraction=0.2 --val-every=250 --save-every=250 \
