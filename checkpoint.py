@@ -269,11 +269,38 @@ MARKER = "COMPLETE"
 
 
 def marker(folder: Path) -> dict | None:
-    """The completeness marker ({"step", "written_ns"}) of a checkpoint folder, or None if incomplete."""
+    """The completeness marker ({"step", "written_ns"}) of a checkpoint folder, or None if incomplete.
+
+    A folder saved before markers existed counts as complete (the old saves also renamed only
+    finished folders into place) when it is not an .incoming/.old one and has its two files.
+    """
+    folder = Path(folder)
     try:
         return json.loads((folder / MARKER).read_text())
     except (OSError, ValueError):
-        return None
+        legacy = (not folder.name.endswith((".incoming", ".old")) and (folder / "config.json").is_file()
+                  and (folder / "model.safetensors").is_file() and not (folder / MARKER).exists())
+        return {"step": None, "written_ns": folder.stat().st_mtime_ns} if legacy else None
+
+
+def candidates(out_dir: Path) -> list:
+    out_dir = Path(out_dir)
+    return [out_dir, out_dir.with_name(out_dir.name + ".incoming"), out_dir.with_name(out_dir.name + ".old")]
+
+
+def newest_complete(out_dir: Path) -> Path | None:
+    """The newest complete folder among out_dir, out_dir.incoming and out_dir.old (read-only)."""
+    complete = [(m["written_ns"], str(p)) for p in candidates(out_dir) if (m := marker(p)) is not None]
+    return Path(max(complete)[1]) if complete else None
+
+
+def remove_stale(out_dir: Path):
+    """Delete the temp and trash folders that killed saves left beside out_dir (old saves' too)."""
+    out_dir = Path(out_dir)
+    if out_dir.parent.is_dir():
+        for stale in out_dir.parent.glob(f".{out_dir.name}.*"):
+            if stale.name.startswith(tuple(f".{out_dir.name}.{kind}." for kind in ("tmp", "trash", "incoming"))):
+                shutil.rmtree(stale, ignore_errors=True)
 
 
 def _drop(folder: Path, out_dir: Path):
@@ -283,25 +310,18 @@ def _drop(folder: Path, out_dir: Path):
         shutil.rmtree(trash, ignore_errors=True)
 
 
-def recover(out_dir: Path) -> dict | None:
-    """Leave out_dir the newest complete checkpoint among out_dir, .incoming and .old; -> its marker."""
+def recover(out_dir: Path):
+    """Leave out_dir the newest complete checkpoint among out_dir, .incoming and .old, and nothing else."""
     out_dir = Path(out_dir)
-    if not out_dir.parent.is_dir():
-        return None
-    for stale in out_dir.parent.glob(f".{out_dir.name}.*"):  # temp and trash folders of killed saves
-        if stale.name.startswith((f".{out_dir.name}.tmp.", f".{out_dir.name}.trash.")):
-            shutil.rmtree(stale, ignore_errors=True)
-    names = [out_dir, out_dir.with_name(out_dir.name + ".incoming"), out_dir.with_name(out_dir.name + ".old")]
-    complete = [(m["written_ns"], p) for p in names if (m := marker(p)) is not None]
-    if not complete:
-        return None
-    best = max(complete)[1]
+    remove_stale(out_dir)
+    best = newest_complete(out_dir)
+    if best is None:
+        return
     if best != out_dir:
         _drop(out_dir, out_dir)  # older or incomplete; best stays complete under its own name meanwhile
         os.replace(best, out_dir)
-    for p in names[1:]:
+    for p in candidates(out_dir)[1:]:
         _drop(p, out_dir)
-    return marker(out_dir)
 
 
 def _fsync(path: Path):

@@ -92,9 +92,9 @@ TRAINED_ROOTS = ("runs", "outputs/quickstart")  # where train.py and quickstart.
 
 def newest_trained_checkpoint() -> str:
     """The most recently saved complete run checkpoint under TRAINED_ROOTS (for a bare `python eval_libero.py`)."""
-    from checkpoint import marker
-    found = [(m["written_ns"], str(p)) for root in TRAINED_ROOTS for p in Path(root).glob("*/ckpt")
-             if (m := marker(p)) is not None]
+    from checkpoint import marker, newest_complete
+    found = [(marker(p)["written_ns"], str(p)) for root in TRAINED_ROOTS for run in Path(root).glob("*/")
+             if (p := newest_complete(run / "ckpt")) is not None]
     if not found:
         raise SystemExit(f"no trained checkpoint under {' or '.join(TRAINED_ROOTS)}/: train one (`bash quickstart.sh`, "
                          "or python train.py ...) and pass --policy=RUN/ckpt; --policy=smolvla-tiny evaluates a "

@@ -196,13 +196,14 @@ class VLAPolicy(nn.Module):
         if train:
             action = tensor("action").float()
             if action.shape != (B, cfg.chunk_size, cfg.action_dim):
-                raise ValueError(f"action has shape {tuple(action.shape)}, expected (B={B}, {cfg.chunk_size}, "
-                                 f"{cfg.action_dim})")
+                raise ValueError(f"action has shape {tuple(action.shape)}, expected (B, {cfg.chunk_size}, "
+                                 f"{cfg.action_dim}) with B = {B} as in observation.state")
             if not torch.isfinite(action).all():
                 raise ValueError("action holds NaN or inf; the training data must be finite")
             is_pad = tensor("action_is_pad")
             if is_pad.shape != (B, cfg.chunk_size):
-                raise ValueError(f"action_is_pad has shape {tuple(is_pad.shape)}, expected (B={B}, {cfg.chunk_size})")
+                raise ValueError(f"action_is_pad has shape {tuple(is_pad.shape)}, expected (B, {cfg.chunk_size}) "
+                                 f"with B = {B} as in observation.state")
             action = (action - self.action_mean) / (self.action_std + NORM_EPS)
             inputs["actions"] = pad_to(action, cfg.max_action_dim)  # (B, H, max_action_dim)
             inputs["is_pad"] = is_pad.bool()  # (B, H)

@@ -166,16 +166,21 @@ def check_config(c: TrainConfig):
         raise SystemExit(f"--device={c.device}, but torch sees no CUDA GPU here; use --device=auto or cpu")
 
 
-def find_checkpoint(run: Path) -> dict:
-    """The run's newest complete checkpoint, left at run/ckpt (stale temp folders removed): its train_state."""
-    if checkpoint.recover(run / "ckpt") is None or not (run / "ckpt" / "train_state.pt").is_file():
+def find_checkpoint(run: Path) -> tuple[Path, dict]:
+    """The run's newest complete checkpoint (ckpt, or ckpt.incoming / ckpt.old after a kill mid-save) and
+    its train_state. Read-only, so every DDP rank may call it; rank 0 deletes stale temp folders, and
+    the next save leaves only ckpt."""
+    ckpt = checkpoint.newest_complete(run / "ckpt")
+    if ckpt is None or not (ckpt / "train_state.pt").is_file():
         raise SystemExit(f"--resume {run}: no complete checkpoint there (ckpt, ckpt.incoming, ckpt.old); the run "
                          f"stopped before its first save: start it again without --resume")
+    if int(os.environ.get("RANK", 0)) == 0:
+        checkpoint.remove_stale(run / "ckpt")
     try:
-        return torch.load(run / "ckpt" / "train_state.pt", weights_only=False)
+        return ckpt, torch.load(ckpt / "train_state.pt", weights_only=False)
     except Exception as e:
-        raise SystemExit(f"--resume {run}: cannot read {run / 'ckpt' / 'train_state.pt'} ({e}); start a new run "
-                         f"from its weights instead: --init-from={run / 'ckpt'}")
+        raise SystemExit(f"--resume {run}: cannot read {ckpt / 'train_state.pt'} ({e}); start a new run "
+                         f"from its weights instead: --init-from={ckpt}")
 
 
 @torch.no_grad()
@@ -198,7 +203,7 @@ def main(argv):
     check_config(c)
     if c.resume:
         run = Path(c.resume)
-        state = find_checkpoint(run)
+        ckpt, state = find_checkpoint(run)
         given = cli.parse_overrides(TrainConfig, argv)[0]
         allowed = {k: v for k, v in given.items() if k in RESUME_OVERRIDES}
         changed = [k for k, v in given.items() if k not in allowed and k != "resume" and state["config"][k] != v]
@@ -208,8 +213,11 @@ def main(argv):
         c = TrainConfig(**{**state["config"], "stop_at": 0, "max_minutes": 0.0, **allowed, "resume": str(run)})
         check_config(c)
         if state["step"] >= c.steps:  # also a kill during the last save: nothing left to do, and that is success
+            if int(os.environ.get("RANK", 0)) == 0:
+                checkpoint.recover(run / "ckpt")  # a save cut short: its complete copy becomes ckpt
+                ckpt = run / "ckpt"
             print(f"{run} is finished: step {state['step']}/{c.steps}, nothing to resume; its policy is "
-                  f"{run / 'ckpt'} (to train longer, start a new run with --init-from={run / 'ckpt'})")
+                  f"{ckpt} (to train longer, start a new run with --init-from={ckpt})")
             return
     elif c.steps == 0:
         print("--steps=0: nothing to train")
@@ -272,7 +280,7 @@ def main(argv):
     start = 0
     if c.resume:
         try:
-            ck = VLAPolicy.from_pretrained(str(run / "ckpt"))
+            ck = VLAPolicy.from_pretrained(str(ckpt))
         except (FileNotFoundError, RuntimeError, ValueError, KeyError) as e:
             raise SystemExit(f"--resume {run}: its checkpoint does not load: {e}")
         policy.load_state_dict(ck.state_dict())

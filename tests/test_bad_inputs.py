@@ -197,8 +197,8 @@ def test_bad_policy_calls_say_what_is_wrong(policy, name, batch, kw, message):
         policy.sample_actions(batch, **kw)
 
 
-TRAIN_BATCHES = [("is_pad-shape", with_("action_is_pad", lambda b: b["action_is_pad"][:, :10]), r"action_is_pad has shape \(2, 10\), expected \(B=2, 50\)"),
-                 ("action-batch", with_("action", lambda b: b["action"][:1]), r"action has shape \(1, 50, 7\), expected \(B=2, 50, 7\)"),
+TRAIN_BATCHES = [("is_pad-shape", with_("action_is_pad", lambda b: b["action_is_pad"][:, :10]), r"action_is_pad has shape \(2, 10\), expected \(B, 50\) with B = 2"),
+                 ("action-batch", with_("action", lambda b: b["action"][:1]), r"action has shape \(1, 50, 7\), expected \(B, 50, 7\) with B = 2"),
                  ("nan-action", with_("action", lambda b: b["action"] * float("nan")), "action holds NaN or inf")]
 
 

@@ -15,3 +15,31 @@ def test_kill_9_at_startup_mid_step_after_a_swap_and_twice_in_a_row_mid_save(tmp
     rc, out = res["resume_of_finished_run"]
     assert rc == 0 and "is finished" in out, res
     assert res["leftover_folders"] == [], res
+
+
+def test_every_state_a_kill_can_leave_resolves_to_the_newest_complete_checkpoint(tmp_path):
+    """The folder states between swap_in's steps, built by hand: newest_complete finds the right one, a
+    partial folder (no COMPLETE) never counts, and the next save leaves only ckpt."""
+    from checkpoint import MARKER, newest_complete, swap_in
+
+    out = tmp_path / "ckpt"
+
+    def save(step):
+        swap_in(out, lambda d: (d / "step.txt").write_text(str(step)), step=step)
+
+    def step_of(folder):
+        return int((folder / "step.txt").read_text())
+
+    save(1)
+    save(2)
+    assert step_of(out) == 2 and sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
+    (tmp_path / "ckpt").rename(tmp_path / "ckpt.old")  # killed after ckpt -> ckpt.old, before incoming -> ckpt
+    swap_in(tmp_path / "scratch", lambda d: (d / "step.txt").write_text("3"), step=3)
+    (tmp_path / "scratch").rename(tmp_path / "ckpt.incoming")
+    assert step_of(newest_complete(out)) == 3
+    (tmp_path / "ckpt.incoming" / MARKER).unlink()  # an incoming without its marker is partial
+    (tmp_path / ".ckpt.tmp.x").mkdir()  # a temp folder of a killed save
+    (tmp_path / ".ckpt.incoming.y").mkdir()  # and one from the older save code
+    assert step_of(newest_complete(out)) == 2
+    save(4)  # the next save: back to one complete ckpt, nothing else
+    assert step_of(out) == 4 and sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
