@@ -96,7 +96,7 @@ def newest_trained_checkpoint() -> str:
     found = [(marker(p)["written_ns"], str(p)) for root in TRAINED_ROOTS for run in Path(root).glob("*/")
              if (p := newest_complete(run / "ckpt")) is not None]
     if not found:
-        raise SystemExit(f"no trained checkpoint under {' or '.join(TRAINED_ROOTS)}/: train one (`bash quickstart.sh`, "
+        raise SystemExit(f"no trained checkpoint under {' or '.join(r + '/' for r in TRAINED_ROOTS)}: train one (`bash quickstart.sh`, "
                          "or python train.py ...) and pass --policy=RUN/ckpt; --policy=smolvla-tiny evaluates a "
                          "RANDOM-init preset (a smoke test)")
     return max(found)[1]

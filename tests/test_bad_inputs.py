@@ -244,7 +244,7 @@ def test_bad_eval_flags_are_refused_before_any_work(argv, message):
 
 def test_bare_eval_takes_the_newest_trained_checkpoint_never_random_weights(tmp_path, monkeypatch, saved, capsys):
     monkeypatch.chdir(tmp_path)
-    with pytest.raises(SystemExit, match="no trained checkpoint under runs or outputs/quickstart/.*--policy=smolvla-tiny"):
+    with pytest.raises(SystemExit, match="no trained checkpoint under runs/ or outputs/quickstart/: .*--policy=smolvla-tiny"):
         ev.main([])
     policy = VLAPolicy.from_preset("smolvla-tiny", num_experts=0)
     save_policy(policy, tmp_path / "outputs/quickstart/moe/ckpt")
