@@ -261,8 +261,8 @@ def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = N
 # A checkpoint folder X is complete when X/COMPLETE exists; it is written last, after every other file
 # is flushed to disk. A save goes:   write .X.tmp.* -> mark COMPLETE -> rename to X.incoming
 #                                    -> rename X to X.old -> rename X.incoming to X -> drop X.old
-# so at every moment at least one of X, X.incoming, X.old is complete. `recover` (run first by every
-# save, and by train.py --resume) keeps the newest complete one as X and removes the others and any
+# so at every moment at least one of X, X.incoming, X.old is complete: `newest_complete` finds it
+# (train.py --resume). `recover`, run first by every save, keeps it as X and removes the others and any
 # stale .X.tmp.* / .X.trash.* folders. A folder is dropped by renaming it to .X.trash.* first, so a kill
 # during the deletion never leaves a partial folder under a checkpoint's name.
 MARKER = "COMPLETE"

@@ -270,6 +270,8 @@ def main(argv):
             "--backbone smolvla-tiny on outputs/quickstart/demos (or: python train.py --backbone smolvla-tiny "
             "--dataset=outputs/quickstart/demos)" if hub else ""))
     except (FileNotFoundError, RuntimeError, ValueError, KeyError) as e:  # checkpoint.py's errors for --init-from
+        if not c.init_from:
+            raise
         raise SystemExit(f"--init-from={c.init_from}: {e}")
     policy.set_normalization(stats)  # the dataset's stats, saved with every checkpoint
     train_ds, val_ds = ds.split(c.val_fraction, seed=c.seed)
