@@ -263,7 +263,10 @@ def analyze(cfg: AnalyzeConfig) -> dict:
         raise SystemExit("--results=FILE[,FILE...] is required (eval_libero.py results files)")
     runs = [load(p) for p in paths]
     out_dir = cfg.out_dir or os.path.join(os.path.dirname(os.path.abspath(paths[0])), "analysis")
-    os.makedirs(out_dir, exist_ok=True)
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as e:
+        raise SystemExit(f"--out-dir={out_dir}: cannot create it ({e.strerror or e}); choose a writable folder")
     md, summary = [], {"runs": [], "success_table": success_table(runs)}
     for path, (header, episodes) in zip(paths, runs):
         stem, p = os.path.splitext(os.path.basename(path))[0], header["protocol"]

@@ -280,7 +280,10 @@ def evaluate(cfg: EvalConfig) -> str:
     force_tag = f"-force{cfg.force_expert}c{cfg.force_chunks}" if cfg.force_expert >= 0 else ""
     name = cfg.name or f"{cfg.suite}-{cfg.policy.strip('./').replace('/', '_')}{force_tag}"
     path = os.path.join(cfg.out_dir, name + ".jsonl")
-    os.makedirs(cfg.out_dir, exist_ok=True)
+    try:
+        os.makedirs(cfg.out_dir, exist_ok=True)
+    except OSError as e:
+        raise SystemExit(f"--out-dir={cfg.out_dir}: cannot create it ({e.strerror or e}); choose a writable folder")
     finished = set()
     if os.path.exists(path) and not cfg.resume:
         raise SystemExit(f"{path} exists: pass --resume to continue it, or choose another --name")

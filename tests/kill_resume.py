@@ -69,10 +69,14 @@ def kill_at(kind: str, run: Path, dataset: Path, steps: int, rng: random.Random,
     at = {"startup": rng.uniform(0, 2.0), "random": rng.uniform(0, horizon), "mid-step": log0}.get(kind, 0)
     p, t0 = launch(run, dataset, steps), time.time()
     while p.poll() is None:
-        if moment_reached(kind, run, time.time() - t0, at, step0):
+        reached = moment_reached(kind, run, time.time() - t0, at, step0)
+        # the renames of a swap take microseconds: a poll can miss them; then kill two saves on
+        missed = not reached and (saved_step(run) or 0) >= (step0 or 0) + 2
+        if reached or missed:
             p.send_signal(signal.SIGKILL)
             p.wait()
-            return f"killed {time.time() - t0:5.2f} s in, checkpoint step {step0} -> {saved_step(run)}"
+            return (f"killed {time.time() - t0:5.2f} s in, checkpoint step {step0} -> {saved_step(run)}"
+                    + (" (moment missed: killed 2 saves on)" if missed else ""))
         time.sleep(0.001)
     out = p.stdout.read()
     if p.returncode != 0:

@@ -267,6 +267,13 @@ RESULTS = [("missing", None, "does not exist"), ("folder", "dir", "is a folder")
            ("header-only", [HEADER], "holds no finished episodes yet")]
 
 
+def test_analyze_out_dir_under_a_file(tmp_path):
+    (tmp_path / "r.jsonl").write_text(json.dumps(HEADER) + "\n" + json.dumps(EPISODE) + "\n")
+    (tmp_path / "file").write_text("")
+    with pytest.raises(SystemExit, match="--out-dir=.*file/out: cannot create it"):
+        analyze.analyze(analyze.AnalyzeConfig(results=str(tmp_path / "r.jsonl"), out_dir=str(tmp_path / "file" / "out")))
+
+
 @pytest.mark.parametrize("name,content,message", RESULTS, ids=[r[0] for r in RESULTS])
 def test_bad_results_files_are_named(tmp_path, name, content, message):
     path = tmp_path / "r.jsonl"
