@@ -199,7 +199,8 @@ def teacher_forced(policy, ds, positions, batch_size, seed, device):
                 B = context.shape[0]
                 # a router that sees the noised chunk decides at t = 1 (pure noise), as sample_actions does
                 noise = torch.randn(B, cfg.chunk_size, cfg.max_action_dim, generator=g).to(device)
-                suffix = policy.backbone.embed_suffix(noise, torch.ones(B, device=device)) if cfg.router_sees_action else None
+                suffix = (policy.backbone.embed_suffix(noise, torch.ones(B, device=device), inp["state"])
+                          if cfg.router_sees_action else None)
                 experts.append(policy.route(context, suffix).indices[:, 0].cpu().numpy())  # (B,) top-1
     return (np.concatenate(experts) if experts else None), np.concatenate(feats), np.asarray(skills)
 

@@ -19,6 +19,7 @@ import torch
 
 import cli
 from lora_moe import LoRAMoEFFN
+from router import Routing
 from policy import VLAPolicy
 
 
@@ -63,10 +64,10 @@ def main(argv):
             m(x, *args).float().square().mean().backward()
 
     t_dense = timed(lambda: ffn_step(dense), c.repeats, dev)
-    t_moe = timed(lambda: ffn_step(moe, idx, w), c.repeats, dev)
+    t_moe = timed(lambda: ffn_step(moe, Routing(idx, w)), c.repeats, dev)
     rows.append(("FFN fwd+bwd, 720->2048, E=16 r=16 k=1", t_dense, t_moe))
     idx2, w2 = torch.randint(0, 16, (B, 2), device=dev), torch.full((B, 2), 0.5, device=dev)
-    rows.append(("FFN fwd+bwd, top-2", t_dense, timed(lambda: ffn_step(moe, idx2, w2), c.repeats, dev)))
+    rows.append(("FFN fwd+bwd, top-2", t_dense, timed(lambda: ffn_step(moe, Routing(idx2, w2)), c.repeats, dev)))
 
     batch = {"observation.images.image": torch.rand(B, 3, 64, 64), "observation.images.image2": torch.rand(B, 3, 64, 64),
              "observation.state": torch.randn(B, 8), "task": ["pick up the bowl"] * B,
@@ -87,9 +88,8 @@ def main(argv):
             x_t = torch.randn(B, 50, 32, device=dev)
             for i in range(pm.config.num_steps):
                 cache, pad, ctx = pm.encode(inp)
-                suffix = pm.backbone.embed_suffix(x_t, torch.full((B,), 1 - i / 10, device=dev))
-                r = pm.route(ctx, suffix)
-                x_t = x_t - 0.1 * pm.backbone.suffix_forward(suffix, cache, pad, r[:2]).float()
+                suffix = pm.backbone.embed_suffix(x_t, torch.full((B,), 1 - i / 10, device=dev), inp["state"])
+                x_t = x_t - 0.1 * pm.backbone.suffix_forward(suffix, cache, pad, pm.route(ctx, suffix)).float()
 
     def cached():
         with amp:

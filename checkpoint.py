@@ -2,7 +2,7 @@
 
 Two checkpoint kinds, told apart by config.json:
 - lerobot (`"type": "smolvla"`): `model.safetensors` with lerobot's key names, mapped one by one through
-  backbone.LEROBOT_KEY_MAP; the VLM's config and tokenizer come from `vlm_model_name` (hub id or folder);
+  smolvla.LEROBOT_KEY_MAP; the VLM's config and tokenizer come from `vlm_model_name` (hub id or folder);
   normalisation stats from the `normalize_inputs.*` buffers (lerobot <= 0.3) or from
   `policy_preprocessor_step_*_normalizer_processor.safetensors` (lerobot >= 0.4).
 - ours (`"format": "vla-moe"`): our own names, the full VLAConfig (VLM config inline, so no hub access
@@ -24,8 +24,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from backbone import VLAConfig, map_lerobot_key
-from policy import config_from_dict
+from backbone import MOE_OPTIONS, VLAConfig, config_from_dict
+from smolvla import map_lerobot_key
 
 FORMAT = "vla-moe"
 NEW_PARAM_MARKERS = (".lora_A_", ".lora_B_", "router.")  # what a pretrained SmolVLA cannot have
@@ -172,8 +172,7 @@ def _assign(policy, tensors: dict, folder, allow_missing_stats=False, allow_miss
 
 
 # the fields a trainable-only checkpoint passes on to its base checkpoint's loader
-MOE_KEYS = ("num_experts", "top_k", "lora_rank", "lora_alpha", "lora_targets", "router_hidden",
-            "router_sees_action", "state_dim", "action_dim")
+MOE_KEYS = MOE_OPTIONS + ("state_dim", "action_dim")
 
 
 def _load_ours(cls, folder: Path, meta: dict, overrides: dict):

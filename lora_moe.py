@@ -1,16 +1,16 @@
-"""The paper's LoRA mixture-of-experts FFN, eq. (1), for a SiLU-gated (Llama-style) FFN.
+"""The paper's LoRA mixture-of-experts FFN, eq. (1), for a gated FFN (SiLU: Llama/SmolVLA, tanh-GELU: Gemma/pi0).
 
-    FFN_base(x) = down( silu(gate x) * (up x) )
+    FFN_base(x) = down( act(gate x) * (up x) )
     expert e    : W_e = W + (alpha / r) B_e A_e   on each targeted projection (gate, up, down)
     FFN(x)      = FFN_base(x) + sum_{e in R} w_e (FFN_e(x) - FFN_base(x))              eq. (1)
 
-One routing decision (indices (B, k), weights (B, k)) per sample, applied to every token of that
+One routing decision (router.Routing: indices (B, k), weights (B, k)) per sample, applied to every token of that
 sample. B_e starts at zero, so at step 0 FFN = FFN_base exactly: the pretrained policy.
 
 Cost: the base projections run once. Because `down` is linear,
 
     FFN(x) = down( h_0 + sum_e w_e (h_e - h_0) ) + sum_e w_e (alpha/r) B_e^down A_e^down h_e,
-    h_0 = silu(gate x) * (up x),   h_e = silu(gate x + d_e^gate) * (up x + d_e^up),
+    h_0 = act(gate x) * (up x),   h_e = act(gate x + d_e^gate) * (up x + d_e^up),
 
 so there is still a single full-width `down` matmul, and each expert adds only its rank-r deltas
 (k * r * (in + out) multiply-adds per projection and token against in * out for the base: about 3% for
@@ -33,8 +33,9 @@ PROJECTIONS = ("gate", "up", "down")
 
 class LoRAMoEFFN(nn.Module):
     def __init__(self, hidden: int, intermediate: int, num_experts: int = 0, rank: int = 16,
-                 alpha: float = 16.0, targets: tuple = PROJECTIONS):
+                 alpha: float = 16.0, targets: tuple = PROJECTIONS, activation=F.silu):
         super().__init__()
+        self.activation = activation  # F.silu (SmolVLA), or GELU-tanh for pi0's GeGLU
         self.gate_proj = nn.Linear(hidden, intermediate, bias=False)
         self.up_proj = nn.Linear(hidden, intermediate, bias=False)
         self.down_proj = nn.Linear(intermediate, hidden, bias=False)
@@ -66,17 +67,17 @@ class LoRAMoEFFN(nn.Module):
             h = torch.einsum("bkti,bkri->bktr", x, A.to(x.dtype))  # (B, k, T, r)
         return self.scale * torch.einsum("bktr,bkor->bkto", h, B.to(x.dtype))  # (B, k, T, out)
 
-    def forward(self, x: torch.Tensor, indices: torch.Tensor | None = None,
-                weights: torch.Tensor | None = None) -> torch.Tensor:
-        """x (B, T, hidden); indices, weights (B, k) or None (dense) -> (B, T, hidden)."""
+    def forward(self, x: torch.Tensor, routing=None) -> torch.Tensor:
+        """x (B, T, hidden); routing: a router.Routing (indices, weights (B, k)), None = dense -> (B, T, hidden)."""
         g, u = self.gate_proj(x), self.up_proj(x)  # (B, T, F) each, computed once
-        h0 = F.silu(g) * u  # (B, T, F): the base FFN's hidden
-        if self.num_experts == 0 or indices is None:
+        h0 = self.activation(g) * u  # (B, T, F): the base FFN's hidden
+        if self.num_experts == 0 or routing is None:
             return self.down_proj(h0)
-        w = weights.to(x.dtype)[:, :, None, None]  # (B, k, 1, 1)
+        indices = routing.indices  # (B, k)
+        w = routing.weights.to(x.dtype)[:, :, None, None]  # (B, k, 1, 1)
         g_e = g[:, None] + self.delta("gate", x, indices) if "gate" in self.targets else g[:, None]
         u_e = u[:, None] + self.delta("up", x, indices) if "up" in self.targets else u[:, None]
-        h_e = F.silu(g_e) * u_e  # (B, k, T, F): each routed expert's hidden
+        h_e = self.activation(g_e) * u_e  # (B, k, T, F): each routed expert's hidden
         h_mix = h0 + (w * (h_e - h0[:, None])).sum(dim=1)  # (B, T, F)
         out = self.down_proj(h_mix)  # (B, T, hidden): the one full-width down matmul
         if "down" in self.targets:

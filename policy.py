@@ -1,9 +1,9 @@
-"""VLAPolicy: the SmolVLA backbone + the paper's router + flow matching + normalisation.
+"""VLAPolicy: a backbone (backbone.py's interface) + the paper's router + flow matching + normalisation.
 
     batch (LeRobot keys) --prepare--> images in [-1, 1], tokens, normalised padded state
-        -> backbone.embed_prefix / prefix_forward      (K, V) per VLM layer, final prefix states
-        -> router(c = [MaskedMeanPool(final states) || W_s s])    one (indices, weights) per sample
-        -> training : one t per sample, x_t, v = suffix_forward(x_t, t, cache, routing)
+        -> backbone.embed_prefix / prefix_forward      (K, V) per VLM layer, router context c (eq. 2)
+        -> router(c)                                   one Routing (indices, weights) per sample
+        -> training : one t per sample, x_t, v = suffix_forward(embed_suffix(x_t, t, s), cache, pad, routing)
                       L = L_FM(v, noise - actions) + lb_coef * L_LB (+ z_coef * L_z)
         -> inference: Euler from t = 1 to 0, reusing the cache and the one routing decision
         -> actions un-normalised: a = a_norm * std + mean  (no eps on the way out, as lerobot)
@@ -16,14 +16,14 @@ Loading checkpoints (lerobot's and ours) lives in checkpoint.py.
 """
 
 import json
-from dataclasses import asdict, fields
+from dataclasses import asdict
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 import flow_matching as fm
-from backbone import PRESETS, SmolVLABackbone, VLAConfig, tiny_vlm_config
+from backbone import PRESETS, VLAConfig, backbone_class, build_backbone, is_tiny
 from router import Router, load_balancing_loss, z_loss
 
 NORM_EPS = 1e-8
@@ -64,9 +64,9 @@ class VLAPolicy(nn.Module):
             raise ValueError("config.vlm_config is None: build policies with VLAPolicy.from_preset / from_pretrained")
         config.vlm_config = json.loads(json.dumps(config.vlm_config))  # plain JSON types, as saved
         self.config, self.tokenizer = config, tokenizer
-        self.backbone = SmolVLABackbone(config)
-        d_ctx = 2 * self.backbone.d_vlm + (self.backbone.d_exp if config.router_sees_action else 0)
-        self.router = (Router(d_ctx, config.num_experts, config.top_k, config.router_hidden)
+        self.backbone = build_backbone(config)
+        context_dim = self.backbone.context_dim + (self.backbone.action_context_dim if config.router_sees_action else 0)
+        self.router = (Router(context_dim, config.num_experts, config.top_k, config.router_hidden)
                        if config.num_experts > 0 else None)
         # Normalisation stats, NaN until set: using a policy without stats is an error, not a guess.
         for name, dim in (("state", config.state_dim), ("action", config.action_dim)):
@@ -76,13 +76,13 @@ class VLAPolicy(nn.Module):
     # ---- construction ----------------------------------------------------------------------------
     @classmethod
     def from_preset(cls, name: str, seed: int | None = 0, **overrides) -> "VLAPolicy":
-        """A randomly initialised policy of a preset. Only smolvla-tiny needs nothing from the hub."""
+        """A randomly initialised policy of a preset. Only the tiny ones need nothing from the hub."""
         if name not in PRESETS:
             raise ValueError(f"unknown backbone preset {name!r}; choose from {sorted(PRESETS)}")
         cfg = VLAConfig(backbone=name, **{**PRESETS[name], **overrides})
-        if name == "smolvla-tiny":
+        if is_tiny(name):
             tokenizer = byte_tokenizer()
-            cfg.vlm_config = cfg.vlm_config or tiny_vlm_config(len(tokenizer))
+            cfg.vlm_config = cfg.vlm_config or backbone_class(name).tiny_vlm_config(len(tokenizer))
         else:
             from checkpoint import load_vlm_config_and_tokenizer
             vlm_config, tokenizer = load_vlm_config_and_tokenizer(cfg.vlm_model_name)
@@ -172,40 +172,36 @@ class VLAPolicy(nn.Module):
 
     def encode(self, inputs):
         """Prefix pass: returns the per-layer K/V cache, the prefix pad mask and the router context."""
-        bb = self.backbone
-        emb, pad, flags = bb.embed_prefix(inputs["images"], inputs["lang_tokens"], inputs["lang_mask"],
-                                          inputs["state"])
-        cache, final = bb.prefix_forward(emb, pad, flags)
-        m = pad[:, :, None].to(final.dtype)  # (B, Lp, 1)
-        pooled = (final * m).sum(dim=1) / m.sum(dim=1)  # (B, D_vlm): mean over real tokens only
-        context = torch.cat([pooled, emb[:, -1]], dim=-1)  # (B, 2 D_vlm), eq. (2): emb[:, -1] is W_s s
-        return cache, pad, context
+        prefix = self.backbone.embed_prefix(inputs["images"], inputs["lang_tokens"], inputs["lang_mask"],
+                                            inputs["state"])
+        return self.backbone.prefix_forward(prefix)
 
     def route(self, context, suffix, force_expert=None):
+        """One routing decision per sample (router.Routing), or None for a dense policy."""
         if self.router is None:
             if force_expert is not None:
                 raise ValueError("force_expert needs a MoE policy (num_experts > 0)")
             return None
-        if self.config.router_sees_action:
-            context = torch.cat([context, suffix.mean(dim=1).to(context.dtype)], dim=-1)  # + pooled a_t, t
+        if self.config.router_sees_action:  # + the pooled noised chunk a_t and time t
+            context = torch.cat([context, self.backbone.action_context(suffix).to(context.dtype)], dim=-1)
         return self.router(context, force_expert)
 
     # ---- training --------------------------------------------------------------------------------
     def forward(self, batch: dict, noise: torch.Tensor | None = None, time: torch.Tensor | None = None) -> dict:
         cfg = self.config
-        inp = self.prepare(batch, train=True)
-        actions = inp["actions"]  # (B, H, D)
+        inputs = self.prepare(batch, train=True)
+        actions = inputs["actions"]  # (B, H, D)
         B = actions.shape[0]
         noise = torch.randn_like(actions) if noise is None else noise.to(actions)
         time = fm.sample_time(B, device=actions.device) if time is None else time.to(actions)
         x_t = fm.interpolate(actions, noise, time)  # (B, H, D)
         u = fm.velocity_target(actions, noise)  # (B, H, D)
-        cache, pad, context = self.encode(inp)
-        suffix = self.backbone.embed_suffix(x_t, time)  # (B, H, D_exp)
+        cache, pad, context = self.encode(inputs)
+        suffix = self.backbone.embed_suffix(x_t, time, inputs["state"])  # (B, Ls, D_exp)
         routing = self.route(context, suffix)
-        v = self.backbone.suffix_forward(suffix, cache, pad, routing[:2] if routing else None).float()
+        v = self.backbone.suffix_forward(suffix, cache, pad, routing).float()
         valid_dim = torch.arange(cfg.max_action_dim, device=v.device) < cfg.action_dim  # (D,)
-        valid = ~inp["is_pad"][:, :, None] & valid_dim  # (B, H, D)
+        valid = ~inputs["is_pad"][:, :, None] & valid_dim  # (B, H, D)
         out = {"fm_loss": fm.masked_mse(v, u, valid), "routing": routing,
                "per_element": (v - u).pow(2).detach()}  # (B, H, D), for parity checks
         zero = out["fm_loss"].new_zeros(())
@@ -223,33 +219,22 @@ class VLAPolicy(nn.Module):
         router_sees_action it fires at every step and the first step's decision is returned.
         """
         cfg = self.config
-        inp = self.prepare(batch)
-        B = inp["state"].shape[0]
-        shape = (B, cfg.chunk_size, cfg.max_action_dim)
-        noise = torch.randn(shape, device=inp["state"].device) if noise is None else noise.to(inp["state"])
+        inputs = self.prepare(batch)
+        state = inputs["state"]
+        shape = (state.shape[0], cfg.chunk_size, cfg.max_action_dim)
+        noise = torch.randn(shape, device=state.device) if noise is None else noise.to(state)
         if noise.shape != shape:
             raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {shape}")
-        cache, pad, context = self.encode(inp)
+        cache, pad, context = self.encode(inputs)
         decisions = []
 
         def velocity(x_t, t):
-            suffix = self.backbone.embed_suffix(x_t, t)
+            suffix = self.backbone.embed_suffix(x_t, t, state)
             if not decisions or cfg.router_sees_action:
                 decisions.append(self.route(context, suffix, force_expert))
-            routing = decisions[-1]
-            return self.backbone.suffix_forward(suffix, cache, pad, routing[:2] if routing else None).float()
+            return self.backbone.suffix_forward(suffix, cache, pad, decisions[-1]).float()
 
         x0 = fm.euler_sample(velocity, noise, num_steps or cfg.num_steps)  # (B, H, max_action_dim)
         actions = x0[:, :, : cfg.action_dim] * self.action_std + self.action_mean  # as lerobot: no eps out
         return actions, decisions[0]
-
-
-def config_from_dict(d: dict) -> VLAConfig:
-    """A saved config.json -> VLAConfig (tuples restored, unknown keys an error)."""
-    names = {f.name for f in fields(VLAConfig)}
-    unknown = set(d) - names
-    if unknown:
-        raise ValueError(f"config has unknown fields {sorted(unknown)}; known: {sorted(names)}")
-    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-    return VLAConfig(**d)
 

@@ -39,8 +39,8 @@ import torch.nn.functional as F
 class Routing(NamedTuple):
     indices: torch.Tensor  # (B, k) long: the chosen experts, most probable first
     weights: torch.Tensor  # (B, k): mixing weights, sum to 1 per sample
-    probs: torch.Tensor  # (B, E): full softmax, for the balancing loss and for logging
-    logits: torch.Tensor  # (B, E): pre-softmax, for the z-loss
+    probs: torch.Tensor | None = None  # (B, E): full softmax, for the balancing loss and for logging
+    logits: torch.Tensor | None = None  # (B, E): pre-softmax, for the z-loss
 
 
 class Router(nn.Module):

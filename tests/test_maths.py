@@ -117,15 +117,15 @@ def test_lora_shapes_scale_and_equation_one():
     x = torch.randn(2, 5, 12)
     base = ffn(x)  # dense path
     idx, w = torch.tensor([[1], [2]]), torch.ones(2, 1)
-    torch.testing.assert_close(ffn(x, idx, w), base)  # B = 0: experts are the base exactly
+    torch.testing.assert_close(ffn(x, Routing(idx, w)), base)  # B = 0: experts are the base exactly
     for p in (ffn.lora_B_gate, ffn.lora_B_up, ffn.lora_B_down):
         torch.nn.init.normal_(p, std=0.5)
-    out1 = ffn(x, idx, w)
+    out1 = ffn(x, Routing(idx, w))
     torch.testing.assert_close(out1[0], naive_expert_ffn(ffn, x[0], 1), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(out1[1], naive_expert_ffn(ffn, x[1], 2), atol=1e-5, rtol=1e-5)
     # top-2, eq. (1): base + sum_e w_e (FFN_e - base)
     idx2, w2 = torch.tensor([[0, 2], [1, 0]]), torch.tensor([[0.7, 0.3], [0.4, 0.6]])
-    out2 = ffn(x, idx2, w2)
+    out2 = ffn(x, Routing(idx2, w2))
     for b in range(2):
         want = base[b] + sum(w2[b, j] * (naive_expert_ffn(ffn, x[b], idx2[b, j]) - base[b]) for j in range(2))
         torch.testing.assert_close(out2[b], want, atol=1e-5, rtol=1e-5)

@@ -6,7 +6,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from backbone import attend, attention_mask, rope
+from layers import attend, attention_mask, project_qkv, rope
 from conftest import make_batch
 from policy import VLAPolicy
 
@@ -45,39 +45,38 @@ def test_zero_init_moe_reproduces_dense_exactly(batch, top_k):
 
 
 def joint_velocity(policy, batch, x_t, t, routing):
-    """The reference computation: one joint pass over [prefix; suffix] with the full cumsum mask."""
-    bb, hd = policy.backbone, policy.backbone.text_cfg["head_dim"]
+    """The reference computation: one joint pass over [prefix; suffix] with the full cumsum mask.
+
+    Built from layers.py's pieces (rope, project_qkv, attend, attention_mask): the prefix and the suffix
+    attend together, so only the mask keeps the prefix from seeing the suffix.
+    """
+    bb = policy.backbone
     inp = policy.prepare(batch)
-    emb, pad, flags = bb.embed_prefix(inp["images"], inp["lang_tokens"], inp["lang_mask"], inp["state"])
-    xs = bb.embed_suffix(x_t, t)
-    B, Lp, H = emb.shape[0], emb.shape[1], xs.shape[1]
-    pad_all = torch.cat([pad, torch.ones(B, H, dtype=torch.bool)], 1)
-    mask = attention_mask(pad_all, torch.cat([flags, torch.ones(B, H, dtype=torch.bool)], 1))  # (B, L, L)
+    prefix = bb.embed_prefix(inp["images"], inp["lang_tokens"], inp["lang_mask"], inp["state"])
+    xs = bb.embed_suffix(x_t, t, inp["state"])
+    xp, B, Lp, H = prefix.tokens, prefix.tokens.shape[0], prefix.tokens.shape[1], xs.shape[1]
+    pad_all = torch.cat([prefix.pad, torch.ones(B, H, dtype=torch.bool)], 1)
+    mask = attention_mask(pad_all, torch.cat([prefix.block_starts, torch.ones(B, H, dtype=torch.bool)], 1))  # (B, L, L)
     pos = pad_all.long().cumsum(1) - 1
     pp, ps = pos[:, :Lp], pos[:, Lp:]
-    xp = emb
     for vl, el in zip(bb.vlm.text_model.layers, bb.expert.layers):
-        va, ea = vl.self_attn, el.self_attn
-        hp, hs = vl.input_layernorm(xp), el.input_layernorm(xs)
-        qp = rope(va.q_proj(hp).view(B, Lp, -1, hd), pp, 1e4)
-        kp = rope(va.k_proj(hp).view(B, Lp, -1, hd), pp, 1e4)
-        vp = va.v_proj(hp).view(B, Lp, -1, hd)
-        if el.cross:
+        va, ea, hd = vl.self_attn, el.self_attn, el.self_attn.head_dim
+        qp, kp, vp = project_qkv(va, vl.input_layernorm(xp), pp, 1e4, hd)
+        hs = el.input_layernorm(xs)
+        if el.mode == "cross":
             op = attend(qp, kp, vp, mask[:, :Lp, :Lp])
             qs = rope(ea.q_proj(hs).view(B, H, -1, hd), ps - ps.min(1, keepdim=True).values, 1e4)
             ks = ea.k_proj(kp.flatten(2)).view(B, Lp, -1, hd)
             vs = ea.v_proj(vp.flatten(2)).view(B, Lp, -1, hd)
             os_ = attend(qs, ks, vs, mask[:, Lp:, :Lp])
         else:
-            qs = rope(ea.q_proj(hs).view(B, H, -1, hd), ps, 1e4)
-            ks = rope(ea.k_proj(hs).view(B, H, -1, hd), ps, 1e4)
-            vs = ea.v_proj(hs).view(B, H, -1, hd)
+            qs, ks, vs = project_qkv(ea, hs, ps, 1e4, hd)
             out = attend(torch.cat([qp, qs], 1), torch.cat([kp, ks], 1), torch.cat([vp, vs], 1), mask)
             op, os_ = out[:, :Lp], out[:, Lp:]
         xp = xp + va.o_proj(op)
         xp = xp + vl.mlp(vl.post_attention_layernorm(xp))
         xs = xs + ea.o_proj(os_)
-        xs = xs + el.mlp(el.post_attention_layernorm(xs), *(routing or (None, None)))
+        xs = xs + el.mlp(el.post_attention_layernorm(xs), routing)
     return bb.action_out_proj(bb.expert.norm(xs))
 
 
@@ -89,8 +88,8 @@ def test_prefix_cache_equals_joint_pass(batch):
     with torch.no_grad():
         inp = policy.prepare(batch)
         cache, pad, context = policy.encode(inp)
-        suffix = policy.backbone.embed_suffix(noise, t)
-        routing = policy.route(context, suffix)[:2]
+        suffix = policy.backbone.embed_suffix(noise, t, inp["state"])
+        routing = policy.route(context, suffix)
         two_pass = policy.backbone.suffix_forward(suffix, cache, pad, routing)
         joint = joint_velocity(policy, batch, noise, t, routing)
     assert pad.sum(1)[0] != pad.sum(1)[1]  # different instruction lengths: padding is exercised
@@ -200,7 +199,8 @@ def test_bad_checkpoints_say_what_to_change(tmp_path):
 def test_published_smolvla_shapes_give_the_published_trainable_count():
     """The smolvla preset at SmolVLM2-500M's sizes (built on the meta device: no memory, no hub)."""
     from transformers import SmolVLMConfig
-    from backbone import SmolVLABackbone, VLAConfig
+    from backbone import VLAConfig
+    from smolvla import SmolVLABackbone
     vlm = SmolVLMConfig(
         vision_config=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
                            image_size=512, patch_size=16),
@@ -268,7 +268,7 @@ def test_loads_lerobot_checkpoint_layouts(tmp_path, batch, stats_layout, compile
     torch.testing.assert_close(got, want, atol=1e-6, rtol=0)  # zero-init experts: the published policy
     sd = load_file(tmp_path / "lr" / "model.safetensors")
     save_file({**sd, "model.vlm_with_expert.extra.weight": torch.zeros(1)}, tmp_path / "lr" / "model.safetensors")
-    with pytest.raises(KeyError, match="not in backbone.LEROBOT_KEY_MAP"):
+    with pytest.raises(KeyError, match="not in smolvla.LEROBOT_KEY_MAP"):
         VLAPolicy.from_pretrained(str(tmp_path / "lr"))
 
 

@@ -50,9 +50,9 @@ def test_matches_lerobot_smolvla(reference):
     suffix_forward = policy.backbone.suffix_forward
     policy.backbone.suffix_forward = lambda *a, **k: velocities.append(suffix_forward(*a, **k)) or velocities[-1]
     with torch.no_grad():
-        emb, pad, flags = policy.backbone.embed_prefix(inp["images"], inp["lang_tokens"], inp["lang_mask"], inp["state"])
-        torch.testing.assert_close(emb, ref["prefix.embs"], atol=1e-5, rtol=1e-5)
-        cache, final = policy.backbone.prefix_forward(emb, pad, flags)
+        prefix = policy.backbone.embed_prefix(inp["images"], inp["lang_tokens"], inp["lang_mask"], inp["state"])
+        torch.testing.assert_close(prefix.tokens, ref["prefix.embs"], atol=1e-5, rtol=1e-5)
+        cache, _, _ = policy.backbone.prefix_forward(prefix)
         for i, (k, v) in enumerate(cache):
             torch.testing.assert_close(k, ref[f"prefix.kv.{i}.key"], atol=1e-5, rtol=1e-5)
             torch.testing.assert_close(v, ref[f"prefix.kv.{i}.value"], atol=1e-5, rtol=1e-5)
