@@ -192,6 +192,17 @@ def _load_ours(cls, folder: Path, meta: dict, overrides: dict):
     return policy
 
 
+def load_weights(policy, folder):
+    """Copy one of our checkpoints' tensors into a policy of the same config (train.py's resume).
+
+    A trainable-only checkpoint leaves the frozen weights as they are: the policy already holds its
+    base, so the base is not loaded a second time.
+    """
+    folder = Path(folder)
+    meta = json.loads((folder / "config.json").read_text())
+    _assign(policy, load_file(folder / "model.safetensors"), folder, allow_missing_frozen=bool(meta.get("init_from")))
+
+
 
 def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = None):
     """Write config.json, model.safetensors and tokenizer/ atomically (a temp folder, then a rename).

@@ -23,7 +23,7 @@ import shutil
 import sys
 import time
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields, make_dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,13 +32,22 @@ from tqdm import tqdm
 
 import cli
 import flow_matching as fm
+from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny
 from data import DatasetError, LeRobotDataset, resolve_dataset
+from checkpoint import load_weights
 from policy import VLAPolicy
 from router import routing_stats
 
+# The VLAConfig fields train.py sets (--num-experts 16, --lora-targets=gate,up, ...), one list: their
+# defaults and -h text are VLAConfig's, except that training defaults to the paper's E = 16.
+MODEL_OPTIONS = MOE_OPTIONS
+ModelOptions = make_dataclass(
+    "ModelOptions", [(f.name, f.type, field(default={"num_experts": 16}.get(f.name, f.default)))
+                     for f in fields(VLAConfig) if f.name in MODEL_OPTIONS], namespace={"comments_from": VLAConfig})
+
 
 @dataclass
-class TrainConfig:
+class TrainConfig(ModelOptions):
     backbone: str = "smolvla"  # preset: smolvla (starts from init_from) or smolvla-tiny (random init, CPU)
     init_from: str = "lerobot/smolvla_base"  # pretrained checkpoint (folder or hub id); "" = random init
     dataset: str = "HuggingFaceVLA/libero"  # LeRobot dataset folder or hub id (v3.0 or v2.1)
@@ -47,13 +56,6 @@ class TrainConfig:
     resume: str = ""  # a run folder to continue from its last checkpoint (its saved config is used)
     stop_at: int = 0  # stop, checkpointed, after this step (split a run across jobs); 0 = run to `steps`
     max_minutes: float = 0.0  # stop, checkpointed, after this much wall time (CPU budgets); 0 = no limit
-    num_experts: int = 16  # E; 0 = the dense baseline through the same code
-    top_k: int = 1  # experts mixed per forward pass
-    lora_rank: int = 16  # r of every expert's LoRA deltas
-    lora_alpha: float = 16.0  # LoRA scale is alpha / r
-    lb_coef: float = 0.01  # lambda_LB on the Switch balancing loss
-    z_coef: float = 0.0  # router z-loss weight
-    router_sees_action: bool = False  # router also sees the pooled noised chunk and flow time
     train: str = "expert"  # what is trained: expert | lora | all (see the docstring)
     steps: int = 20000  # optimiser steps (paper: 20K)
     batch_size: int = 32  # samples per GPU per micro-step
@@ -76,8 +78,9 @@ class TrainConfig:
 
 
 RESUME_OVERRIDES = ("stop_at", "max_minutes", "num_workers", "device", "log_every", "val_every", "save_every")
-PRESETS = {"smolvla": {}, "smolvla-tiny": {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-4,
-                                           "num_workers": 0, "threads": 1, "log_every": 5, "val_every": 50, "save_every": 100}}
+# training defaults for the CPU-sized presets (backbone.is_tiny: random init, no hub); others keep the above
+TINY_DEFAULTS = {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-4, "num_workers": 0, "threads": 1,
+                 "log_every": 5, "val_every": 50, "save_every": 100}
 
 
 def get_lr(step: int, c: TrainConfig) -> float:
@@ -116,8 +119,7 @@ class BatchStream(torch.utils.data.Sampler):
 
 def build(c: TrainConfig, feats: dict) -> VLAPolicy:
     dims = dict(state_dim=feats["observation.state"]["shape"][0], action_dim=feats["action"]["shape"][0])
-    moe = dict(num_experts=c.num_experts, top_k=c.top_k, lora_rank=c.lora_rank, lora_alpha=c.lora_alpha,
-               lb_coef=c.lb_coef, z_coef=c.z_coef, router_sees_action=c.router_sees_action, **dims)
+    moe = {**{k: getattr(c, k) for k in MODEL_OPTIONS}, **dims}
     if c.init_from:
         policy = VLAPolicy.from_pretrained(c.init_from, **moe)
     else:
@@ -158,7 +160,7 @@ def validate(model, val_loader, c, device, amp):
     for i, batch in zip(range(c.val_batches), val_loader):
         B, H = batch["action"].shape[:2]
         noise = torch.randn(B, H, model.config.max_action_dim, generator=g)
-        t = torch.rand(B, generator=g) * 0.999 + 0.001
+        t = fm.sample_time(B, generator=g)  # (B,) the training distribution, Beta(1.5, 1) * 0.999 + 0.001
         with amp:
             losses.append(model(batch, noise.to(device), t.to(device))["fm_loss"].item())
     model.train()
@@ -166,7 +168,7 @@ def validate(model, val_loader, c, device, amp):
 
 
 def main(argv):
-    c = cli.parse(TrainConfig, argv, presets=PRESETS, doc=__doc__)
+    c = cli.parse(TrainConfig, argv, presets={n: TINY_DEFAULTS if is_tiny(n) else {} for n in PRESETS}, doc=__doc__)
     if c.resume:
         run = Path(c.resume)
         ckpt = run / "ckpt" if (run / "ckpt").is_dir() else run / "ckpt.old"  # killed mid-swap: the older one
@@ -215,8 +217,7 @@ def main(argv):
     gen = torch.Generator().manual_seed(c.seed + 1)  # noise and flow time, independent of the loaders
     start = 0
     if c.resume:
-        ck = VLAPolicy.from_pretrained(str(ckpt))
-        policy.load_state_dict(ck.state_dict())
+        load_weights(policy, ckpt)  # what training changed; build() already loaded the base (init_from) once
         opt.load_state_dict(state["optimizer"])
         gen.set_state(state["noise_rng"])
         torch.set_rng_state(state["torch_rng"])
