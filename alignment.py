@@ -151,27 +151,6 @@ class AlignConfig:
     device: str = "auto"  # auto = cuda > mps > cpu
 
 
-def pick_device(name):
-    import torch
-
-    if name != "auto":
-        return torch.device(name)
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    return torch.device("mps") if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available() else torch.device("cpu")
-
-
-def load_policy(spec, num_experts, top_k, ds, device):
-    from policy import VLAPolicy
-
-    if os.path.isdir(spec) or "/" in spec:
-        policy = VLAPolicy.from_pretrained(spec)
-    else:  # a preset: random init, normalised with the dataset's own stats
-        policy = VLAPolicy.from_preset(spec, num_experts=num_experts, top_k=top_k)
-        policy.set_normalization(ds.stats)
-    return policy.to(device).eval()
-
-
 def chunk_rows(ds, n_action_steps, max_chunks):
     """Dataset positions of the frames where a chunk starts: frame_index % n_action_steps == 0."""
     frame = ds.column("frame_index")
@@ -224,13 +203,13 @@ def rollout_pairs(path):
 def align(cfg):
     from data import LeRobotDataset
 
-    device = pick_device(cfg.device)
+    device = cli.pick_device(cfg.device)
     ds_all = LeRobotDataset(cfg.dataset)
     names = ds_all.info.get("skill_names")
     if names is None or "skill" not in ds_all.columns:
         raise SystemExit(f"{cfg.dataset} has no skill labels (a 'skill' column and info.json 'skill_names'); "
                          "make one with demos.py")
-    policy = load_policy(cfg.policy, cfg.num_experts, cfg.top_k, ds_all, device)
+    policy = cli.load_policy(cfg.policy, device, cfg.num_experts, cfg.top_k, ds_all.stats)
     ds_all.chunk_size = policy.config.chunk_size
     ds = ds_all if cfg.val_fraction >= 1 else ds_all.split(cfg.val_fraction, seed=cfg.split_seed)[1]
     if ds is None:
@@ -261,7 +240,7 @@ def align(cfg):
         print("the policy is dense (no router): scoring k-means of its router-input features instead")
         report["features_kmeans"] = scores(kmeans(feats, k, cfg.seed), skills, k, S)
     if cfg.dense:
-        dense = load_policy(cfg.dense, 0, 1, ds_all, device)
+        dense = cli.load_policy(cfg.dense, device, 0, 1, ds_all.stats)
         _, dfeats, _ = teacher_forced(dense, ds, positions, cfg.batch_size, cfg.seed, device)
         report["dense_kmeans"] = scores(kmeans(dfeats, k, cfg.seed), skills, k, S)
     if cfg.results:

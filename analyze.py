@@ -33,6 +33,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import cli
+import libero_env as le
 
 
 @dataclass
@@ -137,8 +138,8 @@ def plot_frequency(freq, tasks, decisions, path, title):
 
 
 def expert_color(e):
-    """The GIFs' colours (libero_env.expert_color): tab20's 10 dark hues for E0-E9, then its light ones."""
-    return "0.5" if e is None else matplotlib.colormaps["tab20"]((2 * e) % 20 + (e // 10) % 2)
+    """The GIFs' colour of expert e (libero_env.expert_color), as matplotlib's 0-1 RGB."""
+    return tuple(c / 255 for c in le.expert_color(e))
 
 
 def ranges(ids: list) -> str:

@@ -10,6 +10,7 @@ Unknown keys are errors; every override is printed; `-h` lists every field with 
 import ast
 import dataclasses
 import inspect
+import os
 import re
 import sys
 
@@ -119,3 +120,31 @@ def parse_ids(spec: str, n: int | None = None) -> list[int]:
     if n is not None and any(i < 0 or i >= n for i in ids):
         raise SystemExit(f"ids {sorted(ids)} out of range: this suite has tasks 0..{n - 1}")
     return sorted(ids)
+
+
+def pick_device(name: str = "auto") -> str:
+    """ "auto" = cuda (this process's LOCAL_RANK under torchrun) > mps > cpu; any other name as given."""
+    import torch
+
+    if name != "auto":
+        return name
+    if torch.cuda.is_available():
+        return f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+    return "mps" if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available() else "cpu"
+
+
+def load_policy(spec: str, device: str, num_experts: int = 0, top_k: int = 1, stats: dict | None = None):
+    """--policy: a checkpoint (folder or hub id), or a preset name (RANDOM weights: smoke tests only;
+    normalised with `stats`, or identity when None) -> the policy on `device`, in eval mode."""
+    from backbone import PRESETS
+    from policy import VLAPolicy
+
+    if spec in PRESETS:
+        print(f"--policy={spec} is a preset: RANDOM weights, {'the dataset' if stats else 'identity'} "
+              f"normalisation (smoke test only)")
+        policy = VLAPolicy.from_preset(spec, num_experts=num_experts, top_k=top_k)
+        if stats is not None:
+            policy.set_normalization(stats)
+    else:
+        policy = VLAPolicy.from_pretrained(spec)
+    return policy.to(device).eval()

@@ -73,19 +73,6 @@ class DemoConfig:
     render: bool = True  # false: run the expert only (no cameras, no dataset) to measure its success rate
 
 
-def parse_ids(spec, n):
-    """ "all" | "3" | "0,3" | "2-5" (inclusive) -> sorted task ids below n."""
-    if spec == "all":
-        return list(range(n))
-    ids = set()
-    for part in filter(None, spec.split(",")):
-        lo, _, hi = part.partition("-")
-        ids.update(range(int(lo), int(hi or lo) + 1))
-    if any(i < 0 or i >= n for i in ids):
-        raise SystemExit(f"task ids {sorted(ids)} out of range: the suite has tasks 0..{n - 1}")
-    return sorted(ids)
-
-
 def episode_seed(cfg, suite, task_id, attempt):
     return cfg.seed + 100_000 * SUITES.index(suite) + 10_000 + 1000 * task_id + attempt
 
@@ -315,7 +302,7 @@ def main(argv):
     unknown = [s for s in cfg.suites if s not in SUITES]
     if unknown:
         raise SystemExit(f"unknown suites {unknown}; choose from {SUITES}")
-    keys = [(s, t) for s in cfg.suites for t in parse_ids(cfg.tasks, le.get_suite(s).get_num_tasks())]
+    keys = [(s, t) for s in cfg.suites for t in cli.parse_ids(cfg.tasks, le.get_suite(s).get_num_tasks())]
     staging = cfg.out.rstrip("/") + ("_staging" if cfg.render else "_rates")  # rates: outcomes only
     os.makedirs(staging, exist_ok=True)
     t0 = time.time()

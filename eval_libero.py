@@ -85,16 +85,9 @@ def package_versions() -> dict:
 
 
 def load_policy(cfg: EvalConfig, device: str):
-    from backbone import PRESETS
-    from policy import VLAPolicy
-
-    if cfg.policy in PRESETS:
-        print(f"--policy={cfg.policy} is a preset: RANDOM weights, identity normalisation (smoke test only)")
-        policy = VLAPolicy.from_preset(cfg.policy, num_experts=cfg.num_experts, top_k=cfg.top_k)
-    else:
-        policy = VLAPolicy.from_pretrained(cfg.policy)
+    policy = cli.load_policy(cfg.policy, device, cfg.num_experts, cfg.top_k)
     check_fits_libero(policy.config, cfg.policy)
-    return policy.to(device).eval()
+    return policy
 
 
 def check_fits_libero(pc, name: str):
@@ -208,14 +201,6 @@ def protocol(cfg: EvalConfig, policy, max_steps: int, tasks: list) -> dict:
             "chunk_size": pc.chunk_size}
 
 
-def pick_device(name: str) -> str:
-    if name != "auto":
-        return name
-    if torch.cuda.is_available():
-        return "cuda"
-    return "mps" if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available() else "cpu"
-
-
 def evaluate(cfg: EvalConfig) -> str:
     """Run the evaluation cfg describes; returns the results path."""
     if cfg.suite not in le.SUITE_MAX_STEPS:
@@ -226,7 +211,7 @@ def evaluate(cfg: EvalConfig) -> str:
         raise SystemExit(f"--trials={cfg.trials}: each task has 50 fixed init states, so 1..50 trials")
     if cfg.force_expert >= 0 and not cfg.force_chunks:
         raise SystemExit("--force-expert needs --force-chunks (e.g. --force-chunks=4-6)")
-    device = pick_device(cfg.device)
+    device = cli.pick_device(cfg.device)
     policy = load_policy(cfg, device)
     if not 1 <= cfg.n_action_steps <= policy.config.chunk_size:
         raise SystemExit(f"--n-action-steps must be in 1..{policy.config.chunk_size} (the chunk size)")
@@ -297,7 +282,7 @@ def bench_workers(cfg: EvalConfig, counts: list[int]) -> list[dict]:
     early). Each worker's first episode builds its env (~15 s, not what we measure); the window runs
     from the first start to the last end of the other n episodes. Env steps = settle + policy steps.
     """
-    device = pick_device(cfg.device)
+    device = cli.pick_device(cfg.device)
     policy = load_policy(cfg, device)
     task = le.get_suite(cfg.suite).get_task(0).language
     rows = []

@@ -186,11 +186,7 @@ def main(argv):
     rank, world = (int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])) if ddp else (0, 1)
     if ddp:
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    if c.device == "auto":
-        device = (f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available()
-                  else "mps" if torch.backends.mps.is_available() else "cpu")
-    else:
-        device = c.device
+    device = cli.pick_device(c.device)
     if device.startswith("cuda"):
         torch.cuda.set_device(device)
     # bf16 autocast on CUDA (weights stay fp32 for the optimiser); fp32 elsewhere, where bf16 is slow/unsupported
