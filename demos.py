@@ -273,7 +273,7 @@ def report(cfg, keys, staging, wall_run):
 
 def assemble(cfg, keys, staging, summary):
     """Write the dataset from the staged successes: up to cfg.episodes per task, in task order."""
-    from data import write_dataset
+    from dataset_writer import write_dataset
     from expert import SKILLS
 
     files = []

@@ -51,7 +51,7 @@ def test_kmeans_separates_clusters():
 def test_align_runs_the_router_on_a_demo_dataset(tmp_path):
     """Teacher-forced routing of smolvla-tiny (random init) on 2 synthetic episodes: the plumbing."""
     pytest.importorskip("policy")
-    from data import write_dataset
+    from dataset_writer import write_dataset
 
     rng = np.random.default_rng(0)
     T = 12

@@ -14,7 +14,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import data  # noqa: E402
-from data import DatasetError, LeRobotDataset, split_episodes, write_dataset  # noqa: E402
+import dataset_writer  # noqa: E402
+from data import DatasetError, LeRobotDataset, split_episodes  # noqa: E402
+from dataset_writer import write_dataset  # noqa: E402
 
 CAMS = ("observation.images.image", "observation.images.image2")
 
@@ -43,7 +45,7 @@ def write_v21(root: Path, episodes, fps=20) -> Path:
             if k == "task":
                 continue
             if v.ndim == 4:
-                cols[k] = pa.array([{"bytes": data._png_bytes(f), "path": f"frame_{i:06d}.png"} for i, f in enumerate(v)],
+                cols[k] = pa.array([{"bytes": dataset_writer._png_bytes(f), "path": f"frame_{i:06d}.png"} for i, f in enumerate(v)],
                                    type=data.IMAGE_TYPE)
                 feats[k] = {"dtype": "image", "shape": list(v.shape[1:]), "names": ["height", "width", "channel"]}
             elif v.ndim == 2:
