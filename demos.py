@@ -1,7 +1,7 @@
 """Scripted LIBERO demonstrations with a skill label on every frame -> a LeRobot v3.0 dataset.
 
 The LIBERO datasets live on the hub; this records our own, in the real simulator, with the scripted
-expert of expert.py, exactly as the datasets were recorded (libero_env.py holds the conventions):
+expert of scripted_expert.py, exactly as the datasets were recorded (libero_env.py holds the conventions):
 two 256x256 cameras rotated 180 degrees, the 8-d state, 7-d delta-EEF actions at 20 Hz, the instruction,
 plus a per-frame integer column "skill" whose names are in meta/info.json ("skill_names").
 
@@ -36,7 +36,7 @@ Disk: ~11 MB per episode in the dataset (PNG), ~24 MB per staged .npz (delete <o
 dataset is final, if space is short).
 Expert success per task (10 fresh placements each, --render=false): libero_object 10/10 tasks at 100%;
 libero_spatial 100% but task 4 (bowl in the drawer) 60% and task 6 90%; libero_goal and libero_10: see
-expert.py's docstring.
+scripted_expert.py's docstring.
 """
 
 import dataclasses
@@ -88,13 +88,13 @@ def record_episode(env, seed, max_steps, noise, render=True):
     The episode dict holds per-frame arrays in dataset form: frame t is the observation before action t.
     """
     import libero_env as le
-    from expert import Expert, Unsupported
+    from scripted_expert import ScriptedExpert, Unsupported
 
     t0, c0 = time.time(), time.process_time()  # wall and CPU (all threads, Mesa's included) seconds
     le.set_cameras_enabled(env, False)  # the expert needs no pixels
     le.reset_to_init_state(env, None, seed=seed)  # a fresh placement sampled from the BDDL regions
     raw = le.settle(env)
-    expert = Expert(env, np.random.default_rng(seed), noise=noise)
+    expert = ScriptedExpert(env, np.random.default_rng(seed), noise=noise)
     sim_states, states, actions, skills, first_success = [], [], [], [], None
     plan = expert.plan(raw)
     try:
@@ -274,7 +274,7 @@ def report(cfg, keys, staging, wall_run):
 def assemble(cfg, keys, staging, summary):
     """Write the dataset from the staged successes: up to cfg.episodes per task, in task order."""
     from dataset_writer import write_dataset
-    from expert import SKILLS
+    from scripted_expert import SKILLS
 
     files = []
     for suite, task_id in keys:
@@ -290,7 +290,7 @@ def assemble(cfg, keys, staging, summary):
 
     sources = [f.stem for f in files]  # episode i of the dataset came from sources[i]
     write_dataset(cfg.out, episodes(), fps=20, robot_type="panda", overwrite=True, extra_info={
-        "skill_names": list(SKILLS), "source": "scripted expert (expert.py, demos.py), fresh placements",
+        "skill_names": list(SKILLS), "source": "scripted expert (scripted_expert.py, demos.py), fresh placements",
         "episode_sources": sources, "expert_success_rate": {f"{r['suite']}/{r['task']}": r["success_rate"] for r in summary["tasks"]}})
     print(f"wrote {len(files)} episodes to {cfg.out}")
 

@@ -1,4 +1,4 @@
-"""demos.py + expert.py + scene.py: one real scripted demonstration of a libero_object task, read back through
+"""demos.py + scripted_expert.py + scene.py: one real scripted demonstration of a libero_object task, read back through
 data.py with its skill labels, and the resumable staging. One env build and one ~120-step episode,
 rendered at 64x64 to keep the test short (~40 s here)."""
 
@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("libero.libero")
 import demos  # noqa: E402
-from expert import SKILLS  # noqa: E402
+from scripted_expert import SKILLS  # noqa: E402
 from scene import hand_cost, wrap_yaw  # noqa: E402
 
 

@@ -52,7 +52,7 @@ class Unsupported(Exception):
     """The goal needs a primitive this expert does not have (the task is skipped, with this reason)."""
 
 
-class Expert:
+class ScriptedExpert:
     """Scripted expert for one episode. `plan(obs)` is a generator of (skill id, action (7,)); send it the
     env's raw observation after each step. rng draws the waypoint noise (std `noise` metres) and the
     free choices (approach and lift heights), so two seeds give two different demonstrations."""
