@@ -33,8 +33,8 @@ from tqdm import tqdm
 import cli
 import flow_matching as fm
 from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny
-from data import DatasetError, LeRobotDataset, resolve_dataset
 from checkpoint import load_weights
+from data import DatasetError, LeRobotDataset, resolve_dataset
 from policy import VLAPolicy
 from router import routing_stats
 
