@@ -98,7 +98,7 @@ class SmolVLABackbone(nn.Module):
         self.action_context_dim = expert_width
 
     # ---- prefix: images, language, state -> per-layer K/V ---------------------------------------
-    def vision_features(self, img):
+    def vision_features(self, image):
         """SigLIP on a full (unpadded) image: (B, 3, S, S) -> (B, (S/patch)^2, D_vis).
 
         We add the position embeddings ourselves: patch i has position i. transformers >= 4.5x's
@@ -106,7 +106,7 @@ class SmolVLABackbone(nn.Module):
         0, which is not what the published SmolVLA weights were trained with (transformers 4.51).
         """
         vision = self.vlm.vision_model
-        x = vision.embeddings.patch_embedding(img.to(vision.embeddings.patch_embedding.weight.dtype))  # (B, D, n, n)
+        x = vision.embeddings.patch_embedding(image.to(vision.embeddings.patch_embedding.weight.dtype))  # (B, D, n, n)
         x = x.flatten(2).transpose(1, 2)  # (B, n*n, D_vis)
         x = x + vision.embeddings.position_embedding(torch.arange(x.shape[1], device=x.device))[None]
         return vision.post_layernorm(vision.encoder(inputs_embeds=x).last_hidden_state)
@@ -114,17 +114,17 @@ class SmolVLABackbone(nn.Module):
     def embed_prefix(self, images, lang_tokens, lang_mask, state) -> Prefix:
         """images: list of (B, 3, S, S) in [-1, 1]; lang (B, Lt); state (B, 32) -> Prefix, state token last."""
         embs, pads = [], []
-        for img in images:
-            tok = self.vlm.connector(self.vision_features(img))  # (B, n_img, D_vlm)
-            embs.append(tok * math.sqrt(tok.shape[-1]))
-            pads.append(torch.ones(tok.shape[:2], dtype=torch.bool, device=tok.device))
+        for image in images:
+            image_tokens = self.vlm.connector(self.vision_features(image))  # (B, n_img, D_vlm)
+            embs.append(image_tokens * math.sqrt(image_tokens.shape[-1]))
+            pads.append(torch.ones(image_tokens.shape[:2], dtype=torch.bool, device=image_tokens.device))
         lang = self.vlm.text_model.embed_tokens(lang_tokens)  # (B, Lt, D_vlm)
         embs.append(lang * math.sqrt(lang.shape[-1]))
         pads.append(lang_mask.bool())
         state_token = self.state_proj(state)  # (B, D_vlm), not scaled
         embs.append(state_token[:, None])
         pads.append(torch.ones_like(pads[-1][:, :1]))
-        tokens = torch.cat([e.to(embs[-1].dtype) for e in embs], dim=1)  # (B, Lp, D_vlm)
+        tokens = torch.cat([emb.to(embs[-1].dtype) for emb in embs], dim=1)  # (B, Lp, D_vlm)
         pad = torch.cat(pads, dim=1)  # (B, Lp)
         block_starts = torch.zeros_like(pad)
         block_starts[:, -1] = True  # state starts a new block: image/lang 0, state 1
