@@ -81,7 +81,8 @@ def prefix_layer(layer: nn.Module, x, positions, mask, rope_base: float, head_di
 
 
 class Attention(nn.Module):
-    """The action expert's projections; kv_in is its width (joint) or the VLM's K/V width (cross)."""
+    """The action expert's projections (the maths: project_qkv, ExpertLayer.forward); kv_in is the expert
+    width (joint) or the VLM's K/V width (cross)."""
 
     def __init__(self, hidden, heads, kv_heads, head_dim, kv_in):
         super().__init__()
