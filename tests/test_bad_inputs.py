@@ -6,7 +6,6 @@ run as here, chmod cannot make a folder read-only, so that case is checked by ha
 
 import json
 
-import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
@@ -17,7 +16,8 @@ import eval_libero as ev
 import train
 from checkpoint import save_policy
 from conftest import make_batch
-from data import DatasetError, LeRobotDataset, write_dataset
+from data import DatasetError, LeRobotDataset
+from dataset_writer import write_dataset
 from policy import VLAPolicy
 from test_data import make_episodes
 
