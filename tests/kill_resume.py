@@ -48,8 +48,12 @@ def launch(run: Path, dataset: Path, steps: int) -> subprocess.Popen:
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def moment_reached(kind: str, run: Path, t: float, at: float, step0) -> bool:
-    names = {p.name for p in run.iterdir()} if run.is_dir() else set()
+def folder_names(run: Path) -> set:
+    return {p.name for p in run.iterdir()} if run.is_dir() else set()
+
+
+def moment_reached(kind: str, run: Path, t: float, at: float, step0, before: set) -> bool:
+    names = folder_names(run) - before  # a killed save's leftovers are not this run's save
     if kind in ("startup", "random"):
         return t >= at
     if kind == "mid-step":
@@ -67,9 +71,10 @@ def kill_at(kind: str, run: Path, dataset: Path, steps: int, rng: random.Random,
     """Start (or resume) the run, kill -9 it at the moment `kind`; -> what happened."""
     step0, log0 = saved_step(run), (run / "log.jsonl").stat().st_size if (run / "log.jsonl").is_file() else 0
     at = {"startup": rng.uniform(0, 2.0), "random": rng.uniform(0, horizon), "mid-step": log0}.get(kind, 0)
+    before = folder_names(run)
     p, t0 = launch(run, dataset, steps), time.time()
     while p.poll() is None:
-        reached = moment_reached(kind, run, time.time() - t0, at, step0)
+        reached = moment_reached(kind, run, time.time() - t0, at, step0, before)
         # the renames of a swap take microseconds: a poll can miss them; then kill two saves on
         missed = not reached and (saved_step(run) or 0) >= (step0 or 0) + 2
         if reached or missed:
