@@ -1,0 +1,304 @@
+"""pi0's network: PaliGemma (SigLIP + projector + Gemma-2B) and a Gemma-300M-style action expert.
+
+    images --> SigLIP So400m/14 --> multi_modal_projector ------------------.   (unscaled)
+    instruction "<bos> ... \\n" --> embed_tokens * sqrt(D_vlm) ------------+--> prefix (B, Lp, D_vlm)
+    prefix pass (once per chunk): 18 Gemma-2B layers, our attention,      |    flags all 0
+        keep (K, V) per layer -------------------------------------------+--> cache
+        final norm -> masked mean pool --.
+    state (padded to 32) --> state_proj (W_s) --+--> router context c = [pool || W_s s]  (D_vlm + D_exp)
+                                         |
+    x_t, t --> action_in_proj, sin/cos(t) --> action_time_mlp --> H action tokens
+    suffix = [W_s s ; action tokens]  (B, 1 + H, D_exp), flags [1, 1, 0, ..., 0]
+    suffix pass (each Euler step): 18 expert layers, layer l attends to [cache[l] ; its own k, v]
+        FFN: lora_moe.LoRAMoEFFN (GeGLU) with the one routing decision of this forward pass
+    ---> expert.norm ---> action_out_proj (action tokens only) ---> velocity v (B, H, 32)
+
+Conventions (pi0's as lerobot 0.3.2 runs it, which its published weights were trained with):
+- Attention mask, big_vision's cumsum rule (backbone.attention_mask): cumsum of the flags is 0 on the
+  prefix, 1 on the state, 2 on every action token. So the prefix is bidirectional and never sees the
+  suffix, the state token sees the prefix and itself, and actions see everything and each other
+  (bidirectional, unlike SmolVLA's causal actions). The prefix cache is therefore exact.
+- Joint attention in EVERY layer: the expert's queries attend to [prefix K/V of that VLM layer ; suffix
+  K/V]; both stacks share heads and head_dim (8 x 256, one KV head), scale 1/sqrt(256), fp32 softmax.
+- Positions p = cumsum(pad) - 1 over [prefix ; suffix]; RoPE base 10000 on queries and keys.
+- Gemma blocks: RMSNorm x * rsqrt(mean(x^2) + 1e-6) * (1 + w), GeGLU FFN down(gelu_tanh(gate x) * up x).
+- Images are NOT rescaled after the projector: transformers' get_image_features divides by sqrt(D_vlm)
+  and lerobot multiplies back; GemmaModel.forward would multiply every input by sqrt(D_vlm). So we
+  drive the vision tower, projector, embed_tokens, layers[i] and norm ourselves.
+"""
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from transformers import GemmaConfig, PaliGemmaConfig
+from transformers.models.gemma.modeling_gemma import GemmaModel, GemmaRMSNorm
+from transformers.models.paligemma.modeling_paligemma import PaliGemmaMultiModalProjector
+from transformers.models.siglip.modeling_siglip import SiglipVisionModel
+
+from backbone import attend, attention_mask, rope, time_embedding
+from lora_moe import LoRAMoEFFN
+
+PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # the tokenizer pi0 was trained with (<bos> prepended)
+GELU_TANH = "gelu_pytorch_tanh"
+
+
+def gemma(**kw) -> dict:
+    """A Gemma config dict with the activation set explicitly (transformers' default moved over time)."""
+    return dict(model_type="gemma", rms_norm_eps=1e-6, hidden_act=GELU_TANH, hidden_activation=GELU_TANH, **kw)
+
+
+def vlm_config(text: dict, vision: dict, expert: dict) -> dict:
+    """{"paligemma": PaliGemmaConfig dict, "expert": GemmaConfig dict}: what VLAConfig.vlm_config holds."""
+    pg = PaliGemmaConfig(text_config=text, vision_config=vision, projection_dim=text["hidden_size"],
+                         hidden_size=text["hidden_size"], vocab_size=text["vocab_size"])
+    return {"paligemma": pg.to_dict(), "expert": GemmaConfig(**expert).to_dict()}
+
+
+def published_vlm_config() -> dict:
+    """The sizes lerobot 0.3.x hard-codes for pi0 (they are not in its config.json)."""
+    return vlm_config(
+        text=gemma(hidden_size=2048, intermediate_size=16384, num_hidden_layers=18, num_attention_heads=8,
+                   num_key_value_heads=1, head_dim=256, vocab_size=257152),  # Gemma-2B
+        vision=dict(model_type="siglip_vision_model", hidden_size=1152, intermediate_size=4304, num_hidden_layers=27,
+                    num_attention_heads=16, image_size=224, patch_size=14, vision_use_head=False),  # So400m/14
+        expert=gemma(hidden_size=1024, intermediate_size=4096, num_hidden_layers=18, num_attention_heads=8,
+                     num_key_value_heads=1, head_dim=256, vocab_size=257152))  # Gemma-300M
+
+
+def tiny_vlm_config(vocab_size: int) -> dict:
+    """pi0 at CPU size, the same structure: 2 layers, 4 query heads / 1 KV head of 16, 16 patches per image."""
+    return vlm_config(
+        text=gemma(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
+                   num_key_value_heads=1, head_dim=16, vocab_size=vocab_size),
+        vision=dict(model_type="siglip_vision_model", hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                    num_attention_heads=2, image_size=32, patch_size=8, vision_use_head=False),
+        expert=gemma(hidden_size=48, intermediate_size=96, num_hidden_layers=2, num_attention_heads=4,
+                     num_key_value_heads=1, head_dim=16, vocab_size=vocab_size))
+
+
+def byte_tokenizer_with_bos():
+    """pi0-tiny's offline tokenizer: 256 byte tokens after <pad> 0, <eos> 1, <bos> 2, and <bos> prepended
+    as PaliGemma's tokenizer does."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors
+    from transformers import PreTrainedTokenizerFast
+
+    vocab = {"<pad>": 0, "<eos>": 1, "<bos>": 2}
+    vocab.update({ch: 3 + i for i, ch in enumerate(sorted(pre_tokenizers.ByteLevel.alphabet()))})
+    tok = Tokenizer(models.BPE(vocab=vocab, merges=[]))
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.decoder = decoders.ByteLevel()
+    tok.post_processor = processors.TemplateProcessing(single="<bos> $A", special_tokens=[("<bos>", 2)])
+    return PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="<eos>", bos_token="<bos>")
+
+
+class GeGLU(LoRAMoEFFN):
+    act = staticmethod(lambda x: F.gelu(x, approximate="tanh"))
+
+
+class ExpertAttention(nn.Module):
+    def __init__(self, hidden, heads, kv_heads, head_dim):
+        super().__init__()
+        self.q_proj = nn.Linear(hidden, heads * head_dim, bias=False)
+        self.k_proj = nn.Linear(hidden, kv_heads * head_dim, bias=False)
+        self.v_proj = nn.Linear(hidden, kv_heads * head_dim, bias=False)
+        self.o_proj = nn.Linear(heads * head_dim, hidden, bias=False)
+
+
+class ExpertLayer(nn.Module):
+    """A Gemma block whose FFN is the LoRA-MoE FFN; names match lerobot's `gemma_expert.model.layers.N`."""
+
+    def __init__(self, cfg, ex: dict):
+        super().__init__()
+        self.self_attn = ExpertAttention(ex["hidden_size"], ex["num_attention_heads"], ex["num_key_value_heads"],
+                                         ex["head_dim"])
+        self.mlp = GeGLU(ex["hidden_size"], ex["intermediate_size"], cfg.num_experts, cfg.lora_rank,
+                         cfg.lora_alpha, cfg.lora_targets)
+        self.input_layernorm = GemmaRMSNorm(ex["hidden_size"], eps=ex["rms_norm_eps"])
+        self.post_attention_layernorm = GemmaRMSNorm(ex["hidden_size"], eps=ex["rms_norm_eps"])
+
+
+def qkv(attn, h, pos, head_dim, base):
+    """Queries, keys (both after RoPE) and values of one layer: h (B, L, D) -> 3 x (B, L, heads, d)."""
+    B, L, _ = h.shape
+    q = rope(attn.q_proj(h).view(B, L, -1, head_dim), pos, base)
+    k = rope(attn.k_proj(h).view(B, L, -1, head_dim), pos, base)
+    return q, k, attn.v_proj(h).view(B, L, -1, head_dim)
+
+
+class Pi0Backbone(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = cfg
+        pg = PaliGemmaConfig(**cfg.vlm_config["paligemma"])
+        ex = GemmaConfig(**cfg.vlm_config["expert"]).to_dict()
+        text = pg.text_config.to_dict()
+        if (text["num_hidden_layers"], text["num_attention_heads"], text["num_key_value_heads"], text["head_dim"]) != (
+                ex["num_hidden_layers"], ex["num_attention_heads"], ex["num_key_value_heads"], ex["head_dim"]):
+            raise ValueError("pi0's expert must match the VLM in layers, heads, KV heads and head_dim (joint "
+                             f"attention concatenates them); got VLM {text} and expert {ex}")
+        if pg.vision_config.image_size != cfg.image_size:
+            raise ValueError(f"image_size={cfg.image_size} but the vision tower expects {pg.vision_config.image_size}")
+        self.text_cfg, self.head_dim = text, text["head_dim"]
+        self.vlm = nn.Module()  # the three PaliGemma parts pi0 uses (its lm_head is tied to embed_tokens)
+        self.vlm.vision_tower = SiglipVisionModel(pg.vision_config)
+        self.vlm.multi_modal_projector = PaliGemmaMultiModalProjector(pg)
+        self.vlm.language_model = GemmaModel(pg.text_config)  # embed_tokens, layers, norm; forward unused
+        self.expert = nn.Module()
+        self.expert.layers = nn.ModuleList(ExpertLayer(cfg, ex) for _ in range(ex["num_hidden_layers"]))
+        self.expert.norm = GemmaRMSNorm(ex["hidden_size"], eps=ex["rms_norm_eps"])
+        d_vlm, d_exp = text["hidden_size"], ex["hidden_size"]
+        self.state_proj = nn.Linear(cfg.max_state_dim, d_exp)  # W_s: the first suffix token, and the router's
+        self.action_in_proj = nn.Linear(cfg.max_action_dim, d_exp)
+        self.action_time_mlp_in = nn.Linear(2 * d_exp, d_exp)
+        self.action_time_mlp_out = nn.Linear(d_exp, d_exp)
+        self.action_out_proj = nn.Linear(d_exp, cfg.max_action_dim)
+        self.d_vlm, self.d_exp = d_vlm, d_exp
+        self.context_dim = d_vlm + d_exp  # router input [MeanPool(final prefix) || W_s s]
+
+    # ---- prefix: images, language -> per-layer K/V ----------------------------------------------
+    def embed_prefix(self, images, lang_tokens, lang_mask, state):
+        """images: list of (B, 3, S, S) in [-1, 1]; lang (B, Lt); state (B, 32) -> (emb, pad, flags, W_s s)."""
+        embs, pads = [], []
+        for img in images:
+            feats = self.vlm.vision_tower(pixel_values=img.to(self.state_proj.weight.dtype)).last_hidden_state
+            embs.append(self.vlm.multi_modal_projector(feats))  # (B, n_img, D_vlm), not scaled (see docstring)
+            pads.append(torch.ones(feats.shape[:2], dtype=torch.bool, device=feats.device))
+        lang = self.vlm.language_model.embed_tokens(lang_tokens)  # (B, Lt, D_vlm)
+        embs.append(lang * math.sqrt(lang.shape[-1]))
+        pads.append(lang_mask.bool())
+        emb = torch.cat([e.to(lang.dtype) for e in embs], dim=1)  # (B, Lp, D_vlm)
+        pad = torch.cat(pads, dim=1)  # (B, Lp)
+        return emb, pad, torch.zeros_like(pad), self.state_proj(state)  # flags 0: one bidirectional block
+
+    def prefix_forward(self, prefix):
+        """The Gemma-2B layers over the prefix -> (per-layer (K, V) cache, pad, router context)."""
+        x, pad, flags, state_emb = prefix
+        mask = attention_mask(pad, flags)  # (B, Lp, Lp)
+        pos = pad.long().cumsum(dim=1) - 1  # (B, Lp)
+        cache = []
+        for layer in self.vlm.language_model.layers:
+            q, k, v = qkv(layer.self_attn, layer.input_layernorm(x), pos, self.head_dim, self.cfg.rope_base)
+            cache.append((k, v))  # (B, Lp, Hkv, d): keys after RoPE, as the suffix uses them
+            x = x + layer.self_attn.o_proj(attend(q, k, v, mask).to(x.dtype))
+            x = x + layer.mlp(layer.post_attention_layernorm(x))
+        final = self.vlm.language_model.norm(x)  # (B, Lp, D_vlm)
+        m = pad[:, :, None].to(final.dtype)
+        pooled = (final * m).sum(dim=1) / m.sum(dim=1)  # (B, D_vlm): mean over real tokens only
+        return cache, pad, torch.cat([pooled, state_emb.to(pooled.dtype)], dim=-1)  # (B, D_vlm + D_exp)
+
+    # ---- suffix: state + noised chunk + time -> velocity -----------------------------------------
+    def embed_suffix(self, x_t, t, state):
+        """x_t (B, H, 32), t (B,), state (B, 32) -> suffix tokens (B, 1 + H, D_exp): [W_s s ; actions]."""
+        a = self.action_in_proj(x_t)  # (B, H, D_exp)
+        te = time_embedding(t, self.d_exp, self.cfg.min_period, self.cfg.max_period).to(a.dtype)  # (B, D_exp)
+        at = torch.cat([a, te[:, None].expand_as(a)], dim=-1)  # (B, H, 2 D_exp)
+        actions = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(at)))  # (B, H, D_exp)
+        return torch.cat([self.state_proj(state)[:, None].to(actions.dtype), actions], dim=1)
+
+    def suffix_forward(self, suffix, cache, prefix_pad, routing=None):
+        """Suffix tokens (B, 1 + H, D_exp) against the prefix cache -> velocity (B, H, max_action_dim).
+
+        routing: (indices, weights, ...), each (B, k), used by every layer's FFN; None for dense.
+        """
+        B, Ls, _ = suffix.shape
+        flags = torch.zeros(B, Ls, dtype=torch.bool, device=suffix.device)
+        flags[:, :2] = True  # state 1, first action 1, other actions 0 -> cumsum 1, 2, 2, ...
+        own = attention_mask(torch.ones_like(flags), flags)  # (B, Ls, Ls)
+        mask = torch.cat([prefix_pad[:, None, :].expand(B, Ls, -1), own], dim=2)  # (B, Ls, Lp + Ls)
+        pos = prefix_pad.sum(dim=1, keepdim=True) + torch.arange(Ls, device=suffix.device)  # (B, Ls)
+        idx, w = routing[:2] if routing is not None else (None, None)
+        x = suffix
+        for layer, (k_p, v_p) in zip(self.expert.layers, cache):
+            q, k, v = qkv(layer.self_attn, layer.input_layernorm(x), pos, self.head_dim, self.cfg.rope_base)
+            k = torch.cat([k_p.to(k.dtype), k], dim=1)  # (B, Lp + Ls, Hkv, d)
+            v = torch.cat([v_p.to(v.dtype), v], dim=1)
+            x = x + layer.self_attn.o_proj(attend(q, k, v, mask).to(x.dtype))
+            x = x + layer.mlp(layer.post_attention_layernorm(x), idx, w)
+        return self.action_out_proj(self.expert.norm(x[:, 1:]))  # (B, H, max_action_dim): drop the state token
+
+
+# lerobot pi0 checkpoint keys -> ours (first matching prefix wins), after dropping a leading "model."
+# (lerobot 0.3.x) and "_orig_mod." (torch.compile). Both transformers layouts of PaliGemma appear:
+# < 4.52 (lerobot/pi0: paligemma.language_model.model.*) and >= 4.52 (paligemma.model.language_model.*).
+LEROBOT_KEY_MAP = (
+    ("paligemma_with_expert.paligemma.model.vision_tower.", "backbone.vlm.vision_tower."),
+    ("paligemma_with_expert.paligemma.vision_tower.", "backbone.vlm.vision_tower."),
+    ("paligemma_with_expert.paligemma.model.multi_modal_projector.", "backbone.vlm.multi_modal_projector."),
+    ("paligemma_with_expert.paligemma.multi_modal_projector.", "backbone.vlm.multi_modal_projector."),
+    ("paligemma_with_expert.paligemma.model.language_model.", "backbone.vlm.language_model."),
+    ("paligemma_with_expert.paligemma.language_model.model.", "backbone.vlm.language_model."),
+    # PaliGemma ties lm_head to embed_tokens and the checkpoint stores only lm_head
+    ("paligemma_with_expert.paligemma.lm_head.", "backbone.vlm.language_model.embed_tokens."),
+    ("paligemma_with_expert.paligemma.language_model.lm_head.", "backbone.vlm.language_model.embed_tokens."),
+    ("paligemma_with_expert.gemma_expert.model.", "backbone.expert."),
+    ("state_proj.", "backbone.state_proj."),
+    ("action_in_proj.", "backbone.action_in_proj."),
+    ("action_out_proj.", "backbone.action_out_proj."),
+    ("action_time_mlp_in.", "backbone.action_time_mlp_in."),
+    ("action_time_mlp_out.", "backbone.action_time_mlp_out."),
+)
+# Stored but unused (the expert's LM head), or handled apart (normalisation stats).
+LEROBOT_IGNORED = ("paligemma_with_expert.gemma_expert.lm_head.", "normalize_", "unnormalize_")
+PI05_MARKERS = ("time_mlp_in.", "time_mlp_out.", ".dense.")  # pi0.5: adaRMS time conditioning, no state_proj
+
+
+def map_lerobot_key(key: str) -> str | None:
+    """A lerobot pi0 key -> our parameter name; None for an ignored key; an error for pi0.5 or unknown keys."""
+    key = key.replace("._orig_mod.", ".").removeprefix("_orig_mod.").removeprefix("model.")
+    if key.startswith(LEROBOT_IGNORED):
+        return None
+    for theirs, ours in LEROBOT_KEY_MAP:
+        if key.startswith(theirs):
+            return ours + key[len(theirs):]
+    if any(m in key for m in PI05_MARKERS):
+        raise NotImplementedError(f"checkpoint key {key!r} is pi0.5's (adaRMSNorm time conditioning): only pi0 "
+                                  f"checkpoints (lerobot/pi0, lerobot/pi0_base) are supported")
+    raise KeyError(f"checkpoint key {key!r} is not in pi0.LEROBOT_KEY_MAP: is this a pi0 checkpoint?")
+
+
+def parameter_groups(backbone: Pi0Backbone) -> dict:
+    """Parameter counts in the groups the README quotes (LoRA/router parameters are counted apart)."""
+    groups = {"siglip+projector": ("vlm.vision_tower.", "vlm.multi_modal_projector."), "gemma": ("vlm.language_model.",),
+              "expert+projections": ("expert.", "state_proj.", "action_")}
+    out = {g: 0 for g in groups} | {"lora": 0}
+    for name, p in backbone.named_parameters():
+        group = "lora" if ".lora_" in name else next(g for g, pre in groups.items() if name.startswith(pre))
+        out[group] += p.numel()
+    return out
+
+
+@torch.inference_mode()
+def time_published_size(threads: int = 2, batch: int = 1):
+    """CPU seconds per action chunk (prefix + 10 Euler steps) at the published size, bf16, random weights."""
+    import time
+
+    from backbone import VLAConfig
+    torch.set_num_threads(threads)
+    cfg = VLAConfig(backbone="pi0", vlm_config=published_vlm_config(), image_size=224)
+    with torch.device("meta"):
+        bb = Pi0Backbone(cfg)
+    print({k: f"{v:,}" for k, v in parameter_groups(bb).items()})
+    bb = bb.to(torch.bfloat16).to_empty(device="cpu").eval()
+    for name, p in bb.named_parameters():  # norms at (1 + 0), the rest std 0.02
+        p.zero_() if "norm" in name else p.normal_(0.0, 0.02)
+    pos = bb.vlm.vision_tower.vision_model.embeddings.position_ids  # a non-persistent buffer to_empty left blank
+    pos.copy_(torch.arange(pos.shape[1])[None])
+    images = [torch.rand(batch, 3, 224, 224) * 2 - 1 for _ in range(2)]
+    tokens = torch.randint(0, 257152, (batch, 48))
+    state = torch.zeros(batch, cfg.max_state_dim, dtype=torch.bfloat16)
+    t0 = time.perf_counter()
+    cache, pad, _ = bb.prefix_forward(bb.embed_prefix(images, tokens, torch.ones_like(tokens, dtype=torch.bool), state))
+    t1 = time.perf_counter()
+    x = torch.randn(batch, cfg.chunk_size, cfg.max_action_dim, dtype=torch.bfloat16)
+    for step in range(cfg.num_steps):
+        t = torch.full((batch,), 1.0 - step / cfg.num_steps)
+        x = x - bb.suffix_forward(bb.embed_suffix(x, t, state), cache, pad) / cfg.num_steps
+    t2 = time.perf_counter()
+    print(f"batch {batch}, {threads} threads, bf16: prefix {t1 - t0:.1f} s, 10 Euler steps {t2 - t1:.1f} s, "
+          f"chunk {t2 - t0:.1f} s (torch {torch.__version__})")
+
+
+if __name__ == "__main__":
+    time_published_size()
