@@ -37,8 +37,8 @@ from transformers.models.gemma.modeling_gemma import GemmaModel, GemmaRMSNorm
 from transformers.models.paligemma.modeling_paligemma import PaliGemmaMultiModalProjector
 from transformers.models.siglip.modeling_siglip import SiglipVisionModel
 
-from backbone import attend, attention_mask, rope, time_embedding
-from lora_moe import LoRAMoEFFN
+from backbone import Prefix
+from layers import ExpertLayer, attention_mask, prefix_layer, time_embedding
 
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # the tokenizer pi0 was trained with (<bos> prepended)
 GELU_TANH = "gelu_pytorch_tanh"
@@ -93,129 +93,105 @@ def byte_tokenizer_with_bos():
     return PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="<eos>", bos_token="<bos>")
 
 
-class GeGLU(LoRAMoEFFN):
-    act = staticmethod(lambda x: F.gelu(x, approximate="tanh"))
-
-
-class ExpertAttention(nn.Module):
-    def __init__(self, hidden, heads, kv_heads, head_dim):
-        super().__init__()
-        self.q_proj = nn.Linear(hidden, heads * head_dim, bias=False)
-        self.k_proj = nn.Linear(hidden, kv_heads * head_dim, bias=False)
-        self.v_proj = nn.Linear(hidden, kv_heads * head_dim, bias=False)
-        self.o_proj = nn.Linear(heads * head_dim, hidden, bias=False)
-
-
-class ExpertLayer(nn.Module):
-    """A Gemma block whose FFN is the LoRA-MoE FFN; names match lerobot's `gemma_expert.model.layers.N`."""
-
-    def __init__(self, cfg, ex: dict):
-        super().__init__()
-        self.self_attn = ExpertAttention(ex["hidden_size"], ex["num_attention_heads"], ex["num_key_value_heads"],
-                                         ex["head_dim"])
-        self.mlp = GeGLU(ex["hidden_size"], ex["intermediate_size"], cfg.num_experts, cfg.lora_rank,
-                         cfg.lora_alpha, cfg.lora_targets)
-        self.input_layernorm = GemmaRMSNorm(ex["hidden_size"], eps=ex["rms_norm_eps"])
-        self.post_attention_layernorm = GemmaRMSNorm(ex["hidden_size"], eps=ex["rms_norm_eps"])
-
-
-def qkv(attn, h, pos, head_dim, base):
-    """Queries, keys (both after RoPE) and values of one layer: h (B, L, D) -> 3 x (B, L, heads, d)."""
-    B, L, _ = h.shape
-    q = rope(attn.q_proj(h).view(B, L, -1, head_dim), pos, base)
-    k = rope(attn.k_proj(h).view(B, L, -1, head_dim), pos, base)
-    return q, k, attn.v_proj(h).view(B, L, -1, head_dim)
+def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
+    return F.gelu(x, approximate="tanh")  # GeGLU's gate activation (Gemma's gelu_pytorch_tanh)
 
 
 class Pi0Backbone(nn.Module):
+    tiny_vlm_config = staticmethod(tiny_vlm_config)
+    published_vlm_config = staticmethod(published_vlm_config)
+    tiny_tokenizer = staticmethod(byte_tokenizer_with_bos)
+
     def __init__(self, cfg):
         super().__init__()
         self.cfg = cfg
         pg = PaliGemmaConfig(**cfg.vlm_config["paligemma"])
         ex = GemmaConfig(**cfg.vlm_config["expert"]).to_dict()
         text = pg.text_config.to_dict()
-        if (text["num_hidden_layers"], text["num_attention_heads"], text["num_key_value_heads"], text["head_dim"]) != (
-                ex["num_hidden_layers"], ex["num_attention_heads"], ex["num_key_value_heads"], ex["head_dim"]):
-            raise ValueError("pi0's expert must match the VLM in layers, heads, KV heads and head_dim (joint "
-                             f"attention concatenates them); got VLM {text} and expert {ex}")
+        shared = ("num_hidden_layers", "num_attention_heads", "num_key_value_heads", "head_dim")
+        if any(text[k] != ex[k] for k in shared):
+            raise ValueError(f"pi0's expert must match the VLM in {shared} (joint attention concatenates their "
+                             f"queries, keys and values); got {[text[k] for k in shared]} vs {[ex[k] for k in shared]}")
         if pg.vision_config.image_size != cfg.image_size:
             raise ValueError(f"image_size={cfg.image_size} but the vision tower expects {pg.vision_config.image_size}")
-        self.text_cfg, self.head_dim = text, text["head_dim"]
+        self.head_dim = text["head_dim"]
         self.vlm = nn.Module()  # the three PaliGemma parts pi0 uses (its lm_head is tied to embed_tokens)
         self.vlm.vision_tower = SiglipVisionModel(pg.vision_config)
         self.vlm.multi_modal_projector = PaliGemmaMultiModalProjector(pg)
-        self.vlm.language_model = GemmaModel(pg.text_config)  # embed_tokens, layers, norm; forward unused
-        self.expert = nn.Module()
-        self.expert.layers = nn.ModuleList(ExpertLayer(cfg, ex) for _ in range(ex["num_hidden_layers"]))
-        self.expert.norm = GemmaRMSNorm(ex["hidden_size"], eps=ex["rms_norm_eps"])
-        d_vlm, d_exp = text["hidden_size"], ex["hidden_size"]
-        self.state_proj = nn.Linear(cfg.max_state_dim, d_exp)  # W_s: the first suffix token, and the router's
-        self.action_in_proj = nn.Linear(cfg.max_action_dim, d_exp)
-        self.action_time_mlp_in = nn.Linear(2 * d_exp, d_exp)
-        self.action_time_mlp_out = nn.Linear(d_exp, d_exp)
-        self.action_out_proj = nn.Linear(d_exp, cfg.max_action_dim)
-        self.d_vlm, self.d_exp = d_vlm, d_exp
-        self.context_dim = d_vlm + d_exp  # router input [MeanPool(final prefix) || W_s s]
+        self.vlm.language_model = GemmaModel(pg.text_config)  # embed_tokens, layers, norm; its forward is unused
+        vlm_width, expert_width = text["hidden_size"], ex["hidden_size"]
+        ffn = dict(intermediate=ex["intermediate_size"], num_experts=cfg.num_experts, rank=cfg.lora_rank,
+                   alpha=cfg.lora_alpha, targets=cfg.lora_targets, activation=gelu_tanh)
+        self.expert = nn.Module()  # names as lerobot's gemma_expert.model
+        self.expert.layers = nn.ModuleList(
+            ExpertLayer(expert_width, ex["num_attention_heads"], ex["num_key_value_heads"], self.head_dim, "joint",
+                        0, ffn, GemmaRMSNorm, ex["rms_norm_eps"], cfg.rope_base) for _ in range(ex["num_hidden_layers"]))
+        self.expert.norm = GemmaRMSNorm(expert_width, eps=ex["rms_norm_eps"])
+        self.state_proj = nn.Linear(cfg.max_state_dim, expert_width)  # W_s: the first suffix token, and the router's
+        self.action_in_proj = nn.Linear(cfg.max_action_dim, expert_width)
+        self.action_time_mlp_in = nn.Linear(2 * expert_width, expert_width)
+        self.action_time_mlp_out = nn.Linear(expert_width, expert_width)
+        self.action_out_proj = nn.Linear(expert_width, cfg.max_action_dim)
+        self.vlm_width, self.expert_width = vlm_width, expert_width
+        self.context_dim = vlm_width + expert_width  # router input [MeanPool(final prefix) || W_s s]
+        self.action_context_dim = expert_width
 
     # ---- prefix: images, language -> per-layer K/V ----------------------------------------------
-    def embed_prefix(self, images, lang_tokens, lang_mask, state):
-        """images: list of (B, 3, S, S) in [-1, 1]; lang (B, Lt); state (B, 32) -> (emb, pad, flags, W_s s)."""
+    def embed_prefix(self, images, lang_tokens, lang_mask, state) -> Prefix:
+        """images: list of (B, 3, S, S) in [-1, 1]; lang (B, Lt); state (B, 32) -> Prefix (state not in it)."""
         embs, pads = [], []
         for img in images:
-            feats = self.vlm.vision_tower(pixel_values=img.to(self.state_proj.weight.dtype)).last_hidden_state
-            embs.append(self.vlm.multi_modal_projector(feats))  # (B, n_img, D_vlm), not scaled (see docstring)
-            pads.append(torch.ones(feats.shape[:2], dtype=torch.bool, device=feats.device))
+            feats = self.vlm.vision_tower(pixel_values=img.to(self.vlm.multi_modal_projector.linear.weight.dtype))
+            embs.append(self.vlm.multi_modal_projector(feats.last_hidden_state))  # (B, n_img, D_vlm), unscaled
+            pads.append(torch.ones(embs[-1].shape[:2], dtype=torch.bool, device=img.device))
         lang = self.vlm.language_model.embed_tokens(lang_tokens)  # (B, Lt, D_vlm)
         embs.append(lang * math.sqrt(lang.shape[-1]))
         pads.append(lang_mask.bool())
-        emb = torch.cat([e.to(lang.dtype) for e in embs], dim=1)  # (B, Lp, D_vlm)
+        tokens = torch.cat([e.to(lang.dtype) for e in embs], dim=1)  # (B, Lp, D_vlm)
         pad = torch.cat(pads, dim=1)  # (B, Lp)
-        return emb, pad, torch.zeros_like(pad), self.state_proj(state)  # flags 0: one bidirectional block
+        # one bidirectional block (no block starts); W_s s rides along for the router context
+        return Prefix(tokens, pad, torch.zeros_like(pad), self.state_proj(state))
 
-    def prefix_forward(self, prefix):
-        """The Gemma-2B layers over the prefix -> (per-layer (K, V) cache, pad, router context)."""
-        x, pad, flags, state_emb = prefix
-        mask = attention_mask(pad, flags)  # (B, Lp, Lp)
-        pos = pad.long().cumsum(dim=1) - 1  # (B, Lp)
-        cache = []
+    def prefix_forward(self, prefix: Prefix):
+        """The Gemma-2B layers over the prefix -> per-layer (K, V) cache, pad (B, Lp), router context."""
+        mask = attention_mask(prefix.pad, prefix.block_starts)  # (B, Lp, Lp)
+        positions = prefix.pad.long().cumsum(dim=1) - 1  # (B, Lp)
+        cache, x = [], prefix.tokens
         for layer in self.vlm.language_model.layers:
-            q, k, v = qkv(layer.self_attn, layer.input_layernorm(x), pos, self.head_dim, self.cfg.rope_base)
-            cache.append((k, v))  # (B, Lp, Hkv, d): keys after RoPE, as the suffix uses them
-            x = x + layer.self_attn.o_proj(attend(q, k, v, mask).to(x.dtype))
-            x = x + layer.mlp(layer.post_attention_layernorm(x))
+            x, kv = prefix_layer(layer, x, positions, mask, self.cfg.rope_base, self.head_dim)
+            cache.append(kv)  # (B, Lp, Hkv, d) each, keys after RoPE
         final = self.vlm.language_model.norm(x)  # (B, Lp, D_vlm)
-        m = pad[:, :, None].to(final.dtype)
-        pooled = (final * m).sum(dim=1) / m.sum(dim=1)  # (B, D_vlm): mean over real tokens only
-        return cache, pad, torch.cat([pooled, state_emb.to(pooled.dtype)], dim=-1)  # (B, D_vlm + D_exp)
+        real = prefix.pad[:, :, None].to(final.dtype)  # (B, Lp, 1)
+        pooled = (final * real).sum(dim=1) / real.sum(dim=1)  # (B, D_vlm): mean over real tokens only
+        return cache, prefix.pad, torch.cat([pooled, prefix.state_token.to(pooled.dtype)], dim=-1)  # (B, D_vlm + D_exp)
 
     # ---- suffix: state + noised chunk + time -> velocity -----------------------------------------
     def embed_suffix(self, x_t, t, state):
         """x_t (B, H, 32), t (B,), state (B, 32) -> suffix tokens (B, 1 + H, D_exp): [W_s s ; actions]."""
-        a = self.action_in_proj(x_t)  # (B, H, D_exp)
-        te = time_embedding(t, self.d_exp, self.cfg.min_period, self.cfg.max_period).to(a.dtype)  # (B, D_exp)
-        at = torch.cat([a, te[:, None].expand_as(a)], dim=-1)  # (B, H, 2 D_exp)
-        actions = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(at)))  # (B, H, D_exp)
+        actions = self.action_in_proj(x_t)  # (B, H, D_exp)
+        time_emb = time_embedding(t, self.expert_width, self.cfg.min_period, self.cfg.max_period).to(actions.dtype)
+        action_time = torch.cat([actions, time_emb[:, None].expand_as(actions)], dim=-1)  # (B, H, 2 D_exp)
+        actions = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(action_time)))  # (B, H, D_exp)
         return torch.cat([self.state_proj(state)[:, None].to(actions.dtype), actions], dim=1)
+
+    def action_context(self, suffix):
+        """The router's view of a_t and t (router_sees_action): mean of the action tokens, (B, D_exp)."""
+        return suffix[:, 1:].mean(dim=1)  # token 0 is the state
 
     def suffix_forward(self, suffix, cache, prefix_pad, routing=None):
         """Suffix tokens (B, 1 + H, D_exp) against the prefix cache -> velocity (B, H, max_action_dim).
 
-        routing: (indices, weights, ...), each (B, k), used by every layer's FFN; None for dense.
+        routing: router.Routing, used by every layer's FFN; None for dense.
         """
-        B, Ls, _ = suffix.shape
-        flags = torch.zeros(B, Ls, dtype=torch.bool, device=suffix.device)
-        flags[:, :2] = True  # state 1, first action 1, other actions 0 -> cumsum 1, 2, 2, ...
-        own = attention_mask(torch.ones_like(flags), flags)  # (B, Ls, Ls)
-        mask = torch.cat([prefix_pad[:, None, :].expand(B, Ls, -1), own], dim=2)  # (B, Ls, Lp + Ls)
-        pos = prefix_pad.sum(dim=1, keepdim=True) + torch.arange(Ls, device=suffix.device)  # (B, Ls)
-        idx, w = routing[:2] if routing is not None else (None, None)
+        batch, length, _ = suffix.shape
+        block_starts = torch.zeros(batch, length, dtype=torch.bool, device=suffix.device)
+        block_starts[:, :2] = True  # state 1, first action 1, other actions 0 -> cumsum 1, 2, 2, ...
+        own = attention_mask(torch.ones_like(block_starts), block_starts)  # (B, Ls, Ls)
+        mask = torch.cat([prefix_pad[:, None, :].expand(batch, length, -1), own], dim=2)  # (B, Ls, Lp + Ls)
+        positions = prefix_pad.sum(dim=1, keepdim=True) + torch.arange(length, device=suffix.device)  # (B, Ls)
         x = suffix
-        for layer, (k_p, v_p) in zip(self.expert.layers, cache):
-            q, k, v = qkv(layer.self_attn, layer.input_layernorm(x), pos, self.head_dim, self.cfg.rope_base)
-            k = torch.cat([k_p.to(k.dtype), k], dim=1)  # (B, Lp + Ls, Hkv, d)
-            v = torch.cat([v_p.to(v.dtype), v], dim=1)
-            x = x + layer.self_attn.o_proj(attend(q, k, v, mask).to(x.dtype))
-            x = x + layer.mlp(layer.post_attention_layernorm(x), idx, w)
+        for layer, prefix_kv in zip(self.expert.layers, cache):
+            x = layer(x, prefix_kv, positions, mask, routing)  # joint attention over [prefix ; suffix]
         return self.action_out_proj(self.expert.norm(x[:, 1:]))  # (B, H, max_action_dim): drop the state token
 
 

@@ -17,7 +17,9 @@ from safetensors import safe_open
 from safetensors.torch import load_file
 
 import pi0
-from backbone import VLAConfig, attend, attention_mask
+from backbone import VLAConfig
+from layers import attend, attention_mask, project_qkv
+from router import Routing
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pi0_lerobot"
 REF_SCRIPTS = Path(__file__).parent / "lerobot_ref"
@@ -103,7 +105,7 @@ def test_parity_catches_injected_bugs(bug, monkeypatch):
     ref, _ = reference(FIXTURE)
     images = [ref["pre.image1"], ref["pre.image0"]] if bug == "swapped cameras" else None
     if bug.startswith("no sqrt"):
-        bb.vlm.language_model.embed_tokens.weight.data /= bb.d_vlm ** 0.5
+        bb.vlm.language_model.embed_tokens.weight.data /= bb.vlm_width ** 0.5
     if bug == "causal actions":
         monkeypatch.setattr(pi0, "attention_mask", lambda pad, flags: (
             causal_actions(pad, flags) if flags.shape[1] == ref["in.noise"].shape[1] + 1 else attention_mask(pad, flags)))
@@ -122,7 +124,7 @@ def joint_pass(bb, prefix, suffix):
     pos = pad_all.long().cumsum(1) - 1
     xs = [emb, suffix]
     for layers in zip(bb.vlm.language_model.layers, bb.expert.layers):
-        qkvs = [pi0.qkv(l.self_attn, l.input_layernorm(x), p, hd, bb.cfg.rope_base)
+        qkvs = [project_qkv(l.self_attn, l.input_layernorm(x), p, bb.cfg.rope_base, hd)
                 for l, x, p in zip(layers, xs, (pos[:, :emb.shape[1]], pos[:, emb.shape[1]:]))]
         q, k, v = (torch.cat(t, 1) for t in zip(*qkvs))
         out = attend(q, k, v, mask)
@@ -148,7 +150,7 @@ def test_zero_init_moe_equals_dense():
     dense = fixture_backbone(FIXTURE)
     moe = fixture_backbone(FIXTURE, num_experts=4, top_k=2)
     ref, _ = reference(FIXTURE)
-    routing = (torch.tensor([[0, 3], [2, 1]]), torch.tensor([[0.7, 0.3], [0.4, 0.6]]))
+    routing = Routing(torch.tensor([[0, 3], [2, 1]]), torch.tensor([[0.7, 0.3], [0.4, 0.6]]))
     v_dense, _ = euler_velocities(dense, ref)
     v_moe, _ = euler_velocities(moe, ref, routing=routing)
     torch.testing.assert_close(v_moe, v_dense, atol=1e-6, rtol=0)
