@@ -60,6 +60,10 @@ class VLAConfig:
     lora_targets: tuple = ("gate", "up", "down")  # which FFN projections carry expert deltas
     router_hidden: int = 256  # router MLP width
     router_sees_action: bool = False  # router also sees the pooled noised chunk and time (Fig. 1 caption)
+    # openpi's LIBERO convention (pi0_libero, `extra_delta_transform`): the first N action dims are
+    # learnt and predicted relative to the state, a'[:N] = a[:N] - s[:N] (LIBERO: N = 6, the gripper
+    # stays absolute). 0 = off, as lerobot and our SmolVLA; policy.py applies it around normalisation.
+    delta_action_dims: int = 0
     lb_coef: float = 0.01  # lambda_LB, Switch balancing loss weight (paper: 0.01)
     z_coef: float = 0.0  # ST-MoE router z-loss weight (off in the paper)
 
@@ -73,8 +77,11 @@ MOE_OPTIONS = ("num_experts", "top_k", "lora_rank", "lora_alpha", "lora_targets"
 PRESETS = {
     "smolvla": dict(),
     "smolvla-tiny": dict(vlm_model_name=None, num_vlm_layers=2, image_size=64),
+    # pi0: sizes from pi0.published_vlm_config (lerobot hard-codes them); vlm_model_name gives the tokenizer
+    "pi0": dict(vlm_model_name="google/paligemma-3b-pt-224", num_vlm_layers=18, image_size=224),
+    "pi0-tiny": dict(vlm_model_name=None, num_vlm_layers=2, image_size=32),
 }
-BACKBONES = {"smolvla": "smolvla.SmolVLABackbone"}  # family -> module.class, imported on use
+BACKBONES = {"smolvla": "smolvla.SmolVLABackbone", "pi0": "pi0.Pi0Backbone"}  # family -> module.class, imported on use
 
 
 def is_tiny(preset: str) -> bool:

@@ -1,10 +1,12 @@
-"""Loading and saving policies: lerobot SmolVLA checkpoints and our own, from folders or the hub.
+"""Loading and saving policies: lerobot SmolVLA and pi0 checkpoints and our own, from folders or the hub.
 
 Two checkpoint kinds, told apart by config.json:
 - lerobot (`"type": "smolvla"`): `model.safetensors` with lerobot's key names, mapped one by one through
   smolvla.LEROBOT_KEY_MAP; the VLM's config and tokenizer come from `vlm_model_name` (hub id or folder);
   normalisation stats from the `normalize_inputs.*` buffers (lerobot <= 0.3) or from
   `policy_preprocessor_step_*_normalizer_processor.safetensors` (lerobot >= 0.4).
+- lerobot pi0 (`"type": "pi0"`): the same, through pi0.LEROBOT_KEY_MAP (lerobot 0.3.x `model.` keys in
+  either transformers layout, lerobot >= 0.4 without `model.`); sizes from pi0.published_vlm_config.
 - ours (`"format": "vla-moe"`): our own names, the full VLAConfig (VLM config inline, so no hub access
   is needed to reload), the tokenizer in `tokenizer/`, the stats as buffers. `weights="trainable"`
   checkpoints store only what training changes and name the checkpoint they start from (`init_from`).
@@ -65,6 +67,17 @@ def load_vlm_config_and_tokenizer(vlm_model_name: str):
     return cfg.to_dict(), tokenizer
 
 
+def load_tokenizer(name: str):
+    """A tokenizer alone (pi0's PaliGemma one), from a hub id or a local folder."""
+    from transformers import AutoTokenizer
+    folder = resolve(name, what="tokenizer (vlm_model_name)", allow_patterns=["*.json", "*.txt", "*.model"])
+    try:
+        return AutoTokenizer.from_pretrained(folder)
+    except Exception as e:
+        raise RuntimeError(f"cannot load a tokenizer from {str(folder)!r} ({e}); vlm_model_name must name a "
+                           f"folder or hub id with tokenizer files") from e
+
+
 def read_json(path: Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: a checkpoint folder needs config.json and model.safetensors")
@@ -78,8 +91,14 @@ def load_policy(cls, id_or_dir: str, **overrides):
         return _load_ours(cls, folder, meta, overrides)
     if meta.get("type") == "smolvla":
         return _load_lerobot(cls, folder, meta, overrides)
-    raise ValueError(f"{folder}/config.json is neither a lerobot SmolVLA config (type 'smolvla') nor ours "
-                     f"(format {FORMAT!r}); got type={meta.get('type')!r}")
+    if meta.get("type") == "pi0":
+        return _load_lerobot_pi0(cls, folder, meta, overrides)
+    if meta.get("type") in ("pi05", "pi0.5", "pi0fast", "pi0_fast"):
+        raise NotImplementedError(f"{folder} is a lerobot {meta['type']!r} checkpoint; only pi0 (lerobot/pi0, "
+                                  f"lerobot/pi0_base) and SmolVLA are implemented (pi0.5 adds adaRMSNorm time "
+                                  f"conditioning and discrete state tokens)")
+    raise ValueError(f"{folder}/config.json is neither a lerobot SmolVLA/pi0 config (type 'smolvla' | 'pi0') nor "
+                     f"ours (format {FORMAT!r}); got type={meta.get('type')!r}")
 
 
 def _load_lerobot(cls, folder: Path, lc: dict, overrides: dict):
@@ -105,16 +124,48 @@ def _load_lerobot(cls, folder: Path, lc: dict, overrides: dict):
     cfg_fields.update(overrides)
     vlm_config, tokenizer = load_vlm_config_and_tokenizer(cfg_fields.get("vlm_model_name", VLAConfig.vlm_model_name))
     cfg = config_from_dict({**cfg_fields, "vlm_config": vlm_config})
-    policy = cls(cfg, tokenizer)
+    return _fill_from_lerobot(cls(cfg, tokenizer), folder, map_lerobot_key)
+
+
+def _load_lerobot_pi0(cls, folder: Path, lc: dict, overrides: dict):
+    """lerobot's pi0: PaliGemma sizes are lerobot's hard-coded ones (pi0.published_vlm_config) unless
+    `vlm_config` is overridden; `vlm_model_name` names the tokenizer (google/paligemma-3b-pt-224)."""
+    import pi0
+    variants = (lc.get("paligemma_variant", "gemma_2b"), lc.get("action_expert_variant", "gemma_300m"))
+    if variants != ("gemma_2b", "gemma_300m"):
+        raise NotImplementedError(f"{folder}: pi0 variants {variants} are not implemented, only gemma_2b + gemma_300m")
+    if lc.get("n_action_steps", lc.get("chunk_size", 50)) != lc.get("chunk_size", 50):
+        print(f"{folder}: n_action_steps != chunk_size; lerobot 0.3.2 sized pi0's suffix by n_action_steps, we "
+              f"use chunk_size={lc.get('chunk_size', 50)}")
+    feats_in, feats_out = lc.get("input_features", {}), lc.get("output_features", {})
+    shared = ("tokenizer_max_length", "max_state_dim", "max_action_dim", "chunk_size", "num_steps")
+    cfg_fields = {k: lc[k] for k in shared if k in lc} | {"backbone": "pi0", "vlm_model_name": pi0.PALIGEMMA_TOKENIZER,
+                                                          "num_vlm_layers": 18, "image_size": 224}
+    if "resize_imgs_with_padding" in lc or "image_resolution" in lc:
+        cfg_fields["image_size"] = (lc.get("resize_imgs_with_padding") or lc["image_resolution"])[0]
+    if "observation.state" in feats_in:
+        cfg_fields["state_dim"] = feats_in["observation.state"]["shape"][0]
+    if "action" in feats_out:
+        cfg_fields["action_dim"] = feats_out["action"]["shape"][0]
+    cfg_fields.update(overrides)
+    cfg_fields["vlm_config"] = cfg_fields.get("vlm_config") or pi0.published_vlm_config()
+    tokenizer = load_tokenizer(cfg_fields["vlm_model_name"])
+    return _fill_from_lerobot(cls(config_from_dict(cfg_fields), tokenizer), folder, pi0.map_lerobot_key)
+
+
+def _fill_from_lerobot(policy, folder: Path, map_key):
+    """Map every lerobot tensor through `map_key`, assign them (strictly), then the stats."""
     sd = load_file(folder / "model.safetensors")
     mapped = {}
     for key, t in sd.items():
-        ours = map_lerobot_key(key)
-        if ours is not None:
-            mapped[ours] = t
+        ours = map_key(key)
+        if ours is None:
+            continue
+        if ours in mapped and not torch.equal(mapped[ours], t):  # pi0: a tied lm_head stored beside embed_tokens
+            raise ValueError(f"{folder}: two checkpoint tensors map to {ours} and differ (one is {key!r})")
+        mapped[ours] = t
     _assign(policy, mapped, folder, allow_missing_stats=True)
-    stats = _lerobot_stats(folder, sd)
-    _set_stats_if_fitting(policy, stats, folder)
+    _set_stats_if_fitting(policy, _lerobot_stats(folder, sd), folder)
     return policy
 
 

@@ -1,4 +1,4 @@
-"""VLAPolicy: a backbone (backbone.py's interface) + the paper's router + flow matching + normalisation.
+"""VLAPolicy: a backbone (backbone.py's interface: SmolVLA or pi0) + the paper's router + flow matching + normalisation.
 
     batch (LeRobot keys) --prepare--> images in [-1, 1], tokens, normalised padded state
         -> backbone.embed_prefix / prefix_forward      (K, V) per VLM layer, router context c (eq. 2)
@@ -64,6 +64,9 @@ class VLAPolicy(nn.Module):
             raise ValueError("config.vlm_config is None: build policies with VLAPolicy.from_preset / from_pretrained")
         config.vlm_config = json.loads(json.dumps(config.vlm_config))  # plain JSON types, as saved
         self.config, self.tokenizer = config, tokenizer
+        if config.delta_action_dims > min(config.state_dim, config.action_dim):
+            raise ValueError(f"delta_action_dims={config.delta_action_dims} exceeds the state/action widths "
+                             f"({config.state_dim}, {config.action_dim}); LIBERO's openpi convention is 6")
         self.backbone = build_backbone(config)
         context_dim = self.backbone.context_dim + (self.backbone.action_context_dim if config.router_sees_action else 0)
         self.router = (Router(context_dim, config.num_experts, config.top_k, config.router_hidden)
@@ -80,9 +83,14 @@ class VLAPolicy(nn.Module):
         if name not in PRESETS:
             raise ValueError(f"unknown backbone preset {name!r}; choose from {sorted(PRESETS)}")
         cfg = VLAConfig(backbone=name, **{**PRESETS[name], **overrides})
+        bb = backbone_class(name)
         if is_tiny(name):
-            tokenizer = byte_tokenizer()
-            cfg.vlm_config = cfg.vlm_config or backbone_class(name).tiny_vlm_config(len(tokenizer))
+            tokenizer = getattr(bb, "tiny_tokenizer", byte_tokenizer)()  # pi0's prepends <bos>
+            cfg.vlm_config = cfg.vlm_config or bb.tiny_vlm_config(len(tokenizer))
+        elif hasattr(bb, "published_vlm_config"):  # pi0: fixed sizes; the hub folder gives the tokenizer only
+            from checkpoint import load_tokenizer
+            tokenizer = load_tokenizer(cfg.vlm_model_name)
+            cfg.vlm_config = cfg.vlm_config or bb.published_vlm_config()
         else:
             from checkpoint import load_vlm_config_and_tokenizer
             vlm_config, tokenizer = load_vlm_config_and_tokenizer(cfg.vlm_model_name)
@@ -157,18 +165,26 @@ class VLAPolicy(nn.Module):
         tok = self.tokenizer([t if t.endswith("\n") else t + "\n" for t in tasks], padding="longest",
                              padding_side="right", max_length=cfg.tokenizer_max_length, truncation=True,
                              return_tensors="pt")
-        state = (state - self.state_mean) / (self.state_std + NORM_EPS)  # (B, state_dim)
-        inputs = dict(images=images, lang_tokens=tok["input_ids"].to(device),
-                      lang_mask=tok["attention_mask"].to(device).bool(), state=pad_to(state, cfg.max_state_dim))
+        state_norm = (state - self.state_mean) / (self.state_std + NORM_EPS)  # (B, state_dim)
+        inputs = dict(images=images, lang_tokens=tok["input_ids"].to(device), raw_state=state,
+                      lang_mask=tok["attention_mask"].to(device).bool(), state=pad_to(state_norm, cfg.max_state_dim))
         if train:
             action = batch["action"].to(device, torch.float32)
             if action.shape[1:] != (cfg.chunk_size, cfg.action_dim):
                 raise ValueError(f"action has shape {tuple(action.shape)}, expected (B, {cfg.chunk_size}, "
                                  f"{cfg.action_dim})")
+            action = self.to_delta(action, state, sign=-1.0)  # openpi's LIBERO option (off by default)
             action = (action - self.action_mean) / (self.action_std + NORM_EPS)
             inputs["actions"] = pad_to(action, cfg.max_action_dim)  # (B, H, max_action_dim)
             inputs["is_pad"] = batch["action_is_pad"].to(device).bool()  # (B, H)
         return inputs
+
+    def to_delta(self, action, state, sign: float):
+        """a[..., :N] + sign * s[:N] for N = delta_action_dims: sign -1 before training, +1 after sampling."""
+        n = self.config.delta_action_dims
+        if n == 0:
+            return action
+        return torch.cat([action[..., :n] + sign * state[:, None, :n], action[..., n:]], dim=-1)  # (B, H, A)
 
     def encode(self, inputs):
         """Prefix pass: returns the per-layer K/V cache, the prefix pad mask and the router context."""
@@ -236,5 +252,6 @@ class VLAPolicy(nn.Module):
 
         x0 = fm.euler_sample(velocity, noise, num_steps or cfg.num_steps)  # (B, H, max_action_dim)
         actions = x0[:, :, : cfg.action_dim] * self.action_std + self.action_mean  # as lerobot: no eps out
+        actions = self.to_delta(actions, inputs["raw_state"], sign=1.0)  # back to absolute (if delta_action_dims)
         return actions, decisions[0]
 

@@ -5,6 +5,8 @@ CPU toy run (random-init tiny model, a local dataset, e.g. one demos.py wrote):
 The paper's runs (one GPU, hub reachable; same start, same optimisation, only the FFN differs):
     python train.py --backbone smolvla --dataset=HuggingFaceVLA/libero --num-experts 16 --top-k 1 --run-name=moe
     python train.py --backbone smolvla --dataset=HuggingFaceVLA/libero --num-experts 0 --run-name=dense
+    python train.py --backbone pi0 --dataset=HuggingFaceVLA/libero --num-experts 16   # one GPU, VLM frozen
+    python train.py --backbone pi0-tiny --dataset=outputs/demos --steps=300             # CPU smoke run
 Several GPUs (PyTorch DDP; --batch-size is per GPU):
     torchrun --nproc_per_node=4 train.py --backbone smolvla --dataset=HuggingFaceVLA/libero
 Resume an interrupted run exactly where its last checkpoint stopped:
@@ -40,7 +42,7 @@ from router import routing_stats
 
 # The VLAConfig fields train.py sets (--num-experts 16, --lora-targets=gate,up, ...), one list: their
 # defaults and -h text are VLAConfig's, except that training defaults to the paper's E = 16.
-MODEL_OPTIONS = MOE_OPTIONS
+MODEL_OPTIONS = MOE_OPTIONS + ("delta_action_dims",)
 ModelOptions = make_dataclass(
     "ModelOptions", [(f.name, f.type, field(default={"num_experts": 16}.get(f.name, f.default)))
                      for f in fields(VLAConfig) if f.name in MODEL_OPTIONS], namespace={"comments_from": VLAConfig})
@@ -81,6 +83,9 @@ RESUME_OVERRIDES = ("stop_at", "max_minutes", "num_workers", "device", "log_ever
 # training defaults for the CPU-sized presets (backbone.is_tiny: random init, no hub); others keep the above
 TINY_DEFAULTS = {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-4, "num_workers": 0, "threads": 1,
                  "log_every": 5, "val_every": 50, "save_every": 100}
+
+
+PUBLISHED_DEFAULTS = {"pi0": {"init_from": "lerobot/pi0", "lr": 2.5e-5}}  # openpi's pi0 recipe: lr 2.5e-5
 
 
 def get_lr(step: int, c: TrainConfig) -> float:
@@ -168,7 +173,7 @@ def validate(model, val_loader, c, device, amp):
 
 
 def main(argv):
-    c = cli.parse(TrainConfig, argv, presets={n: TINY_DEFAULTS if is_tiny(n) else {} for n in PRESETS}, doc=__doc__)
+    c = cli.parse(TrainConfig, argv, presets={n: TINY_DEFAULTS if is_tiny(n) else PUBLISHED_DEFAULTS.get(n, {}) for n in PRESETS}, doc=__doc__)
     if c.resume:
         run = Path(c.resume)
         ckpt = run / "ckpt" if (run / "ckpt").is_dir() else run / "ckpt.old"  # killed mid-swap: the older one

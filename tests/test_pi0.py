@@ -17,6 +17,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file
 
 import pi0
+from policy import VLAPolicy
 from backbone import VLAConfig
 from layers import attend, attention_mask, project_qkv
 from router import Routing
@@ -41,18 +42,14 @@ def fixture_dir(request, tmp_path_factory):
     return FIXTURE if request.param == "committed" else regenerated(tmp_path_factory)
 
 
+def load_fixture_policy(d: Path, **overrides):
+    sizes = json.loads((d / "sizes.json").read_text())  # lerobot 0.3.x hard-codes them: not in ckpt/
+    return VLAPolicy.from_pretrained(str(d / "ckpt"), vlm_model_name=str(d / "tokenizer"), vlm_config=sizes,
+                                     **overrides).eval()
+
+
 def fixture_backbone(d: Path, **overrides):
-    sizes = json.loads((d / "sizes.json").read_text())
-    cfg = VLAConfig(backbone="pi0", vlm_config=sizes, image_size=32, tokenizer_max_length=32, **overrides)
-    bb = pi0.Pi0Backbone(cfg).eval()
-    mapped = {}
-    for key, t in load_file(d / "ckpt" / "model.safetensors").items():
-        ours = pi0.map_lerobot_key(key)
-        if ours is not None:
-            mapped[ours.removeprefix("backbone.")] = t
-    missing, unexpected = bb.load_state_dict(mapped, strict=False)
-    assert not unexpected and all(".lora_" in k for k in missing)
-    return bb
+    return load_fixture_policy(d, **overrides).backbone
 
 
 def reference(d: Path):
@@ -73,24 +70,47 @@ def euler_velocities(bb, ref, images=None, routing=None):
     return torch.stack(vs, 1), x
 
 
-def test_backbone_matches_lerobot_pi0(fixture_dir):
-    bb = fixture_backbone(fixture_dir)
+def test_matches_lerobot_pi0(fixture_dir, capsys):
+    policy = load_fixture_policy(fixture_dir)
+    assert f"loaded 88/88 tensors from {fixture_dir / 'ckpt'}" in capsys.readouterr().out  # 95 - 7 ignored
     ref, meta = reference(fixture_dir)
     assert meta["check_joint_vs_cached_max_abs"] == "0.000e+00"  # lerobot's own joint pass == its cache
+    batch = {k[3:]: v for k, v in ref.items() if k.startswith("in.") and k not in ("in.noise", "in.time")}
+    batch["task"] = json.loads(meta["tasks"])
+    inputs = policy.prepare(batch, train=True)
+    n = inputs["lang_tokens"].shape[1]  # we pad to the longest instruction, lerobot to max_length
+    assert torch.equal(inputs["lang_tokens"], ref["pre.lang_tokens"][:, :n]) and not ref["pre.lang_masks"][:, n:].any()
+    assert torch.equal(inputs["lang_mask"], ref["pre.lang_masks"][:, :n])
+    assert ref["pre.lang_tokens"][0, 0] == 2  # <bos> first
+    for i in range(2):  # camera 2 is 30 x 40: resized to 24 x 32 and padded at the top
+        assert torch.equal(inputs["images"][i], ref[f"pre.image{i}"])
+    torch.testing.assert_close(inputs["state"], ref["pre.state_padded"], atol=1e-6, rtol=0)
+    torch.testing.assert_close(inputs["actions"], ref["pre.action_padded"], atol=1e-6, rtol=0)
+    bb = policy.backbone
     with torch.no_grad():
-        prefix = bb.embed_prefix([ref["pre.image0"], ref["pre.image1"]], ref["pre.lang_tokens"],
-                                 ref["pre.lang_masks"], ref["pre.state_padded"])
-        emb, pad, flags, _ = prefix
-        torch.testing.assert_close(emb, ref["prefix.embs"], atol=1e-6, rtol=1e-6)
-        assert torch.equal(pad, ref["prefix.pad_masks"]) and torch.equal(flags, ref["prefix.att_masks"])
+        prefix = bb.embed_prefix(inputs["images"], inputs["lang_tokens"], inputs["lang_mask"], inputs["state"])
+        Lp = prefix.tokens.shape[1]
+        torch.testing.assert_close(prefix.tokens, ref["prefix.embs"][:, :Lp], atol=1e-6, rtol=1e-6)
+        assert torch.equal(prefix.pad, ref["prefix.pad_masks"][:, :Lp]) and torch.equal(prefix.block_starts, ref["prefix.att_masks"][:, :Lp])
         cache, _, _ = bb.prefix_forward(prefix)
+        real = prefix.pad  # padding tokens' K/V differ (lerobot has more of them) and are never attended to
         for i, (k, v) in enumerate(cache):
-            torch.testing.assert_close(k, ref[f"prefix.kv.{i}.key"], atol=1e-5, rtol=1e-5)
-            torch.testing.assert_close(v, ref[f"prefix.kv.{i}.value"], atol=1e-5, rtol=1e-5)
-    v, x = euler_velocities(bb, ref)
-    for s in range(v.shape[1]):  # every Euler step, not only the end
-        torch.testing.assert_close(v[:, s], ref["sample.v_t"][:, s], atol=ATOL, rtol=RTOL)
-    torch.testing.assert_close(x, ref["sample.x_final"], atol=ATOL, rtol=RTOL)
+            torch.testing.assert_close(k[real], ref[f"prefix.kv.{i}.key"][:, :Lp][real], atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(v[real], ref[f"prefix.kv.{i}.value"][:, :Lp][real], atol=1e-5, rtol=1e-5)
+    velocities, suffix_forward = [], bb.suffix_forward
+    bb.suffix_forward = lambda *a, **k: velocities.append(suffix_forward(*a, **k)) or velocities[-1]
+    actions, _ = policy.sample_actions(batch, noise=ref["in.noise"].clone())
+    for s in range(10):  # every Euler step, not only the end
+        torch.testing.assert_close(velocities[s], ref["sample.v_t"][:, s], atol=ATOL, rtol=RTOL)
+    torch.testing.assert_close(actions, ref["sample.actions"], atol=ATOL, rtol=RTOL)
+    velocities.clear()
+    with torch.no_grad():
+        out = policy(batch, noise=ref["in.noise"].clone(), time=ref["in.time"].clone())
+    torch.testing.assert_close(velocities[0], ref["train.v_t"], atol=ATOL, rtol=RTOL)
+    torch.testing.assert_close(out["per_element"], ref["train.losses"], atol=ATOL, rtol=RTOL)
+    # lerobot 0.3.2's loss: the mean over all B*H*32 entries, padded steps zeroed; ours: valid entries only
+    lerobot_loss = (out["per_element"] * ~inputs["is_pad"][..., None]).mean()
+    assert lerobot_loss.item() == pytest.approx(ref["train.loss"].item(), rel=1e-5)
 
 
 def causal_actions(pad, flags):
@@ -199,3 +219,26 @@ def test_key_map_covers_every_layout():
         pi0.map_lerobot_key("model.time_mlp_in.weight")
     with pytest.raises(KeyError, match="pi0.LEROBOT_KEY_MAP"):
         pi0.map_lerobot_key("model.vlm_with_expert.lm_expert.norm.weight")  # a SmolVLA key
+
+
+def test_pi0_tiny_trains_and_runs_in_libero(tmp_path):
+    """train.py --backbone pi0-tiny for a few steps, then its checkpoint through a few LIBERO steps."""
+    pytest.importorskip("libero.libero")
+    import sys
+
+    from data import write_dataset
+    from test_data import make_episodes
+    root = Path(__file__).resolve().parents[1]
+    data = write_dataset(tmp_path / "data", make_episodes(lengths=(30, 20), tasks=("pick up the bowl", "open the drawer")))
+    cmd = [sys.executable, "train.py", "--backbone", "pi0-tiny", f"--dataset={data}", "--num-experts=4", "--steps=3",
+           "--batch-size=4", "--log-every=1", "--val-every=0", f"--out-dir={tmp_path}", "--run-name=run"]
+    p = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    assert "step 00002/3" in p.stdout and "experts 4 x rank 16" in p.stdout
+    cmd = [sys.executable, "eval_libero.py", f"--policy={tmp_path / 'run' / 'ckpt'}", "--suite=libero_10", "--tasks=2",
+           "--trials=1", "--max-steps=4", "--n-action-steps=2", "--workers=1", f"--out-dir={tmp_path}", "--name=ev"]
+    p = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    header, episode = map(json.loads, (tmp_path / "ev.jsonl").read_text().splitlines())
+    assert header["protocol"]["backbone"] == "pi0-tiny" and header["protocol"]["num_experts"] == 4
+    assert episode["error"] is None and episode["steps"] == 4 and [c["t"] for c in episode["chunks"]] == [0, 2]
