@@ -213,6 +213,10 @@ def main(argv):
         f"{c.backbone}-moe{c.num_experts}" if c.num_experts else f"{c.backbone}-dense"))
     run.mkdir(parents=True, exist_ok=True)
     policy.to(device).train()
+    if device.startswith("cuda"):  # frozen weights need no fp32 master copy: bf16 halves them (pi0: 11.7 -> 5.8 GB),
+        for p in policy.parameters():  # as lerobot keeps its VLMs; autocast runs their matmuls in bf16 anyway
+            if not p.requires_grad:
+                p.data = p.data.to(torch.bfloat16)
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=c.lr, betas=(0.9, 0.95), eps=1e-8, weight_decay=c.weight_decay)
     gen = torch.Generator().manual_seed(c.seed + 1)  # noise and flow time, independent of the loaders

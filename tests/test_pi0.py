@@ -8,15 +8,17 @@ python with lerobot 0.3.2 + transformers 4.53, the fixture is also rebuilt from 
 
 import json
 import os
+import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
 import torch
 from safetensors import safe_open
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 
 import pi0
+from conftest import make_batch
 from policy import VLAPolicy
 from backbone import VLAConfig
 from layers import attend, attention_mask, project_qkv
@@ -203,6 +205,30 @@ def lerobot_layouts(sd: dict) -> dict:
     return {"0.3.2": sd, "lerobot/pi0": old, "lerobot/pi0_base": new}
 
 
+@pytest.mark.parametrize("layout", ["lerobot/pi0", "lerobot/pi0_base"])
+def test_loads_every_lerobot_layout(tmp_path, layout, capsys):
+    sd = lerobot_layouts(load_file(FIXTURE / "ckpt" / "model.safetensors"))[layout]
+    (tmp_path / "ckpt").mkdir()
+    save_file(sd, tmp_path / "ckpt" / "model.safetensors")
+    shutil.copy(FIXTURE / "ckpt" / "config.json", tmp_path / "ckpt")
+    for name in ("sizes.json", "tokenizer"):
+        (tmp_path / name).symlink_to(FIXTURE / name)
+    got = load_fixture_policy(tmp_path).state_dict()
+    assert f"loaded 88/88 tensors" in capsys.readouterr().out
+    want = load_fixture_policy(FIXTURE).state_dict()
+    assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
+
+
+def test_pi05_and_wrong_checkpoints_are_refused(tmp_path):
+    (tmp_path / "config.json").write_text(json.dumps({"type": "pi05"}))
+    with pytest.raises(NotImplementedError, match="pi0.5"):
+        VLAPolicy.from_pretrained(str(tmp_path))
+    cfg = json.loads((FIXTURE / "ckpt" / "config.json").read_text())
+    (tmp_path / "config.json").write_text(json.dumps(cfg | {"paligemma_variant": "gemma_2b_lora"}))
+    with pytest.raises(NotImplementedError, match="variants"):
+        VLAPolicy.from_pretrained(str(tmp_path))
+
+
 def test_key_map_covers_every_layout():
     sd = load_file(FIXTURE / "ckpt" / "model.safetensors")
     targets = None
@@ -236,9 +262,36 @@ def test_pi0_tiny_trains_and_runs_in_libero(tmp_path):
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     assert "step 00002/3" in p.stdout and "experts 4 x rank 16" in p.stdout
     cmd = [sys.executable, "eval_libero.py", f"--policy={tmp_path / 'run' / 'ckpt'}", "--suite=libero_10", "--tasks=2",
-           "--trials=1", "--max-steps=4", "--n-action-steps=2", "--workers=1", f"--out-dir={tmp_path}", "--name=ev"]
+           "--trials=1", "--max-steps=4", "--n-action-steps=2", "--workers=0", f"--out-dir={tmp_path}", "--name=ev"]
     p = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     header, episode = map(json.loads, (tmp_path / "ev.jsonl").read_text().splitlines())
     assert header["protocol"]["backbone"] == "pi0-tiny" and header["protocol"]["num_experts"] == 4
     assert episode["error"] is None and episode["steps"] == 4 and [c["t"] for c in episode["chunks"]] == [0, 2]
+
+
+def test_frozen_vlm_prefix_builds_no_graph():
+    """With the VLM frozen nothing in pi0's prefix needs a gradient, so training keeps none of its activations."""
+    policy = VLAPolicy.from_preset("pi0-tiny", num_experts=4)
+    assert policy.tokenizer("open the drawer")["input_ids"][0] == 2  # <bos>, as PaliGemma's tokenizer
+    for name, p in policy.named_parameters():
+        p.requires_grad_(not name.startswith("backbone.vlm."))
+    cache, _, context = policy.encode(policy.prepare(make_batch(size=40), train=True))
+    assert not any(k.requires_grad or v.requires_grad for k, v in cache)
+    assert context.requires_grad  # its W_s s half: state_proj still learns through the router
+
+
+def test_delta_actions_wrap_the_model_exactly(batch):
+    """delta_action_dims=6 (openpi LIBERO): the model sees a - s on dims 0-5 and its output gets s added back."""
+    plain = VLAPolicy.from_preset("pi0-tiny")
+    delta = VLAPolicy.from_preset("pi0-tiny", delta_action_dims=6)
+    noise = torch.randn(2, 50, 32, generator=torch.Generator().manual_seed(0))
+    a_plain, a_delta = plain.sample_actions(batch, noise=noise)[0], delta.sample_actions(batch, noise=noise)[0]
+    s = batch["observation.state"][:, None]
+    torch.testing.assert_close(a_delta[..., :6], a_plain[..., :6] + s[..., :6])
+    torch.testing.assert_close(a_delta[..., 6:], a_plain[..., 6:])
+    shifted = delta.prepare(batch, train=True)["actions"][..., :7] - plain.prepare(batch, train=True)["actions"][..., :7]
+    torch.testing.assert_close(shifted[..., :6], -s[..., :6].expand(-1, 50, -1))  # identity stats
+    assert not shifted[..., 6].any()
+    with pytest.raises(ValueError, match="delta_action_dims"):
+        VLAPolicy.from_preset("pi0-tiny", delta_action_dims=9)
