@@ -2,20 +2,20 @@
 
     images --> SigLIP So400m/14 --> multi_modal_projector ------------------.   (unscaled)
     instruction "<bos> ... \\n" --> embed_tokens * sqrt(D_vlm) ------------+--> prefix (B, Lp, D_vlm)
-    prefix pass (once per chunk): 18 Gemma-2B layers, our attention,      |    flags all 0
+    prefix pass (once per chunk): 18 Gemma-2B layers, our attention,      |    one bidirectional block
         keep (K, V) per layer -------------------------------------------+--> cache
         final norm -> masked mean pool --.
     state (padded to 32) --> state_proj (W_s) --+--> router context c = [pool || W_s s]  (D_vlm + D_exp)
                                          |
     x_t, t --> action_in_proj, sin/cos(t) --> action_time_mlp --> H action tokens
-    suffix = [W_s s ; action tokens]  (B, 1 + H, D_exp), flags [1, 1, 0, ..., 0]
+    suffix = [W_s s ; action tokens]  (B, 1 + H, D_exp), block starts [1, 1, 0, ..., 0]
     suffix pass (each Euler step): 18 expert layers, layer l attends to [cache[l] ; its own k, v]
         FFN: lora_moe.LoRAMoEFFN (GeGLU) with the one routing decision of this forward pass
     ---> expert.norm ---> action_out_proj (action tokens only) ---> velocity v (B, H, 32)
 
 Conventions (pi0's as lerobot 0.3.2 runs it, which its published weights were trained with):
-- Attention mask, big_vision's cumsum rule (backbone.attention_mask): cumsum of the flags is 0 on the
-  prefix, 1 on the state, 2 on every action token. So the prefix is bidirectional and never sees the
+- Attention mask, big_vision's cumsum rule (layers.attention_mask): the cumsum of the block starts is 0
+  on the prefix, 1 on the state, 2 on every action token. So the prefix is bidirectional and never sees the
   suffix, the state token sees the prefix and itself, and actions see everything and each other
   (bidirectional, unlike SmolVLA's causal actions). The prefix cache is therefore exact.
 - Joint attention in EVERY layer: the expert's queries attend to [prefix K/V of that VLM layer ; suffix
