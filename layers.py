@@ -80,6 +80,23 @@ def prefix_layer(layer: nn.Module, x, positions, mask, rope_base: float, head_di
     return x + layer.mlp(layer.post_attention_layernorm(x)), (k, v)  # keys after RoPE, as the suffix uses them
 
 
+def prefix_pass(layers, final_norm, prefix, rope_base: float, head_dim: int):
+    """The VLM layers over a backbone.Prefix -> per-layer (K, V) cache, pad (B, Lp), router context.
+
+    Router context, paper eq. (2): c = [MaskedMeanPool(final normed prefix states) || W_s s].
+    """
+    mask = attention_mask(prefix.pad, prefix.block_starts)  # (B, Lp, Lp)
+    positions = prefix.pad.long().cumsum(dim=1) - 1  # (B, Lp)
+    cache, x = [], prefix.tokens
+    for layer in layers:
+        x, kv = prefix_layer(layer, x, positions, mask, rope_base, head_dim)
+        cache.append(kv)  # (B, Lp, Hkv, d) each
+    final = final_norm(x)  # (B, Lp, D_vlm)
+    real = prefix.pad[:, :, None].to(final.dtype)  # (B, Lp, 1)
+    pooled = (final * real).sum(dim=1) / real.sum(dim=1)  # (B, D_vlm): mean over real tokens only
+    return cache, prefix.pad, torch.cat([pooled, prefix.state_token.to(pooled.dtype)], dim=-1)
+
+
 class Attention(nn.Module):
     """The action expert's projections (the maths: project_qkv, ExpertLayer.forward); kv_in is the expert
     width (joint) or the VLM's K/V width (cross)."""

@@ -38,7 +38,7 @@ from transformers.models.paligemma.modeling_paligemma import PaliGemmaMultiModal
 from transformers.models.siglip.modeling_siglip import SiglipVisionModel
 
 from backbone import Prefix
-from layers import ExpertLayer, attention_mask, prefix_layer, time_embedding
+from layers import ExpertLayer, attention_mask, prefix_pass, time_embedding
 
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # the tokenizer pi0 was trained with (<bos> prepended)
 GELU_TANH = "gelu_pytorch_tanh"
@@ -154,16 +154,8 @@ class Pi0Backbone(nn.Module):
 
     def prefix_forward(self, prefix: Prefix):
         """The Gemma-2B layers over the prefix -> per-layer (K, V) cache, pad (B, Lp), router context."""
-        mask = attention_mask(prefix.pad, prefix.block_starts)  # (B, Lp, Lp)
-        positions = prefix.pad.long().cumsum(dim=1) - 1  # (B, Lp)
-        cache, x = [], prefix.tokens
-        for layer in self.vlm.language_model.layers:
-            x, kv = prefix_layer(layer, x, positions, mask, self.cfg.rope_base, self.head_dim)
-            cache.append(kv)  # (B, Lp, Hkv, d) each, keys after RoPE
-        final = self.vlm.language_model.norm(x)  # (B, Lp, D_vlm)
-        real = prefix.pad[:, :, None].to(final.dtype)  # (B, Lp, 1)
-        pooled = (final * real).sum(dim=1) / real.sum(dim=1)  # (B, D_vlm): mean over real tokens only
-        return cache, prefix.pad, torch.cat([pooled, prefix.state_token.to(pooled.dtype)], dim=-1)  # (B, D_vlm + D_exp)
+        lm = self.vlm.language_model
+        return prefix_pass(lm.layers, lm.norm, prefix, self.cfg.rope_base, self.head_dim)  # (B, D_vlm + D_exp)
 
     # ---- suffix: state + noised chunk + time -> velocity -----------------------------------------
     def embed_suffix(self, x_t, t, state):

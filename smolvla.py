@@ -36,7 +36,7 @@ from transformers.models.llama.modeling_llama import LlamaRMSNorm
 from transformers.models.smolvlm.modeling_smolvlm import SmolVLMConnector, SmolVLMVisionTransformer
 
 from backbone import Prefix, VLAConfig
-from layers import ExpertLayer, attention_mask, prefix_layer, time_embedding
+from layers import ExpertLayer, prefix_pass, time_embedding
 
 
 def tiny_vlm_config(vocab_size: int) -> dict:
@@ -132,16 +132,8 @@ class SmolVLABackbone(nn.Module):
 
     def prefix_forward(self, prefix: Prefix):
         """Run the VLM layers over the prefix -> per-layer (K, V) cache, pad (B, Lp), router context (B, 2 D_vlm)."""
-        mask = attention_mask(prefix.pad, prefix.block_starts)  # (B, Lp, Lp)
-        positions = prefix.pad.long().cumsum(dim=1) - 1  # (B, Lp)
-        cache, x = [], prefix.tokens
-        for layer in self.vlm.text_model.layers:
-            x, kv = prefix_layer(layer, x, positions, mask, self.cfg.rope_base, self.head_dim)
-            cache.append(kv)  # (B, Lp, Hkv, d) each
-        final = self.vlm.text_model.norm(x)  # (B, Lp, D_vlm)
-        real = prefix.pad[:, :, None].to(final.dtype)  # (B, Lp, 1)
-        pooled = (final * real).sum(dim=1) / real.sum(dim=1)  # (B, D_vlm): mean over real tokens only
-        return cache, prefix.pad, torch.cat([pooled, prefix.state_token], dim=-1)  # eq. (2): (B, 2 D_vlm)
+        text = self.vlm.text_model
+        return prefix_pass(text.layers, text.norm, prefix, self.cfg.rope_base, self.head_dim)
 
     # ---- suffix: noised chunk + time -> velocity --------------------------------------------------
     def embed_suffix(self, x_t, t, state=None):

@@ -129,8 +129,7 @@ def test_parity_catches_injected_bugs(bug, monkeypatch):
     if bug.startswith("no sqrt"):
         bb.vlm.language_model.embed_tokens.weight.data /= bb.vlm_width ** 0.5
     if bug == "causal actions":
-        monkeypatch.setattr(pi0, "attention_mask", lambda pad, flags: (
-            causal_actions(pad, flags) if flags.shape[1] == ref["in.noise"].shape[1] + 1 else attention_mask(pad, flags)))
+        monkeypatch.setattr(pi0, "attention_mask", causal_actions)  # pi0.py builds only the suffix's mask
     v, _ = euler_velocities(bb, ref, images)
     assert (v - ref["sample.v_t"]).abs().max() > 100 * ATOL
 

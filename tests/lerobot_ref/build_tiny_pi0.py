@@ -20,10 +20,10 @@ import torch
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
 from transformers import PreTrainedTokenizerFast
 
+from build_tiny_smolvla import ACTION_DIM, NORM_PREFIXES, STATE_DIM, make_stats
 from build_tiny_smolvlm import libero_like_instructions
 
-STATE_DIM, ACTION_DIM, IMAGE_SIZE = 8, 7, 32
-NORM_PREFIXES = ("normalize_inputs", "normalize_targets", "unnormalize_outputs")
+IMAGE_SIZE = 32
 
 # PaliGemma-shaped but tiny; text and expert share heads and head_dim (their q/k/v are concatenated),
 # and differ in width (64 vs 48) so a mix-up of the two is a shape error.
@@ -107,15 +107,6 @@ def make_config():
         normalization_mapping={"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD,
                                "ACTION": NormalizationMode.MEAN_STD},
     )
-
-
-def make_stats(seed: int) -> dict:
-    g = torch.Generator().manual_seed(seed + 1)
-
-    def one(n):
-        return {"mean": torch.randn(n, generator=g), "std": 0.5 + 1.5 * torch.rand(n, generator=g)}
-
-    return {"observation.state": one(STATE_DIM), "action": one(ACTION_DIM)}
 
 
 @torch.no_grad()
