@@ -60,10 +60,9 @@ class VLAConfig:
     lora_targets: tuple = ("gate", "up", "down")  # which FFN projections carry expert deltas
     router_hidden: int = 256  # router MLP width
     router_sees_action: bool = False  # router also sees the pooled noised chunk and time (Fig. 1 caption)
-    # openpi's LIBERO convention (pi0_libero, `extra_delta_transform`): the first N action dims are
-    # learnt and predicted relative to the state, a'[:N] = a[:N] - s[:N] (LIBERO: N = 6, the gripper
-    # stays absolute). 0 = off, as lerobot and our SmolVLA; policy.py applies it around normalisation.
-    delta_action_dims: int = 0
+    # openpi's LIBERO convention (pi0_libero, `extra_delta_transform`): a'[:N] = a[:N] - s[:N] before
+    # normalisation, s added back after sampling (policy.to_delta); the gripper stays absolute.
+    delta_action_dims: int = 0  # N action dims learnt relative to the state (openpi LIBERO: 6); 0 = off
     lb_coef: float = 0.01  # lambda_LB, Switch balancing loss weight (paper: 0.01)
     z_coef: float = 0.0  # ST-MoE router z-loss weight (off in the paper)
 

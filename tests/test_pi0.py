@@ -20,7 +20,6 @@ from safetensors.torch import load_file, save_file
 import pi0
 from conftest import make_batch
 from policy import VLAPolicy
-from backbone import VLAConfig
 from layers import attend, attention_mask, project_qkv
 from router import Routing
 
@@ -181,9 +180,7 @@ def test_zero_init_moe_equals_dense():
 
 def test_published_sizes_parameter_counts():
     """Our modules at the published sizes, on the meta device: lerobot's counts, without the expert lm_head."""
-    with torch.device("meta"):
-        bb = pi0.Pi0Backbone(VLAConfig(backbone="pi0", vlm_config=pi0.published_vlm_config(), image_size=224,
-                                       num_experts=16, lora_rank=16))
+    bb = pi0.published_on_meta(num_experts=16, lora_rank=16)
     groups = pi0.parameter_groups(bb)
     assert groups == {"siglip+projector": 414_803_696, "gemma": 2_508_531_712, "expert+projections": 314_713_120,
                       "lora": 70_778_880}  # LoRA: 18 layers x 3 projections x 16 x 16 x (1024 + 4096)
