@@ -140,7 +140,7 @@ def _load_lerobot_pi0(cls, folder: Path, lc: dict, overrides: dict):
     feats_in, feats_out = lc.get("input_features", {}), lc.get("output_features", {})
     shared = ("tokenizer_max_length", "max_state_dim", "max_action_dim", "chunk_size", "num_steps")
     cfg_fields = {k: lc[k] for k in shared if k in lc} | {"backbone": "pi0", "vlm_model_name": pi0.PALIGEMMA_TOKENIZER,
-                                                          "num_vlm_layers": 18, "image_size": 224}
+                                                          "image_size": 224}
     if "resize_imgs_with_padding" in lc or "image_resolution" in lc:
         cfg_fields["image_size"] = (lc.get("resize_imgs_with_padding") or lc["image_resolution"])[0]
     if "observation.state" in feats_in:
@@ -149,6 +149,7 @@ def _load_lerobot_pi0(cls, folder: Path, lc: dict, overrides: dict):
         cfg_fields["action_dim"] = feats_out["action"]["shape"][0]
     cfg_fields.update(overrides)
     cfg_fields["vlm_config"] = cfg_fields.get("vlm_config") or pi0.published_vlm_config()
+    cfg_fields["num_vlm_layers"] = cfg_fields["vlm_config"]["paligemma"]["text_config"]["num_hidden_layers"]
     tokenizer = load_tokenizer(cfg_fields["vlm_model_name"])
     return _fill_from_lerobot(cls(config_from_dict(cfg_fields), tokenizer), folder, pi0.map_lerobot_key)
 

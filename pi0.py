@@ -112,6 +112,9 @@ class Pi0Backbone(nn.Module):
         if any(text[k] != ex[k] for k in shared):
             raise ValueError(f"pi0's expert must match the VLM in {shared} (joint attention concatenates their "
                              f"queries, keys and values); got {[text[k] for k in shared]} vs {[ex[k] for k in shared]}")
+        if cfg.num_vlm_layers != text["num_hidden_layers"]:
+            raise ValueError(f"num_vlm_layers={cfg.num_vlm_layers}, but pi0 runs all {text['num_hidden_layers']} "
+                             f"layers of its vlm_config (joint attention pairs each with an expert layer)")
         if pg.vision_config.image_size != cfg.image_size:
             raise ValueError(f"image_size={cfg.image_size} but the vision tower expects {pg.vision_config.image_size}")
         self.head_dim = text["head_dim"]
@@ -239,9 +242,10 @@ def parameter_groups(backbone: Pi0Backbone) -> dict:
 
 def published_on_meta(**overrides) -> Pi0Backbone:
     """pi0 at the published sizes on the meta device: shapes and counts without allocating 13 GB."""
-    from backbone import VLAConfig
+    from backbone import PRESETS, VLAConfig
     with torch.device("meta"):
-        return Pi0Backbone(VLAConfig(backbone="pi0", vlm_config=published_vlm_config(), image_size=224, **overrides))
+        return Pi0Backbone(VLAConfig(**{**PRESETS["pi0"], "backbone": "pi0", "vlm_config": published_vlm_config(),
+                                        **overrides}))
 
 
 @torch.inference_mode()
