@@ -2,8 +2,9 @@
 
 The parity reference is a committed fixture (tests/fixtures/pi0_lerobot, ~1.3 MB): a tiny random
 PI0Policy that lerobot 0.3.2 built and saved itself (tests/lerobot_ref/build_tiny_pi0.py) and its
-outputs on a fixed batch (make_reference_pi0.py, lerobot forced to fp32). With LEROBOT_PYTHON set to a
-python with lerobot 0.3.2 + transformers 4.53, the fixture is also rebuilt from scratch and checked.
+outputs on a fixed batch (make_reference_pi0.py, lerobot forced to fp32). With LEROBOT_PI0_PYTHON set to
+a python with lerobot 0.3.2 + transformers 4.53 (its pi0 fails on its own pin, 4.51.3: README), the
+fixture is also rebuilt from scratch and checked.
 """
 
 import json
@@ -25,7 +26,7 @@ from router import Routing
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pi0_lerobot"
 REF_SCRIPTS = Path(__file__).parent / "lerobot_ref"
-LEROBOT_PYTHON = os.environ.get("LEROBOT_PYTHON")
+LEROBOT_PYTHON = os.environ.get("LEROBOT_PI0_PYTHON")
 ATOL = RTOL = 1e-4  # fp32 against fp32; the error seen is ~2e-5 at |v| ~ 5 (upstream's: 5e-3 / 1e-2)
 
 
