@@ -26,20 +26,20 @@ from router import Routing
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pi0_lerobot"
 REF_SCRIPTS = Path(__file__).parent / "lerobot_ref"
-LEROBOT_PYTHON = os.environ.get("LEROBOT_PI0_PYTHON")
+LEROBOT_PI0_PYTHON = os.environ.get("LEROBOT_PI0_PYTHON")
 ATOL = RTOL = 1e-4  # fp32 against fp32; the error seen is ~2e-5 at |v| ~ 5 (upstream's: 5e-3 / 1e-2)
 
 
 def regenerated(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("pi0_lerobot")
     for script, args in (("build_tiny_pi0.py", ["--out", out]), ("make_reference_pi0.py", ["--dir", out])):
-        p = subprocess.run([LEROBOT_PYTHON, script, *map(str, args)], cwd=REF_SCRIPTS, capture_output=True,
+        p = subprocess.run([LEROBOT_PI0_PYTHON, script, *map(str, args)], cwd=REF_SCRIPTS, capture_output=True,
                            text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
         assert p.returncode == 0, p.stderr[-3000:]
     return out
 
 
-@pytest.fixture(scope="module", params=["committed"] + (["regenerated"] if LEROBOT_PYTHON else []))
+@pytest.fixture(scope="module", params=["committed"] + (["regenerated"] if LEROBOT_PI0_PYTHON else []))
 def fixture_dir(request, tmp_path_factory):
     return FIXTURE if request.param == "committed" else regenerated(tmp_path_factory)
 
