@@ -126,9 +126,10 @@ class Pi0Backbone(nn.Module):
         ffn = dict(intermediate=ex["intermediate_size"], num_experts=cfg.num_experts, rank=cfg.lora_rank,
                    alpha=cfg.lora_alpha, targets=cfg.lora_targets, activation=gelu_tanh)
         self.expert = nn.Module()  # names as lerobot's gemma_expert.model
-        self.expert.layers = nn.ModuleList(
+        self.expert.layers = nn.ModuleList(  # joint in every layer (prefix_kv_width only matters for cross)
             ExpertLayer(expert_width, ex["num_attention_heads"], ex["num_key_value_heads"], self.head_dim, "joint",
-                        0, ffn, GemmaRMSNorm, ex["rms_norm_eps"], cfg.rope_base) for _ in range(ex["num_hidden_layers"]))
+                        0, ffn, GemmaRMSNorm, ex["rms_norm_eps"], cfg.rope_base)
+            for _ in range(ex["num_hidden_layers"]))
         self.expert.norm = GemmaRMSNorm(expert_width, eps=ex["rms_norm_eps"])
         self.state_proj = nn.Linear(cfg.max_state_dim, expert_width)  # W_s: the first suffix token, and the router's
         self.action_in_proj = nn.Linear(cfg.max_action_dim, expert_width)
@@ -173,17 +174,23 @@ class Pi0Backbone(nn.Module):
         """The router's view of a_t and t (router_sees_action): mean of the action tokens, (B, D_exp)."""
         return suffix[:, 1:].mean(dim=1)  # token 0 is the state
 
+    @staticmethod
+    def suffix_layout(prefix_pad, length: int):
+        """The suffix's attention mask (B, Ls, Lp + Ls) over [prefix ; suffix] and its positions (B, Ls)."""
+        batch = prefix_pad.shape[0]
+        block_starts = torch.zeros(batch, length, dtype=torch.bool, device=prefix_pad.device)
+        block_starts[:, :2] = True  # state 1, first action 1, other actions 0 -> cumsum 1, 2, 2, ...
+        own = attention_mask(torch.ones_like(block_starts), block_starts)  # (B, Ls, Ls)
+        mask = torch.cat([prefix_pad[:, None, :].expand(batch, length, -1), own], dim=2)  # (B, Ls, Lp + Ls)
+        positions = prefix_pad.sum(dim=1, keepdim=True) + torch.arange(length, device=prefix_pad.device)  # (B, Ls)
+        return mask, positions
+
     def suffix_forward(self, suffix, cache, prefix_pad, routing=None):
         """Suffix tokens (B, 1 + H, D_exp) against the prefix cache -> velocity (B, H, max_action_dim).
 
         routing: router.Routing, used by every layer's FFN; None for dense.
         """
-        batch, length, _ = suffix.shape
-        block_starts = torch.zeros(batch, length, dtype=torch.bool, device=suffix.device)
-        block_starts[:, :2] = True  # state 1, first action 1, other actions 0 -> cumsum 1, 2, 2, ...
-        own = attention_mask(torch.ones_like(block_starts), block_starts)  # (B, Ls, Ls)
-        mask = torch.cat([prefix_pad[:, None, :].expand(batch, length, -1), own], dim=2)  # (B, Ls, Lp + Ls)
-        positions = prefix_pad.sum(dim=1, keepdim=True) + torch.arange(length, device=suffix.device)  # (B, Ls)
+        mask, positions = self.suffix_layout(prefix_pad, suffix.shape[1])
         x = suffix
         for layer, prefix_kv in zip(self.expert.layers, cache):
             x = layer(x, prefix_kv, positions, mask, routing)  # joint attention over [prefix ; suffix]
@@ -231,8 +238,8 @@ def map_lerobot_key(key: str) -> str | None:
 
 def parameter_groups(backbone: Pi0Backbone) -> dict:
     """Parameter counts in the groups the README quotes (LoRA/router parameters are counted apart)."""
-    groups = {"siglip+projector": ("vlm.vision_tower.", "vlm.multi_modal_projector."), "gemma": ("vlm.language_model.",),
-              "expert+projections": ("expert.", "state_proj.", "action_")}
+    groups = {"siglip+projector": ("vlm.vision_tower.", "vlm.multi_modal_projector."),
+              "gemma": ("vlm.language_model.",), "expert+projections": ("expert.", "state_proj.", "action_")}
     out = {g: 0 for g in groups} | {"lora": 0}
     for name, p in backbone.named_parameters():
         group = "lora" if ".lora_" in name else next(g for g, pre in groups.items() if name.startswith(pre))

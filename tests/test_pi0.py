@@ -93,9 +93,18 @@ def test_matches_lerobot_pi0(fixture_dir, capsys):
         prefix = bb.embed_prefix(inputs["images"], inputs["lang_tokens"], inputs["lang_mask"], inputs["state"])
         Lp = prefix.tokens.shape[1]
         torch.testing.assert_close(prefix.tokens, ref["prefix.embs"][:, :Lp], atol=1e-6, rtol=1e-6)
-        assert torch.equal(prefix.pad, ref["prefix.pad_masks"][:, :Lp]) and torch.equal(prefix.block_starts, ref["prefix.att_masks"][:, :Lp])
-        cache, _, _ = bb.prefix_forward(prefix)
-        real = prefix.pad  # padding tokens' K/V differ (lerobot has more of them) and are never attended to
+        assert torch.equal(prefix.pad, ref["prefix.pad_masks"][:, :Lp])
+        assert torch.equal(prefix.block_starts, ref["prefix.att_masks"][:, :Lp])
+        real = prefix.pad  # (B, Lp); lerobot's prefix has more padding after the language tokens
+        pos = real.long().cumsum(1) - 1  # as layers.prefix_pass positions the prefix
+        assert torch.equal(pos[real], ref["prefix.position_ids"][:, :Lp][real])
+        assert torch.equal(attention_mask(real, prefix.block_starts), ref["prefix.att_2d_masks"][:, :Lp, :Lp])
+        mask, s_pos = bb.suffix_layout(real, ref["suffix.embs"].shape[1])  # the joint pass's suffix rows:
+        ref_rows = ref["suffix.att_2d_masks"][:, -mask.shape[1]:]  # (B, Ls, Lp_lerobot + Ls)
+        assert torch.equal(mask, torch.cat([ref_rows[:, :, :Lp], ref_rows[:, :, -mask.shape[1]:]], 2))
+        assert not ref_rows[:, :, Lp:-mask.shape[1]].any()  # lerobot's extra padding: never attended
+        assert torch.equal(s_pos, ref["suffix.position_ids"][:, -mask.shape[1]:])
+        cache, _, _ = bb.prefix_forward(prefix)  # padding tokens' K/V differ (lerobot has more of them) and are never attended to
         for i, (k, v) in enumerate(cache):
             torch.testing.assert_close(k[real], ref[f"prefix.kv.{i}.key"][:, :Lp][real], atol=1e-5, rtol=1e-5)
             torch.testing.assert_close(v[real], ref[f"prefix.kv.{i}.value"][:, :Lp][real], atol=1e-5, rtol=1e-5)
@@ -252,7 +261,7 @@ def test_pi0_tiny_trains_and_runs_in_libero(tmp_path):
     from dataset_writer import write_dataset
     from test_data import make_episodes
     root = Path(__file__).resolve().parents[1]
-    data = write_dataset(tmp_path / "data", make_episodes(lengths=(30, 20), tasks=("pick up the bowl", "open the drawer")))
+    data = write_dataset(tmp_path / "data", make_episodes(lengths=(30, 20), tasks=("pick up the bowl", "open it")))
     cmd = [sys.executable, "train.py", "--backbone", "pi0-tiny", f"--dataset={data}", "--num-experts=4", "--steps=3",
            "--batch-size=4", "--log-every=1", "--val-every=0", f"--out-dir={tmp_path}", "--run-name=run"]
     p = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
@@ -287,7 +296,7 @@ def test_delta_actions_wrap_the_model_exactly(batch):
     s = batch["observation.state"][:, None]
     torch.testing.assert_close(a_delta[..., :6], a_plain[..., :6] + s[..., :6])
     torch.testing.assert_close(a_delta[..., 6:], a_plain[..., 6:])
-    shifted = delta.prepare(batch, train=True)["actions"][..., :7] - plain.prepare(batch, train=True)["actions"][..., :7]
+    shifted = (delta.prepare(batch, train=True)["actions"] - plain.prepare(batch, train=True)["actions"])[..., :7]
     torch.testing.assert_close(shifted[..., :6], -s[..., :6].expand(-1, 50, -1))  # identity stats
     assert not shifted[..., 6].any()
     with pytest.raises(ValueError, match="delta_action_dims"):
