@@ -20,8 +20,8 @@ from safetensors.torch import load_file, save_file
 
 import pi0
 from conftest import make_batch
-from policy import VLAPolicy
 from layers import attend, attention_mask, project_qkv
+from policy import VLAPolicy
 from router import Routing
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pi0_lerobot"
