@@ -12,6 +12,20 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")  # tests never reach the hub
 torch.set_num_threads(2)
 
 
+def require(module: str, extra: str):
+    """Import an optional dependency for a test module: a skip that says what to install locally, a
+    failure under CI=true (.ci/run installs every extra, so a missing one there is a broken install)."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        msg = f"{module} is not importable ({e}): pip install -e '.[{extra}]'"
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI=true: {msg}", pytrace=False)
+        pytest.skip(msg, allow_module_level=True)
+
+
 def make_batch(B=2, size=64, seed=0, action_dim=7, state_dim=8, chunk=50):
     """A LeRobot-convention batch; the second sample's actions are padded after step 30."""
     g = torch.Generator().manual_seed(seed)
@@ -32,3 +46,14 @@ def make_batch(B=2, size=64, seed=0, action_dim=7, state_dim=8, chunk=50):
 @pytest.fixture
 def batch():
     return make_batch()
+
+
+def colour_pixels(png, rgba, tol=3 / 255):
+    """(count, (x, y) centroid) of a PNG's pixels within tol of a colour: figures checked by content."""
+    import matplotlib.image
+    import numpy as np
+
+    img = matplotlib.image.imread(str(png))[..., :3]  # (H, W, 3) floats in [0, 1]
+    hit = (np.abs(img - np.asarray(rgba)[:3]) <= tol).all(-1)
+    ys, xs = np.nonzero(hit)
+    return int(hit.sum()), ((float(xs.mean()), float(ys.mean())) if hit.any() else None)

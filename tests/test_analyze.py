@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 import analyze
+from conftest import colour_pixels
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,8 +61,15 @@ def test_frequency_roles_and_success_table(tmp_path):
     assert pair["task_id"] == 0 and pair["forced_expert"] == [3] and pair["router_chose"] == ROUTES[0]
     md = (tmp_path / "out" / "summary.md").read_text()
     assert "1/4 experts largely unused" in md and "2 reusable" in md
-    for key in ("frequency_png", "timelines_png"):
-        assert Path(run[key]).stat().st_size > 5000
+    # the figures by content: the heatmap's colours are the frequencies, the timelines' bar areas the routes
+    import matplotlib
+
+    viridis = matplotlib.colormaps["viridis"]  # vmax = 1 here
+    half, one, p8 = (colour_pixels(run["frequency_png"], viridis(v)) for v in (0.5, 1.0, 0.8))
+    assert 4 < half[0] / one[0] < 6 and 0.8 < p8[0] / one[0] < 1.25  # five cells at 0.5, one at 1 and at 0.8
+    assert one[1][0] > p8[1][0] and one[1][1] > p8[1][1]  # T4/E2 is right of and below T3/E1
+    area = {e: colour_pixels(run["timelines_png"], analyze.expert_color(e))[0] for e in range(4)}
+    assert area[2] > area[0] > area[1] > 0 and area[3] > 0  # E2 107 chunks, E0 60, E1 32; E3 the forced run
     assert Path(summary["runs"][1]["timelines_png"]).exists() and "frequency_png" not in summary["runs"][1]
 
 

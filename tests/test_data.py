@@ -17,6 +17,7 @@ import data  # noqa: E402
 import dataset_writer  # noqa: E402
 from data import DatasetError, LeRobotDataset, split_episodes  # noqa: E402
 from dataset_writer import write_dataset  # noqa: E402
+from conftest import require  # noqa: E402
 
 CAMS = ("observation.images.image", "observation.images.image2")
 
@@ -180,6 +181,14 @@ def test_dataloader_with_workers(v30):
     assert b[CAMS[0]].shape == (8, 3, 16, 16) and b["observation.state"].shape == (8, 8)
     assert b["action"].shape == (8, 10, 7) and b["action_is_pad"].dtype == torch.bool
     assert isinstance(b["task"], list) and isinstance(b["task"][0], str)
+    # by value: every frame exactly once, each batch row the frame its index names (collation keeps rows)
+    assert sorted(int(i) for b in batches for i in b["index"]) == list(range(26))
+    for b in batches:
+        for row, i in enumerate(b["index"].tolist()):
+            want = ds[i]
+            assert b["task"][row] == want["task"]
+            for key in (CAMS[0], CAMS[1], "observation.state", "action", "action_is_pad"):
+                assert torch.equal(b[key][row], want[key]), (i, key)
 
 
 def test_missing_key_wrong_width_and_empty_are_clear_errors(tmp_path, episodes):
@@ -259,7 +268,7 @@ def to_video(root: Path, episodes, fps=20) -> Path:
 
 @pytest.mark.parametrize("layout", ["v3.0", "v2.1"])
 def test_mp4_cameras(tmp_path, monkeypatch, layout):
-    pytest.importorskip("av")
+    require("av", "video")
     # Flat-colour frames survive yuv conversion almost exactly, and each frame's colour is its global index.
     episodes = make_episodes(lengths=(7, 5))
     for e, ep in enumerate(episodes):

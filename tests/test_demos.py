@@ -7,7 +7,9 @@ import json
 import numpy as np
 import pytest
 
-pytest.importorskip("libero.libero")
+from conftest import require
+
+require("libero.libero", "libero")
 import demos  # noqa: E402
 from scripted_expert import SKILLS  # noqa: E402
 from scene import hand_cost, wrap_yaw  # noqa: E402

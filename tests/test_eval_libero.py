@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("libero.libero")
+from conftest import require
+
+require("libero.libero", "libero")
 import eval_libero as ev
 import libero_env as le
 
@@ -60,14 +62,27 @@ def test_real_episode_writes_results_and_resume_skips_it(tmp_path):
     assert refused.returncode != 0 and "--resume" in refused.stderr  # no silent overwrite
 
 
-def test_forcing_changes_the_expert_on_exactly_the_chosen_chunks(tmp_path):
-    """Paired free and forced rollouts of one init state (in-process env): chunks 1-2 forced to E3."""
+def test_forcing_changes_the_expert_on_exactly_the_chosen_chunks(tmp_path, monkeypatch):
+    """Paired free and forced rollouts of one init state (in-process env): chunks 1-2 forced to E3.
+    LIBERO's success check is replaced by "7 policy steps taken" (settle steps + 7 sim steps), so the
+    episodes succeed whatever the random policy does: success is the env's check and ends the episode."""
+    make_env = le.make_env
+
+    def make_env_that_succeeds(*args, **kwargs):
+        env, language = make_env(*args, **kwargs)
+        sim_env = env.env  # LIBERO: done = _check_success() after every step, check_success() asks it too
+        sim_env._check_success = lambda: sim_env.timestep >= le.NUM_SETTLE_STEPS + 7
+        return env, language
+
+    monkeypatch.setattr(le, "make_env", make_env_that_succeeds)
     cfg = ev.EvalConfig(suite="libero_10", tasks="2", trials=1, max_steps=8, n_action_steps=2, workers=0,
                         force_expert=3, force_chunks="1-2", out_dir=str(tmp_path), name="forced")
     _, episodes = read(ev.evaluate(cfg))
     by = {e["variant"]: e for e in episodes}
     free, forced = by["free"]["chunks"], by["forced"]["chunks"]
     assert len(free) == len(forced) == 4
+    assert by["free"]["success"] is by["forced"]["success"] is True  # the env said so ...
+    assert by["free"]["steps"] == by["forced"]["steps"] == 7  # ... and the episode stopped there, not at 8
     assert all(not c["forced"] for c in free)
     assert [c["forced"] for c in forced] == [False, True, True, False]
     assert all(free[i]["expert"] != 3 for i in (1, 2)), "the router itself chose E3: the test would prove nothing"

@@ -5,8 +5,10 @@ two dozen env steps in all."""
 import numpy as np
 import pytest
 
-le = pytest.importorskip("libero_env")
-pytest.importorskip("libero.libero")
+from conftest import require
+
+require("libero.libero", "libero")
+import libero_env as le  # noqa: E402
 
 SUITE, TASK = "libero_10", 0
 
@@ -61,15 +63,21 @@ def test_quat_to_axis_angle_identity_and_half_turn():
     np.testing.assert_allclose(le.quat_to_axis_angle([0, 0, 1, 0]), [0, 0, np.pi])
 
 
-def test_gripper_plus_one_closes(env, init_states):
-    """Action[6] = +1 closes the fingers (their gap shrinks), -1 opens them: the dataset's sign."""
+def test_settle_opens_the_gripper_and_plus_one_closes_it(env, init_states):
+    """The project's settle action (le.settle, and EpisodeRunner's settle steps) opens the fingers: their
+    gap grows from closed. Then action[6] = +1 closes them: the dataset's sign (-1 open, +1 close)."""
     le.set_cameras_enabled(env, False)  # physics only, no rendering needed
     le.reset_to_init_state(env, init_states[0], seed=0)
     gap = lambda: float(np.abs(np.diff(env.sim.data.qpos[env.env.robots[0]._ref_gripper_joint_pos_indexes]))[0])
-    le.settle(env, 3)  # -1: open
-    opened = gap()
+    close = np.array([0, 0, 0, 0, 0, 0, 1.0])
     for _ in range(5):
-        env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
+        env.step(close)
+    closed = gap()
+    le.settle(env, 5)
+    opened = gap()
+    assert opened > closed + 0.01, (closed, opened)
+    for _ in range(5):
+        env.step(close)
     assert gap() < opened - 0.01, (opened, gap())
     le.set_cameras_enabled(env, True)
 

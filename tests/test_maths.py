@@ -72,6 +72,10 @@ def test_balancing_loss_gradient_pushes_toward_uniform():
     r = Routing(torch.zeros(2, 1, dtype=torch.long), torch.ones(2, 1), probs, logits)
     load_balancing_loss(r).backward()
     assert logits.grad[0, 0] > 0 > logits.grad[0, 1]  # descending lowers the overused expert
+    # by hand: f = [1, 0], L = E * mean_b p_0(b), dp_0/dlogits = p_0 ([1, 0] - p): E/B * p_0 * [p_1, -p_1]
+    p0 = torch.sigmoid(torch.tensor(2.0)).item()
+    want = torch.tensor([[p0 * (1 - p0), -p0 * (1 - p0)]] * 2)
+    torch.testing.assert_close(logits.grad, want, atol=1e-6, rtol=1e-6)
 
 
 def test_topk_and_renormalised_weights():
@@ -85,7 +89,16 @@ def test_topk_and_renormalised_weights():
     assert (r.weights[:, 0] >= r.weights[:, 1]).all()
     r1 = Router(context_dim=6, num_experts=5, top_k=1)(torch.randn(7, 6))
     torch.testing.assert_close(r1.weights, torch.ones(7, 1))  # renormalised top-1 weight is 1 exactly
-    assert z_loss(r).item() > 0
+
+
+def test_z_loss_hand_computed():
+    # logsumexp([0, ln 3]) = ln 4; logsumexp([ln 2, ln 2, ln 4]) = ln 8; mean of the squares
+    logits = torch.tensor([[0.0, math.log(3.0), -math.inf], [math.log(2.0), math.log(2.0), math.log(4.0)]])
+    r = Routing(torch.zeros(2, 1, dtype=torch.long), torch.ones(2, 1), logits.softmax(-1), logits)
+    assert z_loss(r).item() == pytest.approx((math.log(4.0) ** 2 + math.log(8.0) ** 2) / 2, rel=1e-6)
+    # shifting every logit by c shifts logsumexp by c: the loss sees the scale the softmax ignores
+    shifted = r._replace(logits=logits + 1.0)
+    assert z_loss(shifted).item() == pytest.approx(((math.log(4.0) + 1) ** 2 + (math.log(8.0) + 1) ** 2) / 2, rel=1e-6)
 
 
 def test_manual_override_only_touches_forced_samples():

@@ -112,11 +112,26 @@ def test_flow_matching_loss_reaches_the_router(batch, top_k):
     policy = tiny(num_experts=4, top_k=top_k)
     for layer in policy.backbone.expert.layers:  # trained experts differ from the base
         torch.nn.init.normal_(layer.mlp.lora_B_up, std=0.5)
+    torch.nn.init.normal_(policy.router.mlp[2].weight, std=1.0)  # clear winners: top-k stable under eps
     noise, time = fixed_noise_time()
     out = policy(batch, noise, time)
     out["fm_loss"].backward()  # the task loss only, no balancing term
     g = policy.router.mlp[0].weight.grad
     assert g is not None and g.abs().sum() > 0
+    if top_k == 2:  # the mixing weights depend on the logits: autograd must match a central difference
+        bias = policy.router.mlp[2].bias
+        eps, direction = 1e-2, torch.tensor([1.0, -0.5, 0.25, -0.75])
+        with torch.no_grad():
+            losses = []
+            for sign in (1, -1):
+                bias += sign * eps * direction
+                moved = policy(batch, noise, time)
+                bias -= sign * eps * direction
+                assert torch.equal(moved["routing"].indices, out["routing"].indices)  # same experts picked
+                losses.append(moved["fm_loss"].item())
+        fd = (losses[0] - losses[1]) / (2 * eps)
+        assert abs(fd) > 1e-2, "the check would prove nothing"
+        assert (bias.grad @ direction).item() == pytest.approx(fd, rel=1e-2)
 
 
 def test_force_expert_changes_routing_and_actions(batch):
@@ -151,6 +166,25 @@ def test_save_load_round_trip(tmp_path, batch):
     assert not any(k.startswith("backbone.vlm.") for k in small)
     loaded = VLAPolicy.from_pretrained(str(tmp_path / "small"))
     torch.testing.assert_close(loaded.sample_actions(batch, noise=noise)[0], want, atol=0, rtol=0)
+
+
+def test_stats_survive_a_trainable_only_save(tmp_path, batch):
+    """Fine-tuning sets the dataset's stats on a base checkpoint with other stats: the small checkpoint
+    must carry the new ones, not fall back to the base's."""
+    base = tiny(num_experts=4)
+    base.save_pretrained(tmp_path / "base")  # identity stats
+    policy = VLAPolicy.from_pretrained(str(tmp_path / "base"))
+    stats = {"observation.state": {"mean": torch.randn(8), "std": torch.rand(8) + 0.5},
+             "action": {"mean": torch.randn(7), "std": torch.rand(7) + 0.5}}
+    policy.set_normalization(stats)
+    for p in policy.backbone.vlm.parameters():
+        p.requires_grad_(False)
+    policy.save_pretrained(tmp_path / "small", weights="trainable", init_from=str(tmp_path / "base"))
+    loaded = VLAPolicy.from_pretrained(str(tmp_path / "small"))
+    for name in ("state_mean", "state_std", "action_mean", "action_std"):
+        torch.testing.assert_close(getattr(loaded, name), getattr(policy, name), atol=0, rtol=0)
+    noise, _ = fixed_noise_time()
+    torch.testing.assert_close(loaded.sample_actions(batch, noise=noise)[0], policy.sample_actions(batch, noise=noise)[0])
 
 
 def test_bad_batches_say_what_is_wrong(batch):
@@ -280,5 +314,51 @@ def test_router_can_see_the_noised_chunk(batch):
     out = policy(batch, noise, time)
     out["loss"].backward()
     assert policy.router.mlp[0].weight.grad[:, -48:].abs().sum() > 0  # the suffix part gets a gradient
+    contexts = []
+    hook = policy.router.register_forward_hook(lambda m, args, out: contexts.append(args[0]))
     actions, routing = policy.sample_actions(batch, noise=noise)
+    hook.remove()
     assert actions.shape == (2, 50, 7) and routing.indices.shape == (2, 1)
+    # the router fires at every Euler step, on that step's x_t and t; the first decision is returned
+    assert len(contexts) == policy.config.num_steps == 10
+    assert all((c[:, -48:] - contexts[0][:, -48:]).abs().max() > 1e-4 for c in contexts[1:])
+    torch.testing.assert_close(routing.probs, policy.router(contexts[0]).probs)
+    # without it, once per chunk
+    plain, calls = tiny(num_experts=4), []
+    hook = plain.router.register_forward_hook(lambda m, args, out: calls.append(1))
+    plain.sample_actions(batch, noise=noise)
+    hook.remove()
+    assert len(calls) == 1
+
+
+def test_constant_state_dimension_normalises_to_finite_values(batch):
+    """A state dimension that never moves in the dataset (std 0) normalises to 0, not NaN: x / (std + eps)."""
+    policy = tiny(num_experts=4)
+    std = torch.ones(8)
+    std[7] = 0.0
+    policy.set_normalization({"observation.state": {"mean": torch.full((8,), 0.5), "std": std},
+                              "action": {"mean": torch.zeros(7), "std": torch.ones(7)}})
+    state = batch["observation.state"].clone()
+    state[:, 7] = 0.5  # the dimension's one value
+    const = {**batch, "observation.state": state}
+    actions, routing = policy.sample_actions(const, noise=fixed_noise_time()[0])
+    assert torch.isfinite(actions).all() and torch.isfinite(routing.probs).all()
+    loss = policy(const, *fixed_noise_time())
+    assert torch.isfinite(loss["loss"])
+
+
+def test_routing_alone_equals_routing_inside_a_padded_batch(batch):
+    """Sample 1's short instruction is right-padded in the batch: its router context (a mean over real
+    prefix tokens only), routing and actions must not depend on the padding."""
+    policy = tiny(num_experts=4, top_k=2)
+    torch.nn.init.normal_(policy.router.mlp[2].weight, std=1.0)  # probabilities far from uniform
+    for layer in policy.backbone.expert.layers:
+        torch.nn.init.normal_(layer.mlp.lora_B_up, std=0.5)
+    noise, _ = fixed_noise_time()
+    a, r = policy.sample_actions(batch, noise=noise)
+    alone = {k: v[1:] for k, v in batch.items()}
+    inp = policy.prepare(batch)
+    assert inp["lang_mask"][1].sum() < inp["lang_mask"][0].sum()  # sample 1 is padded in the batch
+    a1, r1 = policy.sample_actions(alone, noise=noise[1:])
+    torch.testing.assert_close(r.probs[1:], r1.probs, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(a[1:], a1, atol=1e-5, rtol=1e-5)

@@ -2,6 +2,7 @@
 exactly, and MoE and dense start from the same loss."""
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -48,20 +49,44 @@ def test_loss_goes_down_on_a_fixed_batch(tmp_path, datasets, layout):
 
 
 def test_resume_matches_an_uninterrupted_run(tmp_path, datasets):
-    common = [f"--dataset={datasets['v3.0']}", "--num-experts=4", "--top-k=2", "--steps=8", "--lr=1e-3",
-              "--warmup-steps=2", "--save-every=1000"]
+    # with gradient accumulation: the resumed data stream starts at micro-batch step * grad_accum
+    common = [f"--dataset={datasets['v3.0']}", "--num-experts=4", "--top-k=2", "--steps=6", "--lr=1e-3",
+              "--warmup-steps=2", "--save-every=1000", "--grad-accum=2"]
     train(tmp_path / "straight", *common)
-    train(tmp_path / "split", *common, "--stop-at=4")
-    assert records(tmp_path / "split")[-1]["step"] == 3
+    train(tmp_path / "split", *common, "--stop-at=3")
+    assert records(tmp_path / "split")[-1]["step"] == 2
     train(tmp_path / "split", "--resume", str(tmp_path / "split"))
     a, b = records(tmp_path / "straight"), records(tmp_path / "split")
-    assert [r["step"] for r in b] == list(range(8))
+    assert [r["step"] for r in b] == list(range(6))
     for ra, rb in zip(a, b):  # the same batches, noise and time; equal up to fp32 reduction order
         assert ra["fm_loss"] == pytest.approx(rb["fm_loss"], rel=1e-6) and ra["lr"] == rb["lr"]
     wa = load_file(tmp_path / "straight" / "ckpt" / "model.safetensors")
     wb = load_file(tmp_path / "split" / "ckpt" / "model.safetensors")
     assert wa.keys() == wb.keys()
     assert max((wa[k] - wb[k]).abs().max().item() for k in wa) < 1e-6
+
+
+def test_accumulating_two_copies_of_a_batch_gives_its_gradient(tmp_path, datasets):
+    """--fixed-batch repeats one batch with the same noise and time in every micro-step, so 2 accumulated
+    micro-steps must give exactly the 1-micro-step gradient (the loss is divided by grad_accum)."""
+    common = [f"--dataset={datasets['v3.0']}", "--num-experts=4", "--fixed-batch", "--steps=2", "--save-every=1000"]
+    train(tmp_path / "one", *common, "--grad-accum=1")
+    train(tmp_path / "two", *common, "--grad-accum=2")
+    for r1, r2 in zip(records(tmp_path / "one"), records(tmp_path / "two"), strict=True):
+        assert r2["grad_norm"] == pytest.approx(r1["grad_norm"], rel=1e-5)
+        assert r2["fm_loss"] == pytest.approx(r1["fm_loss"], rel=1e-5)
+
+
+def test_lr_warmup_and_cosine_by_hand():
+    from train import TrainConfig, get_lr
+
+    c = TrainConfig(lr=1e-3, min_lr=1e-5, warmup_steps=4, steps=14)
+    assert get_lr(0, c) == pytest.approx(1e-3 / 4)  # the first step already moves: (0 + 1) / 4
+    assert get_lr(3, c) == pytest.approx(1e-3)  # the last warmup step reaches the peak
+    assert get_lr(4, c) == pytest.approx(1e-3)  # cosine starts at the peak
+    assert get_lr(9, c) == pytest.approx((1e-3 + 1e-5) / 2)  # half way: cos(pi / 2) = 0
+    last = 1e-5 + 0.5 * (1e-3 - 1e-5) * (1 + math.cos(math.pi * 9 / 10))  # step 13 of 14
+    assert get_lr(13, c) == pytest.approx(last) and get_lr(14, c) == pytest.approx(1e-5)
 
 
 def test_moe_and_dense_start_from_the_same_loss(tmp_path, datasets):

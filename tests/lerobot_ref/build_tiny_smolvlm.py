@@ -72,10 +72,11 @@ def build_tokenizer(vocab_size: int) -> PreTrainedTokenizerFast:
 
 
 def build_config(tok: PreTrainedTokenizerFast, text_layers: int) -> SmolVLMConfig:
-    vision = SmolVLMVisionConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
+    # Small enough that the saved checkpoint is a ~400 KB test fixture (tests/fixtures/smolvla_lerobot).
+    vision = SmolVLMVisionConfig(hidden_size=16, intermediate_size=32, num_hidden_layers=2, num_attention_heads=2,
                                  image_size=64, patch_size=8, torch_dtype="float32")
-    text = LlamaConfig(vocab_size=len(tok), hidden_size=64, intermediate_size=128, num_hidden_layers=text_layers,
-                       num_attention_heads=4, num_key_value_heads=2, head_dim=16, rms_norm_eps=1e-5,
+    text = LlamaConfig(vocab_size=len(tok), hidden_size=32, intermediate_size=64, num_hidden_layers=text_layers,
+                       num_attention_heads=4, num_key_value_heads=2, head_dim=8, rms_norm_eps=1e-5,
                        rope_theta=100000.0,  # SmolVLM2 value; SmolVLA ignores it (hard-coded 10000)
                        max_position_embeddings=8192, hidden_act="silu", pad_token_id=tok.pad_token_id,
                        bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id, tie_word_embeddings=False,
@@ -88,7 +89,7 @@ def build_config(tok: PreTrainedTokenizerFast, text_layers: int) -> SmolVLMConfi
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="tiny_smolvlm")
-    ap.add_argument("--vocab-size", type=int, default=600)
+    ap.add_argument("--vocab-size", type=int, default=320)
     ap.add_argument("--text-layers", type=int, default=4)
     args = ap.parse_args()
 

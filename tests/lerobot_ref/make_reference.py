@@ -3,7 +3,10 @@
     python make_reference.py --ckpt tiny_smolvla_ckpt --out parity_ref.safetensors --seed 0
 
 Everything is fp32 on CPU. Tensor names in the output file:
-  in.*      the raw input batch (images in [0,1], state, action, action_is_pad) + explicit noise/time
+  in.*      the raw input batch (state, action, action_is_pad) + explicit noise/time; each camera as
+            `in.<key>.low`, a uint8 (B, 3, H/16, W/16) grid that expand_image() upsamples (bilinear)
+            to the (B, 3, H, W) image in [0, 1] lerobot saw: small to store, smooth but varying at
+            every pixel, so the resize is exercised
   pre.*     what lerobot fed the model: normalised state/action (padded to 32), images after
             resize-with-pad and x*2-1, language ids / mask
   prefix.*  embed_prefix output (embs, pad/att masks), prefix pass output after the final VLM norm,
@@ -30,12 +33,31 @@ TASKS = ["pick up the black bowl and place it on the plate", "open the drawer"]
 PAD_AFTER = 30  # sample 1's action chunk is padded from this step on
 
 
+IMAGE_GRID = 16  # camera images are upsampled from a grid 16 times coarser
+# what --fixture keeps (tests/fixtures/smolvla_lerobot): what tests/test_parity_lerobot.py compares;
+# a name ending in "." keeps every tensor under it
+FIXTURE_KEYS = ("in.", "pre.lang_tokens", "pre.lang_masks", "pre.state_padded", "prefix.embs", "prefix.pad_masks",
+                "prefix.kv.", "sample.time", "sample.v_t", "sample.actions", "train.v_t", "train.loss",
+                "train.derived.")
+
+
+def in_fixture(key: str) -> bool:
+    return key in FIXTURE_KEYS or key.startswith(tuple(k for k in FIXTURE_KEYS if k.endswith(".")))
+
+
+def expand_image(low: torch.Tensor, hw) -> torch.Tensor:
+    """uint8 (B, 3, h, w) grid -> float (B, 3, H, W) in [0, 1]; tests/test_parity_lerobot.py repeats it."""
+    return torch.nn.functional.interpolate(low.float() / 255.0, size=tuple(hw), mode="bilinear", align_corners=False)
+
+
 def make_batch(seed: int, image2_hw: tuple[int, int], chunk: int, max_action_dim: int):
     g = torch.Generator().manual_seed(seed)
     b = len(TASKS)
+    lows = {k: torch.randint(0, 256, (b, 3, h // IMAGE_GRID, w // IMAGE_GRID), generator=g, dtype=torch.uint8)
+            for k, (h, w) in (("observation.images.image", (256, 256)), ("observation.images.image2", image2_hw))}
     batch = {
-        "observation.images.image": torch.rand(b, 3, 256, 256, generator=g),
-        "observation.images.image2": torch.rand(b, 3, *image2_hw, generator=g),
+        "observation.images.image": expand_image(lows["observation.images.image"], (256, 256)),
+        "observation.images.image2": expand_image(lows["observation.images.image2"], image2_hw),
         "observation.state": torch.randn(b, 8, generator=g),
         "action": torch.randn(b, chunk, 7, generator=g),
         "task": list(TASKS),
@@ -48,7 +70,7 @@ def make_batch(seed: int, image2_hw: tuple[int, int], chunk: int, max_action_dim
     beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
     torch.manual_seed(seed + 7)
     time = (beta.sample((b,)) * 0.999 + 0.001).float()
-    return batch, noise, time
+    return batch, noise, time, lows
 
 
 def main():
@@ -57,6 +79,7 @@ def main():
     ap.add_argument("--out", default="parity_ref.safetensors")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--image2-hw", default="256x256", help="HxW of the second camera (e.g. 192x256 to exercise padding)")
+    ap.add_argument("--fixture", action="store_true", help="keep only FIXTURE_KEYS (the small test fixture)")
     ap.add_argument("--pad-language-to", default=None, help="override config.pad_language_to ('longest' | 'max_length')")
     args = ap.parse_args()
     image2_hw = tuple(int(x) for x in args.image2_hw.split("x"))
@@ -70,8 +93,9 @@ def main():
     model = policy.model
     assert all(v.dtype == torch.float32 for v in policy.state_dict().values() if v.is_floating_point())
 
-    batch, noise, time = make_batch(args.seed, image2_hw, cfg.chunk_size, cfg.max_action_dim)
-    out = {f"in.{k}": v.clone() for k, v in batch.items() if k != "task"}
+    batch, noise, time, lows = make_batch(args.seed, image2_hw, cfg.chunk_size, cfg.max_action_dim)
+    out = {f"in.{k}": v.clone() for k, v in batch.items() if k != "task" and k not in lows}
+    out.update({f"in.{k}.low": v for k, v in lows.items()})
     out["in.noise"] = noise.clone()
     out["in.time"] = time.clone()
 
@@ -161,9 +185,9 @@ def main():
     diff = (out["check.v_joint_t1"] - out["sample.v_t"][:, 0]).abs().max().item()
     sel = (first - chunk[:, 0]).abs().max().item()
     loss_check = abs(out["train.losses"].mean().item() - out["train.loss"].item())
-    tensors = {k: v.detach().contiguous() for k, v in out.items()}
+    tensors = {k: v.detach().contiguous() for k, v in out.items() if not args.fixture or in_fixture(k)}
     meta = {
-        "tasks": json.dumps(TASKS), "seed": str(args.seed), "ckpt": args.ckpt, "image2_hw": args.image2_hw,
+        "tasks": json.dumps(TASKS), "seed": str(args.seed), "ckpt": args.ckpt, "image2_hw": args.image2_hw, "image_grid": str(IMAGE_GRID),
         "pad_after": str(PAD_AFTER), "pad_language_to": cfg.pad_language_to, "lerobot": lerobot.__version__, "transformers": transformers.__version__,
         "torch": torch.__version__, "num_euler_steps": str(n_chunk_steps),
         "check_joint_vs_cached_max_abs": f"{diff:.3e}", "check_select_vs_chunk_max_abs": f"{sel:.3e}",

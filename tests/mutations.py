@@ -1,0 +1,150 @@
+"""Hand-run mutation check (not collected by pytest, not run in CI): does the suite catch the bugs that matter?
+
+    python tests/mutations.py              # every mutation: apply to a temporary copy, run its tests
+    python tests/mutations.py --only rope_sign,z_loss_no_lse
+    python tests/mutations.py --check      # only check that every pattern occurs exactly once
+
+Each entry is one realistic bug (issue 8's list): (id, file, old, new, tests). `old` must occur exactly
+once in `file`: after a refactor moves the code, the runner says "pattern not found" (update the entry),
+never a false "survived". The real code must pass every entry's tests first (the baseline), else the
+run stops. A mutation is caught when at least one of its tests fails; the table says which.
+"""
+
+import argparse
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PARITY = "tests/test_parity_lerobot.py::test_matches_stored_lerobot_reference"
+MODEL = "tests/test_model.py"
+
+MUTATIONS = [
+    # ---- caught only by the lerobot parity test before the fixture was stored ----
+    ("image_sqrt_d", "backbone.py", "embs.append(tok * math.sqrt(tok.shape[-1]))", "embs.append(tok)", [PARITY]),
+    ("state_token_first", "backbone.py",
+     "        embs.append(self.state_proj(state)[:, None])  # (B, 1, D_vlm), not scaled\n"
+     "        pads.append(torch.ones_like(pads[-1][:, :1]))",
+     "        embs.insert(0, self.state_proj(state)[:, None])  # (B, 1, D_vlm), not scaled\n"
+     "        pads.insert(0, torch.ones_like(pads[-1][:, :1]))", [PARITY]),
+    ("time_sin_cos_swapped", "backbone.py", "torch.cat([arg.sin(), arg.cos()], dim=1)",
+     "torch.cat([arg.cos(), arg.sin()], dim=1)", [PARITY]),
+    ("rope_sign", "backbone.py", "[x1 * cos - x2 * sin, x2 * cos + x1 * sin]",
+     "[x1 * cos + x2 * sin, x2 * cos - x1 * sin]", [PARITY]),
+    ("attention_scale_plus_half", "backbone.py", "q.float(), k.float()) * d**-0.5", "q.float(), k.float()) * d**0.5",
+     [PARITY]),
+    ("images_in_0_1", "policy.py", "resize_with_pad(img, cfg.image_size) * 2.0 - 1.0",
+     "resize_with_pad(img, cfg.image_size)", [PARITY]),
+    ("cameras_swapped", "policy.py", "for key in cfg.image_keys:", "for key in reversed(cfg.image_keys):", [PARITY]),
+    ("unnormalise_no_mean", "policy.py", "x0[:, :, : cfg.action_dim] * self.action_std + self.action_mean",
+     "x0[:, :, : cfg.action_dim] * self.action_std", [PARITY]),
+    ("loss_over_all_32_dims", "policy.py", "< cfg.action_dim  # (D,)", "< cfg.max_action_dim  # (D,)", [PARITY]),
+    ("loss_ignores_action_is_pad", "policy.py", 'valid = ~inp["is_pad"][:, :, None] & valid_dim',
+     'valid = torch.ones_like(inp["is_pad"])[:, :, None] & valid_dim', [PARITY]),
+    ("velocity_target_args_swapped", "policy.py", "u = fm.velocity_target(actions, noise)",
+     "u = fm.velocity_target(noise, actions)", [PARITY]),
+    ("no_trailing_newline", "policy.py", '[t if t.endswith("\\n") else t + "\\n" for t in tasks]', "tasks", [PARITY]),
+    # ---- survived everything before issue 8 ----
+    ("state_norm_no_eps", "policy.py", "(state - self.state_mean) / (self.state_std + NORM_EPS)",
+     "(state - self.state_mean) / self.state_std",
+     [f"{MODEL}::test_constant_state_dimension_normalises_to_finite_values"]),
+    ("router_pool_counts_pads", "policy.py", "pooled = (final * m).sum(dim=1) / m.sum(dim=1)",
+     "pooled = final.mean(dim=1)", [f"{MODEL}::test_routing_alone_equals_routing_inside_a_padded_batch"]),
+    ("trainable_ckpt_drops_stats", "checkpoint.py",
+     "keep = {n for n, p in policy.named_parameters() if p.requires_grad} | {n for n, _ in policy.named_buffers()}",
+     "keep = {n for n, p in policy.named_parameters() if p.requires_grad}",
+     [f"{MODEL}::test_stats_survive_a_trainable_only_save"]),
+    ("resume_start_not_times_grad_accum", "train.py", "c.seed, start * c.grad_accum, rank", "c.seed, start, rank",
+     ["tests/test_train.py::test_resume_matches_an_uninterrupted_run"]),
+    ("settle_closes_gripper", "libero_env.py", "SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])",
+     "SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, 1.0])",
+     ["tests/test_libero_env.py::test_settle_opens_the_gripper_and_plus_one_closes_it"]),
+    ("warmup_off_by_one", "train.py", "return c.lr * (step + 1) / c.warmup_steps", "return c.lr * step / c.warmup_steps",
+     ["tests/test_train.py::test_lr_warmup_and_cosine_by_hand"]),
+    ("loss_not_divided_by_grad_accum", "train.py", '(out["loss"] / c.grad_accum).backward()', 'out["loss"].backward()',
+     ["tests/test_train.py::test_accumulating_two_copies_of_a_batch_gives_its_gradient"]),
+    ("z_loss_no_lse", "router.py", "routing.logits.logsumexp(dim=-1).pow(2).mean()", "routing.logits.pow(2).mean()",
+     ["tests/test_maths.py::test_z_loss_hand_computed"]),
+    ("router_sees_action_ignored_at_sampling", "policy.py", "if not decisions or cfg.router_sees_action:",
+     "if not decisions:", [f"{MODEL}::test_router_can_see_the_noised_chunk"]),
+]
+
+IGNORE = shutil.ignore_patterns(".git", ".ci-venv", ".venv", "__pycache__", ".pytest_cache", "runs", "outputs",
+                                "*.egg-info")
+
+
+def check_patterns() -> list[str]:
+    """Every `old` occurs exactly once in its file; returns the problems."""
+    problems, ids = [], set()
+    for mid, file, old, new, tests in MUTATIONS:
+        if mid in ids:
+            problems.append(f"{mid}: duplicate id")
+        ids.add(mid)
+        n = (ROOT / file).read_text().count(old)
+        if n != 1:
+            problems.append(f"{mid}: pattern {'not found' if n == 0 else f'found {n} times'} in {file}: {old!r}")
+        for t in tests:
+            if not (ROOT / t.split("::")[0]).is_file():
+                problems.append(f"{mid}: no test file {t}")
+    return problems
+
+
+def run_tests(tree: Path, tests: list[str]) -> tuple[int, list[str], str]:
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfE", "-x", *tests]
+    p = subprocess.run(cmd, cwd=tree, capture_output=True, text=True)
+    failed = re.findall(r"^(?:FAILED|ERROR) (\S+)", p.stdout, flags=re.M)
+    return p.returncode, failed, p.stdout[-1500:] + p.stderr[-1500:]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", default="", help="comma-separated mutation ids")
+    ap.add_argument("--check", action="store_true", help="only check the patterns")
+    ap.add_argument("--no-baseline", action="store_true", help="skip running the tests on the real code first")
+    args = ap.parse_args()
+    problems = check_patterns()
+    if problems:
+        sys.exit("pattern problems (update the entries to the current code):\n  " + "\n  ".join(problems))
+    chosen = [m for m in MUTATIONS if not args.only or m[0] in args.only.split(",")]
+    if args.only and len(chosen) != len(args.only.split(",")):
+        sys.exit(f"unknown ids in --only; known: {[m[0] for m in MUTATIONS]}")
+    if args.check:
+        print(f"{len(MUTATIONS)} patterns, each found exactly once")
+        return
+    with tempfile.TemporaryDirectory(prefix="mutations.") as tmp:
+        tree = Path(tmp) / "repo"
+        shutil.copytree(ROOT, tree, ignore=IGNORE)
+        if not args.no_baseline:
+            tests = sorted({t for m in chosen for t in m[4]})
+            rc, failed, tail = run_tests(tree, tests)
+            if rc != 0:
+                sys.exit(f"the real code fails its tests ({failed}); fix that first:\n{tail}")
+            print(f"baseline: {len(tests)} tests pass on the real code")
+        rows = []
+        for mid, file, old, new, tests in chosen:
+            path = tree / file
+            original = path.read_text()
+            path.write_text(original.replace(old, new))
+            t0 = time.time()
+            try:
+                rc, failed, tail = run_tests(tree, tests)
+            finally:
+                path.write_text(original)
+            caught = rc != 0
+            by = ", ".join(f.split("::")[-1] for f in failed) or (f"pytest exit {rc}" if caught else "-")
+            rows.append((mid, caught, by))
+            print(f"{'CAUGHT  ' if caught else 'SURVIVED'} {mid:40s} {time.time() - t0:5.0f}s  {by}", flush=True)
+            if not caught:
+                print(tail)
+    n = sum(c for _, c, _ in rows)
+    print(f"\ncaught {n}/{len(rows)}" + ("" if n == len(rows) else
+                                         ": survived " + ", ".join(m for m, c, _ in rows if not c)))
+    sys.exit(0 if n == len(rows) else 1)
+
+
+if __name__ == "__main__":
+    main()
