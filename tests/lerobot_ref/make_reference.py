@@ -187,8 +187,9 @@ def main():
     loss_check = abs(out["train.losses"].mean().item() - out["train.loss"].item())
     tensors = {k: v.detach().contiguous() for k, v in out.items() if not args.fixture or in_fixture(k)}
     meta = {
-        "tasks": json.dumps(TASKS), "seed": str(args.seed), "ckpt": args.ckpt, "image2_hw": args.image2_hw, "image_grid": str(IMAGE_GRID),
-        "pad_after": str(PAD_AFTER), "pad_language_to": cfg.pad_language_to, "lerobot": lerobot.__version__, "transformers": transformers.__version__,
+        "tasks": json.dumps(TASKS), "seed": str(args.seed), "ckpt": args.ckpt, "image2_hw": args.image2_hw,
+        "image_grid": str(IMAGE_GRID), "pad_after": str(PAD_AFTER), "pad_language_to": cfg.pad_language_to,
+        "lerobot": lerobot.__version__, "transformers": transformers.__version__,
         "torch": torch.__version__, "num_euler_steps": str(n_chunk_steps),
         "check_joint_vs_cached_max_abs": f"{diff:.3e}", "check_select_vs_chunk_max_abs": f"{sel:.3e}",
     }
