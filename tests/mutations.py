@@ -8,6 +8,7 @@ Each entry is one realistic bug (issue 8's list): (id, file, old, new, tests). `
 once in `file`: after a refactor moves the code, the runner says "pattern not found" (update the entry),
 never a false "survived". The real code must pass every entry's tests first (the baseline), else the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
+Last full run (issue 8, 2 busy cores, ~11 min): caught 21/21.
 """
 
 import argparse

@@ -341,10 +341,10 @@ def test_constant_state_dimension_normalises_to_finite_values(batch):
     state = batch["observation.state"].clone()
     state[:, 7] = 0.5  # the dimension's one value
     const = {**batch, "observation.state": state}
-    actions, routing = policy.sample_actions(const, noise=fixed_noise_time()[0])
-    assert torch.isfinite(actions).all() and torch.isfinite(routing.probs).all()
-    loss = policy(const, *fixed_noise_time())
-    assert torch.isfinite(loss["loss"])
+    normalised = policy.prepare(const)["state"]  # (B, 32)
+    assert torch.equal(normalised[:, 7], torch.zeros(2)) and torch.isfinite(normalised).all()
+    out = policy(const, *fixed_noise_time())
+    assert torch.isfinite(out["loss"]) and torch.isfinite(out["routing"].probs).all()
 
 
 def test_routing_alone_equals_routing_inside_a_padded_batch(batch):
