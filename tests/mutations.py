@@ -51,7 +51,7 @@ MUTATIONS = [
     ("state_norm_no_eps", "policy.py", "(state - self.state_mean) / (self.state_std + NORM_EPS)",
      "(state - self.state_mean) / self.state_std",
      [f"{MODEL}::test_constant_state_dimension_normalises_to_finite_values"]),
-    ("router_pool_counts_pads", "smolvla.py", "pooled = (final * real).sum(dim=1) / real.sum(dim=1)",
+    ("router_pool_counts_pads", "layers.py", "pooled = (final * real).sum(dim=1) / real.sum(dim=1)",
      "pooled = final.mean(dim=1)", [f"{MODEL}::test_routing_alone_equals_routing_inside_a_padded_batch"]),
     ("trainable_ckpt_drops_stats", "checkpoint.py",
      "keep = {n for n, p in policy.named_parameters() if p.requires_grad} | {n for n, _ in policy.named_buffers()}",
