@@ -84,25 +84,23 @@ def load_tokenizer(name: str):
                            f"folder or hub id with tokenizer files") from e
 
 
-def read_json(path: Path) -> dict:
+def _read(path: Path, load, what: str):
+    """load(path), with errors that name the file when it is missing, truncated or not what it should be."""
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: a checkpoint folder needs config.json and model.safetensors")
     try:
-        return json.loads(path.read_text())
-    except (ValueError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path} is not valid JSON ({e}): the checkpoint is corrupt; re-save it or use "
-                         f"another checkpoint") from e
+        return load(path)
+    except (SafetensorError, OSError, ValueError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise ValueError(f"{path} is not {what} ({e}): it is truncated or corrupt; re-save or re-download the "
+                         f"checkpoint") from e
+
+
+def read_json(path: Path) -> dict:
+    return _read(path, lambda p: json.loads(p.read_text()), "valid JSON")
 
 
 def read_tensors(path: Path) -> dict:
-    """load_file with an error that names the file when it is missing, truncated or not safetensors."""
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} is missing: a checkpoint folder needs config.json and model.safetensors")
-    try:
-        return load_file(path)
-    except (SafetensorError, OSError, ValueError) as e:
-        raise ValueError(f"{path} is not a readable safetensors file ({e}): it is truncated or corrupt; re-save "
-                         f"or re-download the checkpoint (a training run keeps no other copy once a save is done)") from e
+    return _read(path, load_file, "a readable safetensors file")
 
 
 def load_policy(cls, id_or_dir: str, **overrides):
