@@ -180,27 +180,6 @@ class AlignConfig:
     device: str = "auto"  # auto = cuda > mps > cpu
 
 
-def pick_device(name):
-    import torch
-
-    if name != "auto":
-        return torch.device(name)
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    return torch.device("mps") if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available() else torch.device("cpu")
-
-
-def load_policy(spec, num_experts, top_k, ds, device):
-    from policy import VLAPolicy
-
-    if os.path.isdir(spec) or "/" in spec:
-        policy = VLAPolicy.from_pretrained(spec)
-    else:  # a preset: random init, normalised with the dataset's own stats
-        policy = VLAPolicy.from_preset(spec, num_experts=num_experts, top_k=top_k)
-        policy.set_normalization(ds.stats)
-    return policy.to(device).eval()
-
-
 def chunk_rows(ds, n_action_steps, max_chunks):
     """Dataset positions of the frames where a chunk starts: frame_index % n_action_steps == 0."""
     frame = ds.column("frame_index")
@@ -227,7 +206,8 @@ def teacher_forced(policy, ds, positions, batch_size, seed, device):
                 B = context.shape[0]
                 # a router that sees the noised chunk decides at t = 1 (pure noise), as sample_actions does
                 noise = torch.randn(B, cfg.chunk_size, cfg.max_action_dim, generator=g).to(device)
-                suffix = policy.backbone.embed_suffix(noise, torch.ones(B, device=device)) if cfg.router_sees_action else None
+                suffix = (policy.backbone.embed_suffix(noise, torch.ones(B, device=device), inp["state"])
+                          if cfg.router_sees_action else None)
                 experts.append(policy.route(context, suffix).indices[:, 0].cpu().numpy())  # (B,) top-1
     return (np.concatenate(experts) if experts else None), np.concatenate(feats)
 
@@ -332,7 +312,7 @@ def score_group(ch, assignments, k, S, cfg):
 def align(cfg):
     from data import LeRobotDataset
 
-    device = pick_device(cfg.device)
+    device = cli.pick_device(cfg.device)
     ds_all = LeRobotDataset(cfg.dataset)
     names = ds_all.info.get("skill_names")
     if names is None or "skill" not in ds_all.columns:
@@ -340,7 +320,7 @@ def align(cfg):
                          "make one with demos.py")
     val_ids, split = held_out_episodes(cfg, ds_all)
     os.makedirs(cfg.out, exist_ok=True)
-    policy = load_policy(cfg.policy, cfg.num_experts, cfg.top_k, ds_all, device)
+    policy = cli.load_policy(cfg.policy, device, cfg.num_experts, cfg.top_k, ds_all.stats)
     ds_all.chunk_size = policy.config.chunk_size
     ds = ds_all.select_episodes(val_ids)
     positions = chunk_rows(ds, cfg.n_action_steps, cfg.max_chunks)
@@ -373,7 +353,7 @@ def align(cfg):
         print("the policy is dense (no router): scoring k-means of its router-input features instead")
         assignments["features_kmeans"] = kmeans(zscore(feats.astype(np.float64)), k, cfg.seed)
     if cfg.dense:
-        dense = load_policy(cfg.dense, 0, 1, ds_all, device)
+        dense = cli.load_policy(cfg.dense, device, 0, 1, ds_all.stats)
         _, dfeats = teacher_forced(dense, ds, positions, cfg.batch_size, cfg.seed, device)
         assignments["dense_kmeans"] = kmeans(zscore(dfeats.astype(np.float64)), k, cfg.seed)
     # groups: all chunks, and each suite alone (demos.py names every episode's source "<suite>_taskNN_...")

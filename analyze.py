@@ -33,6 +33,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import cli
+import libero_env as le
 
 
 @dataclass
@@ -61,11 +62,32 @@ def read_results(path: str):
     return header, episodes
 
 
+PROTOCOL_FIELDS = ("policy", "num_experts", "top_k")
+CHUNK_FIELDS = ("chunk", "t", "forced", "expert")
+EPISODE_FIELDS = ("suite", "task_id", "trial", "variant", "success", "error", "steps", "chunks")
+
+
 def load(path: str):
-    """-> (header, [episode records]) of one results file, which must have a header."""
-    header, episodes = read_results(path)
+    """-> (header, [episode records]) of one results file: a header and at least one whole episode."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"--results: {path} " + ("is a folder" if os.path.isdir(path) else "does not exist")
+                         + "; pass eval_libero.py results files (outputs/eval/<name>.jsonl)")
+    try:
+        header, episodes = read_results(path)
+    except UnicodeDecodeError:
+        raise SystemExit(f"{path} is not text: is it an eval_libero.py results file (JSON lines)?") from None
     if header is None:
         raise SystemExit(f"{path} has no header line: is it an eval_libero.py results file?")
+    lacking = [k for k in PROTOCOL_FIELDS if k not in header.get("protocol", {})]
+    if lacking:
+        raise SystemExit(f"{path}: its header's protocol lacks {lacking}; rewrite it with eval_libero.py")
+    for i, e in enumerate(episodes):
+        lacking = [k for k in EPISODE_FIELDS if k not in e] or [
+            f"chunks[{j}].{k}" for j, c in enumerate(e.get("chunks", [])) for k in CHUNK_FIELDS if k not in c][:3]
+        if lacking:
+            raise SystemExit(f"{path}: episode record {i} lacks {lacking}; rewrite it with eval_libero.py")
+    if not episodes:
+        raise SystemExit(f"{path} holds no finished episodes yet: run (or --resume) its evaluation first")
     return header, episodes
 
 
@@ -137,8 +159,8 @@ def plot_frequency(freq, tasks, decisions, path, title):
 
 
 def expert_color(e):
-    """The GIFs' colours (libero_env.expert_color): tab20's 10 dark hues for E0-E9, then its light ones."""
-    return "0.5" if e is None else matplotlib.colormaps["tab20"]((2 * e) % 20 + (e // 10) % 2)
+    """The GIFs' colour of expert e (libero_env.expert_color), as matplotlib's 0-1 RGB."""
+    return tuple(c / 255 for c in le.expert_color(e))
 
 
 def ranges(ids: list) -> str:
@@ -242,7 +264,10 @@ def analyze(cfg: AnalyzeConfig) -> dict:
         raise SystemExit("--results=FILE[,FILE...] is required (eval_libero.py results files)")
     runs = [load(p) for p in paths]
     out_dir = cfg.out_dir or os.path.join(os.path.dirname(os.path.abspath(paths[0])), "analysis")
-    os.makedirs(out_dir, exist_ok=True)
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as e:
+        raise SystemExit(f"--out-dir={out_dir}: cannot create it ({e.strerror or e}); choose a writable folder")
     md, summary = [], {"runs": [], "success_table": success_table(runs)}
     for path, (header, episodes) in zip(paths, runs):
         stem, p = os.path.splitext(os.path.basename(path))[0], header["protocol"]

@@ -1,31 +1,37 @@
-"""Loading and saving policies: lerobot SmolVLA checkpoints and our own, from folders or the hub.
+"""Loading and saving policies: lerobot SmolVLA and pi0 checkpoints and our own, from folders or the hub.
 
 Two checkpoint kinds, told apart by config.json:
 - lerobot (`"type": "smolvla"`): `model.safetensors` with lerobot's key names, mapped one by one through
-  backbone.LEROBOT_KEY_MAP; the VLM's config and tokenizer come from `vlm_model_name` (hub id or folder);
+  smolvla.LEROBOT_KEY_MAP; the VLM's config and tokenizer come from `vlm_model_name` (hub id or folder);
   normalisation stats from the `normalize_inputs.*` buffers (lerobot <= 0.3) or from
   `policy_preprocessor_step_*_normalizer_processor.safetensors` (lerobot >= 0.4).
+- lerobot pi0 (`"type": "pi0"`): the same, through pi0.LEROBOT_KEY_MAP (lerobot 0.3.x `model.` keys in
+  either transformers layout, lerobot >= 0.4 without `model.`); sizes from pi0.published_vlm_config.
 - ours (`"format": "vla-moe"`): our own names, the full VLAConfig (VLM config inline, so no hub access
   is needed to reload), the tokenizer in `tokenizer/`, the stats as buffers. `weights="trainable"`
   checkpoints store only what training changes and name the checkpoint they start from (`init_from`).
 
-Every load asserts that each tensor maps, fits its shape, and that the only parameters left
-uninitialised are the new LoRA/router ones; it prints `loaded N/N tensors`. It never falls back to
-random weights: an absent folder, an unreachable hub or a wrong key is an error saying what to change.
+Every load asserts that each tensor maps, fits its shape and is finite, and that the only parameters left
+uninitialised are new LoRA/router ones, which only a dense or lerobot start may lack (a MoE checkpoint of
+ours must hold them all); it prints `loaded N/N tensors`. It never falls back to random weights: an
+absent folder, an unreachable hub, a corrupt file or a wrong key is an error naming the file.
+Saving is one atomic swap with a completeness marker written last (`swap_in`, below).
 """
 
 import json
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from backbone import VLAConfig, map_lerobot_key
-from policy import config_from_dict
+from backbone import MOE_OPTIONS, VLAConfig, config_from_dict
+from smolvla import map_lerobot_key
 
 FORMAT = "vla-moe"
 NEW_PARAM_MARKERS = (".lora_A_", ".lora_B_", "router.")  # what a pretrained SmolVLA cannot have
@@ -37,8 +43,10 @@ def resolve(id_or_dir: str, what: str = "checkpoint", allow_patterns=None) -> Pa
     if p.is_dir():
         return p
     looks_local = str(id_or_dir).startswith(("/", ".", "~")) or str(id_or_dir).count("/") != 1
-    if looks_local:
-        raise FileNotFoundError(f"{what} folder {str(p)!r} does not exist (and it is not a hub id 'owner/name')")
+    if looks_local or p.exists():
+        kept = [str(q) for q in (p.with_name(p.name + ".incoming"), p.with_name(p.name + ".old")) if marker(q)]
+        hint = f"; a save was interrupted there: resume the run, or load {kept[0]}" if kept else ""
+        raise FileNotFoundError(f"{what} folder {str(p)!r} does not exist (and it is not a hub id 'owner/name'){hint}")
     try:
         from huggingface_hub import snapshot_download
         return Path(snapshot_download(repo_id=str(id_or_dir), allow_patterns=allow_patterns))
@@ -65,10 +73,34 @@ def load_vlm_config_and_tokenizer(vlm_model_name: str):
     return cfg.to_dict(), tokenizer
 
 
-def read_json(path: Path) -> dict:
+def load_tokenizer(name: str):
+    """A tokenizer alone (pi0's PaliGemma one), from a hub id or a local folder."""
+    from transformers import AutoTokenizer
+    folder = resolve(name, what="tokenizer (vlm_model_name)", allow_patterns=["*.json", "*.txt", "*.model"])
+    try:
+        return AutoTokenizer.from_pretrained(folder)
+    except Exception as e:
+        raise RuntimeError(f"cannot load a tokenizer from {str(folder)!r} ({e}); vlm_model_name must name a "
+                           f"folder or hub id with tokenizer files") from e
+
+
+def _read(path: Path, load, what: str):
+    """load(path), with errors that name the file when it is missing, truncated or not what it should be."""
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: a checkpoint folder needs config.json and model.safetensors")
-    return json.loads(path.read_text())
+    try:
+        return load(path)
+    except (SafetensorError, OSError, ValueError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise ValueError(f"{path} is not {what} ({e}): it is truncated or corrupt; re-save or re-download the "
+                         f"checkpoint") from e
+
+
+def read_json(path: Path) -> dict:
+    return _read(path, lambda p: json.loads(p.read_text()), "valid JSON")
+
+
+def read_tensors(path: Path) -> dict:
+    return _read(path, load_file, "a readable safetensors file")
 
 
 def load_policy(cls, id_or_dir: str, **overrides):
@@ -78,8 +110,14 @@ def load_policy(cls, id_or_dir: str, **overrides):
         return _load_ours(cls, folder, meta, overrides)
     if meta.get("type") == "smolvla":
         return _load_lerobot(cls, folder, meta, overrides)
-    raise ValueError(f"{folder}/config.json is neither a lerobot SmolVLA config (type 'smolvla') nor ours "
-                     f"(format {FORMAT!r}); got type={meta.get('type')!r}")
+    if meta.get("type") == "pi0":
+        return _load_lerobot_pi0(cls, folder, meta, overrides)
+    if meta.get("type") in ("pi05", "pi0.5", "pi0fast", "pi0_fast"):
+        raise NotImplementedError(f"{folder} is a lerobot {meta['type']!r} checkpoint; only pi0 (lerobot/pi0, "
+                                  f"lerobot/pi0_base) and SmolVLA are implemented (pi0.5 adds adaRMSNorm time "
+                                  f"conditioning and discrete state tokens)")
+    raise ValueError(f"{folder}/config.json is neither a lerobot SmolVLA/pi0 config (type 'smolvla' | 'pi0') nor "
+                     f"ours (format {FORMAT!r}); got type={meta.get('type')!r}")
 
 
 def _load_lerobot(cls, folder: Path, lc: dict, overrides: dict):
@@ -105,16 +143,49 @@ def _load_lerobot(cls, folder: Path, lc: dict, overrides: dict):
     cfg_fields.update(overrides)
     vlm_config, tokenizer = load_vlm_config_and_tokenizer(cfg_fields.get("vlm_model_name", VLAConfig.vlm_model_name))
     cfg = config_from_dict({**cfg_fields, "vlm_config": vlm_config})
-    policy = cls(cfg, tokenizer)
-    sd = load_file(folder / "model.safetensors")
+    return _fill_from_lerobot(cls(cfg, tokenizer), folder, map_lerobot_key)
+
+
+def _load_lerobot_pi0(cls, folder: Path, lc: dict, overrides: dict):
+    """lerobot's pi0: PaliGemma sizes are lerobot's hard-coded ones (pi0.published_vlm_config) unless
+    `vlm_config` is overridden; `vlm_model_name` names the tokenizer (google/paligemma-3b-pt-224)."""
+    import pi0
+    variants = (lc.get("paligemma_variant", "gemma_2b"), lc.get("action_expert_variant", "gemma_300m"))
+    if variants != ("gemma_2b", "gemma_300m"):
+        raise NotImplementedError(f"{folder}: pi0 variants {variants} are not implemented, only gemma_2b + gemma_300m")
+    if lc.get("n_action_steps", lc.get("chunk_size", 50)) != lc.get("chunk_size", 50):
+        print(f"{folder}: n_action_steps != chunk_size; lerobot 0.3.2 sized pi0's suffix by n_action_steps, we "
+              f"use chunk_size={lc.get('chunk_size', 50)}")
+    feats_in, feats_out = lc.get("input_features", {}), lc.get("output_features", {})
+    shared = ("tokenizer_max_length", "max_state_dim", "max_action_dim", "chunk_size", "num_steps")
+    cfg_fields = {k: lc[k] for k in shared if k in lc} | {"backbone": "pi0", "vlm_model_name": pi0.PALIGEMMA_TOKENIZER,
+                                                          "image_size": 224}
+    if "resize_imgs_with_padding" in lc or "image_resolution" in lc:
+        cfg_fields["image_size"] = (lc.get("resize_imgs_with_padding") or lc["image_resolution"])[0]
+    if "observation.state" in feats_in:
+        cfg_fields["state_dim"] = feats_in["observation.state"]["shape"][0]
+    if "action" in feats_out:
+        cfg_fields["action_dim"] = feats_out["action"]["shape"][0]
+    cfg_fields.update(overrides)
+    cfg_fields["vlm_config"] = cfg_fields.get("vlm_config") or pi0.published_vlm_config()
+    cfg_fields["num_vlm_layers"] = cfg_fields["vlm_config"]["paligemma"]["text_config"]["num_hidden_layers"]
+    tokenizer = load_tokenizer(cfg_fields["vlm_model_name"])
+    return _fill_from_lerobot(cls(config_from_dict(cfg_fields), tokenizer), folder, pi0.map_lerobot_key)
+
+
+def _fill_from_lerobot(policy, folder: Path, map_key):
+    """Map every lerobot tensor through `map_key`, assign them (strictly), then the stats."""
+    sd = read_tensors(folder / "model.safetensors")
     mapped = {}
     for key, t in sd.items():
-        ours = map_lerobot_key(key)
-        if ours is not None:
-            mapped[ours] = t
+        ours = map_key(key)
+        if ours is None:
+            continue
+        if ours in mapped and not torch.equal(mapped[ours], t):  # pi0: a tied lm_head stored beside embed_tokens
+            raise ValueError(f"{folder}: two checkpoint tensors map to {ours} and differ (one is {key!r})")
+        mapped[ours] = t
     _assign(policy, mapped, folder, allow_missing_stats=True)
-    stats = _lerobot_stats(folder, sd)
-    _set_stats_if_fitting(policy, stats, folder)
+    _set_stats_if_fitting(policy, _lerobot_stats(folder, sd), folder)
     return policy
 
 
@@ -126,7 +197,7 @@ def _lerobot_stats(folder: Path, sd: dict) -> dict | None:
             name, stat = key.split(".buffer_", 1)[1].rsplit(".", 1)
             flat[(name.replace("observation_", "observation."), stat)] = t
     for f in sorted(folder.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")):
-        for key, t in load_file(f).items():  # lerobot >= 0.4: observation.state.mean
+        for key, t in read_tensors(f).items():  # lerobot >= 0.4: observation.state.mean
             name, stat = key.rsplit(".", 1)
             flat[(name, stat)] = t
     stats = {}
@@ -148,9 +219,19 @@ def _set_stats_if_fitting(policy, stats, folder):
     policy.set_normalization(stats)
 
 
-def _assign(policy, tensors: dict, folder, allow_missing_stats=False, allow_missing_frozen=False):
-    """Copy tensors into the policy after checking names and shapes; print `loaded N/N tensors`."""
+def _assign(policy, tensors: dict, folder, allow_missing_stats=False, allow_missing_frozen=False, allow_new=True):
+    """Copy tensors into the policy after checking names, shapes and values; print `loaded N/N tensors`.
+
+    allow_new: the policy's LoRA/router tensors may be absent (and stay freshly initialised) only when
+    the checkpoint is a dense or lerobot one; a MoE checkpoint of ours must hold every one.
+    """
     own = policy.state_dict()
+    stat_names = ("state_mean", "state_std", "action_mean", "action_std")
+    bad_values = [k for k, t in tensors.items() if t.is_floating_point() and k not in stat_names
+                  and not torch.isfinite(t).all()]
+    if bad_values:
+        raise ValueError(f"{folder}: {len(bad_values)} tensors hold NaN or inf, e.g. {bad_values[:5]}: the checkpoint "
+                         f"is corrupt or its training diverged; use an earlier checkpoint")
     unexpected = sorted(set(tensors) - set(own))
     if unexpected:
         raise KeyError(f"{folder}: {len(unexpected)} tensors have no place in the policy, e.g. {unexpected[:5]}")
@@ -159,7 +240,10 @@ def _assign(policy, tensors: dict, folder, allow_missing_stats=False, allow_miss
         raise ValueError(f"{folder}: shape mismatch (checkpoint vs policy) for {len(bad)} tensors, e.g. {bad[:3]}")
     missing = set(own) - set(tensors)
     new = {k for k in missing if any(m in k for m in NEW_PARAM_MARKERS)}
-    stats = {k for k in missing if k.split(".")[0] in ("state_mean", "state_std", "action_mean", "action_std")}
+    if new and not allow_new:
+        raise KeyError(f"{folder}: this MoE checkpoint lacks {len(new)} of its LoRA/router tensors, e.g. "
+                       f"{sorted(new)[:5]}; it is incomplete (re-save it), they are never initialised silently")
+    stats = {k for k in missing if k.split(".")[0] in stat_names}
     rest = sorted(missing - new - (stats if allow_missing_stats else set()))
     if rest and not allow_missing_frozen:
         raise KeyError(f"{folder}: checkpoint lacks {len(rest)} tensors the policy needs, e.g. {rest[:5]}")
@@ -172,8 +256,7 @@ def _assign(policy, tensors: dict, folder, allow_missing_stats=False, allow_miss
 
 
 # the fields a trainable-only checkpoint passes on to its base checkpoint's loader
-MOE_KEYS = ("num_experts", "top_k", "lora_rank", "lora_alpha", "lora_targets", "router_hidden",
-            "router_sees_action", "state_dim", "action_dim")
+MOE_KEYS = MOE_OPTIONS + ("state_dim", "action_dim")
 
 
 def _load_ours(cls, folder: Path, meta: dict, overrides: dict):
@@ -189,18 +272,33 @@ def _load_ours(cls, folder: Path, meta: dict, overrides: dict):
     policy = cls(cfg, tokenizer)
     if base is not None:
         policy.load_state_dict(base.state_dict())
-    _assign(policy, load_file(folder / "model.safetensors"), folder, allow_missing_frozen=base is not None)
+    # new LoRA/router tensors only when this checkpoint is dense and the caller asks for experts
+    dense = meta["config"].get("num_experts", 0) == 0
+    _assign(policy, read_tensors(folder / "model.safetensors"), folder, allow_missing_frozen=base is not None,
+            allow_new=dense)
     return policy
 
 
+def load_weights(policy, folder):
+    """Copy one of our checkpoints' tensors into a policy of the same config (train.py's resume).
 
-def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = None):
-    """Write config.json, model.safetensors and tokenizer/ atomically (a temp folder, then a rename).
+    A trainable-only checkpoint leaves the frozen weights as they are: the policy already holds its
+    base, so the base is not loaded a second time.
+    """
+    folder = Path(folder)
+    meta = read_json(folder / "config.json")
+    _assign(policy, read_tensors(folder / "model.safetensors"), folder, allow_missing_frozen=bool(meta.get("init_from")),
+            allow_new=False)
+
+
+def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = None, extra=None, step=None):
+    """Write config.json, model.safetensors and tokenizer/ as one atomic swap (see `swap_in`).
 
     weights="trainable" keeps only parameters with requires_grad plus the stats, and records
     `init_from` (the checkpoint those frozen weights come from), for small training checkpoints.
+    extra(folder) writes more files into the same checkpoint before it is marked complete (train.py:
+    train_state.pt), so the policy and its training state are swapped in together.
     """
-    out_dir = Path(out_dir)
     sd = policy.state_dict()
     if weights == "trainable":
         if init_from is None:
@@ -208,17 +306,109 @@ def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = N
         keep = {n for n, p in policy.named_parameters() if p.requires_grad} | {n for n, _ in policy.named_buffers()}
         sd = {k: v for k, v in sd.items() if k in keep}
     meta = {"format": FORMAT, "config": asdict(policy.config), "init_from": init_from}
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+
+    def write(tmp: Path):
         save_file({k: v.detach().contiguous().cpu() for k, v in sd.items()}, tmp / "model.safetensors")
         (tmp / "config.json").write_text(json.dumps(meta, indent=2))
         policy.tokenizer.save_pretrained(tmp / "tokenizer")
-        old = out_dir.with_name(out_dir.name + ".old")
-        shutil.rmtree(old, ignore_errors=True)
-        if out_dir.exists():
-            os.replace(out_dir, old)  # keep the previous good copy until the new one is in place
-        os.replace(tmp, out_dir)
-        shutil.rmtree(old, ignore_errors=True)
+        if extra is not None:
+            extra(tmp)
+
+    swap_in(Path(out_dir), write, step)
+
+
+# ---- one atomic swap -------------------------------------------------------------------------------
+# A checkpoint folder X is complete when X/COMPLETE exists; it is written last, after every other file
+# is flushed to disk. A save goes:   write .X.tmp.* -> mark COMPLETE -> rename to X.incoming
+#                                    -> rename X to X.old -> rename X.incoming to X -> drop X.old
+# so at every moment at least one of X, X.incoming, X.old is complete: `newest_complete` finds it
+# (train.py --resume). `recover`, run first by every save, keeps it as X and removes the others and any
+# stale .X.tmp.* / .X.trash.* folders. A folder is dropped by renaming it to .X.trash.* first, so a kill
+# during the deletion never leaves a partial folder under a checkpoint's name.
+MARKER = "COMPLETE"
+
+
+def marker(folder: Path) -> dict | None:
+    """The completeness marker ({"step", "written_ns"}) of a checkpoint folder, or None if incomplete.
+
+    A folder saved before markers existed counts as complete (the old saves also renamed only
+    finished folders into place) when it is not an .incoming/.old one and has its two files.
+    """
+    folder = Path(folder)
+    try:
+        return json.loads((folder / MARKER).read_text())
+    except (OSError, ValueError):
+        legacy = (not folder.name.endswith((".incoming", ".old")) and (folder / "config.json").is_file()
+                  and (folder / "model.safetensors").is_file() and not (folder / MARKER).exists())
+        return {"step": None, "written_ns": folder.stat().st_mtime_ns} if legacy else None
+
+
+def candidates(out_dir: Path) -> list:
+    out_dir = Path(out_dir)
+    return [out_dir, out_dir.with_name(out_dir.name + ".incoming"), out_dir.with_name(out_dir.name + ".old")]
+
+
+def newest_complete(out_dir: Path) -> Path | None:
+    """The newest complete folder among out_dir, out_dir.incoming and out_dir.old (read-only)."""
+    complete = [(m["written_ns"], str(p)) for p in candidates(out_dir) if (m := marker(p)) is not None]
+    return Path(max(complete)[1]) if complete else None
+
+
+def remove_stale(out_dir: Path):
+    """Delete the temp and trash folders that killed saves left beside out_dir (old saves' too)."""
+    out_dir = Path(out_dir)
+    if out_dir.parent.is_dir():
+        for stale in out_dir.parent.glob(f".{out_dir.name}.*"):
+            if stale.name.startswith(tuple(f".{out_dir.name}.{kind}." for kind in ("tmp", "trash", "incoming"))):
+                shutil.rmtree(stale, ignore_errors=True)
+
+
+def _drop(folder: Path, out_dir: Path):
+    if folder.exists():
+        trash = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.trash.", dir=folder.parent))
+        os.replace(folder, trash / folder.name)
+        shutil.rmtree(trash, ignore_errors=True)
+
+
+def recover(out_dir: Path):
+    """Leave out_dir the newest complete checkpoint among out_dir, .incoming and .old, and nothing else."""
+    out_dir = Path(out_dir)
+    remove_stale(out_dir)
+    best = newest_complete(out_dir)
+    if best is None:
+        return
+    if best != out_dir:
+        _drop(out_dir, out_dir)  # older or incomplete; best stays complete under its own name meanwhile
+        os.replace(best, out_dir)
+    for p in candidates(out_dir)[1:]:
+        _drop(p, out_dir)
+
+
+def _fsync(path: Path):
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def swap_in(out_dir: Path, write, step=None):
+    """write(tmp) fills a temp folder; it replaces out_dir in one swap, marked complete (see above)."""
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    recover(out_dir)
+    incoming, old = out_dir.with_name(out_dir.name + ".incoming"), out_dir.with_name(out_dir.name + ".old")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp.", dir=out_dir.parent))
+    try:
+        write(tmp)
+        for f in tmp.rglob("*"):  # on disk before the marker: a power cut cannot leave a marked partial
+            if f.is_file():
+                _fsync(f)
+        (tmp / MARKER).write_text(json.dumps({"step": step, "written_ns": time.time_ns()}))
+        _fsync(tmp / MARKER)
+        os.replace(tmp, incoming)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    if out_dir.exists():
+        os.replace(out_dir, old)
+    os.replace(incoming, out_dir)
+    _drop(old, out_dir)

@@ -10,17 +10,22 @@ Unknown keys are errors; every override is printed; `-h` lists every field with 
 import ast
 import dataclasses
 import inspect
+import os
 import re
 import sys
 
 
 def field_comments(cls) -> dict:
-    """The `# comment` after each field in the dataclass source: the -h text."""
+    """The `# comment` after each field in the dataclass sources (its bases' too): the -h text.
+
+    A base made with make_dataclass names the class whose source has its comments: `comments_from`.
+    """
     out = {}
-    for line in inspect.getsource(cls).splitlines():
-        m = re.match(r"\s+(\w+)\s*:.*?#\s*(.*)$", line)
-        if m:
-            out[m.group(1)] = m.group(2)
+    for klass in reversed(cls.__mro__[:-1]):
+        for line in inspect.getsource(klass.__dict__.get("comments_from", klass)).splitlines():
+            m = re.match(r"\s+(\w+)\s*:.*?#\s*(.*)$", line)
+            if m and m.group(1) in {f.name for f in dataclasses.fields(cls)}:
+                out[m.group(1)] = m.group(2)
     return out
 
 
@@ -111,7 +116,38 @@ def parse_ids(spec: str, n: int | None = None) -> list[int]:
     ids = set()
     for part in filter(None, str(spec).split(",")):
         lo, _, hi = part.partition("-")
-        ids.update(range(int(lo), int(hi or lo) + 1))
+        try:
+            ids.update(range(int(lo), int(hi or lo) + 1))
+        except ValueError:
+            raise SystemExit(f"{spec!r}: ids look like 3, 0,3 or 2-5 (inclusive){' or all' if n else ''}") from None
     if n is not None and any(i < 0 or i >= n for i in ids):
         raise SystemExit(f"ids {sorted(ids)} out of range: this suite has tasks 0..{n - 1}")
     return sorted(ids)
+
+
+def pick_device(name: str = "auto") -> str:
+    """ "auto" = cuda (this process's LOCAL_RANK under torchrun) > mps > cpu; any other name as given."""
+    import torch
+
+    if name != "auto":
+        return name
+    if torch.cuda.is_available():
+        return f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+    return "mps" if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available() else "cpu"
+
+
+def load_policy(spec: str, device: str, num_experts: int = 0, top_k: int = 1, stats: dict | None = None):
+    """--policy: a checkpoint (folder or hub id), or a preset name (RANDOM weights: smoke tests only;
+    normalised with `stats`, or identity when None) -> the policy on `device`, in eval mode."""
+    from backbone import PRESETS
+    from policy import VLAPolicy
+
+    if spec in PRESETS:
+        print(f"--policy={spec} is a preset: RANDOM weights, {'the dataset' if stats else 'identity'} "
+              f"normalisation (smoke test only)")
+        policy = VLAPolicy.from_preset(spec, num_experts=num_experts, top_k=top_k)
+        if stats is not None:
+            policy.set_normalization(stats)
+    else:
+        policy = VLAPolicy.from_pretrained(spec)
+    return policy.to(device).eval()

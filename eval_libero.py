@@ -2,7 +2,9 @@
 
 CPU smoke run (random-init tiny policy, 2 tasks x 1 trial, a short step budget):
     python eval_libero.py --policy=smolvla-tiny --suite=libero_10 --tasks=0,1 --trials=1 --max-steps=40
-A trained checkpoint, the full protocol (every task, 50 fixed init states each, in order):
+No --policy: the newest trained checkpoint under runs/ (or the quickstart's), named in the output; a
+random-init preset only when named (--policy=smolvla-tiny). A checkpoint, the full protocol (every task,
+50 fixed init states each, in order):
     python eval_libero.py --policy=runs/moe/ckpt --suite=libero_10 --workers=8
 Interrupted? Run the same command with --resume (finished episodes are skipped):
     python eval_libero.py --policy=runs/moe/ckpt --suite=libero_10 --workers=8 --resume
@@ -32,6 +34,7 @@ import time
 from contextlib import nullcontext
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -45,7 +48,7 @@ import libero_env as le
 
 @dataclass
 class EvalConfig:
-    policy: str = "smolvla-tiny"  # checkpoint folder / hub id, or a preset name (random init: smoke tests)
+    policy: str = ""  # checkpoint folder / hub id, or a preset name (random init: smoke tests); "" = newest under runs/
     num_experts: int = 4  # presets only: E (0 = dense); a checkpoint brings its own
     top_k: int = 1  # presets only: experts mixed per chunk
     suite: str = "libero_10"  # libero_spatial | libero_object | libero_goal | libero_10 | libero_90
@@ -84,17 +87,53 @@ def package_versions() -> dict:
     return out
 
 
-def load_policy(cfg: EvalConfig, device: str):
-    from backbone import PRESETS
-    from policy import VLAPolicy
+TRAINED_ROOTS = ("runs", "outputs/quickstart")  # where train.py and quickstart.sh put their runs
 
-    if cfg.policy in PRESETS:
-        print(f"--policy={cfg.policy} is a preset: RANDOM weights, identity normalisation (smoke test only)")
-        policy = VLAPolicy.from_preset(cfg.policy, num_experts=cfg.num_experts, top_k=cfg.top_k)
-    else:
-        policy = VLAPolicy.from_pretrained(cfg.policy)
+
+def newest_trained_checkpoint() -> str:
+    """The most recently saved complete run checkpoint under TRAINED_ROOTS (for a bare `python eval_libero.py`)."""
+    from checkpoint import marker, newest_complete
+    found = [(marker(p)["written_ns"], str(p)) for root in TRAINED_ROOTS for run in Path(root).glob("*/")
+             if (p := newest_complete(run / "ckpt")) is not None]
+    if not found:
+        raise SystemExit(f"no trained checkpoint under {' or '.join(r + '/' for r in TRAINED_ROOTS)}: train one (`bash quickstart.sh`, "
+                         "or python train.py ...) and pass --policy=RUN/ckpt; --policy=smolvla-tiny evaluates a "
+                         "RANDOM-init preset (a smoke test)")
+    return max(found)[1]
+
+
+def check_options(cfg: EvalConfig):
+    """Refuse impossible values before any policy or simulator starts; no --policy = the newest trained one."""
+    if cfg.suite not in le.SUITE_MAX_STEPS:
+        raise SystemExit(f"--suite={cfg.suite} is not one of {sorted(le.SUITE_MAX_STEPS)}")
+    if cfg.video not in ("none", "first", "all"):
+        raise SystemExit(f"--video={cfg.video}: choose none, first or all")
+    if not 1 <= cfg.trials <= 50:
+        raise SystemExit(f"--trials={cfg.trials}: each task has 50 fixed init states, so 1..50 trials")
+    if cfg.force_expert < -1:
+        raise SystemExit(f"--force-expert={cfg.force_expert}: an expert id >= 0, or -1 for the router's choice")
+    if cfg.force_expert >= 0 and not cfg.force_chunks:
+        raise SystemExit("--force-expert needs --force-chunks (e.g. --force-chunks=4-6)")
+    if cfg.force_chunks and cfg.force_expert < 0:
+        raise SystemExit(f"--force-chunks={cfg.force_chunks} needs --force-expert=E (the expert to force)")
+    parse_ids(cfg.force_chunks)
+    if cfg.tasks != "all":
+        parse_ids(cfg.tasks)
+    for key in ("n_action_steps", "workers", "max_steps", "num_steps", "bench_steps"):
+        low = 1 if key in ("n_action_steps", "bench_steps") else 0
+        if getattr(cfg, key) < low:
+            raise SystemExit(f"--{key.replace('_', '-')}={getattr(cfg, key)} must be >= {low}")
+    if cfg.worker_timeout <= 0:
+        raise SystemExit(f"--worker-timeout={cfg.worker_timeout} must be > 0 seconds")
+    if not cfg.policy:
+        cfg.policy = newest_trained_checkpoint()
+        print(f"no --policy given: evaluating the newest trained checkpoint, {cfg.policy}")
+
+
+def load_policy(cfg: EvalConfig, device: str):
+    policy = cli.load_policy(cfg.policy, device, cfg.num_experts, cfg.top_k)
     check_fits_libero(policy.config, cfg.policy)
-    return policy.to(device).eval()
+    return policy
 
 
 def check_fits_libero(pc, name: str):
@@ -208,25 +247,10 @@ def protocol(cfg: EvalConfig, policy, max_steps: int, tasks: list) -> dict:
             "chunk_size": pc.chunk_size}
 
 
-def pick_device(name: str) -> str:
-    if name != "auto":
-        return name
-    if torch.cuda.is_available():
-        return "cuda"
-    return "mps" if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available() else "cpu"
-
-
 def evaluate(cfg: EvalConfig) -> str:
     """Run the evaluation cfg describes; returns the results path."""
-    if cfg.suite not in le.SUITE_MAX_STEPS:
-        raise SystemExit(f"--suite={cfg.suite} is not one of {sorted(le.SUITE_MAX_STEPS)}")
-    if cfg.video not in ("none", "first", "all"):
-        raise SystemExit(f"--video={cfg.video}: choose none, first or all")
-    if not 1 <= cfg.trials <= 50:
-        raise SystemExit(f"--trials={cfg.trials}: each task has 50 fixed init states, so 1..50 trials")
-    if cfg.force_expert >= 0 and not cfg.force_chunks:
-        raise SystemExit("--force-expert needs --force-chunks (e.g. --force-chunks=4-6)")
-    device = pick_device(cfg.device)
+    check_options(cfg)
+    device = cli.pick_device(cfg.device)
     policy = load_policy(cfg, device)
     if not 1 <= cfg.n_action_steps <= policy.config.chunk_size:
         raise SystemExit(f"--n-action-steps must be in 1..{policy.config.chunk_size} (the chunk size)")
@@ -241,7 +265,10 @@ def evaluate(cfg: EvalConfig) -> str:
     force_tag = f"-force{cfg.force_expert}c{cfg.force_chunks}" if cfg.force_expert >= 0 else ""
     name = cfg.name or f"{cfg.suite}-{cfg.policy.strip('./').replace('/', '_')}{force_tag}"
     path = os.path.join(cfg.out_dir, name + ".jsonl")
-    os.makedirs(cfg.out_dir, exist_ok=True)
+    try:
+        os.makedirs(cfg.out_dir, exist_ok=True)
+    except OSError as e:
+        raise SystemExit(f"--out-dir={cfg.out_dir}: cannot create it ({e.strerror or e}); choose a writable folder")
     finished = set()
     if os.path.exists(path) and not cfg.resume:
         raise SystemExit(f"{path} exists: pass --resume to continue it, or choose another --name")
@@ -274,7 +301,7 @@ def evaluate(cfg: EvalConfig) -> str:
                 video = os.path.join(cfg.out_dir, f"{name}_videos", f"t{t:02d}_trial{trial:02d}_{v}.gif")
                 jobs.append({"type": "episode", "suite": cfg.suite, "task_id": t, "task": suite.get_task(t).language,
                              "trial": trial, "variant": v, "video": video if film else None})
-    print(f"{len(jobs)} episodes ({len(tasks)} tasks x {cfg.trials} trials x {variants}) -> {path}")
+    print(f"policy {cfg.policy}: {len(jobs)} episodes ({len(tasks)} tasks x {cfg.trials} trials x {variants}) -> {path}")
 
     def write(rec):  # one line per finished episode, flushed: an interrupted run keeps what it did
         with open(path, "a") as f:
@@ -297,7 +324,8 @@ def bench_workers(cfg: EvalConfig, counts: list[int]) -> list[dict]:
     early). Each worker's first episode builds its env (~15 s, not what we measure); the window runs
     from the first start to the last end of the other n episodes. Env steps = settle + policy steps.
     """
-    device = pick_device(cfg.device)
+    check_options(cfg)
+    device = cli.pick_device(cfg.device)
     policy = load_policy(cfg, device)
     task = le.get_suite(cfg.suite).get_task(0).language
     rows = []
@@ -324,8 +352,13 @@ def bench_workers(cfg: EvalConfig, counts: list[int]) -> list[dict]:
 
 def main(argv):
     cfg = cli.parse(EvalConfig, argv, doc=__doc__)
+    check_options(cfg)
     if cfg.bench_workers:
-        bench_workers(cfg, [int(n) for n in cfg.bench_workers.split(",")])  # repeats allowed: 1,2,1,2
+        try:
+            counts = [int(n) for n in cfg.bench_workers.split(",")]  # repeats allowed: 1,2,1,2
+        except ValueError:
+            raise SystemExit(f"--bench-workers={cfg.bench_workers}: worker counts like 1,2") from None
+        bench_workers(cfg, counts)
     else:
         evaluate(cfg)
 

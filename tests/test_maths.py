@@ -72,6 +72,10 @@ def test_balancing_loss_gradient_pushes_toward_uniform():
     r = Routing(torch.zeros(2, 1, dtype=torch.long), torch.ones(2, 1), probs, logits)
     load_balancing_loss(r).backward()
     assert logits.grad[0, 0] > 0 > logits.grad[0, 1]  # descending lowers the overused expert
+    # by hand: f = [1, 0], L = E * mean_b p_0(b), dp_0/dlogits = p_0 ([1, 0] - p): E/B * p_0 * [p_1, -p_1]
+    p0 = torch.sigmoid(torch.tensor(2.0)).item()
+    want = torch.tensor([[p0 * (1 - p0), -p0 * (1 - p0)]] * 2)
+    torch.testing.assert_close(logits.grad, want, atol=1e-6, rtol=1e-6)
 
 
 def test_topk_and_renormalised_weights():
@@ -85,7 +89,16 @@ def test_topk_and_renormalised_weights():
     assert (r.weights[:, 0] >= r.weights[:, 1]).all()
     r1 = Router(context_dim=6, num_experts=5, top_k=1)(torch.randn(7, 6))
     torch.testing.assert_close(r1.weights, torch.ones(7, 1))  # renormalised top-1 weight is 1 exactly
-    assert z_loss(r).item() > 0
+
+
+def test_z_loss_hand_computed():
+    # logsumexp([0, ln 3]) = ln 4; logsumexp([ln 2, ln 2, ln 4]) = ln 8; mean of the squares
+    logits = torch.tensor([[0.0, math.log(3.0), -math.inf], [math.log(2.0), math.log(2.0), math.log(4.0)]])
+    r = Routing(torch.zeros(2, 1, dtype=torch.long), torch.ones(2, 1), logits.softmax(-1), logits)
+    assert z_loss(r).item() == pytest.approx((math.log(4.0) ** 2 + math.log(8.0) ** 2) / 2, rel=1e-6)
+    # shifting every logit by c shifts logsumexp by c: the loss sees the scale the softmax ignores
+    shifted = r._replace(logits=logits + 1.0)
+    assert z_loss(shifted).item() == pytest.approx(((math.log(4.0) + 1) ** 2 + (math.log(8.0) + 1) ** 2) / 2, rel=1e-6)
 
 
 def test_manual_override_only_touches_forced_samples():
@@ -117,15 +130,15 @@ def test_lora_shapes_scale_and_equation_one():
     x = torch.randn(2, 5, 12)
     base = ffn(x)  # dense path
     idx, w = torch.tensor([[1], [2]]), torch.ones(2, 1)
-    torch.testing.assert_close(ffn(x, idx, w), base)  # B = 0: experts are the base exactly
+    torch.testing.assert_close(ffn(x, Routing(idx, w)), base)  # B = 0: experts are the base exactly
     for p in (ffn.lora_B_gate, ffn.lora_B_up, ffn.lora_B_down):
         torch.nn.init.normal_(p, std=0.5)
-    out1 = ffn(x, idx, w)
+    out1 = ffn(x, Routing(idx, w))
     torch.testing.assert_close(out1[0], naive_expert_ffn(ffn, x[0], 1), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(out1[1], naive_expert_ffn(ffn, x[1], 2), atol=1e-5, rtol=1e-5)
     # top-2, eq. (1): base + sum_e w_e (FFN_e - base)
     idx2, w2 = torch.tensor([[0, 2], [1, 0]]), torch.tensor([[0.7, 0.3], [0.4, 0.6]])
-    out2 = ffn(x, idx2, w2)
+    out2 = ffn(x, Routing(idx2, w2))
     for b in range(2):
         want = base[b] + sum(w2[b, j] * (naive_expert_ffn(ffn, x[b], idx2[b, j]) - base[b]) for j in range(2))
         torch.testing.assert_close(out2[b], want, atol=1e-5, rtol=1e-5)

@@ -6,7 +6,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from backbone import attend, attention_mask, rope
+from layers import attend, attention_mask, project_qkv, rope
 from conftest import make_batch
 from policy import VLAPolicy
 
@@ -45,39 +45,38 @@ def test_zero_init_moe_reproduces_dense_exactly(batch, top_k):
 
 
 def joint_velocity(policy, batch, x_t, t, routing):
-    """The reference computation: one joint pass over [prefix; suffix] with the full cumsum mask."""
-    bb, hd = policy.backbone, policy.backbone.text_cfg["head_dim"]
+    """The reference computation: one joint pass over [prefix; suffix] with the full cumsum mask.
+
+    Built from layers.py's pieces (rope, project_qkv, attend, attention_mask): the prefix and the suffix
+    attend together, so only the mask keeps the prefix from seeing the suffix.
+    """
+    bb = policy.backbone
     inp = policy.prepare(batch)
-    emb, pad, flags = bb.embed_prefix(inp["images"], inp["lang_tokens"], inp["lang_mask"], inp["state"])
-    xs = bb.embed_suffix(x_t, t)
-    B, Lp, H = emb.shape[0], emb.shape[1], xs.shape[1]
-    pad_all = torch.cat([pad, torch.ones(B, H, dtype=torch.bool)], 1)
-    mask = attention_mask(pad_all, torch.cat([flags, torch.ones(B, H, dtype=torch.bool)], 1))  # (B, L, L)
+    prefix = bb.embed_prefix(inp["images"], inp["lang_tokens"], inp["lang_mask"], inp["state"])
+    xs = bb.embed_suffix(x_t, t, inp["state"])
+    xp, B, Lp, H = prefix.tokens, prefix.tokens.shape[0], prefix.tokens.shape[1], xs.shape[1]
+    pad_all = torch.cat([prefix.pad, torch.ones(B, H, dtype=torch.bool)], 1)
+    mask = attention_mask(pad_all, torch.cat([prefix.block_starts, torch.ones(B, H, dtype=torch.bool)], 1))  # (B, L, L)
     pos = pad_all.long().cumsum(1) - 1
     pp, ps = pos[:, :Lp], pos[:, Lp:]
-    xp = emb
     for vl, el in zip(bb.vlm.text_model.layers, bb.expert.layers):
-        va, ea = vl.self_attn, el.self_attn
-        hp, hs = vl.input_layernorm(xp), el.input_layernorm(xs)
-        qp = rope(va.q_proj(hp).view(B, Lp, -1, hd), pp, 1e4)
-        kp = rope(va.k_proj(hp).view(B, Lp, -1, hd), pp, 1e4)
-        vp = va.v_proj(hp).view(B, Lp, -1, hd)
-        if el.cross:
+        va, ea, hd = vl.self_attn, el.self_attn, el.self_attn.head_dim
+        qp, kp, vp = project_qkv(va, vl.input_layernorm(xp), pp, 1e4, hd)
+        hs = el.input_layernorm(xs)
+        if el.mode == "cross":
             op = attend(qp, kp, vp, mask[:, :Lp, :Lp])
             qs = rope(ea.q_proj(hs).view(B, H, -1, hd), ps - ps.min(1, keepdim=True).values, 1e4)
             ks = ea.k_proj(kp.flatten(2)).view(B, Lp, -1, hd)
             vs = ea.v_proj(vp.flatten(2)).view(B, Lp, -1, hd)
             os_ = attend(qs, ks, vs, mask[:, Lp:, :Lp])
         else:
-            qs = rope(ea.q_proj(hs).view(B, H, -1, hd), ps, 1e4)
-            ks = rope(ea.k_proj(hs).view(B, H, -1, hd), ps, 1e4)
-            vs = ea.v_proj(hs).view(B, H, -1, hd)
+            qs, ks, vs = project_qkv(ea, hs, ps, 1e4, hd)
             out = attend(torch.cat([qp, qs], 1), torch.cat([kp, ks], 1), torch.cat([vp, vs], 1), mask)
             op, os_ = out[:, :Lp], out[:, Lp:]
         xp = xp + va.o_proj(op)
         xp = xp + vl.mlp(vl.post_attention_layernorm(xp))
         xs = xs + ea.o_proj(os_)
-        xs = xs + el.mlp(el.post_attention_layernorm(xs), *(routing or (None, None)))
+        xs = xs + el.mlp(el.post_attention_layernorm(xs), routing)
     return bb.action_out_proj(bb.expert.norm(xs))
 
 
@@ -89,8 +88,8 @@ def test_prefix_cache_equals_joint_pass(batch):
     with torch.no_grad():
         inp = policy.prepare(batch)
         cache, pad, context = policy.encode(inp)
-        suffix = policy.backbone.embed_suffix(noise, t)
-        routing = policy.route(context, suffix)[:2]
+        suffix = policy.backbone.embed_suffix(noise, t, inp["state"])
+        routing = policy.route(context, suffix)
         two_pass = policy.backbone.suffix_forward(suffix, cache, pad, routing)
         joint = joint_velocity(policy, batch, noise, t, routing)
     assert pad.sum(1)[0] != pad.sum(1)[1]  # different instruction lengths: padding is exercised
@@ -113,11 +112,26 @@ def test_flow_matching_loss_reaches_the_router(batch, top_k):
     policy = tiny(num_experts=4, top_k=top_k)
     for layer in policy.backbone.expert.layers:  # trained experts differ from the base
         torch.nn.init.normal_(layer.mlp.lora_B_up, std=0.5)
+    torch.nn.init.normal_(policy.router.mlp[2].weight, std=1.0)  # clear winners: top-k stable under eps
     noise, time = fixed_noise_time()
     out = policy(batch, noise, time)
     out["fm_loss"].backward()  # the task loss only, no balancing term
     g = policy.router.mlp[0].weight.grad
     assert g is not None and g.abs().sum() > 0
+    if top_k == 2:  # the mixing weights depend on the logits: autograd must match a central difference
+        bias = policy.router.mlp[2].bias
+        eps, direction = 1e-2, torch.tensor([1.0, -0.5, 0.25, -0.75])
+        with torch.no_grad():
+            losses = []
+            for sign in (1, -1):
+                bias += sign * eps * direction
+                moved = policy(batch, noise, time)
+                bias -= sign * eps * direction
+                assert torch.equal(moved["routing"].indices, out["routing"].indices)  # same experts picked
+                losses.append(moved["fm_loss"].item())
+        fd = (losses[0] - losses[1]) / (2 * eps)
+        assert abs(fd) > 1e-2, "the check would prove nothing"
+        assert (bias.grad @ direction).item() == pytest.approx(fd, rel=1e-2)
 
 
 def test_force_expert_changes_routing_and_actions(batch):
@@ -152,6 +166,25 @@ def test_save_load_round_trip(tmp_path, batch):
     assert not any(k.startswith("backbone.vlm.") for k in small)
     loaded = VLAPolicy.from_pretrained(str(tmp_path / "small"))
     torch.testing.assert_close(loaded.sample_actions(batch, noise=noise)[0], want, atol=0, rtol=0)
+
+
+def test_stats_survive_a_trainable_only_save(tmp_path, batch):
+    """Fine-tuning sets the dataset's stats on a base checkpoint with other stats: the small checkpoint
+    must carry the new ones, not fall back to the base's."""
+    base = tiny(num_experts=4)
+    base.save_pretrained(tmp_path / "base")  # identity stats
+    policy = VLAPolicy.from_pretrained(str(tmp_path / "base"))
+    stats = {"observation.state": {"mean": torch.randn(8), "std": torch.rand(8) + 0.5},
+             "action": {"mean": torch.randn(7), "std": torch.rand(7) + 0.5}}
+    policy.set_normalization(stats)
+    for p in policy.backbone.vlm.parameters():
+        p.requires_grad_(False)
+    policy.save_pretrained(tmp_path / "small", weights="trainable", init_from=str(tmp_path / "base"))
+    loaded = VLAPolicy.from_pretrained(str(tmp_path / "small"))
+    for name in ("state_mean", "state_std", "action_mean", "action_std"):
+        torch.testing.assert_close(getattr(loaded, name), getattr(policy, name), atol=0, rtol=0)
+    noise, _ = fixed_noise_time()
+    torch.testing.assert_close(loaded.sample_actions(batch, noise=noise)[0], policy.sample_actions(batch, noise=noise)[0])
 
 
 def test_bad_batches_say_what_is_wrong(batch):
@@ -200,7 +233,8 @@ def test_bad_checkpoints_say_what_to_change(tmp_path):
 def test_published_smolvla_shapes_give_the_published_trainable_count():
     """The smolvla preset at SmolVLM2-500M's sizes (built on the meta device: no memory, no hub)."""
     from transformers import SmolVLMConfig
-    from backbone import SmolVLABackbone, VLAConfig
+    from backbone import VLAConfig
+    from smolvla import SmolVLABackbone
     vlm = SmolVLMConfig(
         vision_config=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
                            image_size=512, patch_size=16),
@@ -268,7 +302,7 @@ def test_loads_lerobot_checkpoint_layouts(tmp_path, batch, stats_layout, compile
     torch.testing.assert_close(got, want, atol=1e-6, rtol=0)  # zero-init experts: the published policy
     sd = load_file(tmp_path / "lr" / "model.safetensors")
     save_file({**sd, "model.vlm_with_expert.extra.weight": torch.zeros(1)}, tmp_path / "lr" / "model.safetensors")
-    with pytest.raises(KeyError, match="not in backbone.LEROBOT_KEY_MAP"):
+    with pytest.raises(KeyError, match="not in smolvla.LEROBOT_KEY_MAP"):
         VLAPolicy.from_pretrained(str(tmp_path / "lr"))
 
 
@@ -280,5 +314,51 @@ def test_router_can_see_the_noised_chunk(batch):
     out = policy(batch, noise, time)
     out["loss"].backward()
     assert policy.router.mlp[0].weight.grad[:, -48:].abs().sum() > 0  # the suffix part gets a gradient
+    contexts = []
+    hook = policy.router.register_forward_hook(lambda m, args, out: contexts.append(args[0]))
     actions, routing = policy.sample_actions(batch, noise=noise)
+    hook.remove()
     assert actions.shape == (2, 50, 7) and routing.indices.shape == (2, 1)
+    # the router fires at every Euler step, on that step's x_t and t; the first decision is returned
+    assert len(contexts) == policy.config.num_steps == 10
+    assert all((c[:, -48:] - contexts[0][:, -48:]).abs().max() > 1e-4 for c in contexts[1:])
+    torch.testing.assert_close(routing.probs, policy.router(contexts[0]).probs)
+    # without it, once per chunk
+    plain, calls = tiny(num_experts=4), []
+    hook = plain.router.register_forward_hook(lambda m, args, out: calls.append(1))
+    plain.sample_actions(batch, noise=noise)
+    hook.remove()
+    assert len(calls) == 1
+
+
+def test_constant_state_dimension_normalises_to_finite_values(batch):
+    """A state dimension that never moves in the dataset (std 0) normalises to 0, not NaN: x / (std + eps)."""
+    policy = tiny(num_experts=4)
+    std = torch.ones(8)
+    std[7] = 0.0
+    policy.set_normalization({"observation.state": {"mean": torch.full((8,), 0.5), "std": std},
+                              "action": {"mean": torch.zeros(7), "std": torch.ones(7)}})
+    state = batch["observation.state"].clone()
+    state[:, 7] = 0.5  # the dimension's one value
+    const = {**batch, "observation.state": state}
+    normalised = policy.prepare(const)["state"]  # (B, 32)
+    assert torch.equal(normalised[:, 7], torch.zeros(2)) and torch.isfinite(normalised).all()
+    out = policy(const, *fixed_noise_time())
+    assert torch.isfinite(out["loss"]) and torch.isfinite(out["routing"].probs).all()
+
+
+def test_routing_alone_equals_routing_inside_a_padded_batch(batch):
+    """Sample 1's short instruction is right-padded in the batch: its router context (a mean over real
+    prefix tokens only), routing and actions must not depend on the padding."""
+    policy = tiny(num_experts=4, top_k=2)
+    torch.nn.init.normal_(policy.router.mlp[2].weight, std=1.0)  # probabilities far from uniform
+    for layer in policy.backbone.expert.layers:
+        torch.nn.init.normal_(layer.mlp.lora_B_up, std=0.5)
+    noise, _ = fixed_noise_time()
+    a, r = policy.sample_actions(batch, noise=noise)
+    alone = {k: v[1:] for k, v in batch.items()}
+    inp = policy.prepare(batch)
+    assert inp["lang_mask"][1].sum() < inp["lang_mask"][0].sum()  # sample 1 is padded in the batch
+    a1, r1 = policy.sample_actions(alone, noise=noise[1:])
+    torch.testing.assert_close(r.probs[1:], r1.probs, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(a[1:], a1, atol=1e-5, rtol=1e-5)

@@ -2,6 +2,7 @@
 exactly, and MoE and dense start from the same loss."""
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -9,7 +10,7 @@ from pathlib import Path
 import pytest
 from safetensors.torch import load_file
 
-from data import write_dataset
+from dataset_writer import write_dataset
 from test_data import make_episodes, write_v21
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,20 +49,44 @@ def test_loss_goes_down_on_a_fixed_batch(tmp_path, datasets, layout):
 
 
 def test_resume_matches_an_uninterrupted_run(tmp_path, datasets):
-    common = [f"--dataset={datasets['v3.0']}", "--num-experts=4", "--top-k=2", "--steps=8", "--lr=1e-3",
-              "--warmup-steps=2", "--save-every=1000"]
+    # with gradient accumulation: the resumed data stream starts at micro-batch step * grad_accum
+    common = [f"--dataset={datasets['v3.0']}", "--num-experts=4", "--top-k=2", "--steps=6", "--lr=1e-3",
+              "--warmup-steps=2", "--save-every=1000", "--grad-accum=2"]
     train(tmp_path / "straight", *common)
-    train(tmp_path / "split", *common, "--stop-at=4")
-    assert records(tmp_path / "split")[-1]["step"] == 3
+    train(tmp_path / "split", *common, "--stop-at=3")
+    assert records(tmp_path / "split")[-1]["step"] == 2
     train(tmp_path / "split", "--resume", str(tmp_path / "split"))
     a, b = records(tmp_path / "straight"), records(tmp_path / "split")
-    assert [r["step"] for r in b] == list(range(8))
+    assert [r["step"] for r in b] == list(range(6))
     for ra, rb in zip(a, b):  # the same batches, noise and time; equal up to fp32 reduction order
         assert ra["fm_loss"] == pytest.approx(rb["fm_loss"], rel=1e-6) and ra["lr"] == rb["lr"]
     wa = load_file(tmp_path / "straight" / "ckpt" / "model.safetensors")
     wb = load_file(tmp_path / "split" / "ckpt" / "model.safetensors")
     assert wa.keys() == wb.keys()
     assert max((wa[k] - wb[k]).abs().max().item() for k in wa) < 1e-6
+
+
+def test_accumulating_two_copies_of_a_batch_gives_its_gradient(tmp_path, datasets):
+    """--fixed-batch repeats one batch with the same noise and time in every micro-step, so 2 accumulated
+    micro-steps must give exactly the 1-micro-step gradient (the loss is divided by grad_accum)."""
+    common = [f"--dataset={datasets['v3.0']}", "--num-experts=4", "--fixed-batch", "--steps=2", "--save-every=1000"]
+    train(tmp_path / "one", *common, "--grad-accum=1")
+    train(tmp_path / "two", *common, "--grad-accum=2")
+    for r1, r2 in zip(records(tmp_path / "one"), records(tmp_path / "two"), strict=True):
+        assert r2["grad_norm"] == pytest.approx(r1["grad_norm"], rel=1e-5)
+        assert r2["fm_loss"] == pytest.approx(r1["fm_loss"], rel=1e-5)
+
+
+def test_lr_warmup_and_cosine_by_hand():
+    from train import TrainConfig, get_lr
+
+    c = TrainConfig(lr=1e-3, min_lr=1e-5, warmup_steps=4, steps=14)
+    assert get_lr(0, c) == pytest.approx(1e-3 / 4)  # the first step already moves: (0 + 1) / 4
+    assert get_lr(3, c) == pytest.approx(1e-3)  # the last warmup step reaches the peak
+    assert get_lr(4, c) == pytest.approx(1e-3)  # cosine starts at the peak
+    assert get_lr(9, c) == pytest.approx((1e-3 + 1e-5) / 2)  # half way: cos(pi / 2) = 0
+    last = 1e-5 + 0.5 * (1e-3 - 1e-5) * (1 + math.cos(math.pi * 9 / 10))  # step 13 of 14
+    assert get_lr(13, c) == pytest.approx(last) and get_lr(14, c) == pytest.approx(1e-5)
 
 
 def test_moe_and_dense_start_from_the_same_loss(tmp_path, datasets):
@@ -81,3 +106,19 @@ def test_bad_dataset_and_options_are_clear_errors(tmp_path, datasets):
     assert p.returncode != 0 and "unknown option --num_expert" in p.stderr
     p = subprocess.run([sys.executable, "train.py", "-h"], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 0 and "--lb-coef" in p.stdout and "Switch balancing loss" in p.stdout
+
+
+def test_every_moe_option_reaches_the_policy_config():
+    """train.py's MoE options are VLAConfig overrides from one list (lora_targets, router_hidden too)."""
+    import cli
+    import train as tr
+
+    c = cli.parse(tr.TrainConfig, ["--backbone=smolvla-tiny", "--init-from=", "--num-experts=3", "--top-k=2",
+                                   "--lora-rank=4", "--lora-alpha=8", "--lora-targets=gate,up", "--router-hidden=32",
+                                   "--router-sees-action", "--lb-coef=0.1", "--z-coef=0.01", "--delta-action-dims=6"])
+    policy = tr.build(c, {"observation.state": {"shape": [8]}, "action": {"shape": [7]}})
+    want = dict(num_experts=3, top_k=2, lora_rank=4, lora_alpha=8.0, lora_targets=("gate", "up"), router_hidden=32,
+                router_sees_action=True, lb_coef=0.1, z_coef=0.01, delta_action_dims=6)
+    assert {k: getattr(policy.config, k) for k in tr.MODEL_OPTIONS} == want
+    assert policy.router.mlp[0].out_features == 32 and not hasattr(policy.backbone.expert.layers[0].mlp, "lora_A_down")
+    assert "LoRA scale alpha / r" in cli.usage(tr.TrainConfig, None)  # -h text comes from VLAConfig's comments
