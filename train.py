@@ -31,11 +31,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-import checkpoint
+import atomic_folder
 import cli
 import flow_matching as fm
 from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny
-from checkpoint import load_weights
+from checkpoint import load_weights, save_policy
 from data import DatasetError, LeRobotDataset, read_json, resolve_dataset
 from policy import VLAPolicy
 from router import routing_stats
@@ -146,14 +146,14 @@ def dataset_fingerprint(ds) -> str:
 
 def save_checkpoint(run: Path, policy, opt, step: int, c: TrainConfig, gen: torch.Generator):
     """run/ckpt: the policy (trainable weights + init_from, or all when random-init) and train_state.pt,
-    swapped in together as one complete checkpoint (checkpoint.swap_in): a kill at any moment leaves
+    swapped in together as one complete checkpoint (atomic_folder.swap_in): a kill at any moment leaves
     the previous or the new one complete, and --resume finds it."""
     def train_state(folder):
         torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(c), "noise_rng": gen.get_state(),
                     "torch_rng": torch.get_rng_state()}, folder / "train_state.pt")
     try:
-        checkpoint.save_policy(policy, run / "ckpt", weights="trainable" if c.init_from else "all",
-                               init_from=c.init_from or None, extra=train_state, step=step)
+        save_policy(policy, run / "ckpt", weights="trainable" if c.init_from else "all",
+                    init_from=c.init_from or None, extra=train_state, step=step)
     except OSError as e:  # full disk, read-only, ...: the temp folder is gone, the previous checkpoint kept
         raise SystemExit(f"could not save the step-{step} checkpoint in {run} ({e}); the previous checkpoint is "
                          f"kept: free space or fix the folder, then: python train.py --resume {run}")
@@ -185,12 +185,12 @@ def find_checkpoint(run: Path) -> tuple[Path, dict]:
     """The run's newest complete checkpoint (ckpt, or ckpt.incoming / ckpt.old after a kill mid-save) and
     its train_state. Read-only, so every DDP rank may call it; rank 0 deletes stale temp folders, and
     the next save leaves only ckpt."""
-    ckpt = checkpoint.newest_complete(run / "ckpt")
+    ckpt = atomic_folder.newest_complete(run / "ckpt")
     if ckpt is None or not (ckpt / "train_state.pt").is_file():
         raise SystemExit(f"--resume {run}: no complete checkpoint there (ckpt, ckpt.incoming, ckpt.old); the run "
                          f"stopped before its first save: start it again without --resume")
     if int(os.environ.get("RANK", 0)) == 0:
-        checkpoint.remove_stale(run / "ckpt")
+        atomic_folder.remove_stale(run / "ckpt")
     try:
         return ckpt, torch.load(ckpt / "train_state.pt", weights_only=False)
     except Exception as e:
@@ -229,7 +229,7 @@ def main(argv):
         check_config(c)
         if state["step"] >= c.steps:  # also a kill during the last save: nothing left to do, and that is success
             if int(os.environ.get("RANK", 0)) == 0:
-                checkpoint.recover(run / "ckpt")  # a save cut short: its complete copy becomes ckpt
+                atomic_folder.recover(run / "ckpt")  # a save cut short: its complete copy becomes ckpt
                 ckpt = run / "ckpt"
             print(f"{run} is finished: step {state['step']}/{c.steps}, nothing to resume; its policy is "
                   f"{ckpt} (to train longer, start a new run with --init-from={ckpt})")

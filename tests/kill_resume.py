@@ -33,12 +33,12 @@ def train_cmd(run: Path, dataset: Path, steps: int) -> list:
 
 
 def has_checkpoint(run: Path) -> bool:
-    from checkpoint import marker
+    from atomic_folder import marker
     return any(marker(run / name) for name in ("ckpt", "ckpt.incoming", "ckpt.old"))
 
 
 def saved_step(run: Path):
-    from checkpoint import marker
+    from atomic_folder import marker
     return (marker(run / "ckpt") or {}).get("step")
 
 
