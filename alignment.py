@@ -133,29 +133,15 @@ def interval(observed, resamples):
 
 def plot_contingency(table, skill_names, path, title):
     """Heatmap of P(expert | skill): column-normalised, raw counts written in the cells."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from analyze import heatmap
 
     table = np.asarray(table)
     keep = table.sum(0) > 0  # skills that occur
     t, names = table[:, keep], [n for n, k in zip(skill_names, keep) if k]
-    frac = t / np.maximum(t.sum(0, keepdims=True), 1)
-    fig, ax = plt.subplots(figsize=(1.0 + 0.8 * len(names), 1.0 + 0.45 * len(t)))
-    im = ax.imshow(frac, cmap="viridis", vmin=0, vmax=1, aspect="auto")
-    for e in range(t.shape[0]):
-        for s in range(t.shape[1]):
-            ax.text(s, e, str(t[e, s]), ha="center", va="center", fontsize=7, color="w" if frac[e, s] < 0.6 else "k")
-    ax.set_xticks(range(len(names)), names, rotation=45, ha="right")
-    ax.set_yticks(range(t.shape[0]), [f"E{e}" for e in range(t.shape[0])])
-    ax.set_xlabel("skill (ground truth: majority over the chunk's frames)")
-    ax.set_ylabel("expert")
-    ax.set_title(title, fontsize=9)
-    fig.colorbar(im, ax=ax, label="P(expert | skill)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    frac = t / np.maximum(t.sum(0, keepdims=True), 1)  # (E, S) P(expert | skill)
+    heatmap(frac, [[str(n) for n in row] for row in t], names, [f"E{e}" for e in range(len(t))],
+            "skill (ground truth: majority over the chunk's frames)", "expert", "P(expert | skill)", path, title,
+            (1.0 + 0.8 * len(names), 1.0 + 0.45 * len(t)), 120, rotate_x=True)
 
 
 # ------------------------------------------------------------------------------ running the model

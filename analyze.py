@@ -138,24 +138,34 @@ def task_name(task, single_suite: bool) -> str:
     return f"T{t}" if single_suite else f"{suite.replace('libero_', '')}:T{t}"
 
 
+def heatmap(values, cells, xticks, yticks, xlabel, ylabel, bar_label, path, title, size, dpi, vmax=1.0,
+            rotate_x=False):
+    """values (rows, cols) coloured on [0, vmax], cells[r][c] written in each cell ("" for none)."""
+    fig, ax = plt.subplots(figsize=size)
+    im = ax.imshow(values, cmap="viridis", vmin=0, vmax=vmax, aspect="auto")
+    for r, row in enumerate(cells):
+        for c, text in enumerate(row):  # white on dark cells, black on light ones
+            ax.text(c, r, text, ha="center", va="center", fontsize=7, color="white" if values[r, c] < 0.6 * vmax else "black")
+    ax.set_xticks(range(len(xticks)), xticks, fontsize=8, rotation=45 if rotate_x else 0, ha="right" if rotate_x else "center")
+    ax.set_yticks(range(len(yticks)), yticks, fontsize=8)
+    ax.set_xlabel(xlabel)
+    if ylabel:
+        ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    fig.colorbar(im, ax=ax, label=bar_label)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
 def plot_frequency(freq, tasks, decisions, path, title):
+    """Per-task expert selection frequency (the paper's Fig. 2): rows tasks, columns experts."""
     single = len({s for s, _ in tasks}) == 1
     T, E = freq.shape
-    fig, ax = plt.subplots(figsize=(1.0 + 0.45 * E, 1.0 + 0.4 * T))
-    im = ax.imshow(freq, cmap="viridis", vmin=0, vmax=max(freq.max(initial=0), 1e-9), aspect="auto")
-    for t in range(T):
-        for e in range(E):
-            if freq[t, e] >= 0.01:  # label visible cells only; the colour says the rest
-                ax.text(e, t, f"{freq[t, e]:.2f}", ha="center", va="center", fontsize=7,
-                        color="white" if freq[t, e] < 0.6 * freq.max() else "black")
-    ax.set_xticks(range(E), [f"E{e}" for e in range(E)], fontsize=8)
-    ax.set_yticks(range(T), [f"{task_name(k, single)} (n={int(n)})" for k, n in zip(tasks, decisions)], fontsize=8)
-    ax.set_xlabel("expert")
-    ax.set_title(title, fontsize=9)
-    fig.colorbar(im, ax=ax, label="selection frequency")
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    cells = [[f"{f:.2f}" if f >= 0.01 else "" for f in row] for row in freq]  # visible cells only
+    heatmap(freq, cells, [f"E{e}" for e in range(E)],
+            [f"{task_name(k, single)} (n={int(n)})" for k, n in zip(tasks, decisions)], "expert", None,
+            "selection frequency", path, title, (1.0 + 0.45 * E, 1.0 + 0.4 * T), 130, max(freq.max(initial=0), 1e-9))
 
 
 def expert_color(e):
