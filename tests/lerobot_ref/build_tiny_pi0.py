@@ -20,7 +20,7 @@ import torch
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
 from transformers import PreTrainedTokenizerFast
 
-from build_tiny_smolvla import ACTION_DIM, NORM_PREFIXES, STATE_DIM, make_stats
+from build_tiny_smolvla import NORM_PREFIXES, libero_io, make_stats
 from build_tiny_smolvlm import libero_like_instructions
 
 IMAGE_SIZE = 32
@@ -91,21 +91,13 @@ def pi0_lerobot_patches(tokenizer_dir: str, vocab_size: int):
 
 
 def make_config():
-    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
     from lerobot.policies.pi0.configuration_pi0 import PI0Config
 
     return PI0Config(
         device="cpu", chunk_size=50, n_action_steps=50,  # equal: 0.3.2 sizes the suffix by n_action_steps
         num_steps=10, proj_width=EXPERT["hidden_size"], resize_imgs_with_padding=(IMAGE_SIZE, IMAGE_SIZE),
         tokenizer_max_length=32,
-        input_features={
-            "observation.images.image": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 256, 256)),
-            "observation.images.image2": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 256, 256)),
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
-        },
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
-        normalization_mapping={"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD,
-                               "ACTION": NormalizationMode.MEAN_STD},
+        **libero_io(),
     )
 
 

@@ -20,6 +20,20 @@ STATE_DIM, ACTION_DIM = 8, 7
 NORM_PREFIXES = ("normalize_inputs", "normalize_targets", "unnormalize_outputs")
 
 
+def libero_io() -> dict:
+    """LIBERO's two 256x256 cameras, 8-d state and 7-d action, MEAN_STD state/action (both tiny policies)."""
+    return dict(
+        input_features={
+            "observation.images.image": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 256, 256)),
+            "observation.images.image2": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 256, 256)),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
+        normalization_mapping={"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD,
+                               "ACTION": NormalizationMode.MEAN_STD},
+    )
+
+
 def make_config(vlm: str) -> SmolVLAConfig:
     return SmolVLAConfig(
         device="cpu",
@@ -33,14 +47,7 @@ def make_config(vlm: str) -> SmolVLAConfig:
         n_action_steps=50,
         num_steps=10,
         resize_imgs_with_padding=(64, 64),  # = tiny vision image_size
-        input_features={
-            "observation.images.image": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 256, 256)),
-            "observation.images.image2": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 256, 256)),
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
-        },
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
-        normalization_mapping={"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD,
-                               "ACTION": NormalizationMode.MEAN_STD},
+        **libero_io(),
     )
 
 
