@@ -1,60 +1,190 @@
 """Speed ratios, measured in one run on whatever machine runs this (never as timed tests).
 
-    python bench.py                 # CPU: FFN and policy ratios at SmolVLA's expert sizes
-    python bench.py --device=cuda   # the same on a GPU (bf16 autocast)
+    nice -n 5 python bench.py                          # CPU, everything below; JSON + markdown table
+    LEROBOT_PYTHON=/path/to/python python bench.py     # + lerobot 0.3.2's SmolVLA on the same inputs
+    python bench.py --device=cuda --real-batch=32      # on a GPU (bf16 autocast)
 
-1. LoRA-MoE FFN vs the dense FFN at SmolVLA's expert size (720 -> 2048, r = 16, E = 16), forward +
-   backward: the routed deltas should cost a few percent, not E times the FFN.
-2. The policy's training step, MoE vs dense, on the smolvla-tiny preset.
-3. Sampling with the prefix K/V cache (prefix once, 10 suffix passes) vs the prefix recomputed at
-   every Euler step (what a cache-less implementation pays).
+1. The real size: SmolVLA at SmolVLM2-500M's architecture (16 VLM layers, 2 cameras at 512 px = 2 x 64
+   image tokens, 48 language tokens, state: a 177-token prefix; 50 actions), random weights, no
+   download. A chunk (sample_actions, batch 1) and a training step (batch 2, VLM frozen: forward,
+   backward, clip, AdamW) for dense and MoE (E=16, k=1, r=16, sharing one VLM), each in fp32 and under
+   bf16 autocast, interleaved round by round so machine load hits all alike; the median is reported.
+   The prefix cache: a chunk against num_steps x (prefix pass + one suffix pass), what a cache-less
+   sampler pays. Peak memory: the process's peak RSS after the dense chunk + step (one policy, its
+   AdamW state), comparable with lerobot's, which runs in its own process (tests/lerobot_ref/).
+2. smolvla-tiny (the offline preset): the FFN alone and the training step, MoE vs dense.
+3. LIBERO evaluation, env steps/s with 1 and 2 workers (eval_libero.py --bench-workers, a subprocess).
 """
 
+import json
+import os
+import platform
+import resource
+import subprocess
 import sys
+import tempfile
 import time
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
+from safetensors.torch import load_file, save_file
 
 import cli
+from backbone import VLAConfig
 from lora_moe import LoRAMoEFFN
+from policy import VLAPolicy, byte_tokenizer
 from router import Routing
-from policy import VLAPolicy
+
+ROOT = Path(__file__).resolve().parent
+# SmolVLM2-500M-Video-Instruct's architecture (its config.json, the sizes that matter for cost).
+SMOLVLM2_500M = dict(
+    vision_config=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
+                       image_size=512, patch_size=16),
+    text_config=dict(model_type="llama", hidden_size=960, intermediate_size=2560, num_hidden_layers=32,
+                     num_attention_heads=15, num_key_value_heads=5, head_dim=64, vocab_size=49280, rms_norm_eps=1e-5),
+    scale_factor=4)
+TASK = "pick up the black bowl between the plate and the ramekin and place it on the plate"  # > 48 bytes
 
 
 @dataclass
 class BenchConfig:
     device: str = "cpu"  # cpu | cuda
-    batch_size: int = 8  # samples per call
-    repeats: int = 5  # timed repetitions (median reported)
     threads: int = 1  # CPU threads; 1 keeps ratios stable on a busy machine (a preempted thread stalls every op)
+    repeats: int = 5  # smolvla-tiny: timed repetitions (median reported)
+    batch_size: int = 8  # smolvla-tiny: samples per call
+    real: bool = True  # time the real size (slow on a CPU: ~5-10 s per step)
+    real_repeats: int = 2  # real size: timed rounds after one warm-up round
+    real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
+    lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
+    eval_workers: str = "1,2"  # LIBERO eval throughput per worker count ("" = skip; needs the libero extra)
+    eval_steps: int = 60  # policy steps per timed episode in the eval benchmark
+    out: str = "outputs/bench"  # bench.json and bench.md go here
+    part: str = ""  # internal: "real" runs the real-size timings in this process and prints JSON
 
 
 def timed(fn, repeats: int, device: str) -> float:
     fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        if device == "cuda":
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        fn()
-        if device == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t)
+    return median([once(fn, device) for _ in range(repeats)])
+
+
+def once(fn, device: str) -> float:
+    if device == "cuda":
+        torch.cuda.synchronize()
+    t = time.perf_counter()
+    fn()
+    if device == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - t
+
+
+def median(times: list) -> float:
     return sorted(times)[len(times) // 2]
 
 
-def main(argv):
-    c = cli.parse(BenchConfig, argv, doc=__doc__)
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
+
+
+def autocast(device: str, dtype: str):
+    return torch.autocast(device, dtype=torch.bfloat16) if dtype == "bf16" else nullcontext()
+
+
+def real_batch(B: int, path: Path):
+    """The inputs both implementations get: two 256x256 cameras, state, a 50-step chunk (seeded)."""
+    g = torch.Generator().manual_seed(0)
+    t = {"observation.images.image": torch.rand(B, 3, 256, 256, generator=g),
+         "observation.images.image2": torch.rand(B, 3, 256, 256, generator=g),
+         "observation.state": torch.randn(B, 8, generator=g), "action": torch.randn(B, 50, 7, generator=g),
+         "action_is_pad": torch.zeros(B, 50, dtype=torch.bool)}
+    save_file(t, path)
+
+
+def real_policy(num_experts: int, device: str) -> VLAPolicy:
+    """Random weights at the published size; the byte tokenizer (48 ids cost what 48 SmolLM ids cost)."""
+    cfg = VLAConfig(vlm_model_name=None, vlm_config=SMOLVLM2_500M, num_experts=num_experts)
+    policy = VLAPolicy(cfg, byte_tokenizer())
+    policy.set_normalization(None)
+    for name, p in policy.named_parameters():  # train.py's default --train=expert: the VLM frozen
+        p.requires_grad_(not name.startswith("backbone.vlm."))
+    return policy.to(device)
+
+
+def run_real(c: BenchConfig, batch_file: Path) -> dict:
+    """Part 1 in this process: dense and MoE, fp32 and bf16, interleaved; returns seconds and MB."""
+    dev = c.device
+    t = {k: v.to(dev) for k, v in load_file(batch_file).items()}
+    batch = {**t, "task": [TASK] * c.real_batch}
+    obs = {k: v[:1] for k, v in t.items() if k.startswith("observation.")} | {"task": [TASK]}
+    def fns(p):  # (chunk, step) callables per dtype, each step with its own AdamW on the trainable weights
+        params = [q for q in p.parameters() if q.requires_grad]
+        opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.95), eps=1e-8, weight_decay=1e-10)
+
+        def chunk(dtype):
+            with autocast(dev, dtype):
+                p.sample_actions(obs)
+
+        def step(dtype):
+            with autocast(dev, dtype):
+                loss = p(batch)["loss"]
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 10.0)
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+
+        return {d: (lambda d=d: chunk(d), lambda d=d: step(d)) for d in ("fp32", "bf16")}
+
+    torch.manual_seed(0)
+    dense = real_policy(0, dev)
+    runs = {f"dense_{d}": f for d, f in fns(dense).items()}
+    runs["dense_fp32"][0](), runs["dense_fp32"][1]()  # dense alone: this peak compares with lerobot's process
+    out = {"peak_rss_mb_dense_fp32": peak_rss_mb()}
+    moe = real_policy(16, dev)
+    moe.backbone.vlm = dense.backbone.vlm  # one frozen VLM for both (as the paper's same start)
+    moe.load_state_dict(dense.state_dict(), strict=False)
+    runs |= {f"moe_{d}": f for d, f in fns(moe).items()}
+
+    def uncached():  # one Euler step as a cache-less sampler pays it: the prefix pass + one suffix pass
+        with torch.no_grad():
+            inp = moe.prepare(obs)
+            cache, pad, ctx = moe.encode(inp)
+            suffix = moe.backbone.embed_suffix(torch.randn(1, 50, 32, device=dev), torch.ones(1, device=dev), inp["state"])
+            moe.backbone.suffix_forward(suffix, cache, pad, moe.route(ctx, suffix))
+
+    times = {f"{k}_{w}": [] for k in runs for w in ("chunk", "step")} | {"uncached_step": []}
+    for r in range(c.real_repeats + 1):  # round 0 is the warm-up
+        for k, (chunk, step) in runs.items():
+            for w, fn in (("chunk", chunk), ("step", step)):
+                s = once(fn, dev)
+                times[f"{k}_{w}"] += [s] if r else []
+        s = once(uncached, dev)
+        times["uncached_step"] += [s] if r else []
+    out.update({f"{k}_s": median(v) for k, v in times.items()})
+    out["uncached_chunk_s"] = dense.config.num_steps * out.pop("uncached_step_s")
+    out["peak_rss_mb_all"] = peak_rss_mb()
+    out["trainable_dense"] = sum(q.numel() for q in dense.parameters() if q.requires_grad)
+    return out
+
+
+def run_lerobot(c: BenchConfig, batch_file: Path, tmp: Path) -> dict:
+    out = tmp / "lerobot.json"
+    cmd = [c.lerobot_python, "bench_smolvla.py", "--inputs", str(batch_file), "--task", TASK, "--out", str(out),
+           "--repeats", str(c.real_repeats), "--threads", str(c.threads)]
+    p = subprocess.run(cmd, cwd=ROOT / "tests" / "lerobot_ref", capture_output=True, text=True,
+                       env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    if p.returncode != 0:
+        raise SystemExit(f"lerobot benchmark failed ({' '.join(cmd)}):\n{p.stderr[-3000:]}")
+    return json.loads(out.read_text())
+
+
+def run_tiny(c: BenchConfig) -> dict:
+    """Part 2: smolvla-tiny, the FFN at the expert's size and the policy's training step."""
     dev, B = c.device, c.batch_size
-    torch.set_num_threads(c.threads)
-    amp = torch.autocast("cuda", dtype=torch.bfloat16) if dev == "cuda" else nullcontext()
+    amp = autocast(dev, "bf16" if dev == "cuda" else "fp32")
     torch.manual_seed(0)
     x = torch.randn(B, 50, 720, device=dev, requires_grad=True)
-    idx = torch.randint(0, 16, (B, 1), device=dev)
-    w = torch.ones(B, 1, device=dev)
-    rows = []
+    idx, w = torch.randint(0, 16, (B, 1), device=dev), torch.ones(B, 1, device=dev)
     dense = LoRAMoEFFN(720, 2048, num_experts=0).to(dev)
     moe = LoRAMoEFFN(720, 2048, num_experts=16, rank=16).to(dev)
     moe.load_state_dict(dense.state_dict(), strict=False)
@@ -63,12 +193,8 @@ def main(argv):
         with amp:
             m(x, *args).float().square().mean().backward()
 
-    t_dense = timed(lambda: ffn_step(dense), c.repeats, dev)
-    t_moe = timed(lambda: ffn_step(moe, Routing(idx, w)), c.repeats, dev)
-    rows.append(("FFN fwd+bwd, 720->2048, E=16 r=16 k=1", t_dense, t_moe))
-    idx2, w2 = torch.randint(0, 16, (B, 2), device=dev), torch.full((B, 2), 0.5, device=dev)
-    rows.append(("FFN fwd+bwd, top-2", t_dense, timed(lambda: ffn_step(moe, Routing(idx2, w2)), c.repeats, dev)))
-
+    out = {"ffn_dense_s": timed(lambda: ffn_step(dense), c.repeats, dev),
+           "ffn_moe_s": timed(lambda: ffn_step(moe, Routing(idx, w)), c.repeats, dev)}
     batch = {"observation.images.image": torch.rand(B, 3, 64, 64), "observation.images.image2": torch.rand(B, 3, 64, 64),
              "observation.state": torch.randn(B, 8), "task": ["pick up the bowl"] * B,
              "action": torch.randn(B, 50, 7), "action_is_pad": torch.zeros(B, 50, dtype=torch.bool)}
@@ -79,30 +205,104 @@ def main(argv):
         with amp:
             p(batch)["loss"].backward()
 
-    rows.append(("policy train step (smolvla-tiny)", timed(lambda: train_step(pd), c.repeats, dev),
-                 timed(lambda: train_step(pm), c.repeats, dev)))
+    times = {"dense": [], "moe": []}
+    train_step(pd), train_step(pm)
+    for _ in range(c.repeats):  # interleaved, so load changes hit both alike
+        times["dense"].append(once(lambda: train_step(pd), dev))
+        times["moe"].append(once(lambda: train_step(pm), dev))
+    out.update(tiny_step_dense_s=median(times["dense"]), tiny_step_moe_s=median(times["moe"]))
+    return out
 
-    def uncached():  # the prefix recomputed at every Euler step
-        with torch.no_grad(), amp:
-            inp = pm.prepare(batch)
-            x_t = torch.randn(B, 50, 32, device=dev)
-            for i in range(pm.config.num_steps):
-                cache, pad, ctx = pm.encode(inp)
-                suffix = pm.backbone.embed_suffix(x_t, torch.full((B,), 1 - i / 10, device=dev), inp["state"])
-                x_t = x_t - 0.1 * pm.backbone.suffix_forward(suffix, cache, pad, pm.route(ctx, suffix)).float()
 
-    def cached():
-        with amp:
-            pm.sample_actions(batch)
+def run_eval(c: BenchConfig) -> list:
+    cmd = [sys.executable, "eval_libero.py", "--policy=smolvla-tiny", "--suite=libero_10",
+           f"--bench-workers={c.eval_workers}", f"--bench-steps={c.eval_steps}", f"--device={c.device}"]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": "egl"})
+    if p.returncode != 0:
+        raise SystemExit(f"eval benchmark failed ({' '.join(cmd)}):\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])["bench"]
 
-    rows.append(("sample_actions: cached prefix (B) vs recomputed (A)", timed(uncached, c.repeats, dev),
-                 timed(cached, c.repeats, dev)))
-    print(f"device {dev}, batch {B}, median of {c.repeats}, torch {torch.__version__}, threads {torch.get_num_threads()}")
-    print(f"| {'what':55s} | A (ms) | B (ms) | B / A |")
-    print(f"|{'-' * 57}|--------|--------|-------|")
-    for name, a, b in rows:
-        name = name if "cached" in name else name + ": dense (A) vs MoE (B)"
-        print(f"| {name:55s} | {1000 * a:6.1f} | {1000 * b:6.1f} | {b / a:5.2f} |")
+
+def ratios(r: dict) -> list:
+    """(what, measured, target, comparison) rows; a target is None where there is nothing to compare."""
+    rows = []
+    real, lr, tiny, ev = r.get("real"), r.get("lerobot"), r.get("tiny"), r.get("eval")
+    if real and lr:
+        rows += [("fp32 step, ours dense / lerobot", real["dense_fp32_step_s"] / lr["step_s"], 0.85, "<="),
+                 ("fp32 chunk, ours dense / lerobot", real["dense_fp32_chunk_s"] / lr["chunk_s"], 1.0, "<="),
+                 ("bf16 step, ours MoE / lerobot fp32", real["moe_bf16_step_s"] / lr["step_s"], 0.55, "<="),
+                 ("bf16 chunk, ours MoE / lerobot fp32", real["moe_bf16_chunk_s"] / lr["chunk_s"], 0.55, "<="),
+                 ("peak RSS, ours dense / lerobot (chunk + step)",
+                  real["peak_rss_mb_dense_fp32"] / lr["step_peak_rss_mb"], None, "")]
+    if real:
+        rows += [("MoE / dense, real size, fp32 chunk", real["moe_fp32_chunk_s"] / real["dense_fp32_chunk_s"], 1.03, "<="),
+                 ("MoE / dense, real size, fp32 step", real["moe_fp32_step_s"] / real["dense_fp32_step_s"], 1.05, "<="),
+                 ("MoE / dense, real size, bf16 chunk", real["moe_bf16_chunk_s"] / real["dense_bf16_chunk_s"], None, ""),
+                 ("MoE / dense, real size, bf16 step", real["moe_bf16_step_s"] / real["dense_bf16_step_s"], None, ""),
+                 ("bf16 / fp32, MoE chunk", real["moe_bf16_chunk_s"] / real["moe_fp32_chunk_s"], None, ""),
+                 ("bf16 / fp32, MoE step", real["moe_bf16_step_s"] / real["moe_fp32_step_s"], None, ""),
+                 ("prefix recomputed / cached, MoE fp32 chunk", real["uncached_chunk_s"] / real["moe_fp32_chunk_s"], 3.0, ">=")]
+    if tiny:
+        rows += [("MoE / dense FFN fwd+bwd, 720 -> 2048, E=16 r=16 k=1", tiny["ffn_moe_s"] / tiny["ffn_dense_s"], None, ""),
+                 ("MoE / dense, smolvla-tiny train step", tiny["tiny_step_moe_s"] / tiny["tiny_step_dense_s"], 1.10, "<=")]
+    if ev and len(ev) > 1:
+        rows.append((f"eval env steps/s, {ev[-1]['workers']} workers / {ev[0]['workers']}", ev[-1]["speedup"], 1.8, ">="))
+    return rows
+
+
+def markdown(r: dict) -> str:
+    lines = [f"{r['machine']}; torch {r['torch']}, {r['threads']} thread(s); load average {r['load']}", ""]
+    if r.get("real"):
+        real, lr = r["real"], r.get("lerobot") or {}
+        lines += ["| seconds (real size) | lerobot fp32 | dense fp32 | MoE fp32 | dense bf16 | MoE bf16 |",
+                  "|---|---|---|---|---|---|"]
+        for w, b in (("chunk", 1), ("step", r["config"]["real_batch"])):
+            cells = [f"{real[f'{m}_{d}_{w}_s']:.2f}" for d in ("fp32", "bf16") for m in ("dense", "moe")]
+            lr_cell = f"{lr[f'{w}_s']:.2f}" if lr else "-"
+            lines.append(f"| {w}, batch {b} | {lr_cell} | {cells[0]} | {cells[1]} | {cells[2]} | {cells[3]} |")
+        lines += [f"| peak RSS, dense chunk + step (MB) | {lr.get('step_peak_rss_mb', 0):.0f} | "
+                  f"{real['peak_rss_mb_dense_fp32']:.0f} | | | |", ""]
+    lines += ["| ratio | measured | target | met |", "|---|---|---|---|"]
+    for what, v, target, op in ratios(r):
+        met = "" if target is None else ("yes" if (v <= target if op == "<=" else v >= target) else "NO")
+        lines.append(f"| {what} | {v:.2f} | {'' if target is None else f'{op} {target}'} | {met} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv):
+    c = cli.parse(BenchConfig, argv, doc=__doc__)
+    torch.set_num_threads(c.threads)
+    if c.part == "real":
+        print(json.dumps(run_real(c, Path(os.environ["BENCH_BATCH"]))))
+        return
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+    r = {"config": asdict(c) | {"lerobot_python": bool(c.lerobot_python)}, "machine": machine,
+         "torch": torch.__version__, "threads": c.threads, "load": [round(x, 1) for x in os.getloadavg()],
+         "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    with tempfile.TemporaryDirectory() as tmp:
+        batch_file = Path(tmp) / "batch.safetensors"
+        real_batch(c.real_batch, batch_file)
+        if c.real and c.lerobot_python:
+            r["lerobot"] = run_lerobot(c, batch_file, Path(tmp))
+            print("lerobot:", r["lerobot"], flush=True)
+        if c.real:  # its own process: the peak RSS is this part's alone
+            p = subprocess.run([sys.executable, "bench.py", "--part=real", *argv], cwd=ROOT, capture_output=True,
+                               text=True, env={**os.environ, "BENCH_BATCH": str(batch_file)})
+            if p.returncode != 0:
+                raise SystemExit(f"real-size benchmark failed:\n{p.stderr[-3000:]}")
+            r["real"] = json.loads(p.stdout.strip().splitlines()[-1])
+            print("real size:", r["real"], flush=True)
+    r["tiny"] = run_tiny(c)
+    if c.eval_workers:
+        r["eval"] = run_eval(c)
+    r["load_end"] = [round(x, 1) for x in os.getloadavg()]
+    os.makedirs(c.out, exist_ok=True)
+    table = markdown(r)
+    for name, text in (("bench.json", json.dumps(r, indent=1)), ("bench.md", table)):
+        tmp_path = Path(c.out) / (name + ".tmp")
+        tmp_path.write_text(text)
+        os.replace(tmp_path, Path(c.out) / name)  # atomic: an interrupted run leaves the last complete file
+    print(table)
 
 
 if __name__ == "__main__":

@@ -344,14 +344,28 @@ def main(argv):
             B, H = batch["action"].shape[:2]
             if c.fixed_batch:
                 gen.manual_seed(c.seed + 1)
-            noise = torch.randn(B, H, policy.config.max_action_dim, generator=gen).to(device)
-            t = fm.sample_time(B, generator=gen).to(device)  # (B,) Beta(1.5, 1) * 0.999 + 0.001
+            # Noise and time for the whole global batch, this rank's rows (BatchStream's rank::world slice):
+            # a DDP run sees exactly the samples, noise and time of one process with the world's batch.
+            noise = torch.randn(B * world, H, policy.config.max_action_dim, generator=gen)[rank::world].to(device)
+            t = fm.sample_time(B * world, generator=gen)[rank::world].to(device)  # (B,) Beta(1.5, 1) * 0.999 + 0.001
             sync = nullcontext() if not ddp or micro == c.grad_accum - 1 else model.no_sync()
             with sync, amp:
                 out = model(batch, noise, t)
-                (out["loss"] / c.grad_accum).backward()
-            for k in sums:
-                sums[k] += out[k].item() / c.grad_accum
+                loss = out["loss"]
+                if ddp:  # DDP averages gradients over ranks; weighting each rank's masked mean by its share of
+                    # valid steps makes that average the gradient of the global masked mean (L_LB stays per rank)
+                    n = (~batch["action_is_pad"]).sum().to(device, torch.float32)
+                    n_all = n.clone()
+                    torch.distributed.all_reduce(n_all)
+                    fm_weighted = out["fm_loss"] * (world * n / n_all)
+                    loss, out["fm_loss"] = loss - out["fm_loss"] + fm_weighted, fm_weighted
+                (loss / c.grad_accum).backward()
+            logged = torch.stack([loss.detach(), out["fm_loss"].detach(), out["lb_loss"].detach()])
+            if ddp:  # the logged losses are the global batch's, not rank 0's
+                torch.distributed.all_reduce(logged)
+                logged /= world
+            for k, v in zip(sums, logged.tolist()):
+                sums[k] += v / c.grad_accum
             if out["routing"] is not None:
                 window.append(out["routing"].indices.detach().cpu())
         if not all(math.isfinite(v) for v in sums.values()):
