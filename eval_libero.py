@@ -67,6 +67,7 @@ class EvalConfig:
     name: str = ""  # default: <suite>-<policy path with / as _>[-force<E>c<chunks>]
     resume: bool = False  # continue an existing results file, skipping finished episodes
     worker_timeout: float = 600.0  # seconds without a reply before a worker counts as crashed
+    batch_wait: float = 1.0  # after one worker replies, wait up to this long for the others: one batched policy call
     bench_workers: str = ""  # e.g. "1,2": measure env steps/s per worker count instead of evaluating
     bench_steps: int = 60  # bench: policy steps per episode (two episodes per worker, the second timed)
     device: str = "auto"  # auto = cuda > mps > cpu
@@ -185,7 +186,7 @@ def run_episodes(cfg, policy, jobs, n_workers, max_steps, on_done, device, progr
                 w.send("start", (ep["task_id"], ep["trial"], ep.get("video")))
                 busy[w] = ep
             ready = []
-            for w in le.wait_ready(list(busy), cfg.worker_timeout):
+            for w in le.wait_ready(list(busy), cfg.worker_timeout, cfg.batch_wait):
                 ep, reply = busy[w], w.recv()
                 if "error" not in reply and not reply["done"]:
                     ep["frame"], ep["steps"] = reply["frame"], reply["steps"]

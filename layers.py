@@ -13,8 +13,12 @@ import math
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from lora_moe import LoRAMoEFFN
+
+# scaled_dot_product_attention's enable_gqa (torch >= 2.5); older torch uses the einsum reference.
+SDPA_GQA = "enable_gqa" in (F.scaled_dot_product_attention.__doc__ or "")
 
 
 def rope(x: torch.Tensor, positions: torch.Tensor, base: float) -> torch.Tensor:
@@ -31,11 +35,27 @@ def rope(x: torch.Tensor, positions: torch.Tensor, base: float) -> torch.Tensor:
 
 
 def attend(q, k, v, mask) -> torch.Tensor:
-    """Masked multi-head attention with grouped K/V heads, logits and softmax in fp32.
+    """Masked multi-head attention with grouped K/V heads, softmax(q k^T / sqrt(d)) v with fp32 logits.
 
     q (B, Lq, Hq, d), k/v (B, Lk, Hkv, d), mask (B, Lq, Lk) bool -> (B, Lq, Hq * d).
-    A fully masked row (a padding query) gets uniform weights, never NaN.
+    A fully masked row (a padding query) gets uniform weights over all keys, never NaN (SDPA would give
+    NaN there, and 0 * NaN would poison every later layer): its query is zeroed and its mask opened.
     """
+    batch, len_q, heads, head_dim = q.shape
+    if not SDPA_GQA:
+        return attend_einsum(q, k, v, mask)
+    empty = ~mask.any(dim=-1, keepdim=True)  # (B, Lq, 1)
+    q = q.masked_fill(empty[..., None], 0.0)  # equal logits -> uniform weights, as the masked_fill reference
+    # SDPA's CPU and CUDA kernels accumulate q k^T and the softmax in fp32 for bf16 inputs; GQA is done
+    # by the kernel, without materialising K/V repeated Hq/Hkv times.
+    out = F.scaled_dot_product_attention(q.transpose(1, 2), k.to(q.dtype).transpose(1, 2),
+                                         v.to(q.dtype).transpose(1, 2), attn_mask=(mask | empty)[:, None],
+                                         enable_gqa=True)  # (B, Hq, Lq, d)
+    return out.transpose(1, 2).reshape(batch, len_q, heads * head_dim)
+
+
+def attend_einsum(q, k, v, mask) -> torch.Tensor:
+    """The reference attend (torch < 2.5, no SDPA GQA): repeated K/V, fp32 logits, masked_fill, softmax."""
     batch, len_q, heads, head_dim = q.shape
     k = k.repeat_interleave(heads // k.shape[2], dim=2)  # (B, Lk, Hq, d): each KV head serves Hq/Hkv queries
     v = v.repeat_interleave(heads // v.shape[2], dim=2)
@@ -72,25 +92,48 @@ def project_qkv(attn: nn.Module, h: torch.Tensor, positions: torch.Tensor, rope_
     return q, k, v
 
 
-def prefix_layer(layer: nn.Module, x, positions, mask, rope_base: float, head_dim: int):
-    """One VLM decoder layer (pre-norm, residual) over the prefix: -> new x (B, L, D), its (K, V)."""
+def prefix_layer(layer: nn.Module, x, positions, mask, rope_base: float, head_dim: int, past=None):
+    """One VLM decoder layer (pre-norm, residual) over prefix tokens x -> new x (B, L, D), its (K, V).
+
+    past: the (K, V) of earlier prefix tokens that x attends to as well (mask then covers [past ; x]);
+    the returned (K, V) include them.
+    """
     attn = layer.self_attn
     q, k, v = project_qkv(attn, layer.input_layernorm(x), positions, rope_base, head_dim)
+    if past is not None:
+        k, v = torch.cat([past[0], k], dim=1), torch.cat([past[1], v], dim=1)  # (B, Lpast + L, Hkv, d)
     x = x + attn.o_proj(attend(q, k, v, mask).to(x.dtype))
     return x + layer.mlp(layer.post_attention_layernorm(x)), (k, v)  # keys after RoPE, as the suffix uses them
 
 
-def prefix_pass(layers, final_norm, prefix, rope_base: float, head_dim: int):
+def prefix_pass(layers, final_norm, prefix, rope_base: float, head_dim: int, last_alone: bool = False):
     """The VLM layers over a backbone.Prefix -> per-layer (K, V) cache, pad (B, Lp), router context.
 
     Router context, paper eq. (2): c = [MaskedMeanPool(final normed prefix states) || W_s s].
+    last_alone: the caller's promise that the layers are frozen and only the last token, a block of its own
+    (SmolVLA's state, W_s s), can carry a gradient. Then the other tokens never attend to it (the cumsum
+    rule), so their per-layer K/V depend on no trainable weight: they run without a graph, and only the last
+    token runs with grad, against their K/V. The same numbers, and no backward (nor stored activations)
+    for Lp - 1 of the Lp tokens (tests/test_speed_paths.py checks the loss and every gradient).
     """
     mask = attention_mask(prefix.pad, prefix.block_starts)  # (B, Lp, Lp)
     positions = prefix.pad.long().cumsum(dim=1) - 1  # (B, Lp)
-    cache, x = [], prefix.tokens
-    for layer in layers:
-        x, kv = prefix_layer(layer, x, positions, mask, rope_base, head_dim)
-        cache.append(kv)  # (B, Lp, Hkv, d) each
+    if last_alone and torch.is_grad_enabled() and prefix.tokens.requires_grad:
+        with torch.no_grad():
+            context, past = prefix.tokens[:, :-1], []
+            for layer in layers:
+                context, kv = prefix_layer(layer, context, positions[:, :-1], mask[:, :-1, :-1], rope_base, head_dim)
+                past.append(kv)
+        x, cache = prefix.tokens[:, -1:], []
+        for layer, kv in zip(layers, past):
+            x, kv = prefix_layer(layer, x, positions[:, -1:], mask[:, -1:], rope_base, head_dim, past=kv)
+            cache.append(kv)  # (B, Lp, Hkv, d) each
+        x = torch.cat([context, x], dim=1)  # (B, Lp, D_vlm)
+    else:
+        cache, x = [], prefix.tokens
+        for layer in layers:
+            x, kv = prefix_layer(layer, x, positions, mask, rope_base, head_dim)
+            cache.append(kv)  # (B, Lp, Hkv, d) each
     final = final_norm(x)  # (B, Lp, D_vlm)
     real = prefix.pad[:, :, None].to(final.dtype)  # (B, Lp, 1)
     pooled = (final * real).sum(dim=1) / real.sum(dim=1)  # (B, D_vlm): mean over real tokens only

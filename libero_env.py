@@ -28,6 +28,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set before mujoco is imported
 
+import contextlib
 import functools
 import math
 import multiprocessing as mp
@@ -279,7 +280,8 @@ class ProcessWorker:
     def _start(self):
         self.conn, child = self.ctx.Pipe()
         self.proc = self.ctx.Process(target=worker_loop, args=(child, self.kwargs), daemon=True)
-        self.proc.start()
+        with worker_threads():
+            self.proc.start()
         child.close()
 
     def send(self, cmd, args):
@@ -310,17 +312,39 @@ class ProcessWorker:
             self.proc.kill()
 
 
-def wait_ready(workers: list, timeout: float) -> list:
-    """Block until at least one busy worker has replied (or died, or exceeded `timeout` seconds); return
-    all that have. Serving whoever is ready, instead of waiting for the slowest, overlaps the policy
-    call for some envs with the stepping of the others."""
+# One thread per env process, for Mesa's llvmpipe rasteriser (LP_NUM_THREADS) and any BLAS/OpenMP pool:
+# n workers on n cores then use n threads, not n x cores threads that preempt each other mid-frame.
+WORKER_THREADS = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@contextlib.contextmanager
+def worker_threads():
+    """os.environ with WORKER_THREADS (the user's own values win) while a worker process is spawned."""
+    saved = dict(os.environ)
+    os.environ.update({k: os.environ.get(k, v) for k, v in WORKER_THREADS.items()})
+    try:
+        yield
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def wait_ready(workers: list, timeout: float, gather: float = 0.0) -> list:
+    """Block until at least one busy worker has replied (or died, or exceeded `timeout` seconds), then up
+    to `gather` seconds more for the others; return all that have. Workers stepping the same number of
+    actions finish together, so gathering them batches their observations into one policy call, while a
+    slow one (an env being built, a filmed episode) does not hold the rest back for long."""
     if any(isinstance(w, InlineWorker) for w in workers):
         return workers
     handles = {w.conn: w for w in workers} | {w.proc.sentinel: w for w in workers}
+    first = None
     while True:
-        ready = {handles[h] for h in mp.connection.wait(list(handles), timeout=5.0)}
+        wait = 5.0 if first is None else max(0.0, first + gather - time.time())
+        ready = {handles[h] for h in mp.connection.wait(list(handles), timeout=wait)}
         ready |= {w for w in workers if time.time() - w.sent_at > timeout}
-        if ready:
+        if ready and first is None:
+            first = time.time()
+        if ready and (len(ready) == len(workers) or time.time() >= first + gather):
             return [w for w in workers if w in ready]
 
 

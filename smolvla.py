@@ -133,7 +133,9 @@ class SmolVLABackbone(nn.Module):
     def prefix_forward(self, prefix: Prefix):
         """Run the VLM layers over the prefix -> per-layer (K, V) cache, pad (B, Lp), router context (B, 2 D_vlm)."""
         text = self.vlm.text_model
-        return prefix_pass(text.layers, text.norm, prefix, self.cfg.rope_base, self.head_dim)
+        frozen = not any(p.requires_grad for p in self.vlm.parameters())  # vision, embeddings and layers
+        # frozen: only the state token (last, block 1) carries a gradient, so prefix_pass runs the rest without one
+        return prefix_pass(text.layers, text.norm, prefix, self.cfg.rope_base, self.head_dim, last_alone=frozen)
 
     # ---- suffix: noised chunk + time -> velocity --------------------------------------------------
     def embed_suffix(self, x_t, t, state=None):

@@ -1,0 +1,94 @@
+"""The fast paths compute what the reference paths compute: the frozen prefix without a graph, SDPA
+attention, bf16 autocast on the CPU."""
+
+import pytest
+import torch
+
+from conftest import make_batch
+from layers import attend, attend_einsum, attention_mask
+from test_model import fixed_noise_time, tiny
+
+
+def trained_tiny():
+    """A tiny MoE policy whose every weight moves the output (B = 0 would hide the LoRA paths)."""
+    policy = tiny(num_experts=4, top_k=2)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for name, p in policy.named_parameters():
+            if ".lora_B_" in name or name.startswith("router.mlp.2"):
+                p.copy_(0.3 * torch.randn(p.shape, generator=g))
+    return policy
+
+
+def loss_grads_and_saved_bytes(policy, batch, noise, time):
+    """The loss, every gradient, and the bytes autograd keeps for backward during the prefix pass."""
+    saved, encode = [0], policy.encode
+
+    def pack(t):
+        saved[0] += t.numel() * t.element_size()
+        return t
+
+    def counted_encode(inputs):
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            return encode(inputs)
+
+    policy.encode = counted_encode
+    try:
+        loss = policy(batch, noise, time)["loss"]
+    finally:
+        del policy.encode
+    policy.zero_grad(set_to_none=True)
+    loss.backward()
+    grads = {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+    return loss.item(), grads, saved[0]
+
+
+def test_frozen_prefix_without_graph_gives_the_same_loss_and_every_gradient():
+    policy, batch = trained_tiny(), make_batch()  # two instructions of different lengths: padded language
+    noise, time = fixed_noise_time()
+    vlm = [p for n, p in policy.named_parameters() if n.startswith("backbone.vlm.")]
+    for p in vlm:  # train.py's default --train=expert
+        p.requires_grad_(False)
+    loss, grads, saved = loss_grads_and_saved_bytes(policy, batch, noise, time)
+    vlm[-1].requires_grad_(True)  # a trainable VLM weight: the whole prefix runs with its graph, as before
+    ref_loss, ref_grads, ref_saved = loss_grads_and_saved_bytes(policy, batch, noise, time)
+    assert loss == pytest.approx(ref_loss, rel=1e-6)
+    trainable = {n for n, p in policy.named_parameters() if not n.startswith("backbone.vlm.")}
+    assert trainable <= set(grads) and "backbone.state_proj.weight" in grads and "router.mlp.0.weight" in grads
+    for name in trainable:
+        torch.testing.assert_close(grads[name], ref_grads[name], atol=1e-6, rtol=1e-5, msg=name)
+    assert grads["backbone.state_proj.weight"].abs().max() > 1e-4  # W_s gets its gradient through the VLM
+    assert saved < 0.5 * ref_saved, (saved, ref_saved)  # only their K/V are kept, for the state query
+
+
+def random_attention(B=2, L=23, H=6, Hkv=2, d=16, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    q, k, v = (torch.randn(B, L, n, d, generator=g) for n in (H, Hkv, Hkv))
+    pad = torch.ones(B, L, dtype=torch.bool)
+    pad[1, 12:20] = False  # padding inside the sequence: fully masked query rows
+    starts = torch.zeros(B, L, dtype=torch.bool)
+    starts[:, -3:] = True  # causal tail
+    return q, k, v, attention_mask(pad, starts)
+
+
+def test_sdpa_attend_equals_the_einsum_reference_and_never_gives_nan():
+    q, k, v, mask = random_attention()
+    out, ref = attend(q, k, v, mask), attend_einsum(q, k, v, mask)
+    assert out.shape == (2, 23, 6 * 16) and not out.isnan().any()
+    torch.testing.assert_close(out, ref, atol=2e-6, rtol=0)  # padding rows included: uniform weights
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out16 = attend(q.bfloat16(), k.bfloat16(), v.bfloat16(), mask)
+    assert out16.dtype == torch.bfloat16 and not out16.isnan().any()
+    torch.testing.assert_close(out16.float(), ref, atol=3e-2, rtol=0)
+
+
+def test_bf16_autocast_on_the_cpu_samples_close_to_fp32():
+    policy, batch = trained_tiny(), make_batch()
+    noise, _ = fixed_noise_time()
+    a32, r32 = policy.sample_actions(batch, noise=noise)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        a16, r16 = policy.sample_actions(batch, noise=noise)
+    assert a16.dtype == torch.float32 and torch.isfinite(a16).all()
+    err = (a16 - a32).abs().max().item()
+    assert 0 < err < 0.05 * a32.abs().max().item(), err  # bf16 really ran, and stays close
+    assert torch.equal(r16.indices, r32.indices)
