@@ -164,6 +164,7 @@ class AlignConfig:
     permutations: int = 1000  # draws of each episode-preserving null
     bootstrap: int = 1000  # resamples of held-out episodes for the 95% intervals
     device: str = "auto"  # auto = cuda > mps > cpu
+    dtype: str = "auto"  # auto (bf16 autocast on CUDA, fp32 elsewhere) | fp32 | bf16 (autocast, any device)
 
 
 def chunk_rows(ds, n_action_steps, max_chunks):
@@ -173,14 +174,14 @@ def chunk_rows(ds, n_action_steps, max_chunks):
     return pos[:max_chunks] if max_chunks else pos
 
 
-def teacher_forced(policy, ds, positions, batch_size, seed, device):
+def teacher_forced(policy, ds, positions, batch_size, seed, device, dtype="auto"):
     """-> (top-1 expert per chunk (N,) or None for dense, router-input features (N, D))."""
     import torch
 
     g = torch.Generator().manual_seed(seed)
     experts, feats = [], []
     cfg = policy.config
-    with torch.no_grad():
+    with torch.no_grad(), cli.autocast(device, dtype):
         for i in range(0, len(positions), batch_size):
             samples = [ds[int(p)] for p in positions[i:i + batch_size]]
             batch = {k: torch.stack([s[k] for s in samples]) for k in (*cfg.image_keys, "observation.state")}
@@ -318,7 +319,7 @@ def align(cfg):
     ch = Chunks(skill, episode[positions], ds.column("task_index")[positions], frame[positions], length[positions], k)
     print(f"{len(val_ids)} {'training (in-sample)' if split.get('episodes') == 'train' else 'held-out'} episodes ({split['source']}), {len(ch)} chunks (every {cfg.n_action_steps} "
           f"frames), E={E}, {S} skills, device {device}")
-    experts, feats = teacher_forced(policy, ds, positions, cfg.batch_size, cfg.seed, device)
+    experts, feats = teacher_forced(policy, ds, positions, cfg.batch_size, cfg.seed, device, cfg.dtype)
     state = ds.column("observation.state")[positions].astype(np.float64)  # (N, 8)
     zscore = lambda x: (x - x.mean(0)) / (x.std(0) + 1e-8)  # k-means on comparable scales
     rng = np.random.default_rng(cfg.seed)
@@ -340,7 +341,7 @@ def align(cfg):
         assignments["features_kmeans"] = kmeans(zscore(feats.astype(np.float64)), k, cfg.seed)
     if cfg.dense:
         dense = cli.load_policy(cfg.dense, device, 0, 1, ds_all.stats)
-        _, dfeats = teacher_forced(dense, ds, positions, cfg.batch_size, cfg.seed, device)
+        _, dfeats = teacher_forced(dense, ds, positions, cfg.batch_size, cfg.seed, device, cfg.dtype)
         assignments["dense_kmeans"] = kmeans(zscore(dfeats.astype(np.float64)), k, cfg.seed)
     # groups: all chunks, and each suite alone (demos.py names every episode's source "<suite>_taskNN_...")
     sources = ds_all.info.get("episode_sources")

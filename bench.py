@@ -24,7 +24,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from contextlib import nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -51,6 +50,7 @@ TASK = "pick up the black bowl between the plate and the ramekin and place it on
 @dataclass
 class BenchConfig:
     device: str = "cpu"  # cpu | cuda
+    dtype: str = "auto"  # smolvla-tiny's autocast: auto (bf16 on CUDA) | fp32 | bf16; the real size runs both
     threads: int = 1  # CPU threads; 1 keeps ratios stable on a busy machine (a preempted thread stalls every op)
     repeats: int = 5  # smolvla-tiny: timed repetitions (median reported)
     batch_size: int = 8  # smolvla-tiny: samples per call
@@ -87,10 +87,6 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
 
 
-def autocast(device: str, dtype: str):
-    return torch.autocast(device, dtype=torch.bfloat16) if dtype == "bf16" else nullcontext()
-
-
 def real_batch(B: int, path: Path):
     """The inputs both implementations get: two 256x256 cameras, state, a 50-step chunk (seeded)."""
     g = torch.Generator().manual_seed(0)
@@ -122,11 +118,11 @@ def run_real(c: BenchConfig, batch_file: Path) -> dict:
         opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.95), eps=1e-8, weight_decay=1e-10)
 
         def chunk(dtype):
-            with autocast(dev, dtype):
+            with cli.autocast(dev, dtype):
                 p.sample_actions(obs)
 
         def step(dtype):
-            with autocast(dev, dtype):
+            with cli.autocast(dev, dtype):
                 loss = p(batch)["loss"]
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 10.0)
@@ -181,7 +177,7 @@ def run_lerobot(c: BenchConfig, batch_file: Path, tmp: Path) -> dict:
 def run_tiny(c: BenchConfig) -> dict:
     """Part 2: smolvla-tiny, the FFN at the expert's size and the policy's training step."""
     dev, B = c.device, c.batch_size
-    amp = autocast(dev, "bf16" if dev == "cuda" else "fp32")
+    amp = cli.autocast(dev, c.dtype)
     torch.manual_seed(0)
     x = torch.randn(B, 50, 720, device=dev, requires_grad=True)
     idx, w = torch.randint(0, 16, (B, 1), device=dev), torch.ones(B, 1, device=dev)

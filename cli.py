@@ -136,6 +136,23 @@ def pick_device(name: str = "auto") -> str:
     return "mps" if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available() else "cpu"
 
 
+DTYPES = ("auto", "fp32", "bf16")
+
+
+def autocast(device: str, dtype: str = "auto"):
+    """--dtype: "bf16" = bf16 autocast on any device (CPUs with AVX512-BF16/AMX run it ~2x faster; weights
+    stay fp32 for the optimiser), "fp32" = none, "auto" = bf16 on CUDA, fp32 elsewhere."""
+    import contextlib
+
+    import torch
+
+    if dtype not in DTYPES:
+        raise SystemExit(f"--dtype={dtype}: choose one of {DTYPES}")
+    if dtype == "bf16" or (dtype == "auto" and device.startswith("cuda")):
+        return torch.autocast(device.split(":")[0], dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
 def load_policy(spec: str, device: str, num_experts: int = 0, top_k: int = 1, stats: dict | None = None):
     """--policy: a checkpoint (folder or hub id), or a preset name (RANDOM weights: smoke tests only;
     normalised with `stats`, or identity when None) -> the policy on `device`, in eval mode."""

@@ -54,18 +54,21 @@ class LoRAMoEFFN(nn.Module):
             setattr(self, f"lora_A_{name}", nn.Parameter(A.uniform_(-bound, bound)))
             setattr(self, f"lora_B_{name}", nn.Parameter(torch.zeros(num_experts, lin.out_features, rank)))
 
-    def delta(self, name: str, x: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
-        """The routed experts' LoRA delta (alpha/r) B_e A_e x for each of the k picks: (B, k, T, out).
+    def adapted(self, name: str, x: torch.Tensor, base: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
+        """base + (alpha/r) B_e A_e x for each of the k picks: x (B, T, in), base (B, T, out) -> (B, k, T, out).
 
-        x: (B, T, in) shared by the k picks, or (B, k, T, in) per pick (the down projection's input).
+        The add and the scale ride inside one batched matmul (baddbmm): at small widths every separate
+        full-width op costs as much as the rank-r matmuls themselves.
         """
-        A = getattr(self, f"lora_A_{name}")[indices]  # (B, k, r, in): gathered, no loop over samples
-        B = getattr(self, f"lora_B_{name}")[indices]  # (B, k, out, r)
-        if x.dim() == 3:
-            h = torch.einsum("bti,bkri->bktr", x, A.to(x.dtype))  # (B, k, T, r)
-        else:
-            h = torch.einsum("bkti,bkri->bktr", x, A.to(x.dtype))  # (B, k, T, r)
-        return self.scale * torch.einsum("bktr,bkor->bkto", h, B.to(x.dtype))  # (B, k, T, out)
+        batch, k = indices.shape
+        if name not in self.targets:
+            return base[:, None].expand(batch, k, *base.shape[1:])
+        A = getattr(self, f"lora_A_{name}")[indices].to(x.dtype)  # (B, k, r, in): gathered, no loop over samples
+        B = getattr(self, f"lora_B_{name}")[indices].to(x.dtype)  # (B, k, out, r)
+        z = torch.matmul(x[:, None], A.transpose(-1, -2)).flatten(0, 1)  # (B k, T, r)
+        out = torch.baddbmm(base[:, None].expand(batch, k, *base.shape[1:]).flatten(0, 1), z,
+                            B.transpose(-1, -2).flatten(0, 1), alpha=self.scale)  # (B k, T, out)
+        return out.view(batch, k, *base.shape[1:])
 
     def forward(self, x: torch.Tensor, routing=None) -> torch.Tensor:
         """x (B, T, hidden); routing: a router.Routing (indices, weights (B, k)), None = dense -> (B, T, hidden)."""
@@ -73,13 +76,20 @@ class LoRAMoEFFN(nn.Module):
         h0 = self.activation(g) * u  # (B, T, F): the base FFN's hidden
         if self.num_experts == 0 or routing is None:
             return self.down_proj(h0)
-        indices = routing.indices  # (B, k)
-        w = routing.weights.to(x.dtype)[:, :, None, None]  # (B, k, 1, 1)
-        g_e = g[:, None] + self.delta("gate", x, indices) if "gate" in self.targets else g[:, None]
-        u_e = u[:, None] + self.delta("up", x, indices) if "up" in self.targets else u[:, None]
-        h_e = self.activation(g_e) * u_e  # (B, k, T, F): each routed expert's hidden
-        h_mix = h0 + (w * (h_e - h0[:, None])).sum(dim=1)  # (B, T, F)
+        indices, w = routing.indices, routing.weights.to(x.dtype)  # (B, k) each
+        batch, k = indices.shape
+        h_e = self.activation(self.adapted("gate", x, g, indices)) * self.adapted("up", x, u, indices)  # (B, k, T, F)
+        if k == 1:  # h0 + w (h_e - h0) in one op
+            h_mix = torch.lerp(h0, h_e[:, 0], w[:, :, None])  # (B, T, F)
+        else:
+            h_mix = h0 + (w[:, :, None, None] * (h_e - h0[:, None])).sum(dim=1)  # (B, T, F)
         out = self.down_proj(h_mix)  # (B, T, hidden): the one full-width down matmul
-        if "down" in self.targets:
-            out = out + (w * self.delta("down", h_e, indices)).sum(dim=1)  # (B, T, hidden)
-        return out
+        if "down" not in self.targets:
+            return out
+        # + sum_e w_e (alpha/r) B_e A_e h_e: w_e scales the rank-r codes, the sum over picks is the (k, r)
+        # contraction of one matmul
+        A = self.lora_A_down[indices].to(x.dtype)  # (B, k, r, F)
+        B = self.lora_B_down[indices].to(x.dtype)  # (B, k, hidden, r)
+        z = torch.matmul(h_e, A.transpose(-1, -2)) * w[:, :, None, None]  # (B, k, T, r)
+        z = z.transpose(1, 2).reshape(batch, -1, k * self.rank)  # (B, T, k r)
+        return torch.baddbmm(out, z, B.permute(0, 1, 3, 2).reshape(batch, k * self.rank, -1), alpha=self.scale)

@@ -76,6 +76,7 @@ class TrainConfig(ModelOptions):
     fixed_batch: bool = False  # overfit one batch with fixed noise and time: a learning check, not training
     seed: int = 0  # one seed for init, data order, noise and time
     device: str = "auto"  # auto = cuda > mps > cpu
+    dtype: str = "auto"  # auto (bf16 autocast on CUDA, fp32 elsewhere) | fp32 | bf16 (autocast, any device)
     threads: int = 0  # CPU torch threads; 0 = torch's default (all cores)
 
 
@@ -255,8 +256,7 @@ def main(argv):
         device = "cuda:0"
     if device.startswith("cuda"):
         torch.cuda.set_device(device)
-    # bf16 autocast on CUDA (weights stay fp32 for the optimiser); fp32 elsewhere, where bf16 is slow/unsupported
-    amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.startswith("cuda") else nullcontext()
+    amp = cli.autocast(device, c.dtype)  # bf16 autocast or none; the weights stay fp32 for the optimiser
     if c.threads:  # tiny models gain nothing from more threads, and on a busy machine each op stalls
         torch.set_num_threads(c.threads)  # on the slowest thread (seen: 0.28 s/step with 1, 9 s with 2)
     torch.manual_seed(c.seed)
