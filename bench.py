@@ -102,9 +102,13 @@ def real_policy(num_experts: int, device: str) -> VLAPolicy:
     cfg = VLAConfig(vlm_model_name=None, vlm_config=SMOLVLM2_500M, num_experts=num_experts)
     policy = VLAPolicy(cfg, byte_tokenizer())
     policy.set_normalization(None)
+    return freeze_vlm(policy).to(device)
+
+
+def freeze_vlm(policy: VLAPolicy) -> VLAPolicy:
     for name, p in policy.named_parameters():  # train.py's default --train=expert: the VLM frozen
         p.requires_grad_(not name.startswith("backbone.vlm."))
-    return policy.to(device)
+    return policy
 
 
 def run_real(c: BenchConfig, batch_file: Path) -> dict:
@@ -156,6 +160,11 @@ def run_real(c: BenchConfig, batch_file: Path) -> dict:
                 times[f"{k}_{w}"] += [s] if r else []
         s = once(uncached, dev)
         times["uncached_step"] += [s] if r else []
+    noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
+    a32 = dense.sample_actions(obs, noise=noise)[0]
+    with cli.autocast(dev, "bf16"):  # bf16's effect on actions: the same inputs and noise
+        out["bf16_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
+    out["action_max_abs"] = a32.abs().max().item()
     out.update({f"{k}_s": median(v) for k, v in times.items()})
     out["uncached_chunk_s"] = dense.config.num_steps * out.pop("uncached_step_s")
     out["peak_rss_mb_all"] = peak_rss_mb()
@@ -194,8 +203,8 @@ def run_tiny(c: BenchConfig) -> dict:
     batch = {"observation.images.image": torch.rand(B, 3, 64, 64), "observation.images.image2": torch.rand(B, 3, 64, 64),
              "observation.state": torch.randn(B, 8), "task": ["pick up the bowl"] * B,
              "action": torch.randn(B, 50, 7), "action_is_pad": torch.zeros(B, 50, dtype=torch.bool)}
-    pd = VLAPolicy.from_preset("smolvla-tiny", num_experts=0).to(dev)
-    pm = VLAPolicy.from_preset("smolvla-tiny", num_experts=16, top_k=1).to(dev)
+    pd = freeze_vlm(VLAPolicy.from_preset("smolvla-tiny", num_experts=0)).to(dev)
+    pm = freeze_vlm(VLAPolicy.from_preset("smolvla-tiny", num_experts=16, top_k=1)).to(dev)
 
     def train_step(p):
         with amp:
@@ -257,7 +266,9 @@ def markdown(r: dict) -> str:
             lr_cell = f"{lr[f'{w}_s']:.2f}" if lr else "-"
             lines.append(f"| {w}, batch {b} | {lr_cell} | {cells[0]} | {cells[1]} | {cells[2]} | {cells[3]} |")
         lines += [f"| peak RSS, dense chunk + step (MB) | {lr.get('step_peak_rss_mb', 0):.0f} | "
-                  f"{real['peak_rss_mb_dense_fp32']:.0f} | | | |", ""]
+                  f"{real['peak_rss_mb_dense_fp32']:.0f} | | | |", "",
+                  f"bf16 vs fp32 actions (dense, same noise): max abs error {real['bf16_action_max_abs_err']:.3g} "
+                  f"at max |action| {real['action_max_abs']:.3g}", ""]
     lines += ["| ratio | measured | target | met |", "|---|---|---|---|"]
     for what, v, target, op in ratios(r):
         met = "" if target is None else ("yes" if (v <= target if op == "<=" else v >= target) else "NO")

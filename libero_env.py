@@ -320,13 +320,13 @@ WORKER_THREADS = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_T
 @contextlib.contextmanager
 def worker_threads():
     """os.environ with WORKER_THREADS (the user's own values win) while a worker process is spawned."""
-    saved = dict(os.environ)
-    os.environ.update({k: os.environ.get(k, v) for k, v in WORKER_THREADS.items()})
+    added = {k: v for k, v in WORKER_THREADS.items() if k not in os.environ}
+    os.environ.update(added)
     try:
         yield
     finally:
-        os.environ.clear()
-        os.environ.update(saved)
+        for k in added:
+            del os.environ[k]
 
 
 def wait_ready(workers: list, timeout: float, gather: float = 0.0) -> list:

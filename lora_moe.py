@@ -80,7 +80,7 @@ class LoRAMoEFFN(nn.Module):
         batch, k = indices.shape
         h_e = self.activation(self.adapted("gate", x, g, indices)) * self.adapted("up", x, u, indices)  # (B, k, T, F)
         if k == 1:  # h0 + w (h_e - h0) in one op
-            h_mix = torch.lerp(h0, h_e[:, 0], w[:, :, None])  # (B, T, F)
+            h_mix = torch.lerp(h0, h_e[:, 0], w[:, :, None].to(h_e.dtype))  # (B, T, F); bf16 under autocast
         else:
             h_mix = h0 + (w[:, :, None, None] * (h_e - h0[:, None])).sum(dim=1)  # (B, T, F)
         out = self.down_proj(h_mix)  # (B, T, hidden): the one full-width down matmul

@@ -9,9 +9,9 @@ from layers import attend, attend_einsum, attention_mask
 from test_model import fixed_noise_time, tiny
 
 
-def trained_tiny():
+def trained_tiny(top_k=2):
     """A tiny MoE policy whose every weight moves the output (B = 0 would hide the LoRA paths)."""
-    policy = tiny(num_experts=4, top_k=2)
+    policy = tiny(num_experts=4, top_k=top_k)
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for name, p in policy.named_parameters():
@@ -82,8 +82,9 @@ def test_sdpa_attend_equals_the_einsum_reference_and_never_gives_nan():
     torch.testing.assert_close(out16.float(), ref, atol=3e-2, rtol=0)
 
 
-def test_bf16_autocast_on_the_cpu_samples_close_to_fp32():
-    policy, batch = trained_tiny(), make_batch()
+@pytest.mark.parametrize("top_k", [1, 2])
+def test_bf16_autocast_on_the_cpu_samples_and_trains_close_to_fp32(top_k):
+    policy, batch = trained_tiny(top_k), make_batch()
     noise, _ = fixed_noise_time()
     a32, r32 = policy.sample_actions(batch, noise=noise)
     with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -92,3 +93,10 @@ def test_bf16_autocast_on_the_cpu_samples_close_to_fp32():
     err = (a16 - a32).abs().max().item()
     assert 0 < err < 0.05 * a32.abs().max().item(), err  # bf16 really ran, and stays close
     assert torch.equal(r16.indices, r32.indices)
+    noise, time = fixed_noise_time()
+    l32 = policy(batch, noise, time)["loss"]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        l16 = policy(batch, noise, time)["loss"]
+    l16.backward()
+    assert l16.item() == pytest.approx(l32.item(), rel=0.05)
+    assert all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
