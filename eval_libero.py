@@ -324,6 +324,9 @@ def bench_workers(cfg: EvalConfig, counts: list[int]) -> list[dict]:
     Per count n: 2n episodes of task 0, bench_steps policy steps each (a random policy never succeeds
     early). Each worker's first episode builds its env (~15 s, not what we measure); the window runs
     from the first start to the last end of the other n episodes. Env steps = settle + policy steps.
+    The policy waits for every worker at each round (batch_wait 600 s), so the n timed episodes run side
+    by side: on a busy machine one env build can take twice another's, and the timed episodes would
+    otherwise run one after the other and measure 1x.
     """
     check_options(cfg)
     device = cli.pick_device(cfg.device)
@@ -333,7 +336,8 @@ def bench_workers(cfg: EvalConfig, counts: list[int]) -> list[dict]:
     for n in counts:
         jobs = [{"task_id": 0, "trial": i, "variant": "free", "task": task} for i in range(2 * max(n, 1))]
         ends = []
-        stats = run_episodes(dataclasses.replace(cfg, force_expert=-1), policy, jobs, n, cfg.bench_steps,
+        lockstep = dataclasses.replace(cfg, force_expert=-1, batch_wait=600.0)
+        stats = run_episodes(lockstep, policy, jobs, n, cfg.bench_steps,
                              lambda rec: ends.append((time.time(), rec)), device, progress=False)
         if any(rec["error"] for _, rec in ends):
             raise SystemExit(f"bench: an episode failed: {[rec['error'] for _, rec in ends if rec['error']]}")
