@@ -344,7 +344,9 @@ def bench_workers(cfg: EvalConfig, counts: list[int]) -> list[dict]:
         measured = [(end, rec) for end, rec in ends if rec["trial"] >= max(n, 1)]
         seconds = max(end for end, _ in measured) - min(end - rec["wall_s"] for end, rec in measured)
         steps = sum(rec["steps"] + le.NUM_SETTLE_STEPS for _, rec in measured)
-        rows.append({"workers": n, "env_steps": steps, "seconds": round(seconds, 2),
+        t0 = min(end - rec["wall_s"] for end, rec in ends)
+        rows.append({"workers": n, "env_steps": steps, "seconds": round(seconds, 2), "timed_episodes_s": [
+                     (round(end - rec["wall_s"] - t0, 1), round(end - t0, 1)) for end, rec in measured],
                      "env_steps_per_s": round(steps / seconds, 2), "policy_calls": stats["policy_calls"],
                      "policy_s_per_call": round(stats["policy_s"] / max(stats["policy_calls"], 1), 3)})
         print(f"workers {n}: {steps} env steps in {seconds:.1f} s = {steps / seconds:.2f} env steps/s")

@@ -37,4 +37,5 @@ def test_two_ranks_equal_one_process_with_the_doubled_batch(tmp_path):
         assert b["grad_norm"] == pytest.approx(a["grad_norm"], rel=1e-4), (a, b)
     wa, wb = (load_file(tmp_path / n / "ckpt" / "model.safetensors") for n in ("one", "two"))
     assert wa.keys() == wb.keys()
-    assert max((wa[k] - wb[k]).abs().max().item() for k in wa) < 3e-5  # Adam amplifies fp32 reduction-order rounding (weights move ~3e-3)
+    # Adam amplifies fp32 reduction-order rounding; the weights move ~3e-3 in these 3 steps
+    assert max((wa[k] - wb[k]).abs().max().item() for k in wa) < 3e-5
