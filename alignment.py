@@ -219,7 +219,6 @@ def held_out_episodes(cfg, ds):
     """Validation episode ids: a checkpoint's from its training run's split.json (refused if the dataset
     is not the one it was trained on); a preset's from --val-fraction and --split-seed."""
     from data import split_episodes
-    from train import dataset_fingerprint
 
     if not os.path.isdir(cfg.policy):
         if cfg.val_fraction <= 0:
@@ -231,7 +230,7 @@ def held_out_episodes(cfg, ds):
         raise SystemExit(f"{path} not found: alignment reads the held-out episodes from the training run's saved "
                          "split (train.py writes run/split.json); retrain with this train.py")
     split = json.load(open(path))
-    if split["fingerprint"] != dataset_fingerprint(ds):
+    if split["fingerprint"] != ds.fingerprint():
         raise SystemExit(f"{cfg.dataset} is not the dataset {cfg.policy} was trained on ({split['dataset']}: "
                          f"{split['episodes']} episodes, fingerprint {split['fingerprint']}); its held-out "
                          "episodes would be wrong. Pass the training dataset as --dataset")

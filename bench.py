@@ -111,11 +111,11 @@ def freeze_vlm(policy: VLAPolicy) -> VLAPolicy:
     return policy
 
 
-def run_real(c: BenchConfig, batch_file: Path) -> dict:
+def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     """Part 1 in this process: dense and MoE, fp32 and bf16, interleaved; returns seconds and MB."""
-    dev = c.device
+    dev = cfg.device
     t = {k: v.to(dev) for k, v in load_file(batch_file).items()}
-    batch = {**t, "task": [TASK] * c.real_batch}
+    batch = {**t, "task": [TASK] * cfg.real_batch}
     obs = {k: v[:1] for k, v in t.items() if k.startswith("observation.")} | {"task": [TASK]}
     def fns(p):  # (chunk, step) callables per dtype, each step with its own AdamW on the trainable weights
         params = [q for q in p.parameters() if q.requires_grad]
@@ -153,7 +153,7 @@ def run_real(c: BenchConfig, batch_file: Path) -> dict:
             moe.backbone.suffix_forward(suffix, cache, pad, moe.route(ctx, suffix))
 
     times = {f"{k}_{w}": [] for k in runs for w in ("chunk", "step")} | {"uncached_step": []}
-    for r in range(c.real_repeats + 1):  # round 0 is the warm-up
+    for r in range(cfg.real_repeats + 1):  # round 0 is the warm-up
         for k, (chunk, step) in runs.items():
             for w, fn in (("chunk", chunk), ("step", step)):
                 s = once(fn, dev)
@@ -172,10 +172,10 @@ def run_real(c: BenchConfig, batch_file: Path) -> dict:
     return out
 
 
-def run_lerobot(c: BenchConfig, batch_file: Path, tmp: Path) -> dict:
+def run_lerobot(cfg: BenchConfig, batch_file: Path, tmp: Path) -> dict:
     out = tmp / "lerobot.json"
-    cmd = [c.lerobot_python, "bench_smolvla.py", "--inputs", str(batch_file), "--task", TASK, "--out", str(out),
-           "--repeats", str(c.real_repeats), "--threads", str(c.threads)]
+    cmd = [cfg.lerobot_python, "bench_smolvla.py", "--inputs", str(batch_file), "--task", TASK, "--out", str(out),
+           "--repeats", str(cfg.real_repeats), "--threads", str(cfg.threads)]
     p = subprocess.run(cmd, cwd=ROOT / "tests" / "lerobot_ref", capture_output=True, text=True,
                        env={**os.environ, "HF_HUB_OFFLINE": "1"})
     if p.returncode != 0:
@@ -183,10 +183,10 @@ def run_lerobot(c: BenchConfig, batch_file: Path, tmp: Path) -> dict:
     return json.loads(out.read_text())
 
 
-def run_tiny(c: BenchConfig) -> dict:
+def run_tiny(cfg: BenchConfig) -> dict:
     """Part 2: smolvla-tiny, the FFN at the expert's size and the policy's training step."""
-    dev, B = c.device, c.batch_size
-    amp = cli.autocast(dev, c.dtype)
+    dev, B = cfg.device, cfg.batch_size
+    amp = cli.autocast(dev, cfg.dtype)
     torch.manual_seed(0)
     x = torch.randn(B, 50, 720, device=dev, requires_grad=True)
     idx, w = torch.randint(0, 16, (B, 1), device=dev), torch.ones(B, 1, device=dev)
@@ -198,8 +198,8 @@ def run_tiny(c: BenchConfig) -> dict:
         with amp:
             m(x, *args).float().square().mean().backward()
 
-    out = {"ffn_dense_s": timed(lambda: ffn_step(dense), c.repeats, dev),
-           "ffn_moe_s": timed(lambda: ffn_step(moe, Routing(idx, w)), c.repeats, dev)}
+    out = {"ffn_dense_s": timed(lambda: ffn_step(dense), cfg.repeats, dev),
+           "ffn_moe_s": timed(lambda: ffn_step(moe, Routing(idx, w)), cfg.repeats, dev)}
     batch = {"observation.images.image": torch.rand(B, 3, 64, 64), "observation.images.image2": torch.rand(B, 3, 64, 64),
              "observation.state": torch.randn(B, 8), "task": ["pick up the bowl"] * B,
              "action": torch.randn(B, 50, 7), "action_is_pad": torch.zeros(B, 50, dtype=torch.bool)}
@@ -212,16 +212,16 @@ def run_tiny(c: BenchConfig) -> dict:
 
     times = {"dense": [], "moe": []}
     train_step(pd), train_step(pm)
-    for _ in range(c.repeats):  # interleaved, so load changes hit both alike
+    for _ in range(cfg.repeats):  # interleaved, so load changes hit both alike
         times["dense"].append(once(lambda: train_step(pd), dev))
         times["moe"].append(once(lambda: train_step(pm), dev))
     out.update(tiny_step_dense_s=median(times["dense"]), tiny_step_moe_s=median(times["moe"]))
     return out
 
 
-def run_eval(c: BenchConfig) -> list:
+def run_eval(cfg: BenchConfig) -> list:
     cmd = [sys.executable, "eval_libero.py", "--policy=smolvla-tiny", "--suite=libero_10",
-           f"--bench-workers={c.eval_workers}", f"--bench-steps={c.eval_steps}", f"--device={c.device}"]
+           f"--bench-workers={cfg.eval_workers}", f"--bench-steps={cfg.eval_steps}", f"--device={cfg.device}"]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": "egl"})
     if p.returncode != 0:
         raise SystemExit(f"eval benchmark failed ({' '.join(cmd)}):\n{p.stderr[-3000:]}")
@@ -277,38 +277,38 @@ def markdown(r: dict) -> str:
 
 
 def main(argv):
-    c = cli.parse(BenchConfig, argv, doc=__doc__)
-    torch.set_num_threads(c.threads)
-    if c.part == "real":
-        print(json.dumps(run_real(c, Path(os.environ["BENCH_BATCH"]))))
+    cfg = cli.parse(BenchConfig, argv, doc=__doc__)
+    torch.set_num_threads(cfg.threads)
+    if cfg.part == "real":
+        print(json.dumps(run_real(cfg, Path(os.environ["BENCH_BATCH"]))))
         return
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
-    r = {"config": asdict(c) | {"lerobot_python": bool(c.lerobot_python)}, "machine": machine,
-         "torch": torch.__version__, "threads": c.threads, "load": [round(x, 1) for x in os.getloadavg()],
+    r = {"config": asdict(cfg) | {"lerobot_python": bool(cfg.lerobot_python)}, "machine": machine,
+         "torch": torch.__version__, "threads": cfg.threads, "load": [round(x, 1) for x in os.getloadavg()],
          "started": time.strftime("%Y-%m-%d %H:%M:%S")}
     with tempfile.TemporaryDirectory() as tmp:
         batch_file = Path(tmp) / "batch.safetensors"
-        real_batch(c.real_batch, batch_file)
-        if c.real and c.lerobot_python:
-            r["lerobot"] = run_lerobot(c, batch_file, Path(tmp))
+        real_batch(cfg.real_batch, batch_file)
+        if cfg.real and cfg.lerobot_python:
+            r["lerobot"] = run_lerobot(cfg, batch_file, Path(tmp))
             print("lerobot:", r["lerobot"], flush=True)
-        if c.real:  # its own process: the peak RSS is this part's alone
+        if cfg.real:  # its own process: the peak RSS is this part's alone
             p = subprocess.run([sys.executable, "bench.py", "--part=real", *argv], cwd=ROOT, capture_output=True,
                                text=True, env={**os.environ, "BENCH_BATCH": str(batch_file)})
             if p.returncode != 0:
                 raise SystemExit(f"real-size benchmark failed:\n{p.stderr[-3000:]}")
             r["real"] = json.loads(p.stdout.strip().splitlines()[-1])
             print("real size:", r["real"], flush=True)
-    r["tiny"] = run_tiny(c)
-    if c.eval_workers:
-        r["eval"] = run_eval(c)
+    r["tiny"] = run_tiny(cfg)
+    if cfg.eval_workers:
+        r["eval"] = run_eval(cfg)
     r["load_end"] = [round(x, 1) for x in os.getloadavg()]
-    os.makedirs(c.out, exist_ok=True)
+    os.makedirs(cfg.out, exist_ok=True)
     table = markdown(r)
     for name, text in (("bench.json", json.dumps(r, indent=1)), ("bench.md", table)):
-        tmp_path = Path(c.out) / (name + ".tmp")
+        tmp_path = Path(cfg.out) / (name + ".tmp")
         tmp_path.write_text(text)
-        os.replace(tmp_path, Path(c.out) / name)  # atomic: an interrupted run leaves the last complete file
+        os.replace(tmp_path, Path(cfg.out) / name)  # atomic: an interrupted run leaves the last complete file
     print(table)
 
 

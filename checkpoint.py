@@ -117,22 +117,22 @@ def load_policy(cls, id_or_dir: str, **overrides):
                      f"ours (format {FORMAT!r}); got type={meta.get('type')!r}")
 
 
-def _load_lerobot(cls, folder: Path, lc: dict, overrides: dict):
-    n_exp = lc.get("num_expert_layers", -1)
-    if (lc.get("attention_mode", "cross_attn") != "cross_attn" or lc.get("add_image_special_tokens", False)
-            or lc.get("prefix_length", -1) > 0 or n_exp not in (-1, 0, lc.get("num_vlm_layers", 16))):
+def _load_lerobot(cls, folder: Path, lerobot_cfg: dict, overrides: dict):
+    n_exp = lerobot_cfg.get("num_expert_layers", -1)
+    if (lerobot_cfg.get("attention_mode", "cross_attn") != "cross_attn" or lerobot_cfg.get("add_image_special_tokens", False)
+            or lerobot_cfg.get("prefix_length", -1) > 0 or n_exp not in (-1, 0, lerobot_cfg.get("num_vlm_layers", 16))):
         raise NotImplementedError(f"{folder}: only the published SmolVLA layout is supported (attention_mode "
                                   f"'cross_attn', no image special tokens, no prefix_length, one expert layer "
                                   f"per VLM layer)")
-    feats_in, feats_out = lc.get("input_features", {}), lc.get("output_features", {})
+    feats_in, feats_out = lerobot_cfg.get("input_features", {}), lerobot_cfg.get("output_features", {})
     # lerobot config fields with the same name and meaning as ours; absent ones keep VLAConfig's defaults
     shared = ("vlm_model_name", "num_vlm_layers", "expert_width_multiplier", "self_attn_every_n_layers",
               "tokenizer_max_length", "max_state_dim", "max_action_dim", "chunk_size", "num_steps",
               "min_period", "max_period")
-    cfg_fields = {k: lc[k] for k in shared if k in lc}
+    cfg_fields = {k: lerobot_cfg[k] for k in shared if k in lerobot_cfg}
     cfg_fields["backbone"] = "smolvla"
-    if "resize_imgs_with_padding" in lc:
-        cfg_fields["image_size"] = lc["resize_imgs_with_padding"][0]
+    if "resize_imgs_with_padding" in lerobot_cfg:
+        cfg_fields["image_size"] = lerobot_cfg["resize_imgs_with_padding"][0]
     if "observation.state" in feats_in:
         cfg_fields["state_dim"] = feats_in["observation.state"]["shape"][0]
     if "action" in feats_out:
@@ -143,22 +143,22 @@ def _load_lerobot(cls, folder: Path, lc: dict, overrides: dict):
     return _fill_from_lerobot(cls(cfg, tokenizer), folder, map_lerobot_key)
 
 
-def _load_lerobot_pi0(cls, folder: Path, lc: dict, overrides: dict):
+def _load_lerobot_pi0(cls, folder: Path, lerobot_cfg: dict, overrides: dict):
     """lerobot's pi0: PaliGemma sizes are lerobot's hard-coded ones (pi0.published_vlm_config) unless
     `vlm_config` is overridden; `vlm_model_name` names the tokenizer (google/paligemma-3b-pt-224)."""
     import pi0
-    variants = (lc.get("paligemma_variant", "gemma_2b"), lc.get("action_expert_variant", "gemma_300m"))
+    variants = (lerobot_cfg.get("paligemma_variant", "gemma_2b"), lerobot_cfg.get("action_expert_variant", "gemma_300m"))
     if variants != ("gemma_2b", "gemma_300m"):
         raise NotImplementedError(f"{folder}: pi0 variants {variants} are not implemented, only gemma_2b + gemma_300m")
-    if lc.get("n_action_steps", lc.get("chunk_size", 50)) != lc.get("chunk_size", 50):
+    if lerobot_cfg.get("n_action_steps", lerobot_cfg.get("chunk_size", 50)) != lerobot_cfg.get("chunk_size", 50):
         print(f"{folder}: n_action_steps != chunk_size; lerobot 0.3.2 sized pi0's suffix by n_action_steps, we "
-              f"use chunk_size={lc.get('chunk_size', 50)}")
-    feats_in, feats_out = lc.get("input_features", {}), lc.get("output_features", {})
+              f"use chunk_size={lerobot_cfg.get('chunk_size', 50)}")
+    feats_in, feats_out = lerobot_cfg.get("input_features", {}), lerobot_cfg.get("output_features", {})
     shared = ("tokenizer_max_length", "max_state_dim", "max_action_dim", "chunk_size", "num_steps")
-    cfg_fields = {k: lc[k] for k in shared if k in lc} | {"backbone": "pi0", "vlm_model_name": pi0.PALIGEMMA_TOKENIZER,
-                                                          "image_size": 224}
-    if "resize_imgs_with_padding" in lc or "image_resolution" in lc:
-        cfg_fields["image_size"] = (lc.get("resize_imgs_with_padding") or lc["image_resolution"])[0]
+    cfg_fields = {k: lerobot_cfg[k] for k in shared if k in lerobot_cfg}
+    cfg_fields |= {"backbone": "pi0", "vlm_model_name": pi0.PALIGEMMA_TOKENIZER, "image_size": 224}
+    if "resize_imgs_with_padding" in lerobot_cfg or "image_resolution" in lerobot_cfg:
+        cfg_fields["image_size"] = (lerobot_cfg.get("resize_imgs_with_padding") or lerobot_cfg["image_resolution"])[0]
     if "observation.state" in feats_in:
         cfg_fields["state_dim"] = feats_in["observation.state"]["shape"][0]
     if "action" in feats_out:

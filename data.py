@@ -43,6 +43,7 @@ and only the requested frame's images are decoded.
 from __future__ import annotations
 
 import copy
+import hashlib
 import io
 import json
 import os
@@ -245,7 +246,16 @@ class LeRobotDataset(torch.utils.data.Dataset):
             for key in ("observation.state", "action"):
                 if "mean" not in self._stats.get(key, {}):
                     self._stats[key] = compute_stats(self.columns[key])
+                if not all(np.isfinite(np.asarray(self._stats[key][s], dtype=np.float64)).all() for s in ("mean", "std")):
+                    raise DatasetError(f"the {key} stats of {self.root} (meta/stats.json) hold NaN or inf: the data "
+                                       "has non-finite values; fix them and rewrite the stats, or delete "
+                                       "meta/stats.json to have them recomputed")
         return self._stats
+
+    def fingerprint(self) -> str:
+        """sha1 of the episode and task index of every frame: another dataset (or a rewritten one) differs."""
+        cols = [self.columns[k].astype(np.int64).tobytes() for k in ("episode_index", "task_index")]
+        return hashlib.sha1(b"".join(cols)).hexdigest()[:16]
 
     # --- samples
     def __len__(self) -> int:

@@ -75,7 +75,9 @@ class DemoConfig:
     render: bool = True  # false: run the expert only (no cameras, no dataset) to measure its success rate
 
 
-def episode_seed(cfg, suite, task_id, attempt):
+def placement_seed(cfg, suite, task_id, attempt):
+    """env.seed of a demonstration attempt: a fresh object placement, disjoint from evaluation's fixed init
+    states (eval_libero.noise_seed seeds only the policy's noise)."""
     return cfg.seed + 100_000 * SUITES.index(suite) + 10_000 + 1000 * task_id + attempt
 
 
@@ -206,9 +208,9 @@ def generate(cfg, jobs_by_task, staging):
             for (suite, task_id), attempts in jobs_by_task.items():
                 done = staged(staging, suite, task_id)
                 short = cfg.episodes - have[(suite, task_id)]
-                unused = [a for a in attempts if episode_seed(cfg, suite, task_id, a) not in done]
+                unused = [a for a in attempts if placement_seed(cfg, suite, task_id, a) not in done]
                 if short > 0 and unused and not any("no primitive" in i.get("reason", "") for i in done.values()):
-                    jobs += [(suite, task_id, episode_seed(cfg, suite, task_id, a), staging, conf) for a in unused[:short]]
+                    jobs += [(suite, task_id, placement_seed(cfg, suite, task_id, a), staging, conf) for a in unused[:short]]
             if not jobs:
                 break
             if cfg.workers > 0 and pool is None:

@@ -137,15 +137,15 @@ def load_policy(cfg: EvalConfig, device: str):
     return policy
 
 
-def check_fits_libero(pc, name: str):
+def check_fits_libero(policy_cfg, name: str):
     """Refuse a checkpoint whose widths cannot be LIBERO's 8-d state / 7-d action / two cameras."""
-    if (pc.state_dim, pc.action_dim) != (le.STATE_DIM, le.ACTION_DIM):
-        raise SystemExit(f"{name} has state_dim={pc.state_dim}, action_dim={pc.action_dim}; LIBERO needs "
+    if (policy_cfg.state_dim, policy_cfg.action_dim) != (le.STATE_DIM, le.ACTION_DIM):
+        raise SystemExit(f"{name} has state_dim={policy_cfg.state_dim}, action_dim={policy_cfg.action_dim}; LIBERO needs "
                          f"{le.STATE_DIM} (eef pos, axis-angle, 2 gripper qpos) and {le.ACTION_DIM} (delta eef "
                          "pose, gripper): use a checkpoint fine-tuned on a LIBERO dataset (e.g. HuggingFaceVLA/libero)")
-    missing = set(le.CAMERAS.values()) - set(pc.image_keys)
+    missing = set(le.CAMERAS.values()) - set(policy_cfg.image_keys)
     if missing:
-        raise SystemExit(f"{name} reads images {pc.image_keys}, not LIBERO's {sorted(le.CAMERAS.values())}")
+        raise SystemExit(f"{name} reads images {policy_cfg.image_keys}, not LIBERO's {sorted(le.CAMERAS.values())}")
 
 
 def to_batch(frames: list, tasks: list, device: str) -> dict:
@@ -157,7 +157,9 @@ def to_batch(frames: list, tasks: list, device: str) -> dict:
     return batch
 
 
-def episode_seed(seed: int, task_id: int, trial: int) -> int:
+def noise_seed(seed: int, task_id: int, trial: int) -> int:
+    """The policy's flow-matching noise seed of episode (task, trial). Not a placement seed: evaluation starts
+    from the fixed init states; demos.placement_seed samples fresh placements for training data."""
     return (seed * 1_000_003 + task_id) * 1_000 + trial
 
 
@@ -168,7 +170,7 @@ def run_episodes(cfg, policy, jobs, n_workers, max_steps, on_done, device, progr
     error) are served together: their frames go through one batched policy call, each gets its next
     chunk. The others keep stepping meanwhile.
     """
-    pc = policy.config
+    policy_cfg = policy.config
     force_chunks = set(parse_ids(cfg.force_chunks)) if cfg.force_expert >= 0 else set()
     amp = cli.autocast(device, cfg.dtype)
     if device == "cpu":  # leave the workers their cores: oversubscribed OpenMP threads spin (measured 70x slower)
@@ -182,7 +184,7 @@ def run_episodes(cfg, policy, jobs, n_workers, max_steps, on_done, device, progr
             while idle and pending:  # hand the next episodes to free workers
                 w, ep = idle.pop(), pending.pop(0)
                 ep.update(chunks=[], steps=0, t0=time.time(), noise=torch.Generator().manual_seed(
-                    episode_seed(cfg.seed, ep["task_id"], ep["trial"])))
+                    noise_seed(cfg.seed, ep["task_id"], ep["trial"])))
                 w.send("start", (ep["task_id"], ep["trial"], ep.get("video")))
                 busy[w] = ep
             ready = []
@@ -207,7 +209,7 @@ def run_episodes(cfg, policy, jobs, n_workers, max_steps, on_done, device, progr
                 continue
             # One policy call for every waiting episode. Noise (B, H, max_action_dim) comes from each
             # episode's own generator; force (B,) is the forced expert or -1 (router decides).
-            noise = torch.stack([torch.randn(pc.chunk_size, pc.max_action_dim, generator=ep["noise"])
+            noise = torch.stack([torch.randn(policy_cfg.chunk_size, policy_cfg.max_action_dim, generator=ep["noise"])
                                  for _, ep in ready]).to(device)
             chunk_ids = [len(ep["chunks"]) for _, ep in ready]
             force = torch.tensor([cfg.force_expert if ep["variant"] == "forced" and c in force_chunks else -1
@@ -238,14 +240,14 @@ def run_episodes(cfg, policy, jobs, n_workers, max_steps, on_done, device, progr
 
 
 def protocol(cfg: EvalConfig, policy, max_steps: int, tasks: list) -> dict:
-    pc = policy.config
+    policy_cfg = policy.config
     return {"suite": cfg.suite, "tasks": tasks, "trials": cfg.trials, "n_action_steps": cfg.n_action_steps,
-            "num_steps": cfg.num_steps or pc.num_steps, "seed": cfg.seed, "max_steps": max_steps,
+            "num_steps": cfg.num_steps or policy_cfg.num_steps, "seed": cfg.seed, "max_steps": max_steps,
             "settle_steps": le.NUM_SETTLE_STEPS, "image_size": le.IMAGE_SIZE,
             "init_states": "trial i starts from the task's fixed init state i", "force_expert": cfg.force_expert,
             "force_chunks": parse_ids(cfg.force_chunks) if cfg.force_expert >= 0 else [],
-            "policy": cfg.policy, "dtype": cfg.dtype, "backbone": pc.backbone, "num_experts": pc.num_experts, "top_k": pc.top_k,
-            "chunk_size": pc.chunk_size}
+            "policy": cfg.policy, "dtype": cfg.dtype, "backbone": policy_cfg.backbone, "num_experts": policy_cfg.num_experts, "top_k": policy_cfg.top_k,
+            "chunk_size": policy_cfg.chunk_size}
 
 
 def evaluate(cfg: EvalConfig) -> str:

@@ -89,12 +89,12 @@ TINY_DEFAULTS = {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-
 PUBLISHED_DEFAULTS = {"pi0": {"init_from": "lerobot/pi0", "lr": 2.5e-5}}  # openpi's pi0 recipe: lr 2.5e-5
 
 
-def get_lr(step: int, c: TrainConfig) -> float:
+def get_lr(step: int, cfg: TrainConfig) -> float:
     """Linear warmup, then cosine to min_lr. A pure function of step: the step is the scheduler state."""
-    if step < c.warmup_steps:
-        return c.lr * (step + 1) / c.warmup_steps
-    progress = min(1.0, (step - c.warmup_steps) / max(1, c.steps - c.warmup_steps))
-    return c.min_lr + 0.5 * (c.lr - c.min_lr) * (1 + math.cos(math.pi * progress))
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * progress))
 
 
 class BatchStream(torch.utils.data.Sampler):
@@ -123,63 +123,55 @@ class BatchStream(torch.utils.data.Sampler):
             b += 1
 
 
-def build(c: TrainConfig, feats: dict) -> VLAPolicy:
+def build(cfg: TrainConfig, feats: dict) -> VLAPolicy:
     dims = dict(state_dim=feats["observation.state"]["shape"][0], action_dim=feats["action"]["shape"][0])
-    moe = {**{k: getattr(c, k) for k in MODEL_OPTIONS}, **dims}
-    if c.init_from:
-        policy = VLAPolicy.from_pretrained(c.init_from, **moe)
+    moe = {**{k: getattr(cfg, k) for k in MODEL_OPTIONS}, **dims}
+    if cfg.init_from:
+        policy = VLAPolicy.from_pretrained(cfg.init_from, **moe)
     else:
-        print(f"init_from is empty: {c.backbone} starts from RANDOM weights (seed {c.seed})")
-        policy = VLAPolicy.from_preset(c.backbone, seed=c.seed, **moe)
+        print(f"init_from is empty: {cfg.backbone} starts from RANDOM weights (seed {cfg.seed})")
+        policy = VLAPolicy.from_preset(cfg.backbone, seed=cfg.seed, **moe)
     for name, p in policy.named_parameters():
         new = ".lora_" in name or name.startswith("router.")
-        p.requires_grad_(c.train == "all" or new or (c.train == "expert" and not name.startswith("backbone.vlm.")))
+        p.requires_grad_(cfg.train == "all" or new or (cfg.train == "expert" and not name.startswith("backbone.vlm.")))
     return policy
 
 
-def dataset_fingerprint(ds) -> str:
-    """sha1 of the episode and task index of every frame: another dataset (or a rewritten one) differs."""
-    import hashlib
-
-    cols = [ds.columns[k].astype(np.int64).tobytes() for k in ("episode_index", "task_index")]
-    return hashlib.sha1(b"".join(cols)).hexdigest()[:16]
-
-
-def save_checkpoint(run: Path, policy, opt, step: int, c: TrainConfig, gen: torch.Generator):
+def save_checkpoint(run: Path, policy, opt, step: int, cfg: TrainConfig, gen: torch.Generator):
     """run/ckpt: the policy (trainable weights + init_from, or all when random-init) and train_state.pt,
     swapped in together as one complete checkpoint (atomic_folder.swap_in): a kill at any moment leaves
     the previous or the new one complete, and --resume finds it."""
     def train_state(folder):
-        torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(c), "noise_rng": gen.get_state(),
+        torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(cfg), "noise_rng": gen.get_state(),
                     "torch_rng": torch.get_rng_state()}, folder / "train_state.pt")
     try:
-        save_policy(policy, run / "ckpt", weights="trainable" if c.init_from else "all",
-                    init_from=c.init_from or None, extra=train_state, step=step)
+        save_policy(policy, run / "ckpt", weights="trainable" if cfg.init_from else "all",
+                    init_from=cfg.init_from or None, extra=train_state, step=step)
     except OSError as e:  # full disk, read-only, ...: the temp folder is gone, the previous checkpoint kept
         raise SystemExit(f"could not save the step-{step} checkpoint in {run} ({e}); the previous checkpoint is "
                          f"kept: free space or fix the folder, then: python train.py --resume {run}")
 
 
-def check_config(c: TrainConfig):
+def check_config(cfg: TrainConfig):
     """Refuse impossible values before any work starts; each message names the flag and the valid range."""
-    rules = [("num_experts", c.num_experts >= 0, ">= 0 (0 = dense)"), ("steps", c.steps >= 0, ">= 0"),
-             ("top_k", c.num_experts == 0 or 1 <= c.top_k <= c.num_experts, f"in 1..num_experts ({c.num_experts})"),
-             ("lora_rank", c.lora_rank >= 1, ">= 1"), ("batch_size", c.batch_size >= 1, ">= 1"),
-             ("grad_accum", c.grad_accum >= 1, ">= 1"), ("lr", c.lr > 0, "> 0"), ("min_lr", c.min_lr >= 0, ">= 0"),
-             ("warmup_steps", c.warmup_steps >= 0, ">= 0"), ("grad_clip", c.grad_clip > 0, "> 0"),
-             ("val_fraction", 0 <= c.val_fraction < 1, "in [0, 1): the share of episodes held out"),
-             ("val_every", c.val_every >= 0, ">= 0 (0 = never)"), ("val_batches", c.val_batches >= 1, ">= 1"),
-             ("log_every", c.log_every >= 1, ">= 1"), ("save_every", c.save_every >= 1, ">= 1"),
-             ("num_workers", c.num_workers >= 0, ">= 0"), ("stop_at", c.stop_at >= 0, ">= 0"),
-             ("max_minutes", c.max_minutes >= 0, ">= 0"), ("threads", c.threads >= 0, ">= 0"),
-             ("train", c.train in ("expert", "lora", "all"), "expert, lora or all"),
-             ("device", c.device in ("auto", "cpu", "cuda", "mps") or c.device.startswith("cuda:"),
+    rules = [("num_experts", cfg.num_experts >= 0, ">= 0 (0 = dense)"), ("steps", cfg.steps >= 0, ">= 0"),
+             ("top_k", cfg.num_experts == 0 or 1 <= cfg.top_k <= cfg.num_experts, f"in 1..num_experts ({cfg.num_experts})"),
+             ("lora_rank", cfg.lora_rank >= 1, ">= 1"), ("batch_size", cfg.batch_size >= 1, ">= 1"),
+             ("grad_accum", cfg.grad_accum >= 1, ">= 1"), ("lr", cfg.lr > 0, "> 0"), ("min_lr", cfg.min_lr >= 0, ">= 0"),
+             ("warmup_steps", cfg.warmup_steps >= 0, ">= 0"), ("grad_clip", cfg.grad_clip > 0, "> 0"),
+             ("val_fraction", 0 <= cfg.val_fraction < 1, "in [0, 1): the share of episodes held out"),
+             ("val_every", cfg.val_every >= 0, ">= 0 (0 = never)"), ("val_batches", cfg.val_batches >= 1, ">= 1"),
+             ("log_every", cfg.log_every >= 1, ">= 1"), ("save_every", cfg.save_every >= 1, ">= 1"),
+             ("num_workers", cfg.num_workers >= 0, ">= 0"), ("stop_at", cfg.stop_at >= 0, ">= 0"),
+             ("max_minutes", cfg.max_minutes >= 0, ">= 0"), ("threads", cfg.threads >= 0, ">= 0"),
+             ("train", cfg.train in ("expert", "lora", "all"), "expert, lora or all"),
+             ("device", cfg.device in ("auto", "cpu", "cuda", "mps") or cfg.device.startswith("cuda:"),
               "auto, cpu, cuda, cuda:N or mps")]
-    bad = [f"--{k.replace('_', '-')}={getattr(c, k)!r} must be {why}" for k, ok, why in rules if not ok]
+    bad = [f"--{k.replace('_', '-')}={getattr(cfg, k)!r} must be {why}" for k, ok, why in rules if not ok]
     if bad:
         raise SystemExit("; ".join(bad))
-    if c.device.startswith("cuda") and not torch.cuda.is_available():
-        raise SystemExit(f"--device={c.device}, but torch sees no CUDA GPU here; use --device=auto or cpu")
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit(f"--device={cfg.device}, but torch sees no CUDA GPU here; use --device=auto or cpu")
 
 
 def find_checkpoint(run: Path) -> tuple[Path, dict]:
@@ -200,11 +192,11 @@ def find_checkpoint(run: Path) -> tuple[Path, dict]:
 
 
 @torch.no_grad()
-def validate(model, val_loader, c, device, amp):
+def validate(model, val_loader, cfg, device, amp):
     """Mean flow-matching loss on held-out episodes, with fixed noise/time so runs are comparable."""
     model.eval()
     g, losses = torch.Generator().manual_seed(1234), []
-    for i, batch in zip(range(c.val_batches), val_loader):
+    for i, batch in zip(range(cfg.val_batches), val_loader):
         B, H = batch["action"].shape[:2]
         noise = torch.randn(B, H, model.config.max_action_dim, generator=g)
         t = fm.sample_time(B, generator=g)  # (B,) the training distribution, Beta(1.5, 1) * 0.999 + 0.001
@@ -215,10 +207,10 @@ def validate(model, val_loader, c, device, amp):
 
 
 def main(argv):
-    c = cli.parse(TrainConfig, argv, presets={n: TINY_DEFAULTS if is_tiny(n) else PUBLISHED_DEFAULTS.get(n, {}) for n in PRESETS}, doc=__doc__)
-    check_config(c)
-    if c.resume:
-        run = Path(c.resume)
+    cfg = cli.parse(TrainConfig, argv, presets={n: TINY_DEFAULTS if is_tiny(n) else PUBLISHED_DEFAULTS.get(n, {}) for n in PRESETS}, doc=__doc__)
+    check_config(cfg)
+    if cfg.resume:
+        run = Path(cfg.resume)
         ckpt, state = find_checkpoint(run)
         given = cli.parse_overrides(TrainConfig, argv)[0]
         allowed = {k: v for k, v in given.items() if k in RESUME_OVERRIDES}
@@ -226,20 +218,20 @@ def main(argv):
         if changed:
             raise SystemExit(f"--resume uses the run's saved config, but {changed} differ from it; only "
                              f"{RESUME_OVERRIDES} may change")
-        c = TrainConfig(**{**state["config"], "stop_at": 0, "max_minutes": 0.0, **allowed, "resume": str(run)})
-        check_config(c)
-        if state["step"] >= c.steps:  # also a kill during the last save: nothing left to do, and that is success
+        cfg = TrainConfig(**{**state["config"], "stop_at": 0, "max_minutes": 0.0, **allowed, "resume": str(run)})
+        check_config(cfg)
+        if state["step"] >= cfg.steps:  # also a kill during the last save: nothing left to do, and that is success
             if int(os.environ.get("RANK", 0)) == 0:
                 atomic_folder.recover(run / "ckpt")  # a save cut short: its complete copy becomes ckpt
                 ckpt = run / "ckpt"
-            print(f"{run} is finished: step {state['step']}/{c.steps}, nothing to resume; its policy is "
+            print(f"{run} is finished: step {state['step']}/{cfg.steps}, nothing to resume; its policy is "
                   f"{ckpt} (to train longer, start a new run with --init-from={ckpt})")
             return
-    elif c.steps == 0:
+    elif cfg.steps == 0:
         print("--steps=0: nothing to train")
         return
-    run = Path(c.resume) if c.resume else Path(c.out_dir) / (c.run_name or (
-        f"{c.backbone}-moe{c.num_experts}" if c.num_experts else f"{c.backbone}-dense"))
+    run = Path(cfg.resume) if cfg.resume else Path(cfg.out_dir) / (cfg.run_name or (
+        f"{cfg.backbone}-moe{cfg.num_experts}" if cfg.num_experts else f"{cfg.backbone}-dense"))
     try:  # before the dataset and the model: an unwritable output folder is a flag error
         run.mkdir(parents=True, exist_ok=True)
         probe = run / f".write-test.{os.getpid()}"
@@ -251,51 +243,46 @@ def main(argv):
     rank, world = (int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])) if ddp else (0, 1)
     if ddp:
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    device = cli.pick_device(c.device)
+    device = cli.pick_device(cfg.device)
     if device == "cuda":  # set_device needs an index
         device = "cuda:0"
     if device.startswith("cuda"):
         torch.cuda.set_device(device)
-    amp = cli.autocast(device, c.dtype)  # bf16 autocast or none; the weights stay fp32 for the optimiser
-    if c.threads:  # tiny models gain nothing from more threads, and on a busy machine each op stalls
-        torch.set_num_threads(c.threads)  # on the slowest thread (seen: 0.28 s/step with 1, 9 s with 2)
-    torch.manual_seed(c.seed)
+    amp = cli.autocast(device, cfg.dtype)  # bf16 autocast or none; the weights stay fp32 for the optimiser
+    if cfg.threads:  # tiny models gain nothing from more threads, and on a busy machine each op stalls
+        torch.set_num_threads(cfg.threads)  # on the slowest thread (seen: 0.28 s/step with 1, 9 s with 2)
+    torch.manual_seed(cfg.seed)
 
     try:  # the dataset's widths pick the policy's; then only the policy's cameras are read
-        info = read_json(resolve_dataset(c.dataset) / "meta" / "info.json")
+        info = read_json(resolve_dataset(cfg.dataset) / "meta" / "info.json")
         if not {"observation.state", "action"} <= set(info.get("features", {})):
-            raise DatasetError(f"{c.dataset}/meta/info.json lists no observation.state and action features")
-        policy = build(c, info["features"])
-        ds = LeRobotDataset(c.dataset, chunk_size=policy.config.chunk_size, image_keys=policy.config.image_keys,
+            raise DatasetError(f"{cfg.dataset}/meta/info.json lists no observation.state and action features")
+        policy = build(cfg, info["features"])
+        ds = LeRobotDataset(cfg.dataset, chunk_size=policy.config.chunk_size, image_keys=policy.config.image_keys,
                             state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
-        stats = ds.stats
-        for key in ("observation.state", "action"):
-            if not all(np.isfinite(np.asarray(stats[key][s], dtype=np.float64)).all() for s in ("mean", "std")):
-                raise DatasetError(f"the {key} stats of {c.dataset} (meta/stats.json) hold NaN or inf: the data has "
-                                   "non-finite values; fix them and rewrite the stats, or delete meta/stats.json "
-                                   "to have them recomputed")
+        stats = ds.stats  # refused here when non-finite
     except DatasetError as e:
-        hub = not Path(c.dataset).exists() and str(c.dataset).count("/") == 1
+        hub = not Path(cfg.dataset).exists() and str(cfg.dataset).count("/") == 1
         raise SystemExit(f"dataset error: {e}" + (
             "\nOffline? Train on local demonstrations instead: `bash quickstart.sh` records them and trains "
             "--backbone smolvla-tiny on outputs/quickstart/demos (or: python train.py --backbone smolvla-tiny "
             "--dataset=outputs/quickstart/demos)" if hub else ""))
     except (FileNotFoundError, RuntimeError, ValueError, KeyError) as e:  # checkpoint.py's errors for --init-from
-        if not c.init_from:
+        if not cfg.init_from:
             raise
-        raise SystemExit(f"--init-from={c.init_from}: {e}")
+        raise SystemExit(f"--init-from={cfg.init_from}: {e}")
     policy.set_normalization(stats)  # the dataset's stats, saved with every checkpoint
-    train_ds, val_ds = ds.split(c.val_fraction, seed=c.seed)
+    train_ds, val_ds = ds.split(cfg.val_fraction, seed=cfg.seed)
     policy.to(device).train()
     if device.startswith("cuda"):  # frozen weights need no fp32 master copy: bf16 halves them (pi0: 11.7 -> 5.8 GB),
         for p in policy.parameters():  # as lerobot keeps its VLMs; autocast runs their matmuls in bf16 anyway
             if not p.requires_grad:
                 p.data = p.data.to(torch.bfloat16)
     params = [p for p in policy.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=c.lr, betas=(0.9, 0.95), eps=1e-8, weight_decay=c.weight_decay)
-    gen = torch.Generator().manual_seed(c.seed + 1)  # noise and flow time, independent of the loaders
+    opt = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), eps=1e-8, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed + 1)  # noise and flow time, independent of the loaders
     start = 0
-    if c.resume:
+    if cfg.resume:
         try:  # what training changed; build() already loaded the base (init_from) once
             load_weights(policy, ckpt)
         except (FileNotFoundError, RuntimeError, ValueError, KeyError) as e:
@@ -309,46 +296,46 @@ def main(argv):
 
     n_train = sum(p.numel() for p in params)
     n_all = sum(p.numel() for p in policy.parameters())
-    eff = c.batch_size * c.grad_accum * world
+    eff = cfg.batch_size * cfg.grad_accum * world
     if rank == 0:
         print(f"run {run} | train {len(train_ds)} frames / {len(train_ds.episode_ids)} episodes, val "
               f"{len(val_ds) if val_ds else 0} frames | device {device} x{world}")
         print(f"params: trainable {n_train:,} / {n_all:,} (frozen {n_all - n_train:,}) | experts "
-              f"{c.num_experts} x rank {c.lora_rank}, top-{c.top_k} | effective batch {eff}")
-        (run / "train_config.json").write_text(json.dumps(asdict(c), indent=2))
+              f"{cfg.num_experts} x rank {cfg.lora_rank}, top-{cfg.top_k} | effective batch {eff}")
+        (run / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2))
         # the held-out episodes, for alignment.py (which refuses a dataset with another fingerprint)
         (run / "split.json").write_text(json.dumps({
-            "dataset": c.dataset, "val_fraction": c.val_fraction, "seed": c.seed, "episodes": len(ds.episode_ids),
-            "fingerprint": dataset_fingerprint(ds), "train_episodes": train_ds.episode_ids,
+            "dataset": cfg.dataset, "val_fraction": cfg.val_fraction, "seed": cfg.seed, "episodes": len(ds.episode_ids),
+            "fingerprint": ds.fingerprint(), "train_episodes": train_ds.episode_ids,
             "val_episodes": val_ds.episode_ids if val_ds else []}))
 
     loader = torch.utils.data.DataLoader(
-        train_ds, batch_sampler=BatchStream(len(train_ds), c.batch_size, c.seed, start * c.grad_accum, rank, world,
-                                            c.fixed_batch),
-        num_workers=c.num_workers, persistent_workers=c.num_workers > 0, pin_memory=device.startswith("cuda"))
-    val_loader = (torch.utils.data.DataLoader(val_ds, batch_size=c.batch_size, shuffle=False, num_workers=0)
-                  if val_ds and c.val_every else None)
+        train_ds, batch_sampler=BatchStream(len(train_ds), cfg.batch_size, cfg.seed, start * cfg.grad_accum, rank, world,
+                                            cfg.fixed_batch),
+        num_workers=cfg.num_workers, persistent_workers=cfg.num_workers > 0, pin_memory=device.startswith("cuda"))
+    val_loader = (torch.utils.data.DataLoader(val_ds, batch_size=cfg.batch_size, shuffle=False, num_workers=0)
+                  if val_ds and cfg.val_every else None)
     batches = iter(loader)
-    bar = tqdm(total=c.steps, initial=start, disable=rank != 0 or not sys.stdout.isatty(), dynamic_ncols=True)
+    bar = tqdm(total=cfg.steps, initial=start, disable=rank != 0 or not sys.stdout.isatty(), dynamic_ncols=True)
     log = open(run / "log.jsonl", "a") if rank == 0 else None
     window, t0 = [], time.time()
     t_start = t0
     done = start
-    for step in range(start, c.steps):
-        lr = get_lr(step, c)
+    for step in range(start, cfg.steps):
+        lr = get_lr(step, cfg)
         for group in opt.param_groups:
             group["lr"] = lr
         sums = {"loss": 0.0, "fm_loss": 0.0, "lb_loss": 0.0}
-        for micro in range(c.grad_accum):
+        for micro in range(cfg.grad_accum):
             batch = next(batches)
             B, H = batch["action"].shape[:2]
-            if c.fixed_batch:
-                gen.manual_seed(c.seed + 1)
+            if cfg.fixed_batch:
+                gen.manual_seed(cfg.seed + 1)
             # Noise and time for the whole global batch, this rank's rows (BatchStream's rank::world slice):
             # a DDP run sees exactly the samples, noise and time of one process with the world's batch.
             noise = torch.randn(B * world, H, policy.config.max_action_dim, generator=gen)[rank::world].to(device)
             t = fm.sample_time(B * world, generator=gen)[rank::world].to(device)  # (B,) Beta(1.5, 1) * 0.999 + 0.001
-            sync = nullcontext() if not ddp or micro == c.grad_accum - 1 else model.no_sync()
+            sync = nullcontext() if not ddp or micro == cfg.grad_accum - 1 else model.no_sync()
             with sync, amp:
                 out = model(batch, noise, t)
                 loss = out["loss"]
@@ -359,52 +346,52 @@ def main(argv):
                     torch.distributed.all_reduce(n_all)
                     fm_weighted = out["fm_loss"] * (world * n / n_all)
                     loss, out["fm_loss"] = loss - out["fm_loss"] + fm_weighted, fm_weighted
-                (loss / c.grad_accum).backward()
+                (loss / cfg.grad_accum).backward()
             logged = torch.stack([loss.detach(), out["fm_loss"].detach(), out["lb_loss"].detach()])
             if ddp:  # the logged losses are the global batch's, not rank 0's
                 torch.distributed.all_reduce(logged)
                 logged /= world
             for k, v in zip(sums, logged.tolist()):
-                sums[k] += v / c.grad_accum
+                sums[k] += v / cfg.grad_accum
             if out["routing"] is not None:
                 window.append(out["routing"].indices.detach().cpu())
         if not all(math.isfinite(v) for v in sums.values()):
             raise SystemExit(f"step {step}: non-finite loss {sums}; stopping. The last good checkpoint is "
                              f"{run / 'ckpt'}; start a new run from it with a lower lr: --init-from={run / 'ckpt'} --lr=...")
-        norm = torch.nn.utils.clip_grad_norm_(params, c.grad_clip).item()
+        norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip).item()
         opt.step()
         opt.zero_grad(set_to_none=True)
-        if rank == 0 and (step % c.log_every == 0 or step == c.steps - 1):
-            dt = (time.time() - t0) / (1 if step == start else min(c.log_every, step - start))
+        if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps - 1):
+            dt = (time.time() - t0) / (1 if step == start else min(cfg.log_every, step - start))
             rec = {"step": step, **sums, "lr": lr, "grad_norm": norm, "dt_ms": 1000 * dt, "samples_per_s": eff / dt}
             if window:
-                rec.update(routing_stats(torch.cat(window), c.num_experts))
-            line = (f"step {step:05d}/{c.steps} | loss {sums['fm_loss']:.4f} | lb {sums['lb_loss']:.3f} | lr {lr:.1e} "
+                rec.update(routing_stats(torch.cat(window), cfg.num_experts))
+            line = (f"step {step:05d}/{cfg.steps} | loss {sums['fm_loss']:.4f} | lb {sums['lb_loss']:.3f} | lr {lr:.1e} "
                     f"| norm {norm:.2f} | dt {1000 * dt:.0f}ms | samples/s {eff / dt:.1f}")
             if window:
-                line += f" | experts {rec['experts_used']}/{c.num_experts} H {rec['route_entropy']:.2f} max {rec['max_share']:.2f}"
+                line += f" | experts {rec['experts_used']}/{cfg.num_experts} H {rec['route_entropy']:.2f} max {rec['max_share']:.2f}"
             bar.write(line) if not bar.disable else print(line, flush=True)
             log.write(json.dumps(rec) + "\n")
             log.flush()
             window, t0 = [], time.time()
         done = step + 1
-        if val_loader is not None and rank == 0 and (done % c.val_every == 0 or done == c.steps):
-            v = validate(policy, val_loader, c, device, amp)
+        if val_loader is not None and rank == 0 and (done % cfg.val_every == 0 or done == cfg.steps):
+            v = validate(policy, val_loader, cfg, device, amp)
             print(f"step {done:05d} | val fm_loss {v:.4f}", flush=True)
             log.write(json.dumps({"step": done, "val_fm_loss": v}) + "\n")
-        stop = done == c.stop_at or (c.max_minutes > 0 and time.time() - t_start > 60 * c.max_minutes)
-        if ddp and c.max_minutes > 0:  # every rank must stop at the same step
+        stop = done == cfg.stop_at or (cfg.max_minutes > 0 and time.time() - t_start > 60 * cfg.max_minutes)
+        if ddp and cfg.max_minutes > 0:  # every rank must stop at the same step
             flag = torch.tensor(float(stop), device=device)
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
             stop = bool(flag.item())
-        if rank == 0 and (done % c.save_every == 0 or done == c.steps or stop):
-            save_checkpoint(run, policy, opt, done, c, gen)
+        if rank == 0 and (done % cfg.save_every == 0 or done == cfg.steps or stop):
+            save_checkpoint(run, policy, opt, done, cfg, gen)
         bar.update(1)
         if stop:
             print(f"stopped at step {done} (--stop-at / --max-minutes); continue with: python train.py --resume {run}")
             break
     bar.close()
-    if rank == 0 and done == c.steps:
+    if rank == 0 and done == cfg.steps:
         print(f"done: {run / 'ckpt'} (python eval_libero.py --policy={run / 'ckpt'})")
     if ddp:
         torch.distributed.destroy_process_group()

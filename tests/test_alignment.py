@@ -166,14 +166,13 @@ def test_skill_aligned_router_passes_nulls_and_a_clock_has_no_conditional_mi():
 
 def test_held_out_episodes_come_from_the_run_and_a_mismatch_is_refused(tmp_path):
     from data import LeRobotDataset
-    from train import dataset_fingerprint
 
     ds_path = write_tiny_demos(tmp_path / "ds", episodes=3)
     ds = LeRobotDataset(ds_path)
     ckpt = tmp_path / "run" / "ckpt"
     ckpt.mkdir(parents=True)
     split = {"dataset": str(ds_path), "val_fraction": 0.3, "seed": 0, "episodes": 3,
-             "fingerprint": dataset_fingerprint(ds), "train_episodes": [0, 2], "val_episodes": [1]}
+             "fingerprint": ds.fingerprint(), "train_episodes": [0, 2], "val_episodes": [1]}
     (tmp_path / "run" / "split.json").write_text(json.dumps(split))
     cfg = al.AlignConfig(policy=str(ckpt), dataset=str(ds_path))
     assert al.held_out_episodes(cfg, ds)[0] == [1]
