@@ -85,7 +85,6 @@ RESUME_OVERRIDES = ("stop_at", "max_minutes", "num_workers", "device", "log_ever
 TINY_DEFAULTS = {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-4, "num_workers": 0, "threads": 1,
                  "log_every": 5, "val_every": 50, "save_every": 100}
 
-
 PUBLISHED_DEFAULTS = {"pi0": {"init_from": "lerobot/pi0", "lr": 2.5e-5}}  # openpi's pi0 recipe: lr 2.5e-5
 
 
