@@ -50,7 +50,7 @@ def attend(q, k, v, mask) -> torch.Tensor:
     # by the kernel, without materialising K/V repeated Hq/Hkv times.
     out = F.scaled_dot_product_attention(q.transpose(1, 2), k.to(q.dtype).transpose(1, 2),
                                          v.to(q.dtype).transpose(1, 2), attn_mask=(mask | empty)[:, None],
-                                         enable_gqa=True)  # (B, Hq, Lq, d)
+                                         enable_gqa=True, scale=head_dim**-0.5)  # (B, Hq, Lq, d)
     return out.transpose(1, 2).reshape(batch, len_q, heads * head_dim)
 
 

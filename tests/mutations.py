@@ -8,7 +8,8 @@ Each entry is one realistic bug (issue 8's list): (id, file, old, new, tests). `
 once in `file`: after a refactor moves the code, the runner says "pattern not found" (update the entry),
 never a false "survived". The real code must pass every entry's tests first (the baseline), else the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
-Last full run (issue 8, 2 busy cores, ~11 min): caught 21/21.
+Last full run (2026-12-15, 2 quiet cores, ~2.5 min): caught 20/21, attention_scale_plus_half survived: it
+still targeted the einsum reference after attention moved to SDPA; re-targeted to the SDPA scale, caught.
 """
 
 import argparse
@@ -35,7 +36,8 @@ MUTATIONS = [
      "torch.cat([arg.cos(), arg.sin()], dim=1)", [PARITY]),
     ("rope_sign", "layers.py", "[x1 * cos - x2 * sin, x2 * cos + x1 * sin]",
      "[x1 * cos + x2 * sin, x2 * cos - x1 * sin]", [PARITY]),
-    ("attention_scale_plus_half", "layers.py", "k.float()) * head_dim**-0.5", "k.float()) * head_dim**0.5", [PARITY]),
+    ("attention_scale_plus_half", "layers.py", "enable_gqa=True, scale=head_dim**-0.5)",
+     "enable_gqa=True, scale=head_dim**0.5)", [PARITY]),  # the SDPA path (attend_einsum is the reference)
     ("images_in_0_1", "policy.py", "resize_with_pad(img, cfg.image_size) * 2.0 - 1.0",
      "resize_with_pad(img, cfg.image_size)", [PARITY]),
     ("cameras_swapped", "policy.py", "for key in cfg.image_keys:", "for key in reversed(cfg.image_keys):", [PARITY]),
