@@ -273,8 +273,8 @@ def main(argv):
     policy.set_normalization(stats)  # the dataset's stats, saved with every checkpoint
     train_ds, val_ds = ds.split(cfg.val_fraction, seed=cfg.seed)
     policy.to(device).train()
-    if device.startswith("cuda"):  # frozen weights need no fp32 master copy: bf16 halves them (pi0: 11.7 -> 5.8 GB),
-        for p in policy.parameters():  # as lerobot keeps its VLMs; autocast runs their matmuls in bf16 anyway
+    if device.startswith("cuda") and cfg.dtype != "fp32":  # frozen weights need no fp32 master copy under bf16
+        for p in policy.parameters():  # autocast: bf16 halves them (pi0: 11.7 -> 5.8 GB), as lerobot keeps its VLMs
             if not p.requires_grad:
                 p.data = p.data.to(torch.bfloat16)
     params = [p for p in policy.parameters() if p.requires_grad]
