@@ -126,13 +126,14 @@ def parse_ids(spec: str, n: int | None = None) -> list[int]:
 
 
 def pick_device(name: str = "auto") -> str:
-    """ "auto" = cuda (this process's LOCAL_RANK under torchrun) > mps > cpu; any other name as given."""
+    """ "auto" = cuda > mps > cpu; "cuda" (or auto's) gets this process's index (LOCAL_RANK under torchrun:
+    torch.cuda.set_device needs one); any other name as given."""
     import torch
 
+    if name == "cuda" or (name == "auto" and torch.cuda.is_available()):
+        return f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
     if name != "auto":
         return name
-    if torch.cuda.is_available():
-        return f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
     return "mps" if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available() else "cpu"
 
 

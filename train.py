@@ -243,8 +243,6 @@ def main(argv):
     if ddp:
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     device = cli.pick_device(cfg.device)
-    if device == "cuda":  # set_device needs an index
-        device = "cuda:0"
     if device.startswith("cuda"):
         torch.cuda.set_device(device)
     amp = cli.autocast(device, cfg.dtype)  # bf16 autocast or none; the weights stay fp32 for the optimiser
