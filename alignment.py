@@ -30,7 +30,7 @@ Baselines the router must beat (k = E labels each), with the paired bootstrap in
     dense_kmeans    (--dense) k-means of a dense policy's z-scored router-input features
     init_router     the policy's router-input features through a freshly initialised router
     random          uniform labels
-95% intervals: bootstrap over resamples of whole held-out episodes, centred on the estimate (interval()). Every number is
+95% intervals: bootstrap over resamples of whole held-out episodes, centred on the estimate (information.interval). Every number is
 reported for all held-out chunks and per suite (libero_10's two-object tasks are where skill is not
 time). Writes <out>/alignment.json, <out>/contingency_<group>.png (P(expert | skill)) and
 <out>/usage_per_task.png (expert selection frequency per task on the held-out chunks).
@@ -46,7 +46,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 import cli
-from information import ami, conditional_mi, contingency, inverse_purity, kmeans, nmi, purity
+from information import (ami, conditional_mi, contingency, interval, inverse_purity, kmeans, nmi, null_summary, purity,
+                         within_strata)
 
 
 # ------------------------------------------------------------------------------ chunks, nulls, intervals
@@ -108,27 +109,6 @@ class Chunks:
         """Chunk indices of a bootstrap resample of whole episodes (with replacement)."""
         eps = rng.integers(0, len(self.start), len(self.start))
         return np.concatenate([np.arange(self.start[e], self.start[e] + self.count[e]) for e in eps])
-
-
-def null_summary(observed, null):
-    """Mean, 95th percentile and the permutation p-value (1 + #{null >= observed}) / (1 + n)."""
-    null = np.asarray(null)
-    return {"observed": float(observed), "mean": float(null.mean()), "p95": float(np.percentile(null, 95)),
-            "p": float((1 + (null >= observed - 1e-12).sum()) / (1 + len(null))), "n": int(len(null))}
-
-
-def interval(observed, resamples):
-    """95% bootstrap interval with the spread of the resamples around the estimate: x + (q - mean(x*)),
-    q the 2.5 and 97.5 percentiles of the resamples x*; their mean is reported too.
-
-    Resampling whole episodes repeats some of them, and a repeated episode looks like association to an
-    information measure (N grows, the structure does not), so the resamples sit above the estimate even
-    where it has no bias (AMI at chance; tests/test_alignment.py). The percentile interval would keep that
-    shift and the basic one (2x - q) double it in the other direction; this one only borrows the spread.
-    """
-    lo, hi = np.percentile(resamples, [2.5, 97.5])
-    m = float(np.mean(resamples))
-    return {"ci": [float(observed + lo - m), float(observed + hi - m)], "resample_mean": m}
 
 
 def plot_contingency(table, skill_names, path, title):
@@ -246,15 +226,6 @@ def held_out_episodes(cfg, ds):
 
 
 # ------------------------------------------------------------------------------ scoring an assignment
-def within_strata(strata, rng):
-    """Index array permuting chunks only within each stratum (time bin): keeps P(expert | bin)."""
-    idx = np.arange(len(strata))
-    for b in np.unique(strata):
-        sel = np.flatnonzero(strata == b)
-        idx[sel] = rng.permutation(sel)
-    return idx
-
-
 def score(labels, ch, k, S, boot, perms, rng):
     """One assignment (an expert, cluster or bin per chunk) against the chunks' skills.
 

@@ -1,4 +1,4 @@
-"""Information between two labellings of the same items (experts vs skills), numpy only.
+"""Information between two labellings (experts vs skills), its nulls and intervals; numpy only.
 
 C[e, s] = #{items with label e in one labelling and s in the other}; N = sum C; a = C.sum(1), b = C.sum(0).
     I      = sum_es C/N log(N C / (a_e b_s))          plug-in mutual information, nats
@@ -123,3 +123,34 @@ def kmeans(x, k, seed=0, iters=50):
             break
         centres = new
     return labels
+
+
+# ---- nulls and intervals for these measures
+def null_summary(observed, null):
+    """Mean, 95th percentile and the permutation p-value (1 + #{null >= observed}) / (1 + n)."""
+    null = np.asarray(null)
+    return {"observed": float(observed), "mean": float(null.mean()), "p95": float(np.percentile(null, 95)),
+            "p": float((1 + (null >= observed - 1e-12).sum()) / (1 + len(null))), "n": int(len(null))}
+
+
+def interval(observed, resamples):
+    """95% bootstrap interval with the spread of the resamples around the estimate: x + (q - mean(x*)),
+    q the 2.5 and 97.5 percentiles of the resamples x*; their mean is reported too.
+
+    Resampling whole episodes repeats some of them, and a repeated episode looks like association to an
+    information measure (N grows, the structure does not), so the resamples sit above the estimate even
+    where it has no bias (AMI at chance; tests/test_alignment.py). The percentile interval would keep that
+    shift and the basic one (2x - q) double it in the other direction; this one only borrows the spread.
+    """
+    lo, hi = np.percentile(resamples, [2.5, 97.5])
+    m = float(np.mean(resamples))
+    return {"ci": [float(observed + lo - m), float(observed + hi - m)], "resample_mean": m}
+
+
+def within_strata(strata, rng):
+    """Index array permuting chunks only within each stratum (time bin): keeps P(expert | bin)."""
+    idx = np.arange(len(strata))
+    for b in np.unique(strata):
+        sel = np.flatnonzero(strata == b)
+        idx[sel] = rng.permutation(sel)
+    return idx

@@ -141,7 +141,7 @@ def test_null_of_a_random_assignment_gives_uniform_p():
         labels = rng.integers(4, size=len(ch))
         t = inf.contingency(labels, ch.skill, 4, 4)
         null = [inf.ami(inf.contingency(labels[ch.circular_shifts(rng)], ch.skill, 4, 4)) for _ in range(49)]
-        ps.append(al.null_summary(inf.ami(t), null)["p"])
+        ps.append(inf.null_summary(inf.ami(t), null)["p"])
     ps = np.array(ps)
     assert 0.42 < ps.mean() < 0.58  # uniform on {1/50, ..., 1}: mean 0.51
     assert 0.04 < (ps <= 0.1).mean() < 0.18  # P(p <= 0.1) = 0.1
