@@ -262,6 +262,10 @@ class LeRobotDataset(torch.utils.data.Dataset):
         return len(self._rows)
 
     def __getitem__(self, i: int) -> dict:
+        return self.sample(i, self.image_keys)
+
+    def sample(self, i: int, image_keys) -> dict:
+        """Sample i with these cameras only (ResizedFrames asks for none once it holds them)."""
         row = int(self._rows[i])
         end = int(self._end[row])
         idx = np.arange(row, row + self.chunk_size)  # (H,) frames t .. t+H-1
@@ -273,7 +277,7 @@ class LeRobotDataset(torch.utils.data.Dataset):
         sample["action"] = torch.from_numpy(self.columns["action"][idx].astype(np.float32))  # (H, A)
         sample["action_is_pad"] = torch.from_numpy(pad)  # (H,)
         sample["task"] = self.tasks[int(self.columns["task_index"][row])]
-        for key in self.image_keys:
+        for key in image_keys:
             sample[key] = self._video_frame(key, row) if key in self._videos else self._png_frame(key, row)
         return sample
 
@@ -322,3 +326,25 @@ class LeRobotDataset(torch.utils.data.Dataset):
         state = self.__dict__.copy()
         state["_containers"], state["_pid"] = {}, None
         return state
+
+
+
+class ResizedFrames(torch.utils.data.Dataset):
+    """A dataset whose camera frames are decoded once and kept as `resize(img)`, the policy's own input
+    resize (train.py passes policy.resize_with_pad at the policy's size, which is the identity on its
+    output: the samples the policy sees are exactly the same). Later epochs skip the PNG decode: ~40% of
+    a smolvla-tiny step on one CPU thread. Memory: 4 * 3 * S^2 bytes per frame and camera (S = 64:
+    48 KB), in this process: use it with num_workers=0."""
+
+    def __init__(self, ds: LeRobotDataset, resize):
+        self.ds, self.resize, self.frames = ds, resize, {}
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, i: int) -> dict:
+        if i in self.frames:
+            return {**self.ds.sample(i, ()), **self.frames[i]}
+        sample = self.ds[i]
+        self.frames[i] = {k: self.resize(sample[k][None])[0] for k in self.ds.image_keys}  # (3, S, S) each
+        return {**sample, **self.frames[i]}

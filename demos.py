@@ -34,13 +34,14 @@ rendered, by restoring each recorded simulator state (`regenerate_obs_from_state
 physics only. Measured per demo (2 workers, this 2-core machine): libero_object (~125 steps) 34 CPU-s
 (3.5 demos/min if both cores are free), libero_spatial 56 CPU-s (2.1/min), libero_10 T0 (two objects,
 ~230 steps) 48 CPU-s; with other jobs on the cores (load ~5) 1.5-1.6 demos/min were seen.
-Disk: ~11 MB per episode in the dataset (PNG), ~24 MB per staged .npz (delete <out>_staging once the
+Disk: ~11 MB per episode in the dataset (PNG), ~50 MB per staged .npz (uncompressed) (delete <out>_staging once the
 dataset is final, if space is short).
 Expert success per task (10 fresh placements each, --render=false): libero_object 10/10 tasks at 100%;
 libero_spatial 100% but task 4 (bowl in the drawer) 60% and task 6 90%; libero_goal and libero_10: see
 scripted_expert.py's docstring.
 """
 
+import contextlib
 import dataclasses
 import json
 import multiprocessing as mp
@@ -165,7 +166,8 @@ def _attempt(job):
         episode, info = None, {**info, "success": False, "reason": traceback.format_exc(limit=4), "seconds": 0}
     path = Path(staging) / stage_name(suite, task_id, seed)
     if episode is not None:
-        np.savez_compressed(str(path) + ".tmp.npz", task=info["instruction"], info=json.dumps(info), **episode)
+        # uncompressed: zlib took 17% of a worker's time (py-spy, libero_object); assemble() writes the PNGs
+        np.savez(str(path) + ".tmp.npz", task=info["instruction"], info=json.dumps(info), **episode)
         os.replace(str(path) + ".tmp.npz", str(path) + ".npz")  # atomic: a killed run leaves no half file
     else:
         path.with_suffix(".json").write_text(json.dumps(info))
@@ -197,6 +199,8 @@ def generate(cfg, jobs_by_task, staging):
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
+    import libero_env as le
+
     want = cfg.episodes * len(jobs_by_task)
     have = {k: sum(i["success"] for i in staged(staging, *k).values()) for k in jobs_by_task}
     bar = tqdm(total=want, initial=sum(min(v, cfg.episodes) for v in have.values()), desc="demos", unit="demo")
@@ -215,7 +219,9 @@ def generate(cfg, jobs_by_task, staging):
                 break
             if cfg.workers > 0 and pool is None:
                 pool = ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"))
-            results = as_completed([pool.submit(_attempt, j) for j in jobs]) if pool else map(_attempt, jobs)
+            # workers spawn at submit, each with one llvmpipe/BLAS thread (n workers, n cores: no preemption mid-frame)
+            with le.worker_threads() if pool else contextlib.nullcontext():
+                results = as_completed([pool.submit(_attempt, j) for j in jobs]) if pool else map(_attempt, jobs)
             try:
                 for info in results:
                     info = info if isinstance(info, dict) else info.result()

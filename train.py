@@ -36,8 +36,8 @@ import cli
 import flow_matching as fm
 from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny
 from checkpoint import load_weights, save_policy
-from data import DatasetError, LeRobotDataset, read_json, resolve_dataset
-from policy import VLAPolicy
+from data import DatasetError, LeRobotDataset, ResizedFrames, read_json, resolve_dataset
+from policy import VLAPolicy, resize_with_pad
 from router import routing_stats
 
 # The VLAConfig fields train.py sets (--num-experts 16, --lora-targets=gate,up, ...), one list: their
@@ -72,7 +72,9 @@ class TrainConfig(ModelOptions):
     val_batches: int = 8  # batches per validation
     log_every: int = 10  # one log line (and JSONL record) every N steps
     save_every: int = 1000  # checkpoint every N steps (and at the end)
+    keep_every: int = 0  # also keep the policy of every N-th step in run/snapshots/step_N (learning curves); 0 = no
     num_workers: int = 4  # DataLoader worker processes
+    cache_frames: bool = False  # decode each frame once, kept at the policy's input size (data.ResizedFrames)
     fixed_batch: bool = False  # overfit one batch with fixed noise and time: a learning check, not training
     seed: int = 0  # one seed for init, data order, noise and time
     device: str = "auto"  # auto = cuda > mps > cpu
@@ -80,10 +82,10 @@ class TrainConfig(ModelOptions):
     threads: int = 0  # CPU torch threads; 0 = torch's default (all cores)
 
 
-RESUME_OVERRIDES = ("stop_at", "max_minutes", "num_workers", "device", "log_every", "val_every", "save_every")
+RESUME_OVERRIDES = ("stop_at", "max_minutes", "num_workers", "cache_frames", "device", "log_every", "val_every", "save_every")
 # training defaults for the CPU-sized presets (backbone.is_tiny: random init, no hub); others keep the above
-TINY_DEFAULTS = {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-4, "num_workers": 0, "threads": 1,
-                 "log_every": 5, "val_every": 50, "save_every": 100}
+TINY_DEFAULTS = {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-4, "num_workers": 0, "cache_frames": True,
+                 "threads": 1, "log_every": 5, "val_every": 50, "save_every": 100}
 
 PUBLISHED_DEFAULTS = {"pi0": {"init_from": "lerobot/pi0", "lr": 2.5e-5}}  # openpi's pi0 recipe: lr 2.5e-5
 
@@ -143,9 +145,11 @@ def save_checkpoint(run: Path, policy, opt, step: int, cfg: TrainConfig, gen: to
     def train_state(folder):
         torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(cfg), "noise_rng": gen.get_state(),
                     "torch_rng": torch.get_rng_state()}, folder / "train_state.pt")
+    kind = dict(weights="trainable" if cfg.init_from else "all", init_from=cfg.init_from or None, step=step)
     try:
-        save_policy(policy, run / "ckpt", weights="trainable" if cfg.init_from else "all",
-                    init_from=cfg.init_from or None, extra=train_state, step=step)
+        if cfg.keep_every and step % cfg.keep_every == 0:  # a policy only, for eval_libero.py --policy; before
+            save_policy(policy, run / "snapshots" / f"step_{step:06d}", **kind)  # ckpt: a resume redoes it
+        save_policy(policy, run / "ckpt", extra=train_state, **kind)
     except OSError as e:  # full disk, read-only, ...: the temp folder is gone, the previous checkpoint kept
         raise SystemExit(f"could not save the step-{step} checkpoint in {run} ({e}); the previous checkpoint is "
                          f"kept: free space or fix the folder, then: python train.py --resume {run}")
@@ -161,7 +165,9 @@ def check_config(cfg: TrainConfig):
              ("val_fraction", 0 <= cfg.val_fraction < 1, "in [0, 1): the share of episodes held out"),
              ("val_every", cfg.val_every >= 0, ">= 0 (0 = never)"), ("val_batches", cfg.val_batches >= 1, ">= 1"),
              ("log_every", cfg.log_every >= 1, ">= 1"), ("save_every", cfg.save_every >= 1, ">= 1"),
-             ("num_workers", cfg.num_workers >= 0, ">= 0"), ("stop_at", cfg.stop_at >= 0, ">= 0"),
+             ("keep_every", cfg.keep_every >= 0 and cfg.keep_every % cfg.save_every == 0, "a multiple of --save-every, or 0"),
+             ("num_workers", cfg.num_workers >= 0 and not (cfg.cache_frames and cfg.num_workers), ">= 0, and 0 with "
+              "--cache-frames (each worker would hold its own copy)"), ("stop_at", cfg.stop_at >= 0, ">= 0"),
              ("max_minutes", cfg.max_minutes >= 0, ">= 0"), ("threads", cfg.threads >= 0, ">= 0"),
              ("train", cfg.train in ("expert", "lora", "all"), "expert, lora or all"),
              ("device", cfg.device in ("auto", "cpu", "cuda", "mps") or cfg.device.startswith("cuda:"),
@@ -306,8 +312,9 @@ def main(argv):
             "fingerprint": ds.fingerprint(), "train_episodes": train_ds.episode_ids,
             "val_episodes": val_ds.episode_ids if val_ds else []}))
 
+    frames = ResizedFrames(train_ds, lambda im: resize_with_pad(im, policy.config.image_size)) if cfg.cache_frames else train_ds
     loader = torch.utils.data.DataLoader(
-        train_ds, batch_sampler=BatchStream(len(train_ds), cfg.batch_size, cfg.seed, start * cfg.grad_accum, rank, world,
+        frames, batch_sampler=BatchStream(len(train_ds), cfg.batch_size, cfg.seed, start * cfg.grad_accum, rank, world,
                                             cfg.fixed_batch),
         num_workers=cfg.num_workers, persistent_workers=cfg.num_workers > 0, pin_memory=device.startswith("cuda"))
     val_loader = (torch.utils.data.DataLoader(val_ds, batch_size=cfg.batch_size, shuffle=False, num_workers=0)
@@ -315,8 +322,8 @@ def main(argv):
     batches = iter(loader)
     bar = tqdm(total=cfg.steps, initial=start, disable=rank != 0 or not sys.stdout.isatty(), dynamic_ncols=True)
     log = open(run / "log.jsonl", "a") if rank == 0 else None
-    window, t0 = [], time.time()
-    t_start = t0
+    window = []
+    t_start = t0 = time.time()
     done = start
     for step in range(start, cfg.steps):
         lr = get_lr(step, cfg)

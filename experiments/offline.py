@@ -49,9 +49,11 @@ class RecipeConfig:
     n_action_steps: int = 10  # chunk actions executed before replanning (eval and alignment alike)
     threads: int = 1  # torch threads per training process (the two trainings run side by side)
     workers: int = 2  # simulator processes for the demos; each of the two side-by-side evaluations gets half
+    keep_every: int = 0  # training keeps the policy every N steps; eval evaluates each on curve_trials (learning curve)
+    curve_trials: int = 2  # init states 0..curve_trials-1 per task for each kept policy (the final one: `eval_sets`)
     eval_max_steps: int = 0  # policy steps per evaluation episode; 0 = the suite's budget (smoke runs lower it)
     device: str = "auto"
-    stages: str = "demos,train,eval,align,analyze,publish"
+    stages: str = "demos,train,eval,curve,align,analyze,publish"
     publish: bool = True  # write docs/offline_results.json and docs/offline_<preset>_*.png
 
 
@@ -60,8 +62,8 @@ PRESETS = {
     "mini": {},
     # the CPU recipe: 10 libero_object tasks x 15 demos for competence, the five libero_10 tasks the expert
     # solves every time (two objects, or stove + pot, drawer + close) for alignment; 10 init states per task
-    "cpu": dict(demo_sets="libero_object:all:15;libero_10:0,2,3,6,7:10", eval_sets="libero_object:all:10",
-                steps=8000, batch_size=8, workers=2, threads=1),
+    "cpu": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:8", eval_sets="libero_object:all:10",
+                steps=10000, batch_size=16, keep_every=2500, workers=2, threads=1),
     # one GPU: more demos and steps, and libero_10 evaluated too (simulation stays on the CPU)
     "gpu": dict(demo_sets="libero_object:all:30;libero_10:0,2,3,6,7:20",
                 eval_sets="libero_object:all:20;libero_10:0,2,3,6,7:10", steps=20000, batch_size=32,
@@ -141,7 +143,7 @@ def train_cmd(c, out, name, num_experts):
     return [PY, "train.py", "--backbone=smolvla-tiny", f"--dataset={out / 'demos'}", f"--num-experts={num_experts}",
             "--top-k=1", f"--steps={c.steps}", f"--batch-size={c.batch_size}", f"--lr={c.lr}",
             f"--warmup-steps={c.warmup_steps}", f"--val-fraction={c.val_fraction}", "--val-every=250",
-            "--save-every=250", "--log-every=50", f"--seed={c.seed}", f"--threads={c.threads}",
+            "--save-every=250", f"--keep-every={c.keep_every}", "--log-every=50", f"--seed={c.seed}", f"--threads={c.threads}",
             f"--device={c.device}", f"--out-dir={out}", f"--run-name={name}"]
 
 
@@ -165,17 +167,34 @@ def eval_jobs(c, out):
             yield name, suite, tasks, trials, res
 
 
+def curve_jobs(c, out):
+    """The kept policies before the last step, each on the first eval set's tasks, init states 0..curve_trials-1."""
+    suite, tasks, _ = parse_sets(c.eval_sets)[0]
+    for name in ("moe", "dense"):
+        for snap in sorted((out / name / "snapshots").glob("step_*")):
+            if int(snap.name[5:]) < c.steps:
+                yield name, suite, tasks, c.curve_trials, out / "eval" / f"curve_{name}_{snap.name}_{suite}.jsonl", snap
+
+
 def stage_eval(c, out, log):
+    evaluate(c, out, [(*job, out / job[0] / "ckpt") for job in eval_jobs(c, out)])
+
+
+def stage_curve(c, out, log):
+    evaluate(c, out, list(curve_jobs(c, out)))
+
+
+def evaluate(c, out, jobs):
     import libero_env as le
     from analyze import read_results
 
-    procs = []
-    for name, suite, tasks, trials, res in eval_jobs(c, out):
+    procs, failed = [], 0
+    for name, suite, tasks, trials, res, policy in jobs:
         if res.exists():
             done = {(e["task_id"], e["trial"]) for e in read_results(str(res))[1] if e["error"] is None}
             if len(done) >= len(cli.parse_ids(tasks, le.get_suite(suite).get_num_tasks())) * trials:
                 continue
-        cmd = [PY, "eval_libero.py", f"--policy={out / name / 'ckpt'}", f"--suite={suite}", f"--tasks={tasks}",
+        cmd = [PY, "eval_libero.py", f"--policy={policy}", f"--suite={suite}", f"--tasks={tasks}",
                f"--trials={trials}", f"--n-action-steps={c.n_action_steps}", f"--workers={max(1, c.workers // 2)}",
                f"--device={c.device}", f"--out-dir={out / 'eval'}", f"--name={res.stem}", "--video=none"]
         cmd += ["--resume"] if res.exists() else []
@@ -183,9 +202,9 @@ def stage_eval(c, out, log):
         print("$ " + " ".join(cmd), flush=True)  # MoE and dense of a set side by side
         procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=open(out / f"eval_{res.stem}.log", "a"), stderr=subprocess.STDOUT))
         if len(procs) == 2:
-            [p.wait() for p in procs]
+            failed += sum(p.wait() != 0 for p in procs)
             procs = []
-    if any(p.wait() for p in procs):
+    if failed + sum(p.wait() != 0 for p in procs):
         raise SystemExit(f"an evaluation failed; see {out}/eval_*.log; rerun to resume")
 
 
@@ -205,7 +224,8 @@ def stage_analyze(c, out, log):
         run([PY, "analyze.py", f"--results={','.join(files)}", f"--out-dir={out / 'analysis'}"], log)
 
 
-STAGES = {"demos": stage_demos, "train": stage_train, "eval": stage_eval, "align": stage_align, "analyze": stage_analyze}
+STAGES = {"demos": stage_demos, "train": stage_train, "eval": stage_eval, "curve": stage_curve, "align": stage_align,
+          "analyze": stage_analyze}
 
 
 def main(argv):

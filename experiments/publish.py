@@ -72,6 +72,48 @@ def training(out):
     return runs
 
 
+def learning_curve(c, out):
+    """{run: [{step, k, n, rate, wilson95}]}: success on init states 0..curve_trials-1 of the first eval set, for
+    each kept policy and (the last point) the final one, whose full evaluation holds those same episodes."""
+    from analyze import read_results
+
+    import offline
+
+    suite = offline.parse_sets(c.eval_sets)[0][0]
+    curve = {}
+    points = [(name, int(path.stem.split("_step_")[1][:6]), path) for name, *_, path, _ in offline.curve_jobs(c, out)]
+    points += [(name, c.steps, path) for name, s, _, _, path in offline.eval_jobs(c, out) if s == suite]
+    for name, step, path in points:
+        if not path.exists():
+            continue
+        ok = [bool(e["success"]) for e in read_results(str(path))[1]
+              if e["error"] is None and e["variant"] == "free" and e["trial"] < c.curve_trials]
+        curve.setdefault(name, []).append({"step": step, "k": int(sum(ok)), "n": len(ok), "rate": float(np.mean(ok)) if ok else 0.0,
+                                           "wilson95": wilson(sum(ok), len(ok))})
+    return {n: sorted(v, key=lambda p: p["step"]) for n, v in curve.items()}
+
+
+def plot_learning_curve(curve, png, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3))
+    for name, pts in sorted(curve.items()):
+        s, r = np.array([p["step"] for p in pts]), np.array([p["rate"] for p in pts])
+        lo, hi = np.array([p["wilson95"] for p in pts]).T
+        ax.errorbar(s, r, yerr=[r - lo, hi - r], fmt="o-", capsize=3, label=f"{name} (n = {pts[-1]['n']} per point)")
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("success (Wilson 95%)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
 def plot(results, train_runs, out_png_success, out_png_curves, title):
     import matplotlib
 
@@ -195,6 +237,11 @@ def publish(c, out, argv, timing):
     if res or train_runs:
         figures["success"], figures["curves"] = f"docs/{prefix}_success.png", f"docs/{prefix}_curves.png"
         plot(res, train_runs, ROOT / figures["success"], ROOT / figures["curves"], f"offline recipe, preset {c.preset}")
+    curve = learning_curve(c, out)
+    if any(len(v) > 1 for v in curve.values()):
+        figures["learning_curve"] = f"docs/{prefix}_learning_curve.png"
+        plot_learning_curve(curve, ROOT / figures["learning_curve"], f"success vs steps, preset {c.preset}, "
+                            f"init states 0..{c.curve_trials - 1} of every task")
     for png in sorted((out / "alignment").glob("contingency_*.png")):
         figures[png.stem] = f"docs/{prefix}_{png.name}"
         shutil.copy(png, ROOT / figures[png.stem])
@@ -212,7 +259,7 @@ def publish(c, out, argv, timing):
            "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
            "stage_wall_seconds": timing, "dataset": dataset,
            "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
-           "success": res, "alignment": align and {k: align[k] for k in ("split", "protocol", "skill_names", "num_experts", "summary", "usage_per_task") if k in align} | {
+           "success": res, "learning_curve": curve, "alignment": align and {k: align[k] for k in ("split", "protocol", "skill_names", "num_experts", "summary", "usage_per_task") if k in align} | {
                "groups": {g: {k: v for k, v in r.items() if k != "scores"} | {
                    "margins_over_baselines": r["scores"].get("moe", {}).get("margin_over"),
                    "nulls": {n: {k: s[k] for k in ("null_circular_shift", "null_task_swap", "cmi_given_time")} for n, s in r["scores"].items()}}

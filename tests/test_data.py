@@ -119,6 +119,27 @@ def test_sample_shapes_and_values(v30, episodes):
     assert int(s["skill"]) == episodes[1]["skill"][2] and s["skill"].dtype == torch.int64
 
 
+def test_resized_frames_give_the_policy_exactly_the_same_images(v30, monkeypatch):
+    from data import ResizedFrames
+    from policy import resize_with_pad
+
+    ds = LeRobotDataset(v30, state_dim=8, action_dim=7)
+    for size in (8, 16):  # a downscale (as 256 -> 64 in training) and the camera's own size
+        cached = ResizedFrames(ds, lambda im: resize_with_pad(im, size))
+        first = [cached[i] for i in range(len(ds))]
+        decodes = []
+        monkeypatch.setattr(ds, "_png_frame", lambda *a: decodes.append(a))
+        again = [cached[i] for i in range(len(ds))]  # from memory: no PNG decoded
+        monkeypatch.undo()
+        assert decodes == [] and len(again) == len(ds) and first[0][CAMS[0]].shape == (3, size, size)
+        for i in (0, 13, 25):
+            raw = ds[i]
+            for k in CAMS:  # the policy's resize of a cached frame == its resize of the decoded one, bit for bit
+                want = resize_with_pad(raw[k][None], size)
+                assert resize_with_pad(first[i][k][None], size).equal(want) and resize_with_pad(again[i][k][None], size).equal(want)
+            assert again[i]["action"].equal(raw["action"]) and again[i]["task"] == raw["task"]
+
+
 def test_chunk_pads_at_episode_end_by_repeating_last_action(v30, episodes):
     ds = LeRobotDataset(v30, chunk_size=6)
     a = episodes[0]["action"]  # 12 frames

@@ -49,3 +49,26 @@ def test_success_table_reads_results_with_intervals(tmp_path):
     res = publish.success([("moe", path)])["moe"]["libero_object"]
     assert res["tasks"]["0"]["k"] == 1 and res["tasks"]["0"]["n"] == 3  # the errored episode is not counted
     assert res["pooled"] == {"k": 3, "n": 6, "rate": 0.5, "wilson95": publish.wilson(3, 6)}
+
+
+def test_learning_curve_reads_kept_policies_and_the_final_evaluation(tmp_path):
+    c = offline.RecipeConfig(preset="cpu", eval_sets="libero_object:all:10", steps=300, keep_every=100, curve_trials=2)
+
+    def results(path, successes):  # successes[t][i]: task t, init state i
+        lines = [{"type": "header", "protocol": {"suite": "libero_object"}}]
+        lines += [{"type": "episode", "task_id": t, "trial": i, "variant": "free", "error": None, "success": ok}
+                  for t, row in enumerate(successes) for i, ok in enumerate(row)]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+
+    for step in (100, 200, 300):  # the step-300 snapshot is the final policy: evaluated by `eval`, not `curve`
+        (tmp_path / "moe" / "snapshots" / f"step_{step:06d}").mkdir(parents=True)
+    jobs = list(offline.curve_jobs(c, tmp_path))
+    assert [(j[0], j[3], j[4].name) for j in jobs] == [("moe", 2, "curve_moe_step_000100_libero_object.jsonl"),
+                                                       ("moe", 2, "curve_moe_step_000200_libero_object.jsonl")]
+    results(jobs[0][4], [[False, False]] * 2)
+    results(jobs[1][4], [[True, False], [False, False]])
+    results(tmp_path / "eval" / "moe_libero_object.jsonl", [[True, True] + [False] * 8, [True] * 10])  # 4/4 on states 0, 1
+    curve = publish.learning_curve(c, tmp_path)["moe"]
+    assert [(p["step"], p["k"], p["n"]) for p in curve] == [(100, 0, 4), (200, 1, 4), (300, 4, 4)]
+    assert curve[1]["wilson95"] == publish.wilson(1, 4)

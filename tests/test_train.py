@@ -51,7 +51,7 @@ def test_loss_goes_down_on_a_fixed_batch(tmp_path, datasets, layout):
 def test_resume_matches_an_uninterrupted_run(tmp_path, datasets):
     # with gradient accumulation: the resumed data stream starts at micro-batch step * grad_accum
     common = [f"--dataset={datasets['v3.0']}", "--num-experts=4", "--top-k=2", "--steps=6", "--lr=1e-3",
-              "--warmup-steps=2", "--save-every=1000", "--grad-accum=2"]
+              "--warmup-steps=2", "--save-every=3", "--keep-every=3", "--grad-accum=2"]
     train(tmp_path / "straight", *common)
     train(tmp_path / "split", *common, "--stop-at=3")
     assert records(tmp_path / "split")[-1]["step"] == 2
@@ -64,6 +64,13 @@ def test_resume_matches_an_uninterrupted_run(tmp_path, datasets):
     wb = load_file(tmp_path / "split" / "ckpt" / "model.safetensors")
     assert wa.keys() == wb.keys()
     assert max((wa[k] - wb[k]).abs().max().item() for k in wa) < 1e-6
+    # --keep-every: the policies of steps 3 and 6 kept for learning curves, the same in both runs
+    for run in ("straight", "split"):
+        assert sorted(p.name for p in (tmp_path / run / "snapshots").iterdir()) == ["step_000003", "step_000006"]
+    s3a, s3b = (load_file(tmp_path / r / "snapshots" / "step_000003" / "model.safetensors") for r in ("straight", "split"))
+    assert all(s3a[k].equal(s3b[k]) for k in s3a) and not all(s3a[k].equal(wa[k]) for k in wa)
+    s6 = load_file(tmp_path / "straight" / "snapshots" / "step_000006" / "model.safetensors")
+    assert all(s6[k].equal(wa[k]) for k in wa)
 
 
 def test_accumulating_two_copies_of_a_batch_gives_its_gradient(tmp_path, datasets):
