@@ -63,7 +63,7 @@ PRESETS = {
     # the CPU recipe: 10 libero_object tasks x 15 demos for competence, the five libero_10 tasks the expert
     # solves every time (two objects, or stove + pot, drawer + close) for alignment; 10 init states per task
     "cpu": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:8", eval_sets="libero_object:all:10",
-                steps=10000, batch_size=16, keep_every=2500, workers=2, threads=1),
+                steps=12000, batch_size=16, keep_every=4000, workers=2, threads=1),
     # one GPU: more demos and steps, and libero_10 evaluated too (simulation stays on the CPU)
     "gpu": dict(demo_sets="libero_object:all:30;libero_10:0,2,3,6,7:20",
                 eval_sets="libero_object:all:20;libero_10:0,2,3,6,7:10", steps=20000, batch_size=32,
@@ -168,16 +168,19 @@ def eval_jobs(c, out):
 
 
 def curve_jobs(c, out):
-    """The kept policies before the last step, each on the first eval set's tasks, init states 0..curve_trials-1."""
+    """The kept policies before the last step, each on the first eval set's tasks, init states 0..curve_trials-1;
+    then the final policies on those episodes in bf16 autocast (paired with their fp32 results: bf16's effect)."""
     suite, tasks, _ = parse_sets(c.eval_sets)[0]
     for name in ("moe", "dense"):
         for snap in sorted((out / name / "snapshots").glob("step_*")):
             if int(snap.name[5:]) < c.steps:
-                yield name, suite, tasks, c.curve_trials, out / "eval" / f"curve_{name}_{snap.name}_{suite}.jsonl", snap
+                yield name, suite, tasks, c.curve_trials, out / "eval" / f"curve_{name}_{snap.name}_{suite}.jsonl", snap, []
+    for name in ("moe", "dense"):
+        yield name, suite, tasks, c.curve_trials, out / "eval" / f"bf16_{name}_{suite}.jsonl", out / name / "ckpt", ["--dtype=bf16"]
 
 
 def stage_eval(c, out, log):
-    evaluate(c, out, [(*job, out / job[0] / "ckpt") for job in eval_jobs(c, out)])
+    evaluate(c, out, [(*job, out / job[0] / "ckpt", []) for job in eval_jobs(c, out)])
 
 
 def stage_curve(c, out, log):
@@ -189,7 +192,7 @@ def evaluate(c, out, jobs):
     from analyze import read_results
 
     procs, failed = [], 0
-    for name, suite, tasks, trials, res, policy in jobs:
+    for name, suite, tasks, trials, res, policy, extra in jobs:
         if res.exists():
             done = {(e["task_id"], e["trial"]) for e in read_results(str(res))[1] if e["error"] is None}
             if len(done) >= len(cli.parse_ids(tasks, le.get_suite(suite).get_num_tasks())) * trials:
@@ -197,7 +200,7 @@ def evaluate(c, out, jobs):
         cmd = [PY, "eval_libero.py", f"--policy={policy}", f"--suite={suite}", f"--tasks={tasks}",
                f"--trials={trials}", f"--n-action-steps={c.n_action_steps}", f"--workers={max(1, c.workers // 2)}",
                f"--device={c.device}", f"--out-dir={out / 'eval'}", f"--name={res.stem}", "--video=none"]
-        cmd += ["--resume"] if res.exists() else []
+        cmd += extra + (["--resume"] if res.exists() else [])
         cmd += [f"--max-steps={c.eval_max_steps}"] if c.eval_max_steps else []
         print("$ " + " ".join(cmd), flush=True)  # MoE and dense of a set side by side
         procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=open(out / f"eval_{res.stem}.log", "a"), stderr=subprocess.STDOUT))

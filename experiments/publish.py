@@ -81,7 +81,8 @@ def learning_curve(c, out):
 
     suite = offline.parse_sets(c.eval_sets)[0][0]
     curve = {}
-    points = [(name, int(path.stem.split("_step_")[1][:6]), path) for name, *_, path, _ in offline.curve_jobs(c, out)]
+    points = [(name, int(path.stem.split("_step_")[1][:6]), path) for name, *_, path, _, extra in offline.curve_jobs(c, out)
+              if not extra]
     points += [(name, c.steps, path) for name, s, _, _, path in offline.eval_jobs(c, out) if s == suite]
     for name, step, path in points:
         if not path.exists():
@@ -91,6 +92,27 @@ def learning_curve(c, out):
         curve.setdefault(name, []).append({"step": step, "k": int(sum(ok)), "n": len(ok), "rate": float(np.mean(ok)) if ok else 0.0,
                                            "wilson95": wilson(sum(ok), len(ok))})
     return {n: sorted(v, key=lambda p: p["step"]) for n, v in curve.items()}
+
+
+def bf16_effect(c, out):
+    """{run: {fp32, bf16: {k, n, rate, wilson95}, same_outcome}}: the final policy in bf16 autocast against its own
+    fp32 evaluation, on the same episodes (init states 0..curve_trials-1 of the first eval set; same noise seeds)."""
+    from analyze import read_results
+
+    import offline
+
+    suite, effect = offline.parse_sets(c.eval_sets)[0][0], {}
+    for name in ("moe", "dense"):
+        paths = [out / "eval" / f"{name}_{suite}.jsonl", out / "eval" / f"bf16_{name}_{suite}.jsonl"]
+        if not all(p.exists() for p in paths):
+            continue
+        fp32, bf16 = ({(e["task_id"], e["trial"]): bool(e["success"]) for e in read_results(str(p))[1]
+                       if e["error"] is None and e["variant"] == "free" and e["trial"] < c.curve_trials} for p in paths)
+        keys = sorted(set(fp32) & set(bf16))
+        cell = lambda d: {"k": sum(d[x] for x in keys), "n": len(keys), "rate": float(np.mean([d[x] for x in keys])) if keys else 0.0,
+                          "wilson95": wilson(sum(d[x] for x in keys), len(keys))}
+        effect[name] = {"fp32": cell(fp32), "bf16": cell(bf16), "same_outcome": int(sum(fp32[x] == bf16[x] for x in keys))}
+    return effect
 
 
 def plot_learning_curve(curve, png, title):
@@ -259,7 +281,7 @@ def publish(c, out, argv, timing):
            "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
            "stage_wall_seconds": timing, "dataset": dataset,
            "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
-           "success": res, "learning_curve": curve, "alignment": align and {k: align[k] for k in ("split", "protocol", "skill_names", "num_experts", "summary", "usage_per_task") if k in align} | {
+           "success": res, "learning_curve": curve, "bf16_vs_fp32_success": bf16_effect(c, out), "alignment": align and {k: align[k] for k in ("split", "protocol", "skill_names", "num_experts", "summary", "usage_per_task") if k in align} | {
                "groups": {g: {k: v for k, v in r.items() if k != "scores"} | {
                    "margins_over_baselines": r["scores"].get("moe", {}).get("margin_over"),
                    "nulls": {n: {k: s[k] for k in ("null_circular_shift", "null_task_swap", "cmi_given_time")} for n, s in r["scores"].items()}}

@@ -64,11 +64,25 @@ def test_learning_curve_reads_kept_policies_and_the_final_evaluation(tmp_path):
     for step in (100, 200, 300):  # the step-300 snapshot is the final policy: evaluated by `eval`, not `curve`
         (tmp_path / "moe" / "snapshots" / f"step_{step:06d}").mkdir(parents=True)
     jobs = list(offline.curve_jobs(c, tmp_path))
-    assert [(j[0], j[3], j[4].name) for j in jobs] == [("moe", 2, "curve_moe_step_000100_libero_object.jsonl"),
-                                                       ("moe", 2, "curve_moe_step_000200_libero_object.jsonl")]
+    assert [(j[0], j[3], j[4].name, j[6]) for j in jobs] == [
+        ("moe", 2, "curve_moe_step_000100_libero_object.jsonl", []), ("moe", 2, "curve_moe_step_000200_libero_object.jsonl", []),
+        ("moe", 2, "bf16_moe_libero_object.jsonl", ["--dtype=bf16"]), ("dense", 2, "bf16_dense_libero_object.jsonl", ["--dtype=bf16"])]
     results(jobs[0][4], [[False, False]] * 2)
     results(jobs[1][4], [[True, False], [False, False]])
     results(tmp_path / "eval" / "moe_libero_object.jsonl", [[True, True] + [False] * 8, [True] * 10])  # 4/4 on states 0, 1
     curve = publish.learning_curve(c, tmp_path)["moe"]
     assert [(p["step"], p["k"], p["n"]) for p in curve] == [(100, 0, 4), (200, 1, 4), (300, 4, 4)]
     assert curve[1]["wilson95"] == publish.wilson(1, 4)
+
+
+def test_bf16_effect_pairs_the_same_episodes(tmp_path):
+    c = offline.RecipeConfig(preset="cpu", eval_sets="libero_object:all:10", curve_trials=2)
+    for name, rows in (("moe", [[True, False, True], [True, True, True]]), ("bf16_moe", [[True, True], [False, True]])):
+        lines = [{"type": "header", "protocol": {"suite": "libero_object"}}]
+        lines += [{"type": "episode", "task_id": t, "trial": i, "variant": "free", "error": None, "success": ok}
+                  for t, row in enumerate(rows) for i, ok in enumerate(row)]
+        (tmp_path / "eval").mkdir(exist_ok=True)
+        (tmp_path / "eval" / f"{name}_libero_object.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+    e = publish.bf16_effect(c, tmp_path)
+    assert list(e) == ["moe"]  # dense was not evaluated in bf16
+    assert (e["moe"]["fp32"]["k"], e["moe"]["bf16"]["k"], e["moe"]["fp32"]["n"], e["moe"]["same_outcome"]) == (3, 3, 4, 2)
