@@ -51,6 +51,7 @@ class RecipeConfig:
     workers: int = 2  # simulator processes for the demos; each of the two side-by-side evaluations gets half
     keep_every: int = 0  # training keeps the policy every N steps; eval evaluates each on curve_trials (learning curve)
     curve_trials: int = 2  # init states 0..curve_trials-1 per task for each kept policy (the final one: `eval_sets`)
+    curve_runs: str = "moe,dense"  # the runs whose kept policies (and final one in bf16) the curve stage evaluates
     eval_max_steps: int = 0  # policy steps per evaluation episode; 0 = the suite's budget (smoke runs lower it)
     device: str = "auto"
     stages: str = "demos,train,eval,curve,align,analyze,publish"
@@ -63,7 +64,7 @@ PRESETS = {
     # the CPU recipe: 10 libero_object tasks x 15 demos for competence, the five libero_10 tasks the expert
     # solves every time (two objects, or stove + pot, drawer + close) for alignment; 10 init states per task
     "cpu": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:8", eval_sets="libero_object:all:10",
-                steps=12000, batch_size=16, keep_every=4000, workers=2, threads=1),
+                steps=12000, batch_size=16, keep_every=4000, curve_runs="moe", workers=2, threads=1),
     # one GPU: more demos and steps, and libero_10 evaluated too (simulation stays on the CPU)
     "gpu": dict(demo_sets="libero_object:all:30;libero_10:0,2,3,6,7:20",
                 eval_sets="libero_object:all:20;libero_10:0,2,3,6,7:10", steps=20000, batch_size=32,
@@ -171,11 +172,12 @@ def curve_jobs(c, out):
     """The kept policies before the last step, each on the first eval set's tasks, init states 0..curve_trials-1;
     then the final policies on those episodes in bf16 autocast (paired with their fp32 results: bf16's effect)."""
     suite, tasks, _ = parse_sets(c.eval_sets)[0]
-    for name in ("moe", "dense"):
+    runs = c.curve_runs.split(",")
+    for name in runs:
         for snap in sorted((out / name / "snapshots").glob("step_*")):
             if int(snap.name[5:]) < c.steps:
                 yield name, suite, tasks, c.curve_trials, out / "eval" / f"curve_{name}_{snap.name}_{suite}.jsonl", snap, []
-    for name in ("moe", "dense"):
+    for name in runs:
         yield name, suite, tasks, c.curve_trials, out / "eval" / f"bf16_{name}_{suite}.jsonl", out / name / "ckpt", ["--dtype=bf16"]
 
 
