@@ -165,7 +165,7 @@ def check_config(cfg: TrainConfig):
              ("val_fraction", 0 <= cfg.val_fraction < 1, "in [0, 1): the share of episodes held out"),
              ("val_every", cfg.val_every >= 0, ">= 0 (0 = never)"), ("val_batches", cfg.val_batches >= 1, ">= 1"),
              ("log_every", cfg.log_every >= 1, ">= 1"), ("save_every", cfg.save_every >= 1, ">= 1"),
-             ("keep_every", cfg.keep_every >= 0 and cfg.keep_every % cfg.save_every == 0, "a multiple of --save-every, or 0"),
+             ("keep_every", cfg.keep_every >= 0 and cfg.keep_every % max(1, cfg.save_every) == 0, "a multiple of --save-every, or 0"),
              ("num_workers", cfg.num_workers >= 0 and not (cfg.cache_frames and cfg.num_workers), ">= 0, and 0 with "
               "--cache-frames (each worker would hold its own copy)"), ("stop_at", cfg.stop_at >= 0, ">= 0"),
              ("max_minutes", cfg.max_minutes >= 0, ">= 0"), ("threads", cfg.threads >= 0, ">= 0"),

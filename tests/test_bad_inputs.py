@@ -52,6 +52,8 @@ TRAIN_FLAGS = [
     ("--train=vlm", "--train='vlm' must be expert, lora or all"),
     ("--device=tpu", "must be auto, cpu, cuda, cuda:N or mps"),
     ("--lr=0", "--lr=0.0 must be > 0"),
+    ("--num-workers=2", "--num-workers=2 must be >= 0, and 0 with --cache-frames"),  # tiny presets cache frames
+    ("--keep-every=150", "--keep-every=150 must be a multiple of --save-every, or 0"),  # tiny save_every: 100
 ]
 if not torch.cuda.is_available():  # with a GPU, --device=cuda is valid (and becomes cuda:0)
     TRAIN_FLAGS.append(("--device=cuda", "torch sees no CUDA GPU here"))
