@@ -281,15 +281,15 @@ def report(cfg, keys, staging, wall_run):
     return summary
 
 
-def assemble(cfg, keys, staging, summary):
-    """Write the dataset from the staged successes: up to cfg.episodes per task, in task order."""
+def assemble(cfg, keys, staging, summary, per_task=None):
+    """Write the dataset from the staged successes: up to cfg.episodes (or per_task[key]) per task, in task order."""
     from dataset_writer import write_dataset
     from scripted_expert import SKILLS
 
     files = []
     for suite, task_id in keys:
         ok = sorted(Path(staging).glob(f"{suite}_task{task_id:02d}_seed*.npz"))
-        files += [f for f in ok if not f.name.endswith(".tmp.npz")][: cfg.episodes]
+        files += [f for f in ok if not f.name.endswith(".tmp.npz")][: (per_task or {}).get((suite, task_id), cfg.episodes)]
     if not files:
         raise SystemExit(f"no successful episodes staged in {staging}; nothing to assemble")
 

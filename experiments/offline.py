@@ -63,7 +63,7 @@ PRESETS = {
     "mini": {},
     # the CPU recipe: 10 libero_object tasks x 15 demos for competence, the five libero_10 tasks the expert
     # solves every time (two objects, or stove + pot, drawer + close) for alignment; 10 init states per task
-    "cpu": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:8", eval_sets="libero_object:all:10",
+    "cpu": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
                 steps=12000, batch_size=16, keep_every=4000, curve_runs="moe", workers=2, threads=1),
     # one GPU: more demos and steps, and libero_10 evaluated too (simulation stays on the CPU)
     "gpu": dict(demo_sets="libero_object:all:30;libero_10:0,2,3,6,7:20",
@@ -116,19 +116,20 @@ def stage_demos(c, out, log):
                           workers=c.workers, seed=c.seed)
     staging = str(path) + "_staging"
     os.makedirs(staging, exist_ok=True)
-    keys, t0 = [], time.time()
+    keys, per_task, t0 = [], {}, time.time()
     for suite, tasks, n in sets:
         ks = [(suite, t) for t in cli.parse_ids(tasks, le.get_suite(suite).get_num_tasks())]
         keys += ks
+        per_task.update({k: n for k in ks})  # a set's count, also where more are staged (an earlier, larger run)
         demos.generate(demos.DemoConfig(**{**asdict(dc), "episodes": n}), {k: range(n * dc.max_attempts) for k in ks}, staging)
     summary = demos.report(dc, keys, staging, time.time() - t0)
-    picked = []  # what assemble writes: the first dc.episodes staged successes of each task
+    picked = []  # what assemble writes: the first per_task staged successes of each task
     for suite, t in keys:
         ok = sorted(f.stem for f in Path(staging).glob(f"{suite}_task{t:02d}_seed*.npz") if not f.name.endswith(".tmp.npz"))
-        picked += ok[:dc.episodes]
+        picked += ok[:per_task[(suite, t)]]
     info = path / "meta" / "info.json"
     if not info.exists() or json.loads(info.read_text()).get("episode_sources") != picked:
-        demos.assemble(dc, keys, staging, summary)
+        demos.assemble(dc, keys, staging, summary, per_task)
     return summary
 
 

@@ -63,3 +63,26 @@ def test_one_demo_is_recorded_and_read_back_with_skills(tmp_path):
     demos.main(argv)
     assert sorted(p.name for p in (tmp_path / "demos_staging").iterdir()) == staged
     assert len(LeRobotDataset(out).episode_ids) == 1
+
+
+def test_assemble_takes_each_tasks_own_count_of_staged_episodes(tmp_path):
+    """offline.py's sets give each task its own count; a task with more staged (an earlier, larger run)
+    contributes only its count, the first ones by seed."""
+    staging = tmp_path / "staging"
+    staging.mkdir()
+    rng = np.random.default_rng(0)
+    for suite, task, n in (("libero_object", 0, 3), ("libero_10", 0, 2)):
+        for seed in range(n):
+            T = 4
+            np.savez(staging / f"{demos.stage_name(suite, task, seed)}.npz", task=f"{suite} {task}", info="{}",
+                     **{"observation.images.image": rng.integers(0, 255, (T, 8, 8, 3), dtype=np.uint8),
+                        "observation.images.image2": rng.integers(0, 255, (T, 8, 8, 3), dtype=np.uint8),
+                        "observation.state": rng.normal(size=(T, 8)), "action": rng.normal(size=(T, 7)),
+                        "skill": np.zeros(T, dtype=np.int64)})
+    cfg = demos.DemoConfig(out=str(tmp_path / "demos"), episodes=5)
+    keys = [("libero_object", 0), ("libero_10", 0)]
+    demos.assemble(cfg, keys, staging, {"tasks": []}, {keys[0]: 2, keys[1]: 1})
+    info = json.loads((tmp_path / "demos" / "meta" / "info.json").read_text())
+    assert info["episode_sources"] == [demos.stage_name("libero_object", 0, 0), demos.stage_name("libero_object", 0, 1),
+                                       demos.stage_name("libero_10", 0, 0)]
+    assert info["total_episodes"] == 3 and info["total_frames"] == 12
