@@ -1,4 +1,4 @@
-"""LeRobot datasets -> training samples (the v3.0 writer for our own demonstrations: dataset_writer.py).
+"""LeRobot datasets -> training samples, and their resumable batch order (the v3.0 writer: dataset_writer.py).
 
 Two on-disk layouts are read (both are what huggingface/lerobot writes; we share no code with it):
 
@@ -348,3 +348,29 @@ class ResizedFrames(torch.utils.data.Dataset):
         sample = self.ds[i]
         self.frames[i] = {k: self.resize(sample[k][None])[0] for k in self.ds.image_keys}  # (3, S, S) each
         return {**sample, **self.frames[i]}
+
+
+class BatchStream(torch.utils.data.Sampler):
+    """An endless stream of batches, epoch e shuffled by seed + e; starts at batch `start`.
+
+    Batch b holds stream positions [b*B, (b+1)*B): a pure function of (seed, b), so a resumed run
+    sees exactly the batches the uninterrupted run would have. Under DDP each rank takes its slice.
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int, start: int = 0, rank: int = 0, world: int = 1,
+                 fixed: bool = False):
+        self.n, self.B, self.seed, self.start, self.rank, self.world, self.fixed = n, batch_size, seed, start, rank, world, fixed
+
+    def indices(self, b: int) -> list:
+        b = 0 if self.fixed else b
+        pos = np.arange(b * self.B * self.world, (b + 1) * self.B * self.world)
+        epochs = {e: torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed + int(e))).numpy()
+                  for e in np.unique(pos // self.n)}
+        out = [int(epochs[p // self.n][p % self.n]) for p in pos]
+        return out[self.rank::self.world]
+
+    def __iter__(self):
+        b = self.start
+        while True:
+            yield self.indices(b)
+            b += 1

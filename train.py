@@ -36,7 +36,7 @@ import cli
 import flow_matching as fm
 from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny
 from checkpoint import load_weights, save_policy
-from data import DatasetError, LeRobotDataset, ResizedFrames, read_json, resolve_dataset
+from data import BatchStream, DatasetError, LeRobotDataset, ResizedFrames, read_json, resolve_dataset
 from policy import VLAPolicy, resize_with_pad
 from router import routing_stats
 
@@ -96,32 +96,6 @@ def get_lr(step: int, cfg: TrainConfig) -> float:
         return cfg.lr * (step + 1) / cfg.warmup_steps
     progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
     return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * progress))
-
-
-class BatchStream(torch.utils.data.Sampler):
-    """An endless stream of batches, epoch e shuffled by seed + e; starts at batch `start`.
-
-    Batch b holds stream positions [b*B, (b+1)*B): a pure function of (seed, b), so a resumed run
-    sees exactly the batches the uninterrupted run would have. Under DDP each rank takes its slice.
-    """
-
-    def __init__(self, n: int, batch_size: int, seed: int, start: int = 0, rank: int = 0, world: int = 1,
-                 fixed: bool = False):
-        self.n, self.B, self.seed, self.start, self.rank, self.world, self.fixed = n, batch_size, seed, start, rank, world, fixed
-
-    def indices(self, b: int) -> list:
-        b = 0 if self.fixed else b
-        pos = np.arange(b * self.B * self.world, (b + 1) * self.B * self.world)
-        epochs = {e: torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed + int(e))).numpy()
-                  for e in np.unique(pos // self.n)}
-        out = [int(epochs[p // self.n][p % self.n]) for p in pos]
-        return out[self.rank::self.world]
-
-    def __iter__(self):
-        b = self.start
-        while True:
-            yield self.indices(b)
-            b += 1
 
 
 def build(cfg: TrainConfig, feats: dict) -> VLAPolicy:
