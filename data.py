@@ -332,22 +332,28 @@ class LeRobotDataset(torch.utils.data.Dataset):
 class ResizedFrames(torch.utils.data.Dataset):
     """A dataset whose camera frames are decoded once and kept as `resize(img)`, the policy's own input
     resize (train.py passes policy.resize_with_pad at the policy's size, which is the identity on its
-    output: the samples the policy sees are exactly the same). Later epochs skip the PNG decode: ~40% of
-    a smolvla-tiny step on one CPU thread. Memory: 4 * 3 * S^2 bytes per frame and camera (S = 64:
-    48 KB), in this process: use it with num_workers=0."""
+    output: the samples the policy sees are exactly the same). Later epochs skip the PNG decode: ~half
+    of a smolvla-tiny step on one CPU thread. Memory: one tensor of 4 * 3 * S^2 bytes per frame and
+    camera (S = 64: 48 KB), allocated at the first sample (one block: 48 KB pieces between the freed
+    256x256 decode buffers would fragment the heap), in this process: use it with num_workers=0."""
 
     def __init__(self, ds: LeRobotDataset, resize):
-        self.ds, self.resize, self.frames = ds, resize, {}
+        self.ds, self.resize, self.frames = ds, resize, None
+        self.have = torch.zeros(len(ds), dtype=torch.bool)  # (N,) frames already held
 
     def __len__(self) -> int:
         return len(self.ds)
 
     def __getitem__(self, i: int) -> dict:
-        if i in self.frames:
-            return {**self.ds.sample(i, ()), **self.frames[i]}
+        keys = self.ds.image_keys
+        if self.have[i]:
+            return {**self.ds.sample(i, ()), **dict(zip(keys, self.frames[i]))}
         sample = self.ds[i]
-        self.frames[i] = {k: self.resize(sample[k][None])[0] for k in self.ds.image_keys}  # (3, S, S) each
-        return {**sample, **self.frames[i]}
+        images = torch.stack([self.resize(sample[k][None])[0] for k in keys])  # (cameras, 3, S, S)
+        if self.frames is None:
+            self.frames = torch.empty(len(self), *images.shape)  # (N, cameras, 3, S, S)
+        self.frames[i], self.have[i] = images, True
+        return {**sample, **dict(zip(keys, self.frames[i]))}
 
 
 class BatchStream(torch.utils.data.Sampler):
