@@ -197,6 +197,9 @@ class LeRobotDataset(torch.utils.data.Dataset):
                          for f, t in (("bytes", pa.binary()), ("path", pa.string()))] for k in pngs}
         self._videos = {k: self._video_index(k) for k in self.image_keys if features[k]["dtype"] == "video"}
         self._containers, self._pid = {}, None  # open MP4 files, per worker process
+        # Arrow's allocator keeps the decompression buffers it freed: 7.1 -> 4.2 GB RSS once handed back
+        # (the offline recipe's 23.5k-frame dataset, 3.5 GB of PNGs)
+        pa.default_memory_pool().release_unused()
 
         # Episode bounds per frame: the action chunk of frame t stops at its episode's last frame.
         ep = self.columns["episode_index"].astype(np.int64)  # (N,)

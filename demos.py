@@ -31,9 +31,11 @@ Speed: physics ~0.013-0.03 s/step, rendering both cameras 0.12-0.15 s per frame 
 (Mesa EGL; the same at 256, 128 and 64 pixels: the cost is per frame, so a lower --image-size saves no
 time). The expert runs with the cameras off; only an episode the env's own success check accepts is
 rendered, by restoring each recorded simulator state (`regenerate_obs_from_state`), so failures cost
-physics only. Measured per demo (2 workers, this 2-core machine): libero_object (~125 steps) 34 CPU-s
-(3.5 demos/min if both cores are free), libero_spatial 56 CPU-s (2.1/min), libero_10 T0 (two objects,
-~230 steps) 48 CPU-s; with other jobs on the cores (load ~5) 1.5-1.6 demos/min were seen.
+physics only. Measured per demo on this 2-core machine (2 workers, one llvmpipe thread each, uncompressed
+staging, the cores otherwise free; the offline recipe's cpu run): libero_object 39-56 s of a worker
+(~125 steps; 2.9 demos/min), libero_10 T0/T7 (two objects, ~235 steps) 62-77 s, T2/T3/T6 (~290 steps)
+68-115 s (1.2 demos/min for the five). A py-spy profile of a libero_object worker: rendering the accepted
+episode ~45%, env resets (robosuite rebuilds the sim and its EGL context) ~18%, physics ~17%.
 Disk: ~11 MB per episode in the dataset (PNG), ~50 MB per staged .npz (uncompressed) (delete <out>_staging once the
 dataset is final, if space is short).
 Expert success per task (10 fresh placements each, --render=false): libero_object 10/10 tasks at 100%;
