@@ -126,8 +126,15 @@ def plot_learning_curve(curve, png, title):
         s, r = np.array([p["step"] for p in pts]), np.array([p["rate"] for p in pts])
         lo, hi = np.array([p["wilson95"] for p in pts]).T
         ax.errorbar(s, r, yerr=[r - lo, hi - r], fmt="o-", capsize=3, label=f"{name} (n = {pts[-1]['n']} per point)")
-    ax.set_ylim(0, 1)
     ax.set_xlabel("optimiser step")
+    save_success_axes(fig, ax, png, title)
+
+
+def save_success_axes(fig, ax, png, title):
+    """The success figures' common finish: a 0-1 axis with Wilson intervals, title, legend, PNG."""
+    import matplotlib.pyplot as plt
+
+    ax.set_ylim(0, 1)
     ax.set_ylabel("success (Wilson 95%)")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
@@ -152,13 +159,7 @@ def plot(results, train_runs, out_png_success, out_png_curves, title):
             lo, hi = np.array([c["wilson95"] for c in cells]).T
             ax.bar(x, rate, 0.4, label=f"{name} ({suite})", yerr=[rate - lo, hi - rate], capsize=3)
             ax.set_xticks(np.arange(len(tasks)), [f"T{t}" if t != "all" else "all" for t in tasks])
-    ax.set_ylim(0, 1)
-    ax.set_ylabel("success (Wilson 95%)")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out_png_success, dpi=120)
-    plt.close(fig)
+    save_success_axes(fig, ax, out_png_success, title)
     fig, ax = plt.subplots(figsize=(6, 3))
     for name, r in train_runs.items():
         if r["train"]:
