@@ -82,7 +82,8 @@ class TrainConfig(ModelOptions):
     threads: int = 0  # CPU torch threads; 0 = torch's default (all cores)
 
 
-RESUME_OVERRIDES = ("stop_at", "max_minutes", "num_workers", "cache_frames", "device", "log_every", "val_every", "save_every")
+RESUME_OVERRIDES = ("stop_at", "max_minutes", "num_workers", "cache_frames", "device", "log_every", "val_every",
+                    "save_every")
 # training defaults for the CPU-sized presets (backbone.is_tiny: random init, no hub); others keep the above
 TINY_DEFAULTS = {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-4, "num_workers": 0, "cache_frames": True,
                  "threads": 1, "log_every": 5, "val_every": 50, "save_every": 100}
@@ -193,7 +194,8 @@ def main(argv):
         ckpt, state = find_checkpoint(run)
         given = cli.parse_overrides(TrainConfig, argv)[0]
         allowed = {k: v for k, v in given.items() if k in RESUME_OVERRIDES}
-        changed = [k for k, v in given.items() if k not in allowed and k != "resume" and state["config"][k] != v]
+        saved = {**asdict(TrainConfig()), **state["config"]}  # a run saved before a field existed: its default
+        changed = [k for k, v in given.items() if k not in allowed and k != "resume" and saved[k] != v]
         if changed:
             raise SystemExit(f"--resume uses the run's saved config, but {changed} differ from it; only "
                              f"{RESUME_OVERRIDES} may change")
