@@ -49,7 +49,7 @@ class RecipeConfig:
     n_action_steps: int = 10  # chunk actions executed before replanning (eval and alignment alike)
     threads: int = 1  # torch threads per training process (the two trainings run side by side)
     workers: int = 2  # simulator processes for the demos; each of the two side-by-side evaluations gets half
-    keep_every: int = 0  # training keeps the policy every N steps; eval evaluates each on curve_trials (learning curve)
+    keep_every: int = 0  # training keeps the policy every N steps; the curve stage evaluates each (learning curve)
     curve_trials: int = 2  # init states 0..curve_trials-1 per task for each kept policy (the final one: `eval_sets`)
     curve_runs: str = "moe,dense"  # the runs whose kept policies (and final one in bf16) the curve stage evaluates
     eval_max_steps: int = 0  # policy steps per evaluation episode; 0 = the suite's budget (smoke runs lower it)
