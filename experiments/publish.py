@@ -28,6 +28,12 @@ def wilson(k, n, z=1.96):
     return [max(0.0, centre - half), min(1.0, centre + half)]
 
 
+def cell(outcomes):
+    """Success outcomes (bools) -> {k, n, rate, wilson95}."""
+    v = [bool(x) for x in outcomes]
+    return {"k": int(sum(v)), "n": len(v), "rate": float(np.mean(v)) if v else 0.0, "wilson95": wilson(sum(v), len(v))}
+
+
 def git_commit():
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
@@ -48,7 +54,6 @@ def success(results_files):
         for e in episodes:
             if e["error"] is None and e["variant"] == "free":
                 per.setdefault(e["task_id"], []).append(bool(e["success"]))
-        cell = lambda v: {"k": int(sum(v)), "n": len(v), "rate": float(np.mean(v)) if v else 0.0, "wilson95": wilson(sum(v), len(v))}
         suite = header["protocol"]["suite"]
         out.setdefault(name, {})[suite] = {"tasks": {str(t): cell(v) for t, v in sorted(per.items())},
                                            "pooled": cell(sum(per.values(), [])),  # tasks/trials: the first invocation's
@@ -72,11 +77,17 @@ def training(out):
     return runs
 
 
+def first_trials(path, trials):
+    """{(task, trial): success} of a results file's free, error-free episodes on init states 0..trials-1."""
+    from analyze import read_results
+
+    return {(e["task_id"], e["trial"]): bool(e["success"]) for e in read_results(str(path))[1]
+            if e["error"] is None and e["variant"] == "free" and e["trial"] < trials}
+
+
 def learning_curve(c, out):
     """{run: [{step, k, n, rate, wilson95}]}: success on init states 0..curve_trials-1 of the first eval set, for
     each kept policy and (the last point) the final one, whose full evaluation holds those same episodes."""
-    from analyze import read_results
-
     import offline
 
     suite = offline.parse_sets(c.eval_sets)[0][0]
@@ -87,18 +98,13 @@ def learning_curve(c, out):
     for name, step, path in points:
         if not path.exists():
             continue
-        ok = [bool(e["success"]) for e in read_results(str(path))[1]
-              if e["error"] is None and e["variant"] == "free" and e["trial"] < c.curve_trials]
-        curve.setdefault(name, []).append({"step": step, "k": int(sum(ok)), "n": len(ok), "rate": float(np.mean(ok)) if ok else 0.0,
-                                           "wilson95": wilson(sum(ok), len(ok))})
+        curve.setdefault(name, []).append({"step": step, **cell(first_trials(path, c.curve_trials).values())})
     return {n: sorted(v, key=lambda p: p["step"]) for n, v in curve.items()}
 
 
 def bf16_effect(c, out):
     """{run: {fp32, bf16: {k, n, rate, wilson95}, same_outcome}}: the final policy in bf16 autocast against its own
     fp32 evaluation, on the same episodes (init states 0..curve_trials-1 of the first eval set; same noise seeds)."""
-    from analyze import read_results
-
     import offline
 
     suite, effect = offline.parse_sets(c.eval_sets)[0][0], {}
@@ -106,12 +112,10 @@ def bf16_effect(c, out):
         paths = [out / "eval" / f"{name}_{suite}.jsonl", out / "eval" / f"bf16_{name}_{suite}.jsonl"]
         if not all(p.exists() for p in paths):
             continue
-        fp32, bf16 = ({(e["task_id"], e["trial"]): bool(e["success"]) for e in read_results(str(p))[1]
-                       if e["error"] is None and e["variant"] == "free" and e["trial"] < c.curve_trials} for p in paths)
+        fp32, bf16 = (first_trials(p, c.curve_trials) for p in paths)
         keys = sorted(set(fp32) & set(bf16))
-        cell = lambda d: {"k": sum(d[x] for x in keys), "n": len(keys), "rate": float(np.mean([d[x] for x in keys])) if keys else 0.0,
-                          "wilson95": wilson(sum(d[x] for x in keys), len(keys))}
-        effect[name] = {"fp32": cell(fp32), "bf16": cell(bf16), "same_outcome": int(sum(fp32[x] == bf16[x] for x in keys))}
+        effect[name] = {"fp32": cell(fp32[x] for x in keys), "bf16": cell(bf16[x] for x in keys),
+                        "same_outcome": int(sum(fp32[x] == bf16[x] for x in keys))}
     return effect
 
 
