@@ -82,11 +82,13 @@ class VLAPolicy(nn.Module):
         """A randomly initialised policy of a preset. Only the tiny ones need nothing from the hub."""
         if name not in PRESETS:
             raise ValueError(f"unknown backbone preset {name!r}; choose from {sorted(PRESETS)}")
-        cfg = VLAConfig(backbone=name, **{**PRESETS[name], **overrides})
+        preset = dict(PRESETS[name])
+        tiny_vlm = preset.pop("tiny_vlm", {})  # the family's tiny_vlm_config arguments
+        cfg = VLAConfig(backbone=name, **{**preset, **overrides})
         bb = backbone_class(name)
         if is_tiny(name):
             tokenizer = getattr(bb, "tiny_tokenizer", byte_tokenizer)()  # pi0's prepends <bos>
-            cfg.vlm_config = cfg.vlm_config or bb.tiny_vlm_config(len(tokenizer))
+            cfg.vlm_config = cfg.vlm_config or bb.tiny_vlm_config(len(tokenizer), **tiny_vlm)
         elif hasattr(bb, "published_vlm_config"):  # pi0: fixed sizes; the hub folder gives the tokenizer only
             from checkpoint import load_tokenizer
             tokenizer = load_tokenizer(cfg.vlm_model_name)

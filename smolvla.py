@@ -39,15 +39,16 @@ from backbone import Prefix, VLAConfig
 from layers import ExpertLayer, prefix_pass, time_embedding
 
 
-def tiny_vlm_config(vocab_size: int) -> dict:
-    """A CPU-sized SmolVLM with the real one's structure (scale factor 4, GQA, head_dim 16)."""
+def tiny_vlm_config(vocab_size: int, scale_factor: int = 4) -> dict:
+    """A CPU-sized SmolVLM with the real one's structure (GQA, head_dim 16). Tokens per image:
+    (64 / 8)^2 patches / scale_factor^2: 4 at the real model's scale factor 4, 16 at 2."""
     return SmolVLMConfig(
         vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-                           image_size=64, patch_size=8),  # 8x8 patches -> pixel shuffle x4 -> 4 tokens
+                           image_size=64, patch_size=8),  # 8x8 patches -> pixel shuffle -> 64 / scale_factor^2
         text_config=dict(model_type="llama", hidden_size=64, intermediate_size=128, num_hidden_layers=2,
                          num_attention_heads=4, num_key_value_heads=2, head_dim=16, vocab_size=vocab_size,
                          rms_norm_eps=1e-5),
-        scale_factor=4,
+        scale_factor=scale_factor,
     ).to_dict()
 
 

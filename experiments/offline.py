@@ -39,6 +39,8 @@ class RecipeConfig:
     out: str = ""  # run folder; default runs/offline-<preset>
     demo_sets: str = "libero_10:0,7:6;libero_object:0,1:4"  # suite:tasks:demos per task; ';' between sets
     eval_sets: str = "libero_object:0,1:10"  # suite:tasks:trials (fixed init states 0..trials-1)
+    backbone: str = "smolvla-tiny"  # train.py --backbone: the random-init CPU-sized policy
+    train: str = "all"  # train.py --train: all (the random-init VLM learns too) | expert (VLM frozen)
     num_experts: int = 4  # E of the MoE run (the dense run: 0); top-1
     steps: int = 4000  # optimiser steps, both runs
     batch_size: int = 8
@@ -60,11 +62,16 @@ class RecipeConfig:
 
 PRESETS = {
     # what ran on the shared 2-core machine (5 jobs on it): a scale check, not the target
-    "mini": {},
-    # the CPU recipe: 10 libero_object tasks x 15 demos for competence, the five libero_10 tasks the expert
-    # solves every time (two objects, or stove + pot, drawer + close) for alignment; 10 init states per task
+    "mini": dict(train="expert"),
+    # the CPU recipe: 10 libero_object tasks x 12 demos for competence, the five libero_10 tasks the expert
+    # solves every time (two objects, or stove + pot, drawer + close) for alignment; 10 init states per task;
+    # the whole policy trained (its VLM is random-init: frozen, it would only pass on random features)
     "cpu": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
-                steps=12000, batch_size=16, keep_every=4000, curve_runs="moe", workers=2, threads=1),
+                steps=10000, batch_size=16, keep_every=5000, curve_runs="moe", workers=2, threads=1),
+    # its first run (2026-12-17, docs/offline_cpu-frozen_*): the random VLM frozen, 12000 steps
+    "cpu-frozen": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
+                       train="expert", steps=12000, batch_size=16, keep_every=4000, curve_runs="moe", workers=2,
+                       threads=1),
     # one GPU: more demos and steps, and libero_10 evaluated too (simulation stays on the CPU)
     "gpu": dict(demo_sets="libero_object:all:30;libero_10:0,2,3,6,7:20",
                 eval_sets="libero_object:all:20;libero_10:0,2,3,6,7:10", steps=20000, batch_size=32,
@@ -142,7 +149,8 @@ def train_cmd(c, out, name, num_experts):
         if torch.load(state, weights_only=False)["step"] >= c.steps:
             return None  # finished
         return [PY, "train.py", f"--resume={run_dir}"]
-    return [PY, "train.py", "--backbone=smolvla-tiny", f"--dataset={out / 'demos'}", f"--num-experts={num_experts}",
+    return [PY, "train.py", f"--backbone={c.backbone}", f"--train={c.train}", f"--dataset={out / 'demos'}",
+            f"--num-experts={num_experts}",
             "--top-k=1", f"--steps={c.steps}", f"--batch-size={c.batch_size}", f"--lr={c.lr}",
             f"--warmup-steps={c.warmup_steps}", f"--val-fraction={c.val_fraction}", "--val-every=250",
             "--save-every=250", f"--keep-every={c.keep_every}", "--log-every=50", f"--seed={c.seed}", f"--threads={c.threads}",

@@ -168,6 +168,25 @@ def test_save_load_round_trip(tmp_path, batch):
     torch.testing.assert_close(loaded.sample_actions(batch, noise=noise)[0], want, atol=0, rtol=0)
 
 
+def test_tiny16_preset_gives_16_tokens_per_camera_and_round_trips(tmp_path, batch):
+    """smolvla-tiny16 (the offline recipe's): pixel shuffle x2 -> (64/8)^2 / 2^2 = 16 tokens per camera,
+    against smolvla-tiny's 4; its config (scale factor included) survives save/load bit for bit."""
+    lengths = {}
+    for name in ("smolvla-tiny", "smolvla-tiny16"):
+        policy = VLAPolicy.from_preset(name, num_experts=4)
+        inputs = policy.prepare(batch)
+        prefix = policy.backbone.embed_prefix(inputs["images"], inputs["lang_tokens"], inputs["lang_mask"],
+                                              inputs["state"])
+        lengths[name] = prefix.tokens.shape[1]
+    assert lengths["smolvla-tiny16"] - lengths["smolvla-tiny"] == 2 * (16 - 4)  # two cameras
+    noise, _ = fixed_noise_time()
+    want, _ = policy.sample_actions(batch, noise=noise)
+    policy.save_pretrained(tmp_path / "p")
+    loaded = VLAPolicy.from_pretrained(str(tmp_path / "p"))
+    assert loaded.config.vlm_config["scale_factor"] == 2
+    torch.testing.assert_close(loaded.sample_actions(batch, noise=noise)[0], want, atol=0, rtol=0)
+
+
 def test_stats_survive_a_trainable_only_save(tmp_path, batch):
     """Fine-tuning sets the dataset's stats on a base checkpoint with other stats: the small checkpoint
     must carry the new ones, not fall back to the base's."""

@@ -86,3 +86,10 @@ def test_bf16_effect_pairs_the_same_episodes(tmp_path):
     e = publish.bf16_effect(c, tmp_path)
     assert list(e) == ["moe"]  # dense was not evaluated in bf16
     assert (e["moe"]["fp32"]["k"], e["moe"]["bf16"]["k"], e["moe"]["fp32"]["n"], e["moe"]["same_outcome"]) == (3, 3, 4, 2)
+
+
+def test_train_command_carries_the_recipes_backbone_and_what_is_trained(tmp_path):
+    for preset, train in (("cpu", "all"), ("cpu-frozen", "expert"), ("mini", "expert")):
+        c = offline.RecipeConfig(**{**offline.PRESETS[preset], "preset": preset})
+        cmd = offline.train_cmd(c, tmp_path, "dense", 0)
+        assert f"--train={train}" in cmd and "--backbone=smolvla-tiny" in cmd and "--num-experts=0" in cmd
