@@ -1,6 +1,7 @@
 """Do the experts specialise by skill? Router choices vs the scripted expert's ground-truth skill labels.
 
-On the held-out demonstrations of the training run (its run/split.json; another dataset is refused),
+On the held-out demonstrations of the training run (its run/split.json; another dataset is refused), or
+on every episode of a test set recorded apart from training (--episodes=test: one sharing an episode with it is refused),
 teacher-forced: every n_action_steps frames of an episode (where closed-loop inference replans) the
 policy encodes the dataset frame and its router picks an expert. A chunk's skill is the majority skill
 over the frames it executes, [t, t + n_action_steps); the share of chunks whose frames cross a skill
@@ -133,7 +134,8 @@ class AlignConfig:
     dataset: str = "runs/demos"  # a demos.py dataset (needs the "skill" column and info.json skill_names)
     val_fraction: float = 0.0  # presets only: held-out share (1 = every episode); a checkpoint uses its run's split
     split_seed: int = 0  # presets only: the seed that picks the held-out episodes
-    episodes: str = "val"  # val: the held-out episodes (the result); train: the training episodes (in-sample, a diagnostic)
+    episodes: str = "val"  # val: held out (the result); train: in-sample (a diagnostic); test: every episode of a
+    # --dataset recorded apart from training (demos.py --seed=<other>; refused if it shares an episode with it)
     n_action_steps: int = 10  # one routing decision per this many frames (eval_libero's replanning period)
     batch_size: int = 16  # frames per forward pass
     max_chunks: int = 0  # score at most this many chunks (0 = all): quick looks
@@ -210,6 +212,8 @@ def held_out_episodes(cfg, ds):
         raise SystemExit(f"{path} not found: alignment reads the held-out episodes from the training run's saved "
                          "split (train.py writes run/split.json); retrain with this train.py")
     split = json.load(open(path))
+    if cfg.episodes == "test":
+        return ds.episode_ids, {"source": cfg.dataset, "episodes": "test", **disjoint_from_training(split, ds)}
     if split["fingerprint"] != ds.fingerprint():
         raise SystemExit(f"{cfg.dataset} is not the dataset {cfg.policy} was trained on ({split['dataset']}: "
                          f"{split['episodes']} episodes, fingerprint {split['fingerprint']}); its held-out "
@@ -220,9 +224,28 @@ def held_out_episodes(cfg, ds):
     if not split["val_episodes"]:
         raise SystemExit(f"{path} holds out no episode: train with --val-fraction > 0 to score alignment")
     if cfg.episodes not in ("val", "train"):
-        raise SystemExit(f"--episodes must be val (held out) or train (in-sample), not {cfg.episodes!r}")
+        raise SystemExit(f"--episodes must be val (held out), train (in-sample) or test, not {cfg.episodes!r}")
     return split[f"{cfg.episodes}_episodes"], {"source": path, "episodes": cfg.episodes, **{
         k: split[k] for k in ("dataset", "val_fraction", "seed", "fingerprint")}}
+
+
+def disjoint_from_training(split, ds):
+    """--episodes=test: --dataset was recorded apart from the training dataset (demos.py --seed=<other>);
+    refused unless both name their episodes' sources (demos.py's stage names, placement seed included)
+    and share none."""
+    from data import read_json
+
+    info = os.path.join(split["dataset"], "meta", "info.json")
+    train = read_json(info).get("episode_sources") if os.path.isfile(info) else None
+    test = ds.info.get("episode_sources")
+    if not train or not test:
+        raise SystemExit(f"--episodes=test needs demos.py datasets that name their episodes' sources: "
+                         f"{'the training dataset ' + info if not train else 'this --dataset'} does not")
+    shared = sorted(set(train) & set(test))
+    if shared:
+        raise SystemExit(f"--episodes=test: {len(shared)} episodes of this dataset are in the training dataset "
+                         f"({shared[:3]}...); record the test set with another demos.py --seed")
+    return {"training_dataset": split["dataset"], "training_fingerprint": split["fingerprint"], "shared_episodes": 0}
 
 
 # ------------------------------------------------------------------------------ scoring an assignment
@@ -318,7 +341,10 @@ def align(cfg):
     suite = np.array([sources[e].split("_task")[0] if sources else "all" for e in ch.episode])
     task_key = [(sources[e].split("_task")[0], int(sources[e].split("_task")[1][:2])) if sources else ("dataset", int(t))
                 for e, t in zip(ch.episode, ch.task)]  # (suite, task id in the suite) per chunk
-    groups = {"all": np.ones(len(ch), bool), **{s: suite == s for s in np.unique(suite) if sources and len(set(suite)) > 1}}
+    suites = list(np.unique(suite)) if sources else []
+    groups = {s: suite == s for s in suites}  # one suite: its name is the group ("all" would be the same chunks)
+    if len(suites) != 1:
+        groups = {"all": np.ones(len(ch), bool), **groups}
     report = {"config": asdict(cfg), "split": split, "skill_names": names, "num_experts": E,
               "protocol": {"label": "majority skill over the chunk's executed frames", "time_bins": k,
                            "bootstrap": f"{cfg.bootstrap} resamples of whole held-out episodes, 95% intervals centred on the estimate",

@@ -105,7 +105,8 @@ def build(cfg: TrainConfig, feats: dict) -> VLAPolicy:
     if cfg.init_from:
         policy = VLAPolicy.from_pretrained(cfg.init_from, **moe)
     else:
-        print(f"init_from is empty: {cfg.backbone} starts from RANDOM weights (seed {cfg.seed})")
+        frozen = "" if cfg.train == "all" else f"; --train={cfg.train} keeps its random VLM frozen (--train=all trains it)"
+        print(f"init_from is empty: {cfg.backbone} starts from RANDOM weights (seed {cfg.seed}){frozen}")
         policy = VLAPolicy.from_preset(cfg.backbone, seed=cfg.seed, **moe)
     for name, p in policy.named_parameters():
         new = ".lora_" in name or name.startswith("router.")

@@ -1,6 +1,7 @@
 """The offline experiment, one resumable command: scripted demonstrations -> MoE and dense trained with
 identical optimisation from the same seed -> closed-loop LIBERO evaluation on the fixed init states ->
-expert/skill alignment on the held-out demonstrations -> docs/offline_results.json and docs/ figures.
+expert/skill alignment on the held-out demonstrations and on a test set recorded after training ->
+docs/offline_results.json and docs/ figures.
 
     MUJOCO_GL=egl python experiments/offline.py --preset=cpu       # the CPU recipe (see docs/offline.md)
     MUJOCO_GL=egl python experiments/offline.py --preset=mini      # the reduced scale measured on a shared CPU
@@ -56,9 +57,13 @@ class RecipeConfig:
     curve_runs: str = "moe,dense"  # the runs whose kept policies (and final one in bf16) the curve stage evaluates
     eval_max_steps: int = 0  # policy steps per evaluation episode; 0 = the suite's budget (smoke runs lower it)
     device: str = "auto"
-    stages: str = "demos,train,eval,curve,align,analyze,publish"
+    test_sets: str = ""  # demo sets recorded after training, other placements, every episode held out (alignment)
+    stages: str = "demos,train,eval,curve,align,testset,analyze,publish"
     publish: bool = True  # write docs/offline_results.json and docs/offline_<preset>_*.png
 
+
+TEST_SEED_OFFSET = 500  # demos.py --seed of the test sets: placement seeds disjoint from the training demos
+# (seed + attempt, attempts < 500), and alignment.py --episodes=test checks that no episode is shared
 
 PRESETS = {
     # what ran on the shared 2-core machine (5 jobs on it): a scale check, not the target
@@ -67,7 +72,8 @@ PRESETS = {
     # solves every time (two objects, or stove + pot, drawer + close) for alignment; 10 init states per task;
     # the whole policy trained (its VLM is random-init: frozen, it would only pass on random features)
     "cpu": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
-                steps=10000, batch_size=16, keep_every=5000, curve_runs="moe", workers=2, threads=1),
+                steps=10000, batch_size=16, keep_every=5000, curve_runs="moe", workers=2, threads=1,
+                test_sets="libero_10:0,2,3,6,7:6"),
     # its first run (2026-12-17, docs/offline_cpu-frozen_*): the random VLM frozen, 12000 steps
     "cpu-frozen": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
                        train="expert", steps=12000, batch_size=16, keep_every=4000, curve_runs="moe", workers=2,
@@ -112,15 +118,17 @@ def newer(outputs, inputs):
 
 # ------------------------------------------------------------------------------ stages
 def stage_demos(c, out, log):
-    """One dataset from every demo set: each set is recorded into one shared staging area (resumable),
-    then the dataset is assembled from all of it."""
+    return record(c, parse_sets(c.demo_sets), out / "demos", c.seed)
+
+
+def record(c, sets, path, seed):
+    """One dataset from demo sets: each set is recorded into one shared staging area (resumable), then the
+    dataset is assembled from all of it."""
     import demos
     import libero_env as le
 
-    sets = parse_sets(c.demo_sets)
-    path = out / "demos"
     dc = demos.DemoConfig(suites=tuple(s for s, _, _ in sets), episodes=max(n for _, _, n in sets), out=str(path),
-                          workers=c.workers, seed=c.seed)
+                          workers=c.workers, seed=seed)
     staging = str(path) + "_staging"
     os.makedirs(staging, exist_ok=True)
     keys, per_task, t0 = [], {}, time.time()
@@ -224,12 +232,25 @@ def evaluate(c, out, jobs):
 
 def stage_align(c, out, log):
     """Held-out episodes (the result), and the training episodes in-sample (a diagnostic, labelled so)."""
-    ckpts = [out / n / "ckpt" / "model.safetensors" for n in ("moe", "dense")]
     for episodes, folder in (("val", "alignment"), ("train", "alignment_train")):
-        if not newer([out / folder / "alignment.json"], ckpts):
-            run([PY, "alignment.py", f"--policy={out / 'moe' / 'ckpt'}", f"--dataset={out / 'demos'}",
-                 f"--dense={out / 'dense' / 'ckpt'}", f"--n-action-steps={c.n_action_steps}", f"--device={c.device}",
-                 f"--episodes={episodes}", f"--out={out / folder}"], log)
+        align(c, out, log, out / "demos", episodes, folder)
+
+
+def stage_testset(c, out, log):
+    """`test_sets` recorded after training with other placements (demos.py seed + TEST_SEED_OFFSET), every
+    episode held out: the alignment's size on the tasks where skill is not time, beyond the split's few."""
+    if c.test_sets:
+        record(c, parse_sets(c.test_sets), out / "demos_test", c.seed + TEST_SEED_OFFSET)
+        align(c, out, log, out / "demos_test", "test", "alignment_test")
+
+
+def align(c, out, log, dataset, episodes, folder):
+    """alignment.py on the MoE run, dense features as a baseline; reruns only when older than its inputs."""
+    inputs = [out / n / "ckpt" / "model.safetensors" for n in ("moe", "dense")] + [dataset / "meta" / "info.json"]
+    if not newer([out / folder / "alignment.json"], inputs):
+        run([PY, "alignment.py", f"--policy={out / 'moe' / 'ckpt'}", f"--dataset={dataset}", f"--episodes={episodes}",
+             f"--dense={out / 'dense' / 'ckpt'}", f"--n-action-steps={c.n_action_steps}", f"--device={c.device}",
+             f"--out={out / folder}"], log)
 
 
 def stage_analyze(c, out, log):
@@ -239,7 +260,7 @@ def stage_analyze(c, out, log):
 
 
 STAGES = {"demos": stage_demos, "train": stage_train, "eval": stage_eval, "curve": stage_curve, "align": stage_align,
-          "analyze": stage_analyze}
+          "testset": stage_testset, "analyze": stage_analyze}
 
 
 def main(argv):

@@ -182,18 +182,23 @@ def plot(results, train_runs, out_png_success, out_png_curves, title):
     plt.close(fig)
 
 
-def targets(res, align):
-    """The issue's targets, each with what was reached."""
+def targets(res, align, test=None):
+    """The issue's targets, each with what was reached (specialisation on the held-out and the test set)."""
     moe = res.get("moe", {}).get("libero_object", {}).get("pooled")
     dense = res.get("dense", {}).get("libero_object", {}).get("pooled")
     t = {"competence": {"moe_libero_object": moe, "dense_libero_object": dense,
                         "reached_50pct_over_100_episodes": bool(moe and moe["n"] >= 100 and moe["rate"] >= 0.5),
                         "moe_within_10_points_of_dense": bool(moe and dense and moe["rate"] >= dense["rate"] - 0.10)}}
-    g = (align or {}).get("groups", {}).get("libero_10")
-    if g:
-        m = g["scores"]["moe"]
-        t["specialisation_libero_10"] = {
-            "ami": m["ami"], "ami_ci": m["ami_ci"], "p_circular_shift": m["null_circular_shift"]["p"],
+    for key, a in (("specialisation_libero_10", align), ("specialisation_libero_10_test_set", test)):
+        g = (a or {}).get("groups", {}).get("libero_10")
+        if g:
+            t[key] = specialisation(g)
+    return t
+
+
+def specialisation(g):
+    m = g["scores"]["moe"]
+    return {"ami": m["ami"], "ami_ci": m["ami_ci"], "p_circular_shift": m["null_circular_shift"]["p"],
             "p_task_swap": m["null_task_swap"]["p"], "beats": {b: v["beats"] for b, v in m["margin_over"].items()},
             "cmi": m["cmi_given_time"]["value"], "cmi_ci": m["cmi_given_time"]["ci"],
             "cmi_null_within_time_bin": m["cmi_given_time"]["null_within_time_bin"],
@@ -203,7 +208,6 @@ def targets(res, align):
                             and m["cmi_given_time"]["ci"][0] > m["cmi_given_time"]["null_within_time_bin"]["mean"]
                             and m["cmi_given_time"]["null_within_time_bin"]["p"] < 0.01),
             "size": {"episodes": g["episodes"], "chunks": g["chunks"], "meets_300_chunks_30_episodes": g["meets_size_target"]}}
-    return t
 
 
 def table_md(doc):
@@ -216,23 +220,34 @@ def table_md(doc):
         cells = [doc["success"][n].get(s, {}) for n in doc["success"]]
         lines.append(f"| {s} {'T' + t if t != 'all' else '**all**'} | " + " | ".join(
             pct(c["pooled"] if t == "all" else c["tasks"][t]) if c and (t == "all" or t in c["tasks"]) else "-" for c in cells) + " |")
-    for name, rows_ in (("held-out", doc["alignment"]), ("in-sample (training episodes)", doc.get("alignment_in_sample_training_episodes"))):
+    for name, rows_ in (("held-out", doc["alignment"]), ("test set (recorded apart)", doc.get("alignment_test_set")),
+                        ("in-sample (training episodes)", doc.get("alignment_in_sample_training_episodes"))):
         if not rows_:
             continue
         for g, r in rows_["summary"].items():
-            lines += ["", f"Alignment, {name}, group `{g}`" + (f" ({doc['alignment']['groups'][g]['episodes']} episodes, "
-                      f"{doc['alignment']['groups'][g]['chunks']} chunks)" if name == "held-out" else ""), "",
+            size = rows_.get("groups", {}).get(g)
+            lines += ["", f"Alignment, {name}, group `{g}`" + (f" ({size['episodes']} episodes, {size['chunks']} chunks)"
+                                                             if size else ""), "",
                       "| labels | AMI [95%] | NMI | NMI(task) | p shift | p task swap | CMI given time [95%] | CMI null mean, p |",
                       "|---|---|---|---|---|---|---|---|"]
             lines += [f"| {n} | {v['ami']:.3f} [{v['ami_ci'][0]:.3f}, {v['ami_ci'][1]:.3f}] | {v['nmi']:.3f} | {v['nmi_task']:.3f} | "
                       f"{v['p_shift']:.3f} | {v['p_task_swap']:.3f} | {v['cmi']:.3f} [{v['cmi_ci'][0]:.3f}, {v['cmi_ci'][1]:.3f}] | "
                       f"{v['cmi_null_mean']:.3f}, {v['p_cmi']:.3f} |"
                       for n, v in r.items()]
-            margins = doc["alignment"]["groups"][g].get("margins_over_baselines") if name == "held-out" else None
+            margins = size and size.get("margins_over_baselines")
             if margins:
                 lines += ["", "MoE's AMI margin [95%, paired]: " + "; ".join(
                     f"over {b} {m['ami_diff']:+.3f} [{m['ci'][0]:+.3f}, {m['ci'][1]:+.3f}]" for b, m in margins.items())]
     return "\n".join(lines) + "\n"
+
+
+def condensed(align):
+    """alignment.json without the per-chunk scores: summary, sizes, the MoE's margins and every null."""
+    return align and {k: align[k] for k in ("split", "protocol", "skill_names", "num_experts", "summary", "usage_per_task")
+                      if k in align} | {"groups": {g: {k: v for k, v in r.items() if k != "scores"} | {
+                          "margins_over_baselines": r["scores"].get("moe", {}).get("margin_over"),
+                          "nulls": {n: {k: s[k] for k in ("null_circular_shift", "null_task_swap", "cmi_given_time")}
+                                    for n, s in r["scores"].items()}} for g, r in align["groups"].items()}}
 
 
 def publish(c, out, argv, timing):
@@ -247,6 +262,8 @@ def publish(c, out, argv, timing):
     train_runs = training(out)
     align_path, train_path = out / "alignment" / "alignment.json", out / "alignment_train" / "alignment.json"
     align = json.loads(align_path.read_text()) if align_path.exists() else None
+    test_path = out / "alignment_test" / "alignment.json"
+    test = json.loads(test_path.read_text()) if test_path.exists() else None
     in_sample = json.loads(train_path.read_text()) if train_path.exists() else None
     demos_report = out / "demos_report.json"
     info = out / "demos" / "meta" / "info.json"
@@ -269,9 +286,10 @@ def publish(c, out, argv, timing):
         figures["learning_curve"] = f"docs/{prefix}_learning_curve.png"
         plot_learning_curve(curve, ROOT / figures["learning_curve"], f"success vs steps, preset {c.preset}, "
                             f"init states 0..{c.curve_trials - 1} of every task")
-    for png in sorted((out / "alignment").glob("contingency_*.png")):
-        figures[png.stem] = f"docs/{prefix}_{png.name}"
-        shutil.copy(png, ROOT / figures[png.stem])
+    for folder, tag in (("alignment", ""), ("alignment_test", "test_")):
+        for png in sorted((out / folder).glob("contingency_*.png")):
+            figures[tag + png.stem] = f"docs/{prefix}_{tag}{png.name}"
+            shutil.copy(png, ROOT / figures[tag + png.stem])
     if (out / "alignment" / "usage_per_task.png").exists():
         figures["moe_expert_usage_per_task_heldout_demos"] = f"docs/{prefix}_usage_heldout.png"
         shutil.copy(out / "alignment" / "usage_per_task.png", ROOT / figures["moe_expert_usage_per_task_heldout_demos"])
@@ -286,14 +304,11 @@ def publish(c, out, argv, timing):
            "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
            "stage_wall_seconds": timing, "dataset": dataset,
            "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
-           "success": res, "learning_curve": curve, "bf16_vs_fp32_success": bf16_effect(c, out), "alignment": align and {k: align[k] for k in ("split", "protocol", "skill_names", "num_experts", "summary", "usage_per_task") if k in align} | {
-               "groups": {g: {k: v for k, v in r.items() if k != "scores"} | {
-                   "margins_over_baselines": r["scores"].get("moe", {}).get("margin_over"),
-                   "nulls": {n: {k: s[k] for k in ("null_circular_shift", "null_task_swap", "cmi_given_time")} for n, s in r["scores"].items()}}
-                   for g, r in align["groups"].items()}},
+           "success": res, "learning_curve": curve, "bf16_vs_fp32_success": bf16_effect(c, out),
+           "alignment": condensed(align), "alignment_test_set": condensed(test),
            "alignment_in_sample_training_episodes": in_sample and {"note": "training episodes: in-sample, not a held-out result",
                                                                    "summary": in_sample["summary"]},
-           "targets": targets(res, align), "figures": figures}
+           "targets": targets(res, align, test), "figures": figures}
     (DOCS / f"{prefix}_table.md").write_text(table_md(doc))
     tmp = DOCS / "offline_results.json.tmp"
     tmp.write_text(json.dumps(doc, indent=1))

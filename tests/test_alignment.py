@@ -187,7 +187,28 @@ def test_held_out_episodes_come_from_the_run_and_a_mismatch_is_refused(tmp_path)
         al.held_out_episodes(cfg, ds)
 
 
-def write_tiny_demos(path, episodes=2, T=12):
+def test_a_test_set_is_scored_whole_only_when_it_shares_no_episode_with_training(tmp_path):
+    from data import LeRobotDataset
+
+    train = write_tiny_demos(tmp_path / "train", episodes=3, sources=["t00_seed0", "t00_seed1", "t01_seed0"])
+    ckpt = tmp_path / "run" / "ckpt"
+    ckpt.mkdir(parents=True)
+    split = {"dataset": str(train), "val_fraction": 0.3, "seed": 0, "episodes": 3,
+             "fingerprint": LeRobotDataset(train).fingerprint(), "train_episodes": [0, 2], "val_episodes": [1]}
+    (tmp_path / "run" / "split.json").write_text(json.dumps(split))
+    cfg = lambda path: al.AlignConfig(policy=str(ckpt), dataset=str(path), episodes="test")
+    test = LeRobotDataset(write_tiny_demos(tmp_path / "test", episodes=2, sources=["t00_seed500", "t01_seed500"]))
+    ids, info = al.held_out_episodes(cfg(test.root), test)
+    assert ids == [0, 1] and info["shared_episodes"] == 0 and info["training_fingerprint"] == split["fingerprint"]
+    overlap = LeRobotDataset(write_tiny_demos(tmp_path / "overlap", episodes=2, sources=["t00_seed500", "t00_seed1"]))
+    with pytest.raises(SystemExit, match="1 episodes of this dataset are in the training dataset"):
+        al.held_out_episodes(cfg(overlap.root), overlap)
+    unnamed = LeRobotDataset(write_tiny_demos(tmp_path / "unnamed", episodes=2))
+    with pytest.raises(SystemExit, match="name their episodes' sources: this --dataset"):
+        al.held_out_episodes(cfg(unnamed.root), unnamed)
+
+
+def write_tiny_demos(path, episodes=2, T=12, sources=None):
     from dataset_writer import write_dataset
 
     rng = np.random.default_rng(0)
@@ -196,7 +217,8 @@ def write_tiny_demos(path, episodes=2, T=12):
             "observation.state": rng.normal(size=(T, 8)).astype(np.float32),
             "action": rng.uniform(-1, 1, (T, 7)).astype(np.float32),
             "skill": np.repeat([0, 1, 2], T // 3)} for i in range(episodes)]
-    write_dataset(path, eps, extra_info={"skill_names": ["approach", "grasp", "lift"]})
+    write_dataset(path, eps, extra_info={"skill_names": ["approach", "grasp", "lift"]} | (
+        {"episode_sources": sources} if sources else {}))
     return path
 
 

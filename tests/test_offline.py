@@ -93,3 +93,22 @@ def test_train_command_carries_the_recipes_backbone_and_what_is_trained(tmp_path
         c = offline.RecipeConfig(**{**offline.PRESETS[preset], "preset": preset})
         cmd = offline.train_cmd(c, tmp_path, "dense", 0)
         assert f"--train={train}" in cmd and "--backbone=smolvla-tiny" in cmd and "--num-experts=0" in cmd
+
+
+def test_publish_reads_the_held_out_and_the_test_set_alignment(tmp_path):
+    import alignment as al
+    from test_alignment import write_tiny_demos
+
+    ds = write_tiny_demos(tmp_path / "ds", sources=["libero_10_task00_seed0000500", "libero_10_task07_seed0000500"])
+    report = al.align(al.AlignConfig(policy="smolvla-tiny", num_experts=4, dataset=str(ds), val_fraction=1.0,
+                                     n_action_steps=4, batch_size=4, out=str(tmp_path / "out"), device="cpu",
+                                     permutations=20, bootstrap=20))
+    t = publish.targets({}, report, report)
+    assert set(t) == {"competence", "specialisation_libero_10", "specialisation_libero_10_test_set"}
+    assert t["specialisation_libero_10_test_set"]["size"] == {"episodes": 2, "chunks": 6, "meets_300_chunks_30_episodes": False}
+    doc = {"preset": "x", "command": "c", "commit": "0", "success": {}, "alignment": publish.condensed(report),
+           "alignment_test_set": publish.condensed(None)}
+    assert "Alignment, held-out, group `libero_10` (2 episodes, 6 chunks)" in publish.table_md(doc)
+    assert "test set" not in publish.table_md(doc)
+    doc["alignment_test_set"] = publish.condensed(report)
+    assert "Alignment, test set (recorded apart), group `libero_10` (2 episodes, 6 chunks)" in publish.table_md(doc)
