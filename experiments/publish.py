@@ -102,8 +102,29 @@ def learning_curve(c, out):
     return {n: sorted(v, key=lambda p: p["step"]) for n, v in curve.items()}
 
 
+def paired(a, b):
+    """Two policies' outcomes {episode: success} on the same episodes (same init state and noise seed): the
+    counts, and the exact McNemar p: two-sided binomial(n_a_only + n_b_only, 1/2) on the discordant pairs,
+    p = min(1, 2 P(X <= min(n_a_only, n_b_only)))."""
+    keys = sorted(set(a) & set(b))
+    a_only, b_only = sum(a[x] and not b[x] for x in keys), sum(b[x] and not a[x] for x in keys)
+    n = a_only + b_only
+    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(min(a_only, b_only) + 1)) / 2 ** n)
+    return {"episodes": len(keys), "both": int(sum(a[x] and b[x] for x in keys)), "first_only": int(a_only),
+            "second_only": int(b_only), "same_outcome": len(keys) - n, "mcnemar_exact_p": p}
+
+
+def moe_vs_dense(c, out):
+    """{suite: paired(MoE, dense)} on every eval set: the same fixed init states and noise seeds."""
+    import offline
+
+    files = {(n, s): path for n, s, _, _, path in offline.eval_jobs(c, out) if path.exists()}
+    return {s: paired(first_trials(files["moe", s], 10 ** 9), first_trials(files["dense", s], 10 ** 9))
+            for n, s in files if n == "moe" and ("dense", s) in files}
+
+
 def bf16_effect(c, out):
-    """{run: {fp32, bf16: {k, n, rate, wilson95}, same_outcome}}: the final policy in bf16 autocast against its own
+    """{run: {fp32, bf16: {k, n, rate, wilson95}, paired_fp32_first}}: the final policy in bf16 autocast against its own
     fp32 evaluation, on the same episodes (init states 0..curve_trials-1 of the first eval set; same noise seeds)."""
     import offline
 
@@ -115,7 +136,7 @@ def bf16_effect(c, out):
         fp32, bf16 = (first_trials(p, c.curve_trials) for p in paths)
         keys = sorted(set(fp32) & set(bf16))
         effect[name] = {"fp32": cell(fp32[x] for x in keys), "bf16": cell(bf16[x] for x in keys),
-                        "same_outcome": int(sum(fp32[x] == bf16[x] for x in keys))}
+                        "paired_fp32_first": paired(fp32, bf16)}
     return effect
 
 
@@ -304,7 +325,7 @@ def publish(c, out, argv, timing):
            "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
            "stage_wall_seconds": timing, "dataset": dataset,
            "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
-           "success": res, "learning_curve": curve, "bf16_vs_fp32_success": bf16_effect(c, out),
+           "success": res, "moe_vs_dense_paired": moe_vs_dense(c, out), "learning_curve": curve, "bf16_vs_fp32_success": bf16_effect(c, out),
            "alignment": condensed(align), "alignment_test_set": condensed(test),
            "alignment_in_sample_training_episodes": in_sample and {"note": "training episodes: in-sample, not a held-out result",
                                                                    "summary": in_sample["summary"]},

@@ -85,7 +85,20 @@ def test_bf16_effect_pairs_the_same_episodes(tmp_path):
         (tmp_path / "eval" / f"{name}_libero_object.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
     e = publish.bf16_effect(c, tmp_path)
     assert list(e) == ["moe"]  # dense was not evaluated in bf16
-    assert (e["moe"]["fp32"]["k"], e["moe"]["bf16"]["k"], e["moe"]["fp32"]["n"], e["moe"]["same_outcome"]) == (3, 3, 4, 2)
+    assert (e["moe"]["fp32"]["k"], e["moe"]["bf16"]["k"], e["moe"]["fp32"]["n"]) == (3, 3, 4)
+    pair = e["moe"]["paired_fp32_first"]  # T0 trial 1: bf16 only; T1 trial 0: fp32 only
+    assert (pair["same_outcome"], pair["first_only"], pair["second_only"], pair["both"]) == (2, 1, 1, 2)
+
+
+def test_paired_outcomes_and_the_exact_mcnemar_p():
+    a = {i: i < 9 for i in range(12)}  # 9 successes
+    b = {i: i == 0 or i >= 9 for i in range(12)}  # 4 successes, 1 shared with a
+    r = publish.paired(a, b)
+    assert (r["episodes"], r["both"], r["first_only"], r["second_only"], r["same_outcome"]) == (12, 1, 8, 3, 1)
+    assert r["mcnemar_exact_p"] == pytest.approx(2 * (1 + 11 + 55 + 165) / 2 ** 11)  # 2 P(Bin(11, 1/2) <= 3)
+    assert publish.paired(a, a)["mcnemar_exact_p"] == 1.0  # no discordant pair
+    assert publish.paired({i: i < 10 for i in range(10)}, {i: False for i in range(10)})["mcnemar_exact_p"] == \
+        pytest.approx(2 / 1024)
 
 
 def test_train_command_carries_the_recipes_backbone_and_what_is_trained(tmp_path):
