@@ -1,4 +1,5 @@
-"""The offline recipe's last stage: its run folder -> docs/offline_results.json and docs/offline_<preset>_*.png.
+"""The offline recipe's last stage: its run folder -> docs/offline_results.json and docs/offline_<preset>_*.png
+(another --seed: docs/offline_results_seed<N>.json and docs/offline_<preset>_seed<N>_*.png, beside the first).
 
 Every number carries the command, the commit and the package versions that produced it. Success rates
 come with Wilson 95% intervals (k successes of n episodes):
@@ -277,7 +278,8 @@ def publish(c, out, argv, timing):
 
     import offline
 
-    prefix = f"offline_{c.preset}"
+    seed = f"_seed{c.seed}" if c.seed else ""  # a second seed of the recipe publishes beside the first
+    prefix, results = f"offline_{c.preset}{seed}", f"offline_results{seed}.json"
     commit = git_commit()  # before this stage rewrites the tracked figures
     res = success([(n, r) for n, _, _, _, r in offline.eval_jobs(c, out)])
     train_runs = training(out)
@@ -331,8 +333,8 @@ def publish(c, out, argv, timing):
                                                                    "summary": in_sample["summary"]},
            "targets": targets(res, align, test), "figures": figures}
     (DOCS / f"{prefix}_table.md").write_text(table_md(doc))
-    tmp = DOCS / "offline_results.json.tmp"
+    tmp = DOCS / f"{results}.tmp"
     tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, DOCS / "offline_results.json")
-    print(f"wrote docs/offline_results.json and {len(figures)} figures")
+    os.replace(tmp, DOCS / results)
+    print(f"wrote docs/{results} and {len(figures)} figures")
     return doc
