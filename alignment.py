@@ -233,10 +233,8 @@ def disjoint_from_training(split, ds):
     """--episodes=test: --dataset was recorded apart from the training dataset (demos.py --seed=<other>);
     refused unless both name their episodes' sources (demos.py's stage names, placement seed included)
     and share none."""
-    from data import read_json
-
     info = os.path.join(split["dataset"], "meta", "info.json")
-    train = read_json(info).get("episode_sources") if os.path.isfile(info) else None
+    train = json.load(open(info)).get("episode_sources") if os.path.isfile(info) else None
     test = ds.info.get("episode_sources")
     if not train or not test:
         raise SystemExit(f"--episodes=test needs demos.py datasets that name their episodes' sources: "
