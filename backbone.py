@@ -76,7 +76,7 @@ MOE_OPTIONS = ("num_experts", "top_k", "lora_rank", "lora_alpha", "lora_targets"
 PRESETS = {
     "smolvla": dict(),
     "smolvla-tiny": dict(vlm_model_name=None, num_vlm_layers=2, image_size=64),  # 4 tokens per camera
-    # the offline recipe's: 16 tokens per 64x64 camera (pixel shuffle x2), to locate objects to a grasp's cm
+    # 16 tokens per 64x64 camera (pixel shuffle x2): finer object positions; the offline pilot (docs/offline.md)
     "smolvla-tiny16": dict(vlm_model_name=None, num_vlm_layers=2, image_size=64, tiny_vlm=dict(scale_factor=2)),
     # pi0: sizes from pi0.published_vlm_config (lerobot hard-codes them); vlm_model_name gives the tokenizer
     "pi0": dict(vlm_model_name="google/paligemma-3b-pt-224", num_vlm_layers=18, image_size=224),
