@@ -78,12 +78,12 @@ def training(out):
     return runs
 
 
-def first_trials(path, trials):
-    """{(task, trial): success} of a results file's free, error-free episodes on init states 0..trials-1."""
+def first_trials(path, trials=None):
+    """{(task, trial): success} of a results file's free, error-free episodes on init states 0..trials-1 (None: all)."""
     from analyze import read_results
 
     return {(e["task_id"], e["trial"]): bool(e["success"]) for e in read_results(str(path))[1]
-            if e["error"] is None and e["variant"] == "free" and e["trial"] < trials}
+            if e["error"] is None and e["variant"] == "free" and (trials is None or e["trial"] < trials)}
 
 
 def learning_curve(c, out):
@@ -120,7 +120,7 @@ def moe_vs_dense(c, out):
     import offline
 
     files = {(n, s): path for n, s, _, _, path in offline.eval_jobs(c, out) if path.exists()}
-    return {s: paired(first_trials(files["moe", s], 10 ** 9), first_trials(files["dense", s], 10 ** 9))
+    return {s: paired(first_trials(files["moe", s]), first_trials(files["dense", s]))
             for n, s in files if n == "moe" and ("dense", s) in files}
 
 
