@@ -52,6 +52,14 @@ def resize_with_pad(img: torch.Tensor, size: int) -> torch.Tensor:
     return F.pad(img, (size - rw, 0, size - rh, 0), value=0.0)  # (B, 3, size, size)
 
 
+def random_shift(img: torch.Tensor, pad: int, offsets: torch.Tensor) -> torch.Tensor:
+    """Training augmentation (DrQ's random shift): pad each side with `pad` edge pixels and crop back at
+    offsets (B, 2) = (dy, dx) in [0, 2 pad], i.e. translate image b by (dy_b - pad, dx_b - pad) pixels."""
+    B, _, H, W = img.shape
+    padded = F.pad(img, (pad, pad, pad, pad), mode="replicate")  # (B, 3, H + 2 pad, W + 2 pad)
+    return torch.stack([padded[b, :, y:y + H, x:x + W] for b, (y, x) in enumerate(offsets.tolist())])  # (B, 3, H, W)
+
+
 def pad_to(x: torch.Tensor, width: int) -> torch.Tensor:
     """Zero-pad the last dim to `width`."""
     return F.pad(x, (0, width - x.shape[-1]))

@@ -49,6 +49,7 @@ class RecipeConfig:
     warmup_steps: int = 100
     val_fraction: float = 0.25  # held-out episodes: validation loss and alignment
     seed: int = 0  # one seed for both runs: init, data order, noise
+    random_shift: float = 0.0  # train.py --random-shift: images translated by up to this fraction of their width
     n_action_steps: int = 10  # chunk actions executed before replanning (eval and alignment alike)
     threads: int = 1  # torch threads per training process (the two trainings run side by side)
     workers: int = 2  # simulator processes for the demos; each of the two side-by-side evaluations gets half
@@ -74,6 +75,10 @@ PRESETS = {
     "cpu": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
                 steps=10000, batch_size=16, keep_every=5000, curve_runs="moe", workers=2, threads=1,
                 test_sets="libero_10:0,2,3,6,7:6"),
+    # cpu with random-shift augmentation (4 px of the 64 px input) and 15000 steps
+    "cpu-shift": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
+                      steps=15000, batch_size=16, keep_every=5000, curve_runs="moe", workers=2, threads=1,
+                      test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),
     # its first run (2026-12-17, docs/offline_cpu-frozen_*): the random VLM frozen, 12000 steps
     "cpu-frozen": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
                        train="expert", steps=12000, batch_size=16, keep_every=4000, curve_runs="moe", workers=2,
@@ -160,7 +165,7 @@ def train_cmd(c, out, name, num_experts):
     return [PY, "train.py", f"--backbone={c.backbone}", f"--train={c.train}", f"--dataset={out / 'demos'}",
             f"--num-experts={num_experts}",
             "--top-k=1", f"--steps={c.steps}", f"--batch-size={c.batch_size}", f"--lr={c.lr}",
-            f"--warmup-steps={c.warmup_steps}", f"--val-fraction={c.val_fraction}", "--val-every=250",
+            f"--warmup-steps={c.warmup_steps}", f"--random-shift={c.random_shift}", f"--val-fraction={c.val_fraction}", "--val-every=250",
             "--save-every=250", f"--keep-every={c.keep_every}", "--log-every=50", f"--seed={c.seed}", f"--threads={c.threads}",
             f"--device={c.device}", f"--out-dir={out}", f"--run-name={name}"]
 

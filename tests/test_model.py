@@ -8,7 +8,7 @@ from safetensors.torch import load_file, save_file
 
 from layers import attend, attention_mask, project_qkv, rope
 from conftest import make_batch
-from policy import VLAPolicy
+from policy import VLAPolicy, random_shift
 
 
 def tiny(num_experts=4, top_k=1, **kw):
@@ -185,6 +185,15 @@ def test_tiny16_preset_gives_16_tokens_per_camera_and_round_trips(tmp_path, batc
     loaded = VLAPolicy.from_pretrained(str(tmp_path / "p"))
     assert loaded.config.vlm_config["scale_factor"] == 2
     torch.testing.assert_close(loaded.sample_actions(batch, noise=noise)[0], want, atol=0, rtol=0)
+
+
+def test_random_shift_translates_each_image_by_its_offset():
+    img = torch.arange(2 * 3 * 8 * 8, dtype=torch.float32).reshape(2, 3, 8, 8)
+    out = random_shift(img, 2, torch.tensor([[2, 2], [0, 4]]))  # (dy, dx) in [0, 4]; 2 = no move
+    assert out.shape == img.shape and out[0].equal(img[0])
+    assert out[1, :, 2:, :6].equal(img[1, :, :6, 2:])  # down 2, left 2: out[y, x] = img[y - 2, x + 2]
+    assert out[1, :, :2, :6].equal(img[1, :, :1, 2:].expand(3, 2, 6))  # the edge row repeated above
+    assert out[1, :, 2:, 6:].equal(img[1, :, :6, 7:].expand(3, 6, 2))  # and the edge column to the right
 
 
 def test_stats_survive_a_trainable_only_save(tmp_path, batch):

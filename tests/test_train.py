@@ -49,10 +49,12 @@ def test_loss_goes_down_on_a_fixed_batch(tmp_path, datasets, layout):
 
 
 def test_resume_matches_an_uninterrupted_run(tmp_path, datasets):
-    # with gradient accumulation: the resumed data stream starts at micro-batch step * grad_accum
+    # with gradient accumulation and random-shift augmentation (its offsets come from the saved generator): the resumed data stream starts at micro-batch step * grad_accum
     common = [f"--dataset={datasets['v3.0']}", "--num-experts=4", "--top-k=2", "--steps=6", "--lr=1e-3",
-              "--warmup-steps=2", "--save-every=3", "--keep-every=3", "--grad-accum=2"]
+              "--warmup-steps=2", "--save-every=3", "--keep-every=3", "--grad-accum=2", "--random-shift=0.1"]
     train(tmp_path / "straight", *common)
+    train(tmp_path / "unshifted", *common[:-1], "--stop-at=1")  # the augmentation changes what is trained on
+    assert records(tmp_path / "unshifted")[0]["fm_loss"] != pytest.approx(records(tmp_path / "straight")[0]["fm_loss"])
     train(tmp_path / "split", *common, "--stop-at=3")
     assert records(tmp_path / "split")[-1]["step"] == 2
     train(tmp_path / "split", "--resume", str(tmp_path / "split"))
