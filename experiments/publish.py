@@ -1,5 +1,5 @@
 """The offline recipe's last stage: its run folder -> docs/offline_results.json and docs/offline_<preset>_*.png
-(another --seed: docs/offline_results_seed<N>.json and docs/offline_<preset>_seed<N>_*.png, beside the first).
+(another --seed: docs/offline_results_<preset>_seed<N>.json and docs/offline_<preset>_seed<N>_*.png, beside the first).
 
 Every number carries the command, the commit and the package versions that produced it. Success rates
 come with Wilson 95% intervals (k successes of n episodes):
@@ -279,7 +279,7 @@ def publish(c, out, argv, timing):
     import offline
 
     seed = f"_seed{c.seed}" if c.seed else ""  # a second seed of the recipe publishes beside the first
-    prefix, results = f"offline_{c.preset}{seed}", f"offline_results{seed}.json"
+    prefix, results = f"offline_{c.preset}{seed}", f"offline_results_{c.preset}{seed}.json" if seed else "offline_results.json"
     commit = git_commit()  # before this stage rewrites the tracked figures
     res = success([(n, r) for n, _, _, _, r in offline.eval_jobs(c, out)])
     train_runs = training(out)

@@ -102,10 +102,12 @@ def test_paired_outcomes_and_the_exact_mcnemar_p():
 
 
 def test_train_command_carries_the_recipes_backbone_and_what_is_trained(tmp_path):
-    for preset, train in (("cpu", "all"), ("cpu-frozen", "expert"), ("mini", "expert")):
+    for preset, train, shift in (("cpu-shift", "all", 0.0625), ("cpu", "all", 0.0), ("cpu-frozen", "expert", 0.0),
+                                 ("mini", "expert", 0.0)):
         c = offline.RecipeConfig(**{**offline.PRESETS[preset], "preset": preset})
         cmd = offline.train_cmd(c, tmp_path, "dense", 0)
         assert f"--train={train}" in cmd and "--backbone=smolvla-tiny" in cmd and "--num-experts=0" in cmd
+        assert f"--random-shift={shift}" in cmd
 
 
 def test_publish_reads_the_held_out_and_the_test_set_alignment(tmp_path):
