@@ -66,24 +66,20 @@ class RecipeConfig:
 TEST_SEED_OFFSET = 500  # demos.py --seed of the test sets: placement seeds disjoint from the training demos
 # (seed + attempt, attempts < 500), and alignment.py --episodes=test checks that no episode is shared
 
+CPU_SCALE = dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
+                 batch_size=16, curve_runs="moe", workers=2, threads=1)  # what the three cpu presets share
 PRESETS = {
     # what ran on the shared 2-core machine (5 jobs on it): a scale check, not the target
     "mini": dict(train="expert"),
-    # the first CPU recipe: 10 libero_object tasks x 12 demos for competence, the five libero_10 tasks the expert
+    # the CPU recipe: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000 steps
+    # (libero_object: MoE 50/100, dense 46/100; cpu: 37/100, 18/100)
+    "cpu-shift": dict(CPU_SCALE, steps=15000, keep_every=5000, test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),
+    # its predecessor: 10 libero_object tasks x 12 demos for competence, the five libero_10 tasks the expert
     # solves every time (two objects, or stove + pot, drawer + close) for alignment; 10 init states per task;
     # the whole policy trained (its VLM is random-init: frozen, it would only pass on random features)
-    "cpu": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
-                steps=10000, batch_size=16, keep_every=5000, curve_runs="moe", workers=2, threads=1,
-                test_sets="libero_10:0,2,3,6,7:6"),
-    # the CPU recipe's best: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000
-    # steps (libero_object: MoE 50/100, dense 46/100; cpu: 37/100, 18/100)
-    "cpu-shift": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
-                      steps=15000, batch_size=16, keep_every=5000, curve_runs="moe", workers=2, threads=1,
-                      test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),
-    # its first run (2026-12-17, docs/offline_cpu-frozen_*): the random VLM frozen, 12000 steps
-    "cpu-frozen": dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
-                       train="expert", steps=12000, batch_size=16, keep_every=4000, curve_runs="moe", workers=2,
-                       threads=1),
+    "cpu": dict(CPU_SCALE, steps=10000, keep_every=5000, test_sets="libero_10:0,2,3,6,7:6"),
+    # the first run at this scale (2026-12-17, docs/offline_cpu-frozen_*): the random VLM frozen, 12000 steps
+    "cpu-frozen": dict(CPU_SCALE, train="expert", steps=12000, keep_every=4000),
     # one GPU: more demos and steps, and libero_10 evaluated too (simulation stays on the CPU)
     "gpu": dict(demo_sets="libero_object:all:30;libero_10:0,2,3,6,7:20",
                 eval_sets="libero_object:all:20;libero_10:0,2,3,6,7:10", steps=20000, batch_size=32,
@@ -164,11 +160,11 @@ def train_cmd(c, out, name, num_experts):
             return None  # finished
         return [PY, "train.py", f"--resume={run_dir}"]
     return [PY, "train.py", f"--backbone={c.backbone}", f"--train={c.train}", f"--dataset={out / 'demos'}",
-            f"--num-experts={num_experts}",
-            "--top-k=1", f"--steps={c.steps}", f"--batch-size={c.batch_size}", f"--lr={c.lr}",
-            f"--warmup-steps={c.warmup_steps}", f"--random-shift={c.random_shift}", f"--val-fraction={c.val_fraction}", "--val-every=250",
-            "--save-every=250", f"--keep-every={c.keep_every}", "--log-every=50", f"--seed={c.seed}", f"--threads={c.threads}",
-            f"--device={c.device}", f"--out-dir={out}", f"--run-name={name}"]
+            f"--num-experts={num_experts}", "--top-k=1", f"--steps={c.steps}", f"--batch-size={c.batch_size}",
+            f"--lr={c.lr}", f"--warmup-steps={c.warmup_steps}", f"--random-shift={c.random_shift}",
+            f"--val-fraction={c.val_fraction}", "--val-every=250", "--save-every=250", f"--keep-every={c.keep_every}",
+            "--log-every=50", f"--seed={c.seed}", f"--threads={c.threads}", f"--device={c.device}", f"--out-dir={out}",
+            f"--run-name={name}"]
 
 
 def stage_train(c, out, log):

@@ -49,7 +49,8 @@ def test_loss_goes_down_on_a_fixed_batch(tmp_path, datasets, layout):
 
 
 def test_resume_matches_an_uninterrupted_run(tmp_path, datasets):
-    # with gradient accumulation and random-shift augmentation (its offsets come from the saved generator): the resumed data stream starts at micro-batch step * grad_accum
+    # with gradient accumulation (the resumed data stream starts at micro-batch step * grad_accum) and
+    # random-shift augmentation (its offsets come from the saved noise generator)
     common = [f"--dataset={datasets['v3.0']}", "--num-experts=4", "--top-k=2", "--steps=6", "--lr=1e-3",
               "--warmup-steps=2", "--save-every=3", "--keep-every=3", "--grad-accum=2", "--random-shift=0.1"]
     train(tmp_path / "straight", *common)
