@@ -145,7 +145,8 @@ def check_config(cfg: TrainConfig):
              ("keep_every", cfg.keep_every >= 0 and cfg.keep_every % max(1, cfg.save_every) == 0, "a multiple of --save-every, or 0"),
              ("num_workers", cfg.num_workers >= 0 and not (cfg.cache_frames and cfg.num_workers), ">= 0, and 0 with "
               "--cache-frames (each worker would hold its own copy)"), ("stop_at", cfg.stop_at >= 0, ">= 0"),
-             ("max_minutes", cfg.max_minutes >= 0, ">= 0"), ("random_shift", 0 <= cfg.random_shift < 0.5, "in [0, 0.5)"), ("threads", cfg.threads >= 0, ">= 0"),
+             ("max_minutes", cfg.max_minutes >= 0, ">= 0"), ("threads", cfg.threads >= 0, ">= 0"),
+             ("random_shift", 0 <= cfg.random_shift < 0.5, "in [0, 0.5): a fraction of the image width"),
              ("train", cfg.train in ("expert", "lora", "all"), "expert, lora or all"),
              ("device", cfg.device in ("auto", "cpu", "cuda", "mps") or cfg.device.startswith("cuda:"),
               "auto, cpu, cuda, cuda:N or mps")]
@@ -317,10 +318,11 @@ def main(argv):
             # a DDP run sees exactly the samples, noise and time of one process with the world's batch.
             noise = torch.randn(B * world, H, policy.config.max_action_dim, generator=gen)[rank::world].to(device)
             t = fm.sample_time(B * world, generator=gen)[rank::world].to(device)  # (B,) Beta(1.5, 1) * 0.999 + 0.001
-            for k in policy.config.image_keys if cfg.random_shift > 0 else ():  # drawn after noise and time,
-                pad = round(cfg.random_shift * batch[k].shape[-1])  # so a run without it keeps its stream
-                offsets = torch.randint(0, 2 * pad + 1, (B * world, 2), generator=gen)[rank::world]  # (B, 2) dy, dx
-                batch[k] = random_shift(batch[k], pad, offsets)  # (B, 3, S, S)
+            if cfg.random_shift > 0:  # offsets drawn after noise and time: a run without it keeps its stream
+                for k in policy.config.image_keys:
+                    pad = round(cfg.random_shift * batch[k].shape[-1])
+                    offsets = torch.randint(0, 2 * pad + 1, (B * world, 2), generator=gen)[rank::world]  # (B, 2) dy, dx
+                    batch[k] = random_shift(batch[k], pad, offsets)  # (B, 3, S, S)
             sync = nullcontext() if not ddp or micro == cfg.grad_accum - 1 else model.no_sync()
             with sync, amp:
                 out = model(batch, noise, t)
