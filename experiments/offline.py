@@ -74,6 +74,8 @@ PRESETS = {
     # the CPU recipe: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000 steps
     # (libero_object: MoE 50/100, dense 46/100; cpu: 37/100, 18/100)
     "cpu-shift": dict(CPU_SCALE, steps=15000, keep_every=5000, test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),
+    # cpu-shift trained twice as long (its curve still rose at 15000): demos + trainings + eval ~2 h 10
+    "cpu-long": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),
     # its predecessor: 10 libero_object tasks x 12 demos for competence, the five libero_10 tasks the expert
     # solves every time (two objects, or stove + pot, drawer + close) for alignment; 10 init states per task;
     # the whole policy trained (its VLM is random-init: frozen, it would only pass on random features)
