@@ -112,13 +112,13 @@ def test_manual_override_only_touches_forced_samples():
         {"experts_used": 2, "route_entropy": -(0.75 * math.log(0.75) + 0.25 * math.log(0.25)), "max_share": 0.75})
 
 
-def naive_expert_ffn(ffn, x, e):
+def naive_expert_ffn(ffn, x, e, activation=F.silu):
     """FFN_e(x) with merged weights W + (alpha/r) B_e A_e: the definition, computed the slow way."""
     W = {}
     for name in ("gate", "up", "down"):
         W[name] = getattr(ffn, f"{name}_proj").weight + ffn.scale * getattr(ffn, f"lora_B_{name}")[e] @ getattr(
             ffn, f"lora_A_{name}")[e]
-    return F.linear(F.silu(F.linear(x, W["gate"])) * F.linear(x, W["up"]), W["down"])
+    return F.linear(activation(F.linear(x, W["gate"])) * F.linear(x, W["up"]), W["down"])
 
 
 def test_lora_shapes_scale_and_equation_one():
@@ -142,6 +142,34 @@ def test_lora_shapes_scale_and_equation_one():
     for b in range(2):
         want = base[b] + sum(w2[b, j] * (naive_expert_ffn(ffn, x[b], idx2[b, j]) - base[b]) for j in range(2))
         torch.testing.assert_close(out2[b], want, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("top_k,activation", [(1, F.silu), (1, lambda v: F.gelu(v, approximate="tanh")), (2, F.silu)])
+def test_moe_gradients_are_equation_one(top_k, activation):
+    """lora_moe's hand-written backwards (LoRADelta; TopOneMix, which skips h_0 at k = 1) against autograd
+    through eq. (1) by definition: the loss and every gradient, the router's (through its weights) included."""
+    torch.manual_seed(0)
+    ffn = LoRAMoEFFN(hidden=12, intermediate=20, num_experts=3, rank=4, alpha=8.0, activation=activation)
+    for p in (ffn.lora_B_gate, ffn.lora_B_up, ffn.lora_B_down):
+        torch.nn.init.normal_(p, std=0.5)
+    x, target = torch.randn(2, 5, 12), torch.randn(2, 5, 12)
+    idx = torch.tensor([[1, 0], [2, 1]])[:, :top_k]
+    grads = []
+    for fast in (True, False):
+        xg, logits = x.clone().requires_grad_(), torch.tensor([[0.3, -0.2], [0.8, 0.1]], requires_grad=True)
+        prob = logits[:, :top_k].softmax(dim=-1) if top_k > 1 else logits[:, :1].sigmoid()
+        w = prob if top_k > 1 else 1.0 + prob - prob.detach()  # router.py's weights (top-1: straight-through)
+        if fast:
+            y = ffn(xg, Routing(idx, w))
+        else:  # eq. (1) by definition: base + sum_e w_e (FFN_e - base), h_0 and all
+            base = ffn(xg)
+            y = torch.stack([base[b] + sum(w[b, j] * (naive_expert_ffn(ffn, xg[b], idx[b, j], activation) - base[b])
+                                           for j in range(top_k)) for b in range(2)])
+        loss = (y - target).square().mean()
+        grads.append([loss] + list(torch.autograd.grad(loss, [xg, logits] + list(ffn.parameters()))))
+    assert grads[0][2].abs().sum(dim=1).min() > 0  # the router's gradient is there, on each sample
+    for fast, slow in zip(*grads):
+        torch.testing.assert_close(fast, slow, atol=1e-6, rtol=1e-5)
 
 
 def test_lora_targets_are_configurable_and_dense_has_no_extras():
