@@ -341,8 +341,13 @@ def main(argv):
                 logged /= world
             for k, v in zip(sums, logged.tolist()):
                 sums[k] += v / cfg.grad_accum
-            if out["routing"] is not None:
-                window.append(out["routing"].indices.detach().cpu())
+            if out["routing"] is not None:  # the global batch's decisions, every rank's, for the routing stats
+                idx = out["routing"].indices.detach()  # (B, k)
+                if ddp:
+                    parts = [torch.empty_like(idx) for _ in range(world)]
+                    torch.distributed.all_gather(parts, idx)
+                    idx = torch.cat(parts)  # (B * world, k)
+                window.append(idx.cpu())
         if not all(math.isfinite(v) for v in sums.values()):
             raise SystemExit(f"step {step}: non-finite loss {sums}; stopping. The last good checkpoint is "
                              f"{run / 'ckpt'}; start a new run from it with a lower lr: --init-from={run / 'ckpt'} --lr=...")

@@ -35,6 +35,8 @@ def test_two_ranks_equal_one_process_with_the_doubled_batch(tmp_path):
     for a, b in zip(one, two):
         assert b["fm_loss"] == pytest.approx(a["fm_loss"], rel=1e-5), (a, b)
         assert b["grad_norm"] == pytest.approx(a["grad_norm"], rel=1e-4), (a, b)
+        for k in ("experts_used", "route_entropy", "max_share"):  # routing stats over both ranks' decisions
+            assert b[k] == pytest.approx(a[k], abs=1e-6), (k, a, b)
     wa, wb = (load_file(tmp_path / n / "ckpt" / "model.safetensors") for n in ("one", "two"))
     assert wa.keys() == wb.keys()
     # Adam amplifies fp32 reduction-order rounding; the weights move ~3e-3 in these 3 steps
