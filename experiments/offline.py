@@ -3,7 +3,7 @@ identical optimisation from the same seed -> closed-loop LIBERO evaluation on th
 expert/skill alignment on the held-out demonstrations and on a test set recorded after training ->
 docs/offline_results.json and docs/ figures.
 
-    MUJOCO_GL=egl python experiments/offline.py --preset=cpu-shift # the CPU recipe (see docs/offline.md)
+    MUJOCO_GL=egl python experiments/offline.py --preset=cpu-long  # the CPU recipe (see docs/offline.md)
     MUJOCO_GL=egl python experiments/offline.py --preset=mini      # the reduced scale measured on a shared CPU
     MUJOCO_GL=egl python experiments/offline.py --preset=gpu       # a larger preset where a GPU is free
     nohup nice -n 19 python experiments/offline.py --preset=mini > runs/offline-mini.log 2>&1 &  # background
@@ -67,16 +67,17 @@ TEST_SEED_OFFSET = 500  # demos.py --seed of the test sets: placement seeds disj
 # (seed + attempt, attempts < 500), and alignment.py --episodes=test checks that no episode is shared
 
 CPU_SCALE = dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
-                 batch_size=16, curve_runs="moe", workers=2, threads=1)  # what the three cpu presets share
+                 batch_size=16, curve_runs="moe", workers=2, threads=1)  # what the cpu presets share
 PRESETS = {
     # what ran on the shared 2-core machine (5 jobs on it): a scale check, not the target
     "mini": dict(train="expert"),
-    # the CPU recipe: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000 steps
+    # the CPU recipe: cpu-shift trained twice as long (its curve still rose at 15000); MoE 68/100, dense 66/100;
+    # demos + trainings + eval ~2 h here
+    "cpu-long": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),
+    # its predecessor: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000 steps
     # (libero_object: MoE 50/100, dense 46/100; cpu: 37/100, 18/100)
     "cpu-shift": dict(CPU_SCALE, steps=15000, keep_every=5000, test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),
-    # cpu-shift trained twice as long (its curve still rose at 15000): demos + trainings + eval ~2 h 10
-    "cpu-long": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),
-    # its predecessor: 10 libero_object tasks x 12 demos for competence, the five libero_10 tasks the expert
+    # and its predecessor: 10 libero_object tasks x 12 demos for competence, the five libero_10 tasks the expert
     # solves every time (two objects, or stove + pot, drawer + close) for alignment; 10 init states per task;
     # the whole policy trained (its VLM is random-init: frozen, it would only pass on random features)
     "cpu": dict(CPU_SCALE, steps=10000, keep_every=5000, test_sets="libero_10:0,2,3,6,7:6"),
