@@ -12,7 +12,8 @@
    The prefix cache: a chunk against num_steps x (prefix pass + one suffix pass), what a cache-less
    sampler pays. Peak memory: the process's peak RSS after the dense chunk + step (one policy, its
    AdamW state), comparable with lerobot's, which runs in its own process (tests/lerobot_ref/).
-2. smolvla-tiny (the offline preset): the FFN alone and the training step, MoE vs dense.
+2. smolvla-tiny (the offline preset): the FFN alone and the training step, MoE vs dense; the step as
+   bench has always timed it (VLM frozen, E=16, batch 8) and as the offline recipe trains (all, E=4, batch 16).
 3. LIBERO evaluation, env steps/s with 1 and 2 workers (eval_libero.py --bench-workers, a subprocess).
 """
 
@@ -152,14 +153,23 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             suffix = moe.backbone.embed_suffix(torch.randn(1, 50, 32, device=dev), torch.ones(1, device=dev), inp["state"])
             moe.backbone.suffix_forward(suffix, cache, pad, moe.route(ctx, suffix))
 
-    times = {f"{k}_{w}": [] for k in runs for w in ("chunk", "step")} | {"uncached_step": []}
+    with torch.no_grad():
+        images = dense.prepare(batch)["images"]  # the step's cameras, resized and padded: [(B, 3, S, S)]
+
+    def vision():  # the step's SigLIP part, as prefix_forward runs it with the VLM frozen (transformers' modules)
+        with torch.no_grad():
+            for img in images:
+                dense.backbone.vision_features(img)
+
+    times = {f"{k}_{w}": [] for k in runs for w in ("chunk", "step")} | {"uncached_step": [], "vision": []}
     for r in range(cfg.real_repeats + 1):  # round 0 is the warm-up
         for k, (chunk, step) in runs.items():
             for w, fn in (("chunk", chunk), ("step", step)):
                 s = once(fn, dev)
                 times[f"{k}_{w}"] += [s] if r else []
-        s = once(uncached, dev)
-        times["uncached_step"] += [s] if r else []
+        for name, fn in (("uncached_step", uncached), ("vision", vision)):
+            s = once(fn, dev)
+            times[name] += [s] if r else []
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
     with cli.autocast(dev, "bf16"):  # bf16's effect on actions: the same inputs and noise
@@ -203,19 +213,27 @@ def run_tiny(cfg: BenchConfig) -> dict:
     batch = {"observation.images.image": torch.rand(B, 3, 64, 64), "observation.images.image2": torch.rand(B, 3, 64, 64),
              "observation.state": torch.randn(B, 8), "task": ["pick up the bowl"] * B,
              "action": torch.randn(B, 50, 7), "action_is_pad": torch.zeros(B, 50, dtype=torch.bool)}
-    pd = freeze_vlm(VLAPolicy.from_preset("smolvla-tiny", num_experts=0)).to(dev)
-    pm = freeze_vlm(VLAPolicy.from_preset("smolvla-tiny", num_experts=16, top_k=1)).to(dev)
+    # bench's own (VLM frozen, E=16, forward + backward) and the offline recipe's (experiments/offline.py's cpu
+    # presets: the whole policy trained, E=4, batch 16, + AdamW), each as dense and as MoE
+    policies = {"step": [freeze_vlm(VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1)).to(dev) for e in (0, 16)],
+                "recipe_step": [VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1).to(dev) for e in (0, 4)]}
+    recipe_batch = {k: torch.cat([v, v]) if torch.is_tensor(v) else v + v for k, v in batch.items()}  # batch 16
+    opts = {id(p): torch.optim.AdamW(p.parameters(), lr=1e-5) for p in policies["recipe_step"]}
 
-    def train_step(p):
+    def train_step(p, name):
         with amp:
-            p(batch)["loss"].backward()
+            p(batch if name == "step" else recipe_batch)["loss"].backward()
+        if id(p) in opts:
+            opts[id(p)].step(), opts[id(p)].zero_grad()
 
-    times = {"dense": [], "moe": []}
-    train_step(pd), train_step(pm)
-    for _ in range(cfg.repeats):  # interleaved, so load changes hit both alike
-        times["dense"].append(once(lambda: train_step(pd), dev))
-        times["moe"].append(once(lambda: train_step(pm), dev))
-    out.update(tiny_step_dense_s=median(times["dense"]), tiny_step_moe_s=median(times["moe"]))
+    times = {(name, i): [] for name in policies for i in (0, 1)}
+    for (name, i) in times:
+        train_step(policies[name][i], name)
+    for _ in range(cfg.repeats):  # interleaved, so load changes hit all alike
+        for (name, i), t in times.items():
+            t.append(once(lambda: train_step(policies[name][i], name), dev))
+    for name in policies:
+        out.update({f"tiny_{name}_dense_s": median(times[name, 0]), f"tiny_{name}_moe_s": median(times[name, 1])})
     return out
 
 
@@ -246,10 +264,14 @@ def ratios(r: dict) -> list:
                  ("MoE / dense, real size, bf16 step", real["moe_bf16_step_s"] / real["dense_bf16_step_s"], None, ""),
                  ("bf16 / fp32, MoE chunk", real["moe_bf16_chunk_s"] / real["moe_fp32_chunk_s"], None, ""),
                  ("bf16 / fp32, MoE step", real["moe_bf16_step_s"] / real["moe_fp32_step_s"], None, ""),
+                 ("SigLIP (vision, no grad) / dense fp32 step: code lerobot shares", real["vision_s"] / real["dense_fp32_step_s"], None, ""),
                  ("prefix recomputed / cached, MoE fp32 chunk", real["uncached_chunk_s"] / real["moe_fp32_chunk_s"], 3.0, ">=")]
     if tiny:
         rows += [("MoE / dense FFN fwd+bwd, 720 -> 2048, E=16 r=16 k=1", tiny["ffn_moe_s"] / tiny["ffn_dense_s"], None, ""),
-                 ("MoE / dense, smolvla-tiny train step", tiny["tiny_step_moe_s"] / tiny["tiny_step_dense_s"], 1.10, "<=")]
+                 ("MoE / dense, smolvla-tiny train step (VLM frozen, E=16, batch 8)",
+                  tiny["tiny_step_moe_s"] / tiny["tiny_step_dense_s"], 1.10, "<="),
+                 ("MoE / dense, smolvla-tiny as the offline recipe trains it (all, E=4, batch 16, + AdamW)",
+                  tiny["tiny_recipe_step_moe_s"] / tiny["tiny_recipe_step_dense_s"], None, "")]
     if ev and len(ev) > 1:
         rows.append((f"eval env steps/s, {ev[-1]['workers']} workers / {ev[0]['workers']}", ev[-1]["speedup"], 1.8, ">="))
     return rows
