@@ -39,8 +39,8 @@ class LoRADelta(torch.autograd.Function):
     """One expert's rank-r delta per sample, y = base + s (w z) B^T with z = x A^T, as one autograd node.
 
     x (N, T, in), A (N, r, in), B (N, out, r), base (N, T, out) or None (0); w (N, 1, 1) or None (1).
-    Backward by hand: at small widths the dozens of view/expand/matmul nodes autograd would record cost
-    more than the rank-r products themselves.
+    Backward by hand: at small widths the view/expand/matmul nodes autograd would record cost as much as
+    the rank-r products themselves.
         dbase = G,   dB = s G^T (w z),   d(wz) = s G B,   dw = sum_{T, r} d(wz) z,   dA = (w d(wz))^T x,
         dx = (w d(wz)) A
     """
@@ -71,8 +71,8 @@ class TopOneMix(torch.autograd.Function):
 
     Forward: h = h_e, so h_0 = act(g) * u is never formed. Backward: autograd's gradients of eq. (1) at w = 1,
         dL/dh_e = dL/dh,   dL/dw = sum_{T, F} dL/dh * (h_e - h_0),   dL/dh_0 = (1 - w) dL/dh = 0,
-    with h_0 formed once, in the backward, for the router's dot product only. At small widths these
-    full-width elementwise ops (h_0, lerp and their backwards) were most of the MoE's extra cost.
+    with h_0 formed once, in the backward, for the router's dot product only. With LoRADelta this took the
+    smolvla-tiny FFN from 2.73x to 2.43x dense, fwd + bwd (README, Speed): its extra cost is per op.
     """
 
     @staticmethod
