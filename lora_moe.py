@@ -124,9 +124,9 @@ class LoRAMoEFFN(nn.Module):
     def adapted(self, name: str, x: torch.Tensor, base: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
         """The projection of each pick's expert: x (B, T, in), base (B, T, out) -> (B, k, T, out)."""
         batch, k = indices.shape
-        picks = lambda t: t[:, None].expand(batch, k, *t.shape[1:]).flatten(0, 1)  # (B k, T, .): views at k = 1
         if name not in self.targets:
-            return picks(base).view(batch, k, *base.shape[1:])
+            return base[:, None].expand(batch, k, *base.shape[1:])  # a view: no copy at any k
+        picks = lambda t: t[:, None].expand(batch, k, *t.shape[1:]).flatten(0, 1)  # (B k, T, .): views at k = 1
         return self.lora(name, picks(x), picks(base), indices).view(batch, k, *base.shape[1:])
 
     def forward(self, x: torch.Tensor, routing=None) -> torch.Tensor:
