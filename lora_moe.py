@@ -17,9 +17,10 @@ so there is still a single full-width `down` matmul, and each expert adds only i
 SmolVLA's 720 -> 2048 with r = 16, k = 1). Gradients with respect to w_e are those of eq. (1) itself,
 i.e. proportional to FFN_e - FFN_base, so at init (B = 0) the router sees no spurious signal.
 
-At small widths the cost is per op, not per FLOP, so two pieces have hand-written backwards (tested
-against autograd through eq. (1) in tests/test_maths.py): LoRADelta, the rank-r delta as one node, and
-TopOneMix, which at k = 1 (w = 1 in value) never forms h_0 in the forward.
+At small widths the cost is per op and per (B, T, F) pass, not per FLOP, so two autograd nodes have
+hand-written backwards (tested against autograd through eq. (1) in tests/test_maths.py): TopOneHidden, the
+expert's hidden at k = 1 (w = 1 in value, so the forward never forms h_0), and LoRADelta, one rank-r delta
+(the down projection's at k = 1, every projection's at k > 1).
 
 num_experts = 0 is the dense baseline: exactly the backbone's FFN, no extra parameters.
 Parameter names keep the checkpoint's (`gate_proj`, `up_proj`, `down_proj`); the experts are stacked
@@ -35,58 +36,91 @@ import torch.nn.functional as F
 PROJECTIONS = ("gate", "up", "down")
 
 
-class LoRADelta(torch.autograd.Function):
-    """One expert's rank-r delta per sample, y = base + s (w z) B^T with z = x A^T, as one autograd node.
+def delta(x, base, A, B, w, scale):
+    """base + s (w z) B^T with z = x A^T: x (N, T, in), A (N, r, in), B (N, out, r), base (N, T, out) or None
+    (0), w (N, 1, 1) or None (1) -> (y (N, T, out), z (N, T, r))."""
+    z = torch.bmm(x, A.transpose(1, 2))  # (N, T, r)
+    zw = z if w is None else z * w  # (N, T, r)
+    if base is None:
+        return torch.bmm(zw, B.transpose(1, 2)) * scale, z  # (N, T, out)
+    return torch.baddbmm(base, zw, B.transpose(1, 2), alpha=scale), z  # (N, T, out): the add rides in the matmul
 
-    x (N, T, in), A (N, r, in), B (N, out, r), base (N, T, out) or None (0); w (N, 1, 1) or None (1).
-    Backward by hand: at small widths the view/expand/matmul nodes autograd would record cost as much as
-    the rank-r products themselves.
-        dbase = G,   dB = s G^T (w z),   d(wz) = s G B,   dw = sum_{T, r} d(wz) z,   dA = (w d(wz))^T x,
-        dx = (w d(wz)) A
+
+def delta_grads(grad, x, A, B, z, w, scale):
+    """The backward of delta() by hand, grad (N, T, out) -> (dx, dA, dB, dw); dbase = grad:
+        dB = s G^T (w z),   d(wz) = s G B,   dw = sum_{T, r} d(wz) z,   dA = (w d(wz))^T x,   dx = (w d(wz)) A"""
+    dzw = torch.bmm(grad, B) * scale  # (N, T, r)
+    dB = torch.bmm(grad.transpose(1, 2), z if w is None else z * w) * scale  # (N, out, r)
+    dw = None if w is None else (dzw * z).sum(dim=(1, 2), keepdim=True)  # (N, 1, 1)
+    dz = dzw if w is None else dzw * w  # (N, T, r)
+    return torch.bmm(dz, A), torch.bmm(dz.transpose(1, 2), x), dB, dw  # dx (N, T, in), dA (N, r, in)
+
+
+def activation_grad(activation, pre, grad):
+    """grad * act'(pre): aten's closed form for SiLU; any other activation by autograd on the one op."""
+    if activation is F.silu:
+        return torch.ops.aten.silu_backward(grad, pre)
+    with torch.enable_grad():
+        p = pre.detach().requires_grad_()
+        return torch.autograd.grad(activation(p), p, grad)[0]
+
+
+class LoRADelta(torch.autograd.Function):
+    """One expert's rank-r delta per sample, y = base + s (w z) B^T, as one autograd node (see delta()).
+
+    At small widths the view/expand/matmul nodes autograd would record cost as much as the rank-r products
+    themselves, so the backward is delta_grads(), by hand.
     """
 
     @staticmethod
     def forward(ctx, x, base, A, B, w, scale):
-        z = torch.bmm(x, A.transpose(1, 2))  # (N, T, r)
-        zw = z if w is None else z * w  # (N, T, r)
+        y, z = delta(x, base, A, B, w, scale)
         ctx.save_for_backward(x, A, B, z, w)
         ctx.scale = scale
-        if base is None:
-            return torch.bmm(zw, B.transpose(1, 2)) * scale  # (N, T, out)
-        return torch.baddbmm(base, zw, B.transpose(1, 2), alpha=scale)  # (N, T, out): the add rides in the matmul
+        return y
 
     @staticmethod
     def backward(ctx, grad):  # grad (N, T, out) -> grads of (x, base, A, B, w, scale)
         x, A, B, z, w = ctx.saved_tensors
-        dzw = torch.bmm(grad, B) * ctx.scale  # (N, T, r)
-        dB = torch.bmm(grad.transpose(1, 2), z if w is None else z * w) * ctx.scale  # (N, out, r)
-        dw = None if w is None else (dzw * z).sum(dim=(1, 2), keepdim=True)  # (N, 1, 1)
-        dz = dzw if w is None else dzw * w  # (N, T, r)
-        dx = torch.bmm(dz, A) if ctx.needs_input_grad[0] else None  # (N, T, in)
-        return dx, grad if ctx.needs_input_grad[1] else None, torch.bmm(dz.transpose(1, 2), x), dB, dw, None
+        dx, dA, dB, dw = delta_grads(grad, x, A, B, z, w, ctx.scale)
+        return dx if ctx.needs_input_grad[0] else None, grad if ctx.needs_input_grad[1] else None, dA, dB, dw, None
 
 
-class TopOneMix(torch.autograd.Function):
-    """k = 1's mix h = h_0 + w (h_e - h_0), where w is 1 in value (router.py's straight-through weight).
+class TopOneHidden(torch.autograd.Function):
+    """k = 1: the expert's hidden h_e = act(p_g) * p_u, p = base + s (x A^T) B^T (gate, up), as one node.
 
-    Forward: h = h_e, so h_0 = act(g) * u is never formed. Backward: autograd's gradients of eq. (1) at w = 1,
-        dL/dh_e = dL/dh,   dL/dw = sum_{T, F} dL/dh * (h_e - h_0),   dL/dh_0 = (1 - w) dL/dh = 0,
-    with h_0 formed once, in the backward, for the router's dot product only. With LoRADelta this took the
-    smolvla-tiny FFN from 2.73x to 2.43x dense, fwd + bwd (README, Speed): its extra cost is per op.
+    The mix h = h_0 + w (h_e - h_0) is h_e in value (w = 1: router.py's straight-through weight), so the
+    forward never forms h_0. It returns h_e twice: as the mix, which `down` reads, and as FFN_e's own
+    hidden, which the down delta reads (eq. (1): FFN_e's down acts on h_e). The backward is autograd's for
+    eq. (1) at w = 1, with G = dL/dh_mix + dL/dh_own:
+        dL/dp_u = G act(p_g),   dL/dp_g = act'(p_g) G p_u,   dL/dw = sum_{T, F} dL/dh_mix (h_e - h_0),
+    dL/d(gate x) = dL/dp_g and dL/d(up x) = dL/dp_u (the base FFN's own gradients: dL/dh_0 = (1 - w) G = 0),
+    and h_0 = act(gate x) (up x) formed once, for the router's dot product only. At smolvla-tiny's width every
+    (B, T, F) pass counts: one node, no views, none of autograd's (B, T, F) temporaries.
     """
 
     @staticmethod
-    def forward(ctx, h_e, w, g, u, activation):  # h_e, g, u (B, T, F); w (B, 1)
-        ctx.save_for_backward(h_e, g, u)
-        ctx.activation = activation
-        return h_e.view_as(h_e)  # (B, T, F): a view, no copy (a Function may not return an input as it is)
+    def forward(ctx, x, g, u, A_g, B_g, A_u, B_u, w, scale, activation):  # x (B, T, in); g, u (B, T, F); w (B, 1)
+        p_g, z_g = delta(x, g, A_g, B_g, None, scale)  # (B, T, F), (B, T, r)
+        p_u, z_u = delta(x, u, A_u, B_u, None, scale)
+        a = activation(p_g)  # (B, T, F)
+        h_e = a * p_u  # (B, T, F)
+        ctx.save_for_backward(x, g, u, A_g, B_g, A_u, B_u, z_g, z_u, p_g, p_u, a, h_e)
+        ctx.scale, ctx.activation = scale, activation
+        return h_e, h_e.view_as(h_e)  # the mix h, and FFN_e's own hidden for the down delta (same values)
 
     @staticmethod
-    def backward(ctx, grad):  # grad (B, T, F) -> grads of (h_e, w, g, u, activation)
-        h_e, g, u = ctx.saved_tensors
-        h_0 = ctx.activation(g) * u  # (B, T, F)
-        grad_w = (grad * (h_e - h_0)).sum(dim=(1, 2))[:, None]  # (B, 1)
-        return grad, grad_w, None, None, None
+    def backward(ctx, grad_mix, grad_own):  # (B, T, F) each -> grads of the forward's inputs
+        x, g, u, A_g, B_g, A_u, B_u, z_g, z_u, p_g, p_u, a, h_e = ctx.saved_tensors
+        act, s = ctx.activation, ctx.scale
+        grad = grad_mix + grad_own  # dL/dh_e (B, T, F); only the mix's part carries w
+        grad_u = grad * a  # (B, T, F)
+        grad_g = activation_grad(act, p_g, grad * p_u)  # (B, T, F)
+        h_diff = torch.addcmul(h_e, act(g), u, value=-1.0).flatten(1)  # (B, T F): h_e - h_0
+        grad_w = (grad_mix.flatten(1)[:, None] @ h_diff[:, :, None])[:, 0]  # (B, 1): per-sample dot, no temporary
+        dx_g, dA_g, dB_g, _ = delta_grads(grad_g, x, A_g, B_g, z_g, None, s)
+        dx_u, dA_u, dB_u, _ = delta_grads(grad_u, x, A_u, B_u, z_u, None, s)
+        return dx_g + dx_u, grad_g, grad_u, dA_g, dB_g, dA_u, dB_u, grad_w, None, None
 
 
 class LoRAMoEFFN(nn.Module):
@@ -112,14 +146,16 @@ class LoRAMoEFFN(nn.Module):
             setattr(self, f"lora_A_{name}", nn.Parameter(A.uniform_(-bound, bound)))
             setattr(self, f"lora_B_{name}", nn.Parameter(torch.zeros(num_experts, lin.out_features, rank)))
 
+    def experts(self, name: str, picks: torch.Tensor, dtype) -> tuple:
+        """Each pick's (A (N, r, in), B (N, out, r)), gathered (index_select: no loop) and cast to `dtype`."""
+        return tuple(getattr(self, f"lora_{ab}_{name}").index_select(0, picks).to(dtype) for ab in "AB")
+
     def lora(self, name: str, x: torch.Tensor, base, indices: torch.Tensor, w=None) -> torch.Tensor:
         """base + w (alpha/r) B_e A_e x, pick by pick: x (B k, T, in), base (B k, T, out) or None, indices (B, k),
         w (B k,) or None -> (B k, T, out). Picks are sample-major: row b k + j is sample b's j-th pick."""
         dtype = x.dtype if base is None else base.dtype  # bf16 under autocast: the projection's output
-        A = getattr(self, f"lora_A_{name}")[indices.flatten()].to(dtype)  # (B k, r, in): gathered, no loop
-        B = getattr(self, f"lora_B_{name}")[indices.flatten()].to(dtype)  # (B k, out, r)
         w = None if w is None else w.to(dtype)[:, None, None]  # (B k, 1, 1)
-        return LoRADelta.apply(x.to(dtype), base, A, B, w, self.scale)
+        return LoRADelta.apply(x.to(dtype), base, *self.experts(name, indices.flatten(), dtype), w, self.scale)
 
     def adapted(self, name: str, x: torch.Tensor, base: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
         """The projection of each pick's expert: x (B, T, in), base (B, T, out) -> (B, k, T, out)."""
@@ -136,18 +172,19 @@ class LoRAMoEFFN(nn.Module):
             return self.down_proj(self.activation(g) * u)  # the base FFN
         indices, w = routing.indices, routing.weights.to(x.dtype)  # (B, k) each
         batch, k = indices.shape
-        h_e = self.activation(self.adapted("gate", x, g, indices)) * self.adapted("up", x, u, indices)  # (B, k, T, F)
-        if k == 1:
-            # h = h_e in value; with grad, TopOneMix gives w its gradient of eq. (1) without forming h_0
-            h_mix = TopOneMix.apply(h_e[:, 0], w, g, u, self.activation) if torch.is_grad_enabled() else h_e[:, 0]
-        else:
+        if k == 1 and {"gate", "up"} <= set(self.targets):  # h = h_e in value, and one node (TopOneHidden)
+            h_mix, h_e = TopOneHidden.apply(x.to(g.dtype), g, u, *self.experts("gate", indices[:, 0], g.dtype),
+                                            *self.experts("up", indices[:, 0], g.dtype), w, self.scale, self.activation)
+        else:  # eq. (1) as written: h = h_0 + sum_e w_e (h_e - h_0)
+            h_e = self.activation(self.adapted("gate", x, g, indices)) * self.adapted("up", x, u, indices)  # (B, k, T, F)
             h0 = self.activation(g) * u  # (B, T, F): the base FFN's hidden
             h_mix = h0 + (w[:, :, None, None] * (h_e - h0[:, None])).sum(dim=1)  # (B, T, F)
+            h_e = h_e[:, 0] if k == 1 else h_e  # at k = 1 the down delta reads FFN_e's own hidden
         out = self.down_proj(h_mix)  # (B, T, hidden): the one full-width down matmul
         if "down" not in self.targets:
             return out
         # + sum_e w_e (alpha/r) B_e A_e h_e: w_e scales the rank-r codes; at k = 1 the add rides in the matmul
         if k == 1:
-            return self.lora("down", h_e[:, 0], out, indices, w.flatten())  # (B, T, hidden)
+            return self.lora("down", h_e, out, indices, w.flatten())  # (B, T, hidden)
         deltas = self.lora("down", h_e.flatten(0, 1), None, indices, w.flatten())  # (B k, T, hidden)
         return out + deltas.view(batch, k, *out.shape[1:]).sum(dim=1)

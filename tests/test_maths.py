@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 import flow_matching as fm
-from lora_moe import LoRAMoEFFN
+from lora_moe import PROJECTIONS, LoRAMoEFFN
 from router import Router, Routing, apply_override, load_balancing_loss, routing_stats, z_loss
 
 
@@ -116,8 +116,9 @@ def naive_expert_ffn(ffn, x, e, activation=F.silu):
     """FFN_e(x) with merged weights W + (alpha/r) B_e A_e: the definition, computed the slow way."""
     W = {}
     for name in ("gate", "up", "down"):
-        W[name] = getattr(ffn, f"{name}_proj").weight + ffn.scale * getattr(ffn, f"lora_B_{name}")[e] @ getattr(
-            ffn, f"lora_A_{name}")[e]
+        W[name] = getattr(ffn, f"{name}_proj").weight
+        if name in ffn.targets:
+            W[name] = W[name] + ffn.scale * getattr(ffn, f"lora_B_{name}")[e] @ getattr(ffn, f"lora_A_{name}")[e]
     return F.linear(activation(F.linear(x, W["gate"])) * F.linear(x, W["up"]), W["down"])
 
 
@@ -144,14 +145,17 @@ def test_lora_shapes_scale_and_equation_one():
         torch.testing.assert_close(out2[b], want, atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("top_k,activation", [(1, F.silu), (1, lambda v: F.gelu(v, approximate="tanh")), (2, F.silu)])
-def test_moe_gradients_are_equation_one(top_k, activation):
-    """lora_moe's hand-written backwards (LoRADelta; TopOneMix, which skips h_0 at k = 1) against autograd
+@pytest.mark.parametrize("top_k,activation,targets", [
+    (1, F.silu, PROJECTIONS), (1, lambda v: F.gelu(v, approximate="tanh"), PROJECTIONS), (2, F.silu, PROJECTIONS),
+    (1, F.silu, ("up", "down"))])  # the last: k = 1 without TopOneHidden (eq. (1) as written)
+def test_moe_gradients_are_equation_one(top_k, activation, targets):
+    """lora_moe's hand-written backwards (TopOneHidden at k = 1, which skips h_0; LoRADelta) against autograd
     through eq. (1) by definition: the loss and every gradient, the router's (through its weights) included."""
     torch.manual_seed(0)
-    ffn = LoRAMoEFFN(hidden=12, intermediate=20, num_experts=3, rank=4, alpha=8.0, activation=activation)
-    for p in (ffn.lora_B_gate, ffn.lora_B_up, ffn.lora_B_down):
-        torch.nn.init.normal_(p, std=0.5)
+    ffn = LoRAMoEFFN(hidden=12, intermediate=20, num_experts=3, rank=4, alpha=8.0, targets=targets,
+                     activation=activation)
+    for name in targets:
+        torch.nn.init.normal_(getattr(ffn, f"lora_B_{name}"), std=0.5)
     x, target = torch.randn(2, 5, 12), torch.randn(2, 5, 12)
     idx = torch.tensor([[1, 0], [2, 1]])[:, :top_k]
     grads = []
