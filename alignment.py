@@ -16,13 +16,14 @@ Metrics over chunks c with expert e_c and skill s_c (C[e, s] = #{c : e_c = e, s_
     NMI   = I / mean(H(E), H(S))                     beside it; NMI(expert, task) too, to tell task
             experts (high) from phase or skill experts
     CMI   = I(E; S | B), B = E bins of normalised episode time: what the expert says of the skill
-            that the clock does not
+            that the clock does not; and I(E; S | K), K = the state's k-means cluster: what it says
+            that the state does not
     purity / inverse purity                          majority shares, for reading the heatmaps
 Nulls that keep the episode structure (p = (1 + #{null >= observed}) / (1 + draws); mean and p95):
     circular shift  each episode's expert sequence rolled by its own random offset
     task swap       each episode gets the sequence of an episode of the same task (a permutation within
                     the task), read at equal normalised time: keeps task and phase, so a clock passes it
-    CMI's null      experts permuted within each time bin. The plug-in CMI is biased upwards with few
+    CMI's null      experts permuted within each time bin (state cluster). The plug-in CMI is biased upwards with few
                     chunks per bin and cell (a random labelling scores well above 0), so its interval
                     alone says little: read it against this null's mean (cmi_null_mean) and p (p_cmi)
 Baselines the router must beat (k = E labels each), with the paired bootstrap interval of the AMI margin:
@@ -35,8 +36,7 @@ Baselines the router must beat (k = E labels each), with the paired bootstrap in
 reported for all held-out chunks and per suite (libero_10's two-object tasks are where skill is not
 time). Writes <out>/alignment.json, <out>/contingency_<group>.png (P(expert | skill)) and
 <out>/usage_per_task.png (expert selection frequency per task on the held-out chunks).
-With top-k > 1 the top-1 expert is used. Rollouts (--results) are scored only if their chunks carry
-"skill" labels (a rollout has no script).
+With top-k > 1 the top-1 expert is used. Rollouts are not scored: they have no script, so no skill labels.
 """
 
 import json
@@ -140,7 +140,6 @@ class AlignConfig:
     batch_size: int = 16  # frames per forward pass
     max_chunks: int = 0  # score at most this many chunks (0 = all): quick looks
     dense: str = ""  # optional dense checkpoint: its router-input features, k-means'd, as a floor
-    results: str = ""  # optional eval_libero results .jsonl whose chunks carry "skill" labels
     out: str = "outputs/alignment"  # folder for alignment.json and the heatmaps
     seed: int = 0  # random-routing floor, nulls, bootstrap, noise for routers that see the noised chunk
     permutations: int = 1000  # draws of each episode-preserving null
@@ -179,22 +178,6 @@ def teacher_forced(policy, ds, positions, batch_size, seed, device, dtype="auto"
                           if cfg.router_sees_action else None)
                 experts.append(policy.route(context, suffix).indices[:, 0].cpu().numpy())  # (B,) top-1
     return (np.concatenate(experts) if experts else None), np.concatenate(feats)
-
-
-def rollout_pairs(path):
-    """(experts, skills) of the chunks of an eval_libero results file that carry a skill label."""
-    experts, skills = [], []
-    with open(path) as f:
-        for line in f:
-            rec = json.loads(line)
-            for c in rec.get("chunks", []):
-                if c.get("skill") is not None and c.get("expert") is not None and not c.get("forced"):
-                    experts.append(c["expert"])
-                    skills.append(c["skill"])
-    if not experts:
-        raise SystemExit(f"{path}: no chunk carries both 'expert' and 'skill'; rollouts have no skill labels "
-                         "unless the evaluator records them, so score demonstrations (--dataset) instead")
-    return np.asarray(experts), np.asarray(skills)
 
 
 def held_out_episodes(cfg, ds):
@@ -247,29 +230,46 @@ def disjoint_from_training(split, ds):
 
 
 # ------------------------------------------------------------------------------ scoring an assignment
-def score(labels, ch, k, S, boot, perms, rng):
+def conditional(labels, ch, strata, boot, perms, rng):
+    """I(labels; skill | strata), its bootstrap interval and its null (labels permuted within each stratum)."""
+    value = conditional_mi(labels, ch.skill, strata)
+    iv = interval(value, [conditional_mi(labels[i], ch.skill[i], strata[i]) for i in boot])
+    null = null_summary(value, [conditional_mi(labels[within_strata(strata, rng)], ch.skill, strata) for _ in range(perms)])
+    return {"value": value, "ci": iv["ci"], "resample_mean": iv["resample_mean"], "null_within": null}
+
+
+def score(labels, ch, k, S, boot, perms, rng, strata):
     """One assignment (an expert, cluster or bin per chunk) against the chunks' skills.
 
     -> (report, per-resample AMI (len(boot),)): the resamples are shared by every assignment, so
-    differences between assignments get paired intervals.
+    differences between assignments get paired intervals. strata: {name: (N,) labels} to condition on.
     """
     labels = np.asarray(labels, dtype=np.int64)
     t = contingency(labels, ch.skill, k, S)
     boot_ami = np.array([ami(contingency(labels[i], ch.skill[i], k, S)) for i in boot])
-    cmi, a, n = conditional_mi(labels, ch.skill, ch.tbin), ami(t), nmi(t)
+    a, n = ami(t), nmi(t)
     ami_iv, nmi_iv = interval(a, boot_ami), interval(n, [nmi(contingency(labels[i], ch.skill[i], k, S)) for i in boot])
-    cmi_iv = interval(cmi, [conditional_mi(labels[i], ch.skill[i], ch.tbin[i]) for i in boot])
     rep = {"ami": a, "ami_ci": ami_iv["ci"], "ami_resample_mean": ami_iv["resample_mean"], "nmi": n, "nmi_ci": nmi_iv["ci"],
            "nmi_task": nmi(contingency(labels, ch.task)), "purity": purity(t), "inverse_purity": inverse_purity(t),
            "null_circular_shift": null_summary(a, [
                ami(contingency(labels[ch.circular_shifts(rng)], ch.skill, k, S)) for _ in range(perms)]),
            "null_task_swap": null_summary(a, [
                ami(contingency(labels[ch.task_swaps(rng)], ch.skill, k, S)) for _ in range(perms)]),
-           "cmi_given_time": {"value": cmi, "ci": cmi_iv["ci"], "resample_mean": cmi_iv["resample_mean"],
-                              "null_within_time_bin": null_summary(cmi, [
-                                  conditional_mi(labels[within_strata(ch.tbin, rng)], ch.skill, ch.tbin) for _ in range(perms)])},
            "chunks": len(ch), "contingency": t.tolist()}
+    rep |= {f"cmi_given_{name}": conditional(labels, ch, st, boot, perms, rng) for name, st in strata.items()}
     return rep, boot_ami
+
+
+def summarise(r):
+    """The flat numbers of one assignment's report (the summary and the printed line)."""
+    out = {m: r[m] for m in ("ami", "ami_ci", "nmi", "nmi_task")} | {
+        "p_shift": r["null_circular_shift"]["p"], "p_task_swap": r["null_task_swap"]["p"]}
+    for name, key in (("time", "cmi"), ("state", "cmi_state")):
+        if f"cmi_given_{name}" in r:
+            c = r[f"cmi_given_{name}"]
+            out |= {key: c["value"], f"{key}_ci": c["ci"], f"{key}_null_mean": c["null_within"]["mean"],
+                    f"p_{key}": c["null_within"]["p"]}
+    return out
 
 
 def score_group(ch, assignments, k, S, cfg):
@@ -277,8 +277,9 @@ def score_group(ch, assignments, k, S, cfg):
     rng = np.random.default_rng(cfg.seed)
     boot = [ch.resample(rng) for _ in range(cfg.bootstrap)]
     out, boots = {}, {}
+    strata = {"time": ch.tbin} | ({"state": assignments["state_kmeans"]} if "state_kmeans" in assignments else {})
     for name, labels in assignments.items():
-        out[name], boots[name] = score(labels, ch, k, S, boot, cfg.permutations, rng)
+        out[name], boots[name] = score(labels, ch, k, S, boot, cfg.permutations, rng, strata)
     if "moe" in out:
         margins = {b: interval(out["moe"]["ami"] - out[b]["ami"], boots["moe"] - boots[b]) for b in out if b != "moe"}
         out["moe"]["margin_over"] = {b: {"ami_diff": out["moe"]["ami"] - out[b]["ami"], "ci": m["ci"], "beats": m["ci"][0] > 1e-9}
@@ -367,23 +368,15 @@ def align(cfg):
         report["usage_per_task"] = {"tasks": [list(t) for t in tasks], "frequency": freq.round(4).tolist(), "chunks": picks.sum(1).tolist()}
         plot_frequency(freq, tasks, picks.sum(1), os.path.join(cfg.out, "usage_per_task.png"),
                        "held-out demos: expert use")
-    if cfg.results:
-        re, rs = rollout_pairs(cfg.results)
-        t = contingency(re, rs, E, S)
-        report["rollouts"] = {"ami": ami(t), "nmi": nmi(t), "chunks": int(t.sum()), "contingency": t.tolist()}
     main_key = "moe" if experts is not None else "features_kmeans"
-    report["summary"] = {g: {n: {m: r[m] for m in ("ami", "ami_ci", "nmi", "nmi_task")} | {
-        "p_shift": r["null_circular_shift"]["p"], "p_task_swap": r["null_task_swap"]["p"],
-        "cmi": r["cmi_given_time"]["value"], "cmi_ci": r["cmi_given_time"]["ci"],
-        "cmi_null_mean": r["cmi_given_time"]["null_within_time_bin"]["mean"], "p_cmi": r["cmi_given_time"]["null_within_time_bin"]["p"]}
-        for n, r in rg["scores"].items()}
-        for g, rg in report["groups"].items()}
+    report["summary"] = {g: {n: summarise(r) for n, r in rg["scores"].items()} for g, rg in report["groups"].items()}
     for g, rg in report["groups"].items():
         print(f"[{g}] {rg['episodes']} episodes, {rg['chunks']} chunks, {rg['share_crossing_skill_boundary']:.0%} cross a skill boundary")
         for n, r in report["summary"][g].items():
             print(f"  {n:<14} AMI {r['ami']:.3f} [{r['ami_ci'][0]:.3f}, {r['ami_ci'][1]:.3f}]  NMI {r['nmi']:.3f}  "
                   f"NMI(task) {r['nmi_task']:.3f}  p_shift {r['p_shift']:.3f}  p_swap {r['p_task_swap']:.3f}  "
-                  f"CMI {r['cmi']:.3f} [{r['cmi_ci'][0]:.3f}, {r['cmi_ci'][1]:.3f}] (null {r['cmi_null_mean']:.3f}, p {r['p_cmi']:.3f})")
+                  f"CMI {r['cmi']:.3f} [{r['cmi_ci'][0]:.3f}, {r['cmi_ci'][1]:.3f}] (null {r['cmi_null_mean']:.3f}, p {r['p_cmi']:.3f})  "
+                  f"CMI|state {r['cmi_state']:.3f} (null {r['cmi_state_null_mean']:.3f}, p {r['p_cmi_state']:.3f})")
         r = rg["scores"][main_key]
         plot_contingency(r["contingency"], names, os.path.join(cfg.out, f"contingency_{g}.png"),
                          f"{os.path.basename(cfg.policy.rstrip('/'))} [{g}]: {main_key} AMI {r['ami']:.2f} "

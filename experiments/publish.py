@@ -223,12 +223,14 @@ def specialisation(g):
     return {"ami": m["ami"], "ami_ci": m["ami_ci"], "p_circular_shift": m["null_circular_shift"]["p"],
             "p_task_swap": m["null_task_swap"]["p"], "beats": {b: v["beats"] for b, v in m["margin_over"].items()},
             "cmi": m["cmi_given_time"]["value"], "cmi_ci": m["cmi_given_time"]["ci"],
-            "cmi_null_within_time_bin": m["cmi_given_time"]["null_within_time_bin"],
+            "cmi_null_within_time_bin": m["cmi_given_time"]["null_within"],
             # CMI counts as > 0 only above its null (the plug-in estimate is biased up), with p < 0.01
-            "cmi_excess_over_null_ci": [x - m["cmi_given_time"]["null_within_time_bin"]["mean"] for x in m["cmi_given_time"]["ci"]],
+            "cmi_excess_over_null_ci": [x - m["cmi_given_time"]["null_within"]["mean"] for x in m["cmi_given_time"]["ci"]],
             "reached": bool(m["null_circular_shift"]["p"] < 0.01 and all(v["beats"] for v in m["margin_over"].values())
-                            and m["cmi_given_time"]["ci"][0] > m["cmi_given_time"]["null_within_time_bin"]["mean"]
-                            and m["cmi_given_time"]["null_within_time_bin"]["p"] < 0.01),
+                            and m["cmi_given_time"]["ci"][0] > m["cmi_given_time"]["null_within"]["mean"]
+                            and m["cmi_given_time"]["null_within"]["p"] < 0.01),
+            # not a target: what the expert says of the skill that the state's k-means clusters do not
+            "cmi_given_state_cluster": m.get("cmi_given_state"),
             "size": {"episodes": g["episodes"], "chunks": g["chunks"], "meets_300_chunks_30_episodes": g["meets_size_target"]}}
 
 
@@ -250,11 +252,12 @@ def table_md(doc):
             size = rows_.get("groups", {}).get(g)
             lines += ["", f"Alignment, {name}, group `{g}`" + (f" ({size['episodes']} episodes, {size['chunks']} chunks)"
                                                              if size else ""), "",
-                      "| labels | AMI [95%] | NMI | NMI(task) | p shift | p task swap | CMI given time [95%] | CMI null mean, p |",
-                      "|---|---|---|---|---|---|---|---|"]
+                      "| labels | AMI [95%] | NMI | NMI(task) | p shift | p task swap | CMI given time [95%] | CMI null mean, p "
+                      "| CMI given state cluster (null mean, p) |", "|---|---|---|---|---|---|---|---|---|"]
             lines += [f"| {n} | {v['ami']:.3f} [{v['ami_ci'][0]:.3f}, {v['ami_ci'][1]:.3f}] | {v['nmi']:.3f} | {v['nmi_task']:.3f} | "
                       f"{v['p_shift']:.3f} | {v['p_task_swap']:.3f} | {v['cmi']:.3f} [{v['cmi_ci'][0]:.3f}, {v['cmi_ci'][1]:.3f}] | "
-                      f"{v['cmi_null_mean']:.3f}, {v['p_cmi']:.3f} |"
+                      f"{v['cmi_null_mean']:.3f}, {v['p_cmi']:.3f} | " + (
+                          f"{v['cmi_state']:.3f} ({v['cmi_state_null_mean']:.3f}, {v['p_cmi_state']:.3f}) |" if "cmi_state" in v else "- |")
                       for n, v in r.items()]
             margins = size and size.get("margins_over_baselines")
             if margins:
@@ -268,7 +271,8 @@ def condensed(align):
     return align and {k: align[k] for k in ("split", "protocol", "skill_names", "num_experts", "summary", "usage_per_task")
                       if k in align} | {"groups": {g: {k: v for k, v in r.items() if k != "scores"} | {
                           "margins_over_baselines": r["scores"].get("moe", {}).get("margin_over"),
-                          "nulls": {n: {k: s[k] for k in ("null_circular_shift", "null_task_swap", "cmi_given_time")}
+                          "nulls": {n: {k: s[k] for k in ("null_circular_shift", "null_task_swap", "cmi_given_time",
+                                                          "cmi_given_state") if k in s}
                                     for n, s in r["scores"].items()}} for g, r in align["groups"].items()}}
 
 

@@ -156,12 +156,26 @@ def test_skill_aligned_router_passes_nulls_and_a_clock_has_no_conditional_mi():
     assert moe["ami"] == pytest.approx(1.0)
     assert moe["null_circular_shift"]["p"] < 0.01 and moe["null_task_swap"]["p"] < 0.01
     assert moe["null_circular_shift"]["p95"] < 0.5
-    assert moe["cmi_given_time"]["ci"][0] > 0.1 and moe["cmi_given_time"]["null_within_time_bin"]["p"] < 0.01
+    assert moe["cmi_given_time"]["ci"][0] > 0.1 and moe["cmi_given_time"]["null_within"]["p"] < 0.01
     assert moe["margin_over"]["time_quantile"]["beats"] and moe["ami_ci"][0] > 0.99
     assert clock["cmi_given_time"]["value"] == pytest.approx(0.0, abs=1e-12)  # a function of the bin
     assert clock["ami"] > 0.05  # the clock does carry skill (skills come in order) ...
     assert clock["null_task_swap"]["p"] > 0.05  # ... but no more than the same task's phase
     assert moe["nmi_task"] < 0.05  # one skill per expert on both tasks: not a task expert
+    assert "cmi_given_state" not in moe  # no state clustering among the assignments: nothing to condition on
+
+
+def test_conditioning_on_the_state_clusters_keeps_only_what_they_miss():
+    """I(labels; skill | state cluster): 0 for labels the clusters determine, > 0 (beyond its null) for finer ones."""
+    ch = two_object_episodes(np.random.default_rng(1))
+    coarse = ch.skill // 2  # "state clusters" that see skill pairs only
+    out = al.score_group(ch, {"moe": ch.skill, "state_kmeans": coarse, "coarser": coarse % 2}, 4, 4,
+                         al.AlignConfig(permutations=200, bootstrap=100, seed=0))
+    assert out["state_kmeans"]["cmi_given_state"]["value"] == pytest.approx(0.0, abs=1e-12)
+    assert out["coarser"]["cmi_given_state"]["value"] == pytest.approx(0.0, abs=1e-12)  # a function of the cluster
+    fine = out["moe"]["cmi_given_state"]
+    assert fine["value"] == pytest.approx(np.log(2), abs=0.05) and fine["null_within"]["p"] < 0.01
+    assert al.summarise(out["moe"])["cmi_state"] == fine["value"]
 
 
 def test_held_out_episodes_come_from_the_run_and_a_mismatch_is_refused(tmp_path):
