@@ -53,10 +53,11 @@ class BenchConfig:
     device: str = "cpu"  # cpu | cuda
     dtype: str = "auto"  # smolvla-tiny's autocast: auto (bf16 on CUDA) | fp32 | bf16; the real size runs both
     threads: int = 1  # CPU threads; 1 keeps ratios stable on a busy machine (a preempted thread stalls every op)
-    repeats: int = 5  # smolvla-tiny: timed repetitions (median reported)
+    repeats: int = 10  # smolvla-tiny: timed repetitions (median reported; ratios: median of the paired ratios)
     batch_size: int = 8  # smolvla-tiny: samples per call
     real: bool = True  # time the real size (slow on a CPU: ~5-10 s per step)
     real_repeats: int = 2  # real size: timed rounds after one warm-up round
+    chunk_pairs: int = 6  # real size: extra (dense, MoE) fp32 chunk pairs; their ratio is near 1, so it needs more
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
     lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
     eval_workers: str = "1,2"  # LIBERO eval throughput per worker count ("" = skip; needs the libero extra)
@@ -170,6 +171,9 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
         for name, fn in (("uncached_step", uncached), ("vision", vision)):
             s = once(fn, dev)
             times[name] += [s] if r else []
+    pairs = list(zip(times["dense_fp32_chunk"], times["moe_fp32_chunk"]))
+    pairs += [(once(runs["dense_fp32"][0], dev), once(runs["moe_fp32"][0], dev)) for _ in range(cfg.chunk_pairs)]
+    out["moe_dense_fp32_chunk_ratio"] = median([m / d for d, m in pairs])  # paired: load drifts hit both alike
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
     with cli.autocast(dev, "bf16"):  # bf16's effect on actions: the same inputs and noise
@@ -233,7 +237,8 @@ def run_tiny(cfg: BenchConfig) -> dict:
         for (name, i), t in times.items():
             t.append(once(lambda: train_step(policies[name][i], name), dev))
     for name in policies:
-        out.update({f"tiny_{name}_dense_s": median(times[name, 0]), f"tiny_{name}_moe_s": median(times[name, 1])})
+        out.update({f"tiny_{name}_dense_s": median(times[name, 0]), f"tiny_{name}_moe_s": median(times[name, 1]),
+                    f"tiny_{name}_ratio": median([m / d for d, m in zip(times[name, 0], times[name, 1])])})  # paired
     return out
 
 
@@ -258,7 +263,8 @@ def ratios(r: dict) -> list:
                  ("peak RSS, ours dense / lerobot (chunk + step)",
                   real["peak_rss_mb_dense_fp32"] / lr["step_peak_rss_mb"], None, "")]
     if real:
-        rows += [("MoE / dense, real size, fp32 chunk", real["moe_fp32_chunk_s"] / real["dense_fp32_chunk_s"], 1.03, "<="),
+        rows += [(f"MoE / dense, real size, fp32 chunk (median of {2 + r['config']['chunk_pairs']} pairs)",
+                  real["moe_dense_fp32_chunk_ratio"], 1.03, "<="),
                  ("MoE / dense, real size, fp32 step", real["moe_fp32_step_s"] / real["dense_fp32_step_s"], 1.05, "<="),
                  ("MoE / dense, real size, bf16 chunk", real["moe_bf16_chunk_s"] / real["dense_bf16_chunk_s"], None, ""),
                  ("MoE / dense, real size, bf16 step", real["moe_bf16_step_s"] / real["dense_bf16_step_s"], None, ""),
@@ -268,10 +274,9 @@ def ratios(r: dict) -> list:
                  ("prefix recomputed / cached, MoE fp32 chunk", real["uncached_chunk_s"] / real["moe_fp32_chunk_s"], 3.0, ">=")]
     if tiny:
         rows += [("MoE / dense FFN fwd+bwd, 720 -> 2048, E=16 r=16 k=1", tiny["ffn_moe_s"] / tiny["ffn_dense_s"], None, ""),
-                 ("MoE / dense, smolvla-tiny train step (VLM frozen, E=16, batch 8)",
-                  tiny["tiny_step_moe_s"] / tiny["tiny_step_dense_s"], 1.10, "<="),
+                 ("MoE / dense, smolvla-tiny train step (VLM frozen, E=16, batch 8)", tiny["tiny_step_ratio"], 1.10, "<="),
                  ("MoE / dense, smolvla-tiny as the offline recipe trains it (all, E=4, batch 16, + AdamW)",
-                  tiny["tiny_recipe_step_moe_s"] / tiny["tiny_recipe_step_dense_s"], None, "")]
+                  tiny["tiny_recipe_step_ratio"], None, "")]
     if ev and len(ev) > 1:
         rows.append((f"eval env steps/s, {ev[-1]['workers']} workers / {ev[0]['workers']}", ev[-1]["speedup"], 1.8, ">="))
     return rows

@@ -271,7 +271,7 @@ class VLAPolicy(nn.Module):
                "per_element": (v - u).pow(2).detach()}  # (B, H, D), for parity checks
         zero = out["fm_loss"].new_zeros(())
         out["lb_loss"] = load_balancing_loss(routing) if routing else zero
-        out["z_loss"] = z_loss(routing) if routing else zero
+        out["z_loss"] = z_loss(routing) if routing and cfg.z_coef else zero  # off (0): no graph to run backward through
         out["loss"] = out["fm_loss"] + cfg.lb_coef * out["lb_loss"] + cfg.z_coef * out["z_loss"]
         return out
 
