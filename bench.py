@@ -57,7 +57,7 @@ class BenchConfig:
     batch_size: int = 8  # smolvla-tiny: samples per call
     real: bool = True  # time the real size (slow on a CPU: ~5-10 s per step)
     real_repeats: int = 2  # real size: timed rounds after one warm-up round
-    chunk_pairs: int = 6  # real size: extra (dense, MoE) fp32 chunk pairs; their ratio is near 1, so it needs more
+    pairs: int = 6  # real size: extra (dense, MoE) fp32 chunk and step pairs; their ratio is near 1, so it needs more
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
     lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
     eval_workers: str = "1,2"  # LIBERO eval throughput per worker count ("" = skip; needs the libero extra)
@@ -171,9 +171,10 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
         for name, fn in (("uncached_step", uncached), ("vision", vision)):
             s = once(fn, dev)
             times[name] += [s] if r else []
-    pairs = list(zip(times["dense_fp32_chunk"], times["moe_fp32_chunk"]))
-    pairs += [(once(runs["dense_fp32"][0], dev), once(runs["moe_fp32"][0], dev)) for _ in range(cfg.chunk_pairs)]
-    out["moe_dense_fp32_chunk_ratio"] = median([m / d for d, m in pairs])  # paired: load drifts hit both alike
+    for i, w in enumerate(("chunk", "step")):  # paired: a slow spell hits one pair, not a median of 2
+        pairs = list(zip(times[f"dense_fp32_{w}"], times[f"moe_fp32_{w}"]))
+        pairs += [(once(runs["dense_fp32"][i], dev), once(runs["moe_fp32"][i], dev)) for _ in range(cfg.pairs)]
+        out[f"moe_dense_fp32_{w}_ratio"] = median([m / d for d, m in pairs])
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
     with cli.autocast(dev, "bf16"):  # bf16's effect on actions: the same inputs and noise
@@ -263,9 +264,9 @@ def ratios(r: dict) -> list:
                  ("peak RSS, ours dense / lerobot (chunk + step)",
                   real["peak_rss_mb_dense_fp32"] / lr["step_peak_rss_mb"], None, "")]
     if real:
-        rows += [(f"MoE / dense, real size, fp32 chunk (median of {2 + r['config']['chunk_pairs']} pairs)",
-                  real["moe_dense_fp32_chunk_ratio"], 1.03, "<="),
-                 ("MoE / dense, real size, fp32 step", real["moe_fp32_step_s"] / real["dense_fp32_step_s"], 1.05, "<="),
+        n = r["config"]["real_repeats"] + r["config"]["pairs"]
+        rows += [(f"MoE / dense, real size, fp32 chunk (median of {n} pairs)", real["moe_dense_fp32_chunk_ratio"], 1.03, "<="),
+                 (f"MoE / dense, real size, fp32 step (median of {n} pairs)", real["moe_dense_fp32_step_ratio"], 1.05, "<="),
                  ("MoE / dense, real size, bf16 chunk", real["moe_bf16_chunk_s"] / real["dense_bf16_chunk_s"], None, ""),
                  ("MoE / dense, real size, bf16 step", real["moe_bf16_step_s"] / real["dense_bf16_step_s"], None, ""),
                  ("bf16 / fp32, MoE chunk", real["moe_bf16_chunk_s"] / real["moe_fp32_chunk_s"], None, ""),
