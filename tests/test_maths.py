@@ -176,6 +176,17 @@ def test_moe_gradients_are_equation_one(top_k, activation, targets):
         torch.testing.assert_close(fast, slow, atol=1e-6, rtol=1e-5)
 
 
+@pytest.mark.parametrize("top_k", [1, 2])
+def test_router_gradient_is_exactly_zero_at_init(top_k):
+    """B = 0: every expert is the base FFN, so eq. (1) gives dL/dw = 0 exactly; rounding noise here would
+    become lr-sized router steps under Adam (it did, when h_e - h_0 was one fused multiply-add)."""
+    torch.manual_seed(0)
+    ffn = LoRAMoEFFN(hidden=48, intermediate=256, num_experts=4, rank=16)
+    w = torch.full((3, top_k), 1.0 / top_k, requires_grad=True)
+    ffn(torch.randn(3, 50, 48), Routing(torch.tensor([[0, 1], [2, 3], [1, 0]])[:, :top_k], w)).square().sum().backward()
+    assert torch.equal(w.grad, torch.zeros_like(w))
+
+
 def test_lora_targets_are_configurable_and_dense_has_no_extras():
     ffn = LoRAMoEFFN(hidden=8, intermediate=16, num_experts=2, rank=2, targets=("down",))
     names = {n for n, _ in ffn.named_parameters()}
