@@ -23,9 +23,9 @@ Nulls that keep the episode structure (p = (1 + #{null >= observed}) / (1 + draw
     circular shift  each episode's expert sequence rolled by its own random offset
     task swap       each episode gets the sequence of an episode of the same task (a permutation within
                     the task), read at equal normalised time: keeps task and phase, so a clock passes it
-    CMI's null      experts permuted within each time bin (state cluster). The plug-in CMI is biased upwards with few
-                    chunks per bin and cell (a random labelling scores well above 0), so its interval
-                    alone says little: read it against this null's mean (cmi_null_mean) and p (p_cmi)
+    CMI's null      experts permuted within each time bin (state cluster). The plug-in CMI is biased
+                    upwards with few chunks per bin and cell (a random labelling scores well above 0), so
+                    its interval alone says little: read it against this null's mean (cmi_null_mean) and p
 Baselines the router must beat (k = E labels each), with the paired bootstrap interval of the AMI margin:
     time_quantile   E bins of normalised episode time (a pure clock)
     state_kmeans    k-means of the z-scored 8-d state

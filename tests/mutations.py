@@ -9,8 +9,9 @@ once in `file`: after a refactor moves the code, the runner says "pattern not fo
 never a false "survived". The real code must pass every entry's tests first (the baseline), else the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
 Last full run (2026-12-17, 2 quiet cores, ~3 min): caught 25/25 (with lora_moe's four hand-written-backward
-bugs). 2026-12-18, after lora_moe's TopOneHidden: its 7 entries (5 re-targeted or new) run alone, all caught. The one before (2026-12-15): 20/21, attention_scale_plus_half survived: it still targeted the einsum
-reference after attention moved to SDPA; re-targeted to the SDPA scale, caught.
+bugs). 2026-12-18, after lora_moe's TopOneHidden: its 7 entries (5 re-targeted or new) run alone, all
+caught. The one before (2026-12-15): 20/21, attention_scale_plus_half survived: it still targeted the
+einsum reference after attention moved to SDPA; re-targeted to the SDPA scale, caught.
 """
 
 import argparse
