@@ -29,6 +29,8 @@ Nulls that keep the episode structure (p = (1 + #{null >= observed}) / (1 + draw
 Baselines the router must beat (k = E labels each), with the paired bootstrap interval of the AMI margin:
     time_quantile   E bins of normalised episode time (a pure clock)
     state_kmeans    k-means of the z-scored 8-d state
+    action_kmeans   k-means of the z-scored actions the chunk executes (the demonstration's, n_action_steps x 7):
+                    the floor for a router that sees the noised chunk
     dense_kmeans    (--dense) k-means of a dense policy's z-scored router-input features
     init_router     the policy's router-input features through a freshly initialised router
     random          uniform labels
@@ -47,71 +49,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 import cli
+from chunks import Chunks, chunk_actions, chunk_labels, chunk_rows
 from information import (ami, conditional_mi, contingency, interval, inverse_purity, kmeans, nmi, null_summary, purity,
                          within_strata)
 
 
-# ------------------------------------------------------------------------------ chunks, nulls, intervals
-def chunk_labels(skill, episode, starts, n_action_steps):
-    """Majority skill over the frames each chunk executes, [start, start + n) within its episode, and
-    whether those frames hold more than one skill (the chunk crosses a skill boundary). Ties: lowest id."""
-    skill, episode = np.asarray(skill), np.asarray(episode)
-    labels, crosses = [], []
-    for p in starts:
-        window = skill[p:p + n_action_steps][episode[p:p + n_action_steps] == episode[p]]
-        labels.append(int(np.bincount(window).argmax()))
-        crosses.append(bool((window != window[0]).any()))
-    return np.asarray(labels, dtype=np.int64), np.asarray(crosses)
-
-
-def time_bins(frame, length, k):
-    """E bins of normalised episode time t = frame / length in [0, 1): the pure-clock labelling."""
-    return np.minimum((np.asarray(frame) / np.asarray(length) * k).astype(np.int64), k - 1)
-
-
-class Chunks:
-    """The held-out chunks, grouped by episode (chunks of an episode contiguous and in time order), with
-    their skill, task, frame, episode length and time bin (`bins` bins of normalised episode time)."""
-
-    def __init__(self, skill, episode, task, frame, length, bins):
-        self.skill, self.episode, self.task = (np.asarray(x, dtype=np.int64) for x in (skill, episode, task))
-        self.frame, self.length, self.bins = np.asarray(frame), np.asarray(length), bins
-        self.tbin = time_bins(self.frame, self.length, bins)
-        ids, self.start, self.ep_of, self.count = np.unique(self.episode, return_index=True, return_inverse=True,
-                                                            return_counts=True)  # ep_of: (N,) episode number
-        if (np.diff(self.episode) != 0).sum() != len(ids) - 1:  # as many changes as episode boundaries
-            raise ValueError("chunks of one episode must be contiguous")
-        self.ep_task = self.task[self.start]  # (n_ep,)
-
-    def subset(self, sel):
-        return Chunks(self.skill[sel], self.episode[sel], self.task[sel], self.frame[sel], self.length[sel], self.bins)
-
-    def __len__(self):
-        return len(self.skill)
-
-    def circular_shifts(self, rng):
-        """Index array that rolls each episode's sequence by its own uniform offset (episode structure kept)."""
-        local = np.arange(len(self)) - self.start[self.ep_of]
-        off = rng.integers(0, self.count)[self.ep_of]
-        return self.start[self.ep_of] + (local + off) % self.count[self.ep_of]
-
-    def task_swaps(self, rng):
-        """Index array giving each episode the sequence of another episode of its task (a random permutation
-        within the task), read at the same normalised time: keeps task and phase, breaks the rest."""
-        donor = np.arange(len(self.start))
-        for t in np.unique(self.ep_task):
-            eps = np.flatnonzero(self.ep_task == t)
-            donor[eps] = rng.permutation(eps)
-        d = donor[self.ep_of]
-        local = np.arange(len(self)) - self.start[self.ep_of]
-        return self.start[d] + (local * self.count[d]) // self.count[self.ep_of]
-
-    def resample(self, rng):
-        """Chunk indices of a bootstrap resample of whole episodes (with replacement)."""
-        eps = rng.integers(0, len(self.start), len(self.start))
-        return np.concatenate([np.arange(self.start[e], self.start[e] + self.count[e]) for e in eps])
-
-
+# ------------------------------------------------------------------------------ figures
 def plot_contingency(table, skill_names, path, title):
     """Heatmap of P(expert | skill): column-normalised, raw counts written in the cells."""
     from analyze import heatmap
@@ -148,16 +91,12 @@ class AlignConfig:
     dtype: str = "auto"  # auto (bf16 autocast on CUDA, fp32 elsewhere) | fp32 | bf16 (autocast, any device)
 
 
-def chunk_rows(ds, n_action_steps, max_chunks):
-    """Dataset positions of the frames where a chunk starts: frame_index % n_action_steps == 0."""
-    frame = ds.column("frame_index")
-    pos = np.flatnonzero(frame % n_action_steps == 0)
-    return pos[:max_chunks] if max_chunks else pos
-
 
 def teacher_forced(policy, ds, positions, batch_size, seed, device, dtype="auto"):
     """-> (top-1 expert per chunk (N,) or None for dense, router-input features (N, D))."""
     import torch
+
+    from router import chunk_expert
 
     g = torch.Generator().manual_seed(seed)
     experts, feats = [], []
@@ -170,13 +109,13 @@ def teacher_forced(policy, ds, positions, batch_size, seed, device, dtype="auto"
             inp = policy.prepare(batch)
             _, _, context = policy.encode(inp)  # (B, 2 D_vlm): the router's input, eq. (2)
             feats.append(context.float().cpu().numpy())
-            if policy.router is not None:
-                B = context.shape[0]
-                # a router that sees the noised chunk decides at t = 1 (pure noise), as sample_actions does
-                noise = torch.randn(B, cfg.chunk_size, cfg.max_action_dim, generator=g).to(device)
-                suffix = (policy.backbone.embed_suffix(noise, torch.ones(B, device=device), inp["state"])
-                          if cfg.router_sees_action else None)
-                experts.append(policy.route(context, suffix).indices[:, 0].cpu().numpy())  # (B,) top-1
+            if policy.router is not None and cfg.router_sees_action:
+                # a router that sees the noised chunk fires at every Euler step: the chunk is sampled, and its
+                # expert is the one most steps used (router.chunk_expert), as eval_libero records it
+                noise = torch.randn(context.shape[0], cfg.chunk_size, cfg.max_action_dim, generator=g).to(device)
+                experts.append(chunk_expert(policy.sample_actions(batch, noise=noise)[1]).cpu().numpy())  # (B,)
+            elif policy.router is not None:
+                experts.append(policy.route(context, None).indices[:, 0].cpu().numpy())  # (B,) top-1
     return (np.concatenate(experts) if experts else None), np.concatenate(feats)
 
 
@@ -315,8 +254,9 @@ def align(cfg):
     state = ds.column("observation.state")[positions].astype(np.float64)  # (N, 8)
     zscore = lambda x: (x - x.mean(0)) / (x.std(0) + 1e-8)  # k-means on comparable scales
     rng = np.random.default_rng(cfg.seed)
+    executed = chunk_actions(ds.column("action"), episode, positions, cfg.n_action_steps).astype(np.float64)
     assignments = {"time_quantile": ch.tbin, "state_kmeans": kmeans(zscore(state), k, cfg.seed),
-                   "random": rng.integers(k, size=len(ch))}
+                   "action_kmeans": kmeans(zscore(executed), k, cfg.seed), "random": rng.integers(k, size=len(ch))}
     if experts is not None:
         assignments["moe"] = experts
         if not policy.config.router_sees_action:  # the same features through a freshly initialised router

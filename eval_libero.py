@@ -43,6 +43,7 @@ import cli
 from analyze import read_results
 from cli import parse_ids
 import libero_env as le
+from router import chunk_expert
 
 
 @dataclass
@@ -225,9 +226,12 @@ def run_episodes(cfg, policy, jobs, n_workers, max_steps, on_done, device, progr
             for i, ((w, ep), c) in enumerate(zip(ready, chunk_ids)):
                 chunk = {"chunk": c, "t": ep["steps"], "forced": bool(force[i] >= 0), "expert": None}
                 if routing is not None:
-                    chunk.update(expert=int(routing.indices[i, 0]), experts=routing.indices[i].tolist(),
+                    top = routing.indices[i].tolist() if routing.steps is None else [int(chunk_expert(routing)[i])]
+                    chunk.update(expert=top[0], experts=top,  # a router that sees a_t: the expert most steps used
                                  weights=[round(float(x), 4) for x in routing.weights[i]],
                                  probs=[round(float(x), 4) for x in routing.probs[i]])
+                    if routing.steps is not None:  # a router that sees a_t: every Euler step's pick
+                        chunk["step_experts"] = routing.steps[i].tolist()
                 ep["chunks"].append(chunk)
                 text = f"chunk {c} " + ("dense" if routing is None else f"E{chunk['expert']}") + (
                     " forced" if chunk["forced"] else "")

@@ -281,7 +281,8 @@ class VLAPolicy(nn.Module):
         """-> actions (B, H, action_dim) in env units, Routing (None for dense).
 
         The router fires once per chunk (its context does not change across Euler steps); with
-        router_sees_action it fires at every step and the first step's decision is returned.
+        router_sees_action it fires at every step: the first step's decision is returned, with every step's
+        top-1 expert in its `steps` (B, K).
         """
         cfg = self.config
         inputs = self.prepare(batch)
@@ -302,5 +303,7 @@ class VLAPolicy(nn.Module):
         x0 = fm.euler_sample(velocity, noise, num_steps or cfg.num_steps)  # (B, H, max_action_dim)
         actions = x0[:, :, : cfg.action_dim] * self.action_std + self.action_mean  # as lerobot: no eps out
         actions = self.to_delta(actions, inputs["raw_state"], sign=1.0)  # back to absolute (if delta_action_dims)
+        if cfg.router_sees_action and decisions[0] is not None:  # every step's pick, for router.chunk_expert
+            return actions, decisions[0]._replace(steps=torch.stack([d.indices[:, 0] for d in decisions], dim=1))
         return actions, decisions[0]
 

@@ -41,6 +41,18 @@ class Routing(NamedTuple):
     weights: torch.Tensor  # (B, k): mixing weights, sum to 1 per sample
     probs: torch.Tensor | None = None  # (B, E): full softmax, for the balancing loss and for logging
     logits: torch.Tensor | None = None  # (B, E): pre-softmax, for the z-loss
+    steps: torch.Tensor | None = None  # (B, K) long: top-1 expert at each Euler step (a router that sees a_t fires at each)
+
+
+def chunk_expert(routing: Routing) -> torch.Tensor:
+    """The expert behind a chunk, (B,) long: the top-1 pick of a router that fires once per chunk; for one
+    that fires at every Euler step (router_sees_action), the expert most steps used (ties: the lowest id),
+    i.e. the one that integrated most of the chunk's velocity field."""
+    if routing.steps is None:
+        return routing.indices[:, 0]
+    E = int(routing.steps.max()) + 1
+    counts = F.one_hot(routing.steps, E).sum(dim=1)  # (B, E) steps per expert
+    return counts.argmax(dim=-1)  # first maximum = lowest id
 
 
 class Router(nn.Module):

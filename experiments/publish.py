@@ -1,5 +1,5 @@
-"""The offline recipe's last stage: its run folder -> docs/offline_results.json and docs/offline_<preset>_*.png
-(another --seed: docs/offline_results_<preset>_seed<N>.json and docs/offline_<preset>_seed<N>_*.png, beside the first).
+"""The offline recipe's last stage: its run folder -> docs/offline_results_<preset>[_seed<N>].json and
+docs/offline_<preset>[_seed<N>]_*.png; the headline run (HEADLINE: cpu-long, seed 0) writes docs/offline_results.json.
 
 Every number carries the command, the commit and the package versions that produced it. Success rates
 come with Wilson 95% intervals (k successes of n episodes):
@@ -218,6 +218,9 @@ def targets(res, align, test=None):
     return t
 
 
+TARGET_BASELINES = ("time_quantile", "state_kmeans", "dense_kmeans")  # issue 13's; the others are reported beside
+
+
 def specialisation(g):
     m = g["scores"]["moe"]
     return {"ami": m["ami"], "ami_ci": m["ami_ci"], "p_circular_shift": m["null_circular_shift"]["p"],
@@ -226,7 +229,7 @@ def specialisation(g):
             "cmi_null_within_time_bin": m["cmi_given_time"]["null_within"],
             # CMI counts as > 0 only above its null (the plug-in estimate is biased up), with p < 0.01
             "cmi_excess_over_null_ci": [x - m["cmi_given_time"]["null_within"]["mean"] for x in m["cmi_given_time"]["ci"]],
-            "reached": bool(m["null_circular_shift"]["p"] < 0.01 and all(v["beats"] for v in m["margin_over"].values())
+            "reached": bool(m["null_circular_shift"]["p"] < 0.01 and all(m["margin_over"].get(b, {}).get("beats") for b in TARGET_BASELINES)
                             and m["cmi_given_time"]["ci"][0] > m["cmi_given_time"]["null_within"]["mean"]
                             and m["cmi_given_time"]["null_within"]["p"] < 0.01),
             # not a target: what the expert says of the skill that the state's k-means clusters do not
@@ -276,6 +279,9 @@ def condensed(align):
                                     for n, s in r["scores"].items()}} for g, r in align["groups"].items()}}
 
 
+HEADLINE = ("cpu-long", 0)  # the preset and seed behind docs/offline_results.json and the README's results
+
+
 def publish(c, out, argv, timing):
     from analyze import read_results
     from eval_libero import package_versions
@@ -283,7 +289,8 @@ def publish(c, out, argv, timing):
     import offline
 
     seed = f"_seed{c.seed}" if c.seed else ""  # a second seed of the recipe publishes beside the first
-    prefix, results = f"offline_{c.preset}{seed}", f"offline_results_{c.preset}{seed}.json" if seed else "offline_results.json"
+    prefix = f"offline_{c.preset}{seed}"  # only the headline run is docs/offline_results.json
+    results = "offline_results.json" if (c.preset, c.seed) == HEADLINE else f"offline_results_{c.preset}{seed}.json"
     commit = git_commit()  # before this stage rewrites the tracked figures
     res = success([(n, r) for n, _, _, _, r in offline.eval_jobs(c, out)])
     train_runs = training(out)

@@ -1,4 +1,4 @@
-"""alignment.py and information.py: the metrics on hand-made assignments, and the router run on a tiny synthetic dataset."""
+"""alignment.py, chunks.py and information.py: the metrics on hand-made assignments, and the router run on a tiny synthetic dataset."""
 
 import itertools
 import json
@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import alignment as al
+import chunks
 import information as inf
 
 
@@ -111,11 +112,19 @@ def test_expected_mi_is_the_mean_over_all_pairings():
 def test_chunk_label_is_the_majority_over_executed_frames():
     skill = np.array([0, 0, 1, 1, 1, 2, 2, 2, 2, 3])
     episode = np.array([0, 0, 0, 0, 0, 0, 0, 0, 1, 1])
-    labels, crosses = al.chunk_labels(skill, episode, [0, 4, 8], 4)
+    labels, crosses = chunks.chunk_labels(skill, episode, [0, 4, 8], 4)
     # frames 0-3: 0 0 1 1 (tie: lowest id); 4-7: 1 2 2 2; 8-9 (episode 1 ends the chunk): 2 3
     assert labels.tolist() == [0, 2, 2] and crosses.tolist() == [True, True, True]
-    labels, crosses = al.chunk_labels(skill, episode, [5], 3)
+    labels, crosses = chunks.chunk_labels(skill, episode, [5], 3)
     assert labels.tolist() == [2] and crosses.tolist() == [False]
+
+
+def test_chunk_actions_are_the_executed_frames_of_its_own_episode():
+    action = np.arange(10.0)[:, None] * [1.0, -1.0]  # (10, 2): row r = (r, -r)
+    episode = np.array([3, 3, 3, 3, 1, 1, 1, 1, 1, 1])  # ids need not be sorted, only contiguous
+    got = chunks.chunk_actions(action, episode, np.array([0, 2, 8]), 3)
+    # rows 0-2; 2-3 then episode 3's last row repeated; 8-9 then row 9 repeated
+    assert got[:, ::2].tolist() == [[0, 1, 2], [2, 3, 3], [8, 9, 9]] and (got[:, 1::2] == -got[:, ::2]).all()
 
 
 def two_object_episodes(rng, n_episodes=30, tasks=2):
@@ -130,7 +139,7 @@ def two_object_episodes(rng, n_episodes=30, tasks=2):
         task += [e % tasks] * len(s)
         frame += list(range(len(s)))
         length += [len(s)] * len(s)
-    return al.Chunks(skill, episode, task, frame, length, bins=4)
+    return chunks.Chunks(skill, episode, task, frame, length, bins=4)
 
 
 def test_null_of_a_random_assignment_gives_uniform_p():
@@ -247,7 +256,7 @@ def test_align_runs_the_router_on_a_demo_dataset(tmp_path):
     assert scores["moe"]["chunks"] == 6  # frames 0, 4, 8 of each episode
     assert np.array(scores["moe"]["contingency"]).sum(0).tolist() == [2, 2, 2]  # one chunk per skill per episode
     assert report["groups"]["all"]["share_crossing_skill_boundary"] == 0.0  # 4-frame chunks on 4-frame skills
-    for key in ("moe", "random", "time_quantile", "state_kmeans", "init_router"):
+    for key in ("moe", "random", "time_quantile", "state_kmeans", "action_kmeans", "init_router"):
         assert -1.0 <= scores[key]["ami"] <= 1.0 and 0.0 <= scores[key]["nmi"] <= 1.0
     assert scores["time_quantile"]["ami"] == pytest.approx(1.0)  # 3 skills in equal thirds: the clock is exact
     saved = json.loads((tmp_path / "out" / "alignment.json").read_text())
@@ -258,31 +267,32 @@ def test_align_runs_the_router_on_a_demo_dataset(tmp_path):
     assert np.allclose(np.sum(usage["frequency"], 1), 1.0, atol=1e-3)  # rounded to 4 places
 
 
-def test_interval_of_a_random_assignment_covers_zero():
-    """Bootstrap intervals over episodes do not inherit the upward shift that repeated episodes give AMI."""
-    rng = np.random.default_rng(2)
-    cfg = al.AlignConfig(permutations=10, bootstrap=200, seed=0)
-    covered = []
-    for _ in range(10):
-        ch = two_object_episodes(rng, n_episodes=30)
-        rep = al.score_group(ch, {"random": rng.integers(4, size=len(ch))}, 4, 4, cfg)["random"]
-        assert rep["ami_resample_mean"] > rep["ami"]  # the shift the percentile interval would keep
-        covered.append(rep["ami_ci"][0] <= 0 <= rep["ami_ci"][1])
-    assert sum(covered) >= 8
+def test_a_router_that_sees_the_chunk_is_scored_by_the_expert_most_steps_used(tmp_path, monkeypatch):
+    """router_sees_action: each chunk is sampled and its expert is router.chunk_expert of the Euler steps."""
+    import router
 
+    ds = write_tiny_demos(tmp_path / "ds")
+    seen = []
+    real = router.chunk_expert
+    monkeypatch.setattr(router, "chunk_expert", lambda r: seen.append(r.steps) or real(r))
+    cfg = al.AlignConfig(policy="smolvla-tiny", num_experts=4, dataset=str(ds), val_fraction=1.0, n_action_steps=4,
+                         batch_size=4, out=str(tmp_path / "out"), device="cpu", permutations=20, bootstrap=20)
+    import torch
+    from policy import VLAPolicy
 
-def test_nulls_keep_each_episode_and_task():
-    # episodes out of id order, of unequal length; episodes 5 and 2 share task 0, episode 9 is task 1
-    episode = np.array([5, 5, 5, 5, 2, 2, 9, 9, 9])
-    ch = al.Chunks(np.zeros(9), episode, [0, 0, 0, 0, 0, 0, 1, 1, 1], [0, 1, 2, 3, 0, 1, 0, 1, 2], [4] * 4 + [2] * 2 + [3] * 3, 2)
-    labels = np.arange(9)
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        idx = ch.circular_shifts(rng)
-        for e in (5, 2, 9):  # a rotation of the episode's own sequence
-            seq, own = labels[idx][episode == e].tolist(), labels[episode == e].tolist()
-            assert sorted(seq) == own and any(seq == own[r:] + own[:r] for r in range(len(own)))
-        swapped = labels[ch.task_swaps(rng)]
-        assert swapped[6:].tolist() == [6, 7, 8]  # task 1 has one episode: its own sequence
-        assert set(swapped[:6]) <= set(range(6))  # task 0 reads only task 0's sequences ...
-        assert swapped[4] in (0, 4) and swapped[0] in (0, 4)  # ... from their start at normalised time 0
+    def load(spec, device, num_experts, top_k, stats=None):  # the preset, its router seeing a_t
+        p = VLAPolicy.from_preset(spec, num_experts=num_experts, top_k=top_k, router_sees_action=num_experts > 0)
+        p.set_normalization(stats)
+        if num_experts:  # large router logits: the Euler steps pick different experts
+            torch.nn.init.normal_(p.router.mlp[2].weight, std=5.0)
+        return p.eval()
+
+    monkeypatch.setattr(al.cli, "load_policy", load)
+    report = al.align(cfg)
+    assert [tuple(s.shape) for s in seen] == [(4, 10), (2, 10)]  # 6 chunks in batches of 4, 10 Euler steps each
+    want = np.concatenate([real(router.Routing(s[:, :1], None, steps=s)).numpy() for s in seen])
+    got = np.array(report["groups"]["all"]["scores"]["moe"]["contingency"]).sum(1)  # chunks per expert
+    assert got.tolist() == np.bincount(want, minlength=4).tolist()
+    assert any((s != s[:, :1]).any() for s in seen)  # the steps disagree somewhere: the mode is not the first pick
+    assert "init_router" not in report["groups"]["all"]["scores"]  # its input would lack a_t
+

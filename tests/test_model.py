@@ -9,6 +9,7 @@ from safetensors.torch import load_file, save_file
 from layers import attend, attention_mask, project_qkv, rope
 from conftest import make_batch
 from policy import VLAPolicy, random_shift
+from router import chunk_expert
 
 
 def tiny(num_experts=4, top_k=1, **kw):
@@ -351,6 +352,10 @@ def test_router_can_see_the_noised_chunk(batch):
     assert len(contexts) == policy.config.num_steps == 10
     assert all((c[:, -48:] - contexts[0][:, -48:]).abs().max() > 1e-4 for c in contexts[1:])
     torch.testing.assert_close(routing.probs, policy.router(contexts[0]).probs)
+    steps = torch.stack([policy.router(c).indices[:, 0] for c in contexts], dim=1)  # (2, 10) every step's pick
+    assert torch.equal(routing.steps, steps)
+    # the chunk's expert: the one most steps used, the lowest id on a tie
+    assert chunk_expert(routing._replace(steps=torch.tensor([[2, 1, 1, 2, 1], [3, 0, 0, 3, 2]]))).tolist() == [1, 0]
     # without it, once per chunk
     plain, calls = tiny(num_experts=4), []
     hook = plain.router.register_forward_hook(lambda m, args, out: calls.append(1))

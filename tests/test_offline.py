@@ -107,7 +107,24 @@ def test_train_command_carries_the_recipes_backbone_and_what_is_trained(tmp_path
         c = offline.RecipeConfig(**{**offline.PRESETS[preset], "preset": preset})
         cmd = offline.train_cmd(c, tmp_path, "dense", 0)
         assert f"--train={train}" in cmd and "--backbone=smolvla-tiny" in cmd and "--num-experts=0" in cmd
-        assert f"--random-shift={shift}" in cmd
+        assert f"--random-shift={shift}" in cmd and "--router-sees-action" not in cmd
+    c = offline.RecipeConfig(**{**offline.PRESETS["cpu-long-sees"], "preset": "cpu-long-sees"})
+    assert "--router-sees-action" in offline.train_cmd(c, tmp_path, "moe", 4)  # the MoE's router only
+    assert "--router-sees-action" not in offline.train_cmd(c, tmp_path, "dense", 0)
+
+
+def test_the_specialisation_target_counts_the_issues_baselines_only():
+    margin = lambda lo: {"ami_diff": 0.1, "ci": [lo, 0.2], "beats": lo > 0}
+    m = {"ami": 0.3, "ami_ci": [0.2, 0.4], "null_circular_shift": {"p": 0.001}, "null_task_swap": {"p": 0.001},
+         "cmi_given_time": {"value": 0.3, "ci": [0.2, 0.4], "null_within": {"mean": 0.04, "p": 0.001}},
+         "margin_over": {b: margin(0.01) for b in ("time_quantile", "state_kmeans", "dense_kmeans")}
+         | {"init_router": margin(-0.1), "action_kmeans": margin(-0.1)}}  # reported, not targets
+    g = {"scores": {"moe": m}, "episodes": 30, "chunks": 300, "meets_size_target": True}
+    assert publish.specialisation(g)["reached"]
+    m["margin_over"]["state_kmeans"] = margin(-0.01)
+    assert not publish.specialisation(g)["reached"]
+    del m["margin_over"]["state_kmeans"]  # not computed: not reached
+    assert not publish.specialisation(g)["reached"]
 
 
 def test_publish_reads_the_held_out_and_the_test_set_alignment(tmp_path):
