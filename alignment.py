@@ -254,9 +254,8 @@ def align(cfg):
     state = ds.column("observation.state")[positions].astype(np.float64)  # (N, 8)
     zscore = lambda x: (x - x.mean(0)) / (x.std(0) + 1e-8)  # k-means on comparable scales
     rng = np.random.default_rng(cfg.seed)
-    executed = chunk_actions(ds.column("action"), episode, positions, cfg.n_action_steps).astype(np.float64)
     assignments = {"time_quantile": ch.tbin, "state_kmeans": kmeans(zscore(state), k, cfg.seed),
-                   "action_kmeans": kmeans(zscore(executed), k, cfg.seed), "random": rng.integers(k, size=len(ch))}
+                   "random": rng.integers(k, size=len(ch))}
     if experts is not None:
         assignments["moe"] = experts
         if not policy.config.router_sees_action:  # the same features through a freshly initialised router
@@ -275,6 +274,8 @@ def align(cfg):
         dense = cli.load_policy(cfg.dense, device, 0, 1, ds_all.stats)
         _, dfeats = teacher_forced(dense, ds, positions, cfg.batch_size, cfg.seed, device, cfg.dtype)
         assignments["dense_kmeans"] = kmeans(zscore(dfeats.astype(np.float64)), k, cfg.seed)
+    executed = chunk_actions(ds.column("action"), episode, positions, cfg.n_action_steps).astype(np.float64)
+    assignments["action_kmeans"] = kmeans(zscore(executed), k, cfg.seed)  # last: the earlier draws stay as they were
     # groups: all chunks, and each suite alone (demos.py names every episode's source "<suite>_taskNN_...")
     sources = ds_all.info.get("episode_sources")
     suite = np.array([sources[e].split("_task")[0] if sources else "all" for e in ch.episode])

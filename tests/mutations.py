@@ -88,6 +88,12 @@ MUTATIONS = [
      ["tests/test_maths.py::test_moe_gradients_are_equation_one"]),
     ("router_sees_action_ignored_at_sampling", "policy.py", "if not decisions or cfg.router_sees_action:",
      "if not decisions:", [f"{MODEL}::test_router_can_see_the_noised_chunk"]),
+    ("chunk_expert_first_step", "router.py", "    if routing.steps is None:\n        return routing.indices[:, 0]",
+     "    if True:\n        return routing.indices[:, 0]",
+     [f"{MODEL}::test_router_can_see_the_noised_chunk",
+      "tests/test_alignment.py::test_a_router_that_sees_the_chunk_is_scored_by_the_expert_most_steps_used"]),
+    ("chunk_actions_cross_episodes", "chunks.py", "last[starts][:, None])", "len(action) - 1)",
+     ["tests/test_alignment.py::test_chunk_actions_are_the_executed_frames_of_its_own_episode"]),
 ]
 
 IGNORE = shutil.ignore_patterns(".git", ".ci-venv", ".venv", "__pycache__", ".pytest_cache", "runs", "outputs",

@@ -26,6 +26,26 @@ def read(path):
     return header, episodes
 
 
+def test_a_router_that_sees_the_chunk_records_every_euler_steps_expert(tmp_path):
+    """router_sees_action: a chunk's expert is the one most Euler steps used, and every step's pick is kept."""
+    import torch
+    from policy import VLAPolicy
+
+    policy = VLAPolicy.from_preset("smolvla-tiny", num_experts=4, router_sees_action=True)
+    torch.nn.init.normal_(policy.router.mlp[2].weight, std=5.0)  # large logits: the steps may disagree
+    policy.save_pretrained(tmp_path / "policy")
+    cmd = [sys.executable, "eval_libero.py", f"--policy={tmp_path / 'policy'}", "--suite=libero_10", "--tasks=2",
+           "--trials=1", "--max-steps=8", "--n-action-steps=4", "--workers=1", f"--out-dir={tmp_path}", "--name=run"]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    (ep,) = read(tmp_path / "run.jsonl")[1]
+    assert len(ep["chunks"]) == 2
+    for c in ep["chunks"]:
+        steps = c["step_experts"]
+        assert len(steps) == policy.config.num_steps and c["experts"] == [c["expert"]]
+        assert c["expert"] == int(np.argmax(np.bincount(steps, minlength=4)))  # the mode, lowest id on ties
+
+
 def test_real_episode_writes_results_and_resume_skips_it(tmp_path):
     """The CLI as a user runs it: one worker process, one real episode of 12 steps, a GIF; then resume."""
     cmd = [sys.executable, "eval_libero.py", "--policy=smolvla-tiny", "--suite=libero_10", "--tasks=2", "--trials=1",
