@@ -26,13 +26,14 @@ Nulls that keep the episode structure (p = (1 + #{null >= observed}) / (1 + draw
     CMI's null      experts permuted within each time bin (state cluster). The plug-in CMI is biased
                     upwards with few chunks per bin and cell (a random labelling scores well above 0), so
                     its interval alone says little: read it against this null's mean (cmi_null_mean) and p
-Baselines the router must beat (k = E labels each), with the paired bootstrap interval of the AMI margin:
+Baselines (k = E labels each), with the paired bootstrap interval of the router's AMI margin over each;
+the first three are the ones the router must beat (issue 13), the others are reported beside them:
     time_quantile   E bins of normalised episode time (a pure clock)
     state_kmeans    k-means of the z-scored 8-d state
-    action_kmeans   k-means of the z-scored actions the chunk executes (the demonstration's, n_action_steps x 7):
-                    the floor for a router that sees the noised chunk
     dense_kmeans    (--dense) k-means of a dense policy's z-scored router-input features
-    init_router     the policy's router-input features through a freshly initialised router
+    action_kmeans   k-means of the z-scored actions the chunk executes (the demonstration's, n_action_steps x 7):
+                    what a router that sees the noised chunk could read off it
+    init_router     the policy's router-input features through a freshly initialised router (not when it sees a_t)
     random          uniform labels
 95% intervals: bootstrap over resamples of whole held-out episodes, centred on the estimate (information.interval). Every number is
 reported for all held-out chunks and per suite (libero_10's two-object tasks are where skill is not
@@ -89,7 +90,6 @@ class AlignConfig:
     bootstrap: int = 1000  # resamples of held-out episodes for the 95% intervals
     device: str = "auto"  # auto = cuda > mps > cpu
     dtype: str = "auto"  # auto (bf16 autocast on CUDA, fp32 elsewhere) | fp32 | bf16 (autocast, any device)
-
 
 
 def teacher_forced(policy, ds, positions, batch_size, seed, device, dtype="auto"):

@@ -60,6 +60,7 @@ class VLAConfig:
     lora_targets: tuple = ("gate", "up", "down")  # which FFN projections carry expert deltas
     router_hidden: int = 256  # router MLP width
     router_sees_action: bool = False  # router also sees the pooled noised chunk and time (Fig. 1 caption)
+    router_input: str = "context"  # context: eq. (2)'s [pool(VLM) || W_s s] | state: the normalised state alone (ablation)
     # openpi's LIBERO convention (pi0_libero, `extra_delta_transform`): a'[:N] = a[:N] - s[:N] before
     # normalisation, s added back after sampling (policy.to_delta); the gripper stays absolute.
     delta_action_dims: int = 0  # N action dims learnt relative to the state (openpi LIBERO: 6); 0 = off
@@ -68,7 +69,7 @@ class VLAConfig:
 
 # The paper's MoE settings: train.py's options and what a trainable-only checkpoint passes to its base.
 MOE_OPTIONS = ("num_experts", "top_k", "lora_rank", "lora_alpha", "lora_targets", "router_hidden",
-               "router_sees_action", "lb_coef", "z_coef")
+               "router_sees_action", "router_input", "lb_coef", "z_coef")
 
 # Presets (nanoGPT's config_args): the published architecture, and the same code at CPU size. A preset's
 # backbone family is its name up to the first "-"; a preset with vlm_model_name=None is CPU-sized and

@@ -76,7 +76,10 @@ class VLAPolicy(nn.Module):
             raise ValueError(f"delta_action_dims={config.delta_action_dims} exceeds the state/action widths "
                              f"({config.state_dim}, {config.action_dim}); LIBERO's openpi convention is 6")
         self.backbone = build_backbone(config)
-        context_dim = self.backbone.context_dim + (self.backbone.action_context_dim if config.router_sees_action else 0)
+        if config.router_input not in ("context", "state"):
+            raise ValueError(f"router_input={config.router_input!r}: context (eq. 2) or state")
+        context_dim = config.max_state_dim if config.router_input == "state" else self.backbone.context_dim
+        context_dim += self.backbone.action_context_dim if config.router_sees_action else 0
         self.router = (Router(context_dim, config.num_experts, config.top_k, config.router_hidden)
                        if config.num_experts > 0 else None)
         # Normalisation stats, NaN until set: using a policy without stats is an error, not a guess.
@@ -236,10 +239,14 @@ class VLAPolicy(nn.Module):
         return torch.cat([action[..., :n] + sign * state[:, None, :n], action[..., n:]], dim=-1)  # (B, H, A)
 
     def encode(self, inputs):
-        """Prefix pass: returns the per-layer K/V cache, the prefix pad mask and the router context."""
+        """Prefix pass: returns the per-layer K/V cache, the prefix pad mask and the router context (or, with
+        router_input = state, the normalised, zero-padded state)."""
         prefix = self.backbone.embed_prefix(inputs["images"], inputs["lang_tokens"], inputs["lang_mask"],
                                             inputs["state"])
-        return self.backbone.prefix_forward(prefix)
+        cache, pad, context = self.backbone.prefix_forward(prefix)
+        if self.config.router_input == "state":  # the ablation: the router sees the normalised state alone
+            context = inputs["state"]  # (B, max_state_dim)
+        return cache, pad, context
 
     def route(self, context, suffix, force_expert=None):
         """One routing decision per sample (router.Routing), or None for a dense policy."""

@@ -44,6 +44,7 @@ class RecipeConfig:
     train: str = "all"  # train.py --train: all (the random-init VLM learns too) | expert (VLM frozen)
     num_experts: int = 4  # E of the MoE run (the dense run: 0); top-1
     router_sees_action: bool = False  # the MoE's router also sees the noised chunk a_t and time t (paper Fig. 1)
+    router_input: str = "context"  # the MoE's router input: context (eq. 2) | state (the state alone: an ablation)
     steps: int = 4000  # optimiser steps, both runs
     batch_size: int = 8
     lr: float = 5e-4
@@ -79,6 +80,9 @@ PRESETS = {
     # the dense run is cpu-long's, same flags)
     "cpu-long-sees": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6",
                           random_shift=0.0625, router_sees_action=True),
+    # cpu-long with a router that sees the normalised state alone (an ablation: what the VLM features add or cost)
+    "cpu-long-state": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6",
+                           random_shift=0.0625, router_input="state"),
     # its predecessor: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000 steps
     # (libero_object: MoE 50/100, dense 46/100; cpu: 37/100, 18/100)
     "cpu-shift": dict(CPU_SCALE, steps=15000, keep_every=5000, test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),
@@ -172,7 +176,8 @@ def train_cmd(c, out, name, num_experts):
             f"--lr={c.lr}", f"--warmup-steps={c.warmup_steps}", f"--random-shift={c.random_shift}",
             f"--val-fraction={c.val_fraction}", "--val-every=250", "--save-every=250", f"--keep-every={c.keep_every}",
             "--log-every=50", f"--seed={c.seed}", f"--threads={c.threads}", f"--device={c.device}", f"--out-dir={out}",
-            f"--run-name={name}"] + (["--router-sees-action"] if num_experts and c.router_sees_action else [])
+            f"--run-name={name}"] + ((["--router-sees-action"] if c.router_sees_action else [])
+                                     + [f"--router-input={c.router_input}"] if num_experts else [])
 
 
 def stage_train(c, out, log):

@@ -364,6 +364,22 @@ def test_router_can_see_the_noised_chunk(batch):
     assert len(calls) == 1
 
 
+@pytest.mark.parametrize("router_input", ["context", "state"])
+def test_a_router_on_the_state_alone_sees_no_image(batch, router_input):
+    policy = tiny(num_experts=4, router_input=router_input)
+    assert policy.router.mlp[0].in_features == (32 if router_input == "state" else 2 * 64)
+    torch.nn.init.normal_(policy.router.mlp[2].weight, std=5.0)
+    probs = lambda b: policy.route(policy.encode(policy.prepare(b))[2], None).probs  # (B, E)
+    key = "observation.images.image"
+    other = probs({**batch, key: torch.rand(batch[key].shape, generator=torch.Generator().manual_seed(1))})
+    moved = probs({**batch, "observation.state": batch["observation.state"] + 1.0})
+    assert (moved - probs(batch)).abs().max() > 1e-3  # the state reaches the router either way
+    if router_input == "state":
+        torch.testing.assert_close(other, probs(batch), atol=0, rtol=0)
+    else:
+        assert (other - probs(batch)).abs().max() > 1e-3  # eq. (2)'s context carries the images
+
+
 def test_constant_state_dimension_normalises_to_finite_values(batch):
     """A state dimension that never moves in the dataset (std 0) normalises to 0, not NaN: x / (std + eps)."""
     policy = tiny(num_experts=4)

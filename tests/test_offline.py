@@ -111,6 +111,9 @@ def test_train_command_carries_the_recipes_backbone_and_what_is_trained(tmp_path
     c = offline.RecipeConfig(**{**offline.PRESETS["cpu-long-sees"], "preset": "cpu-long-sees"})
     assert "--router-sees-action" in offline.train_cmd(c, tmp_path, "moe", 4)  # the MoE's router only
     assert "--router-sees-action" not in offline.train_cmd(c, tmp_path, "dense", 0)
+    c = offline.RecipeConfig(**{**offline.PRESETS["cpu-long-state"], "preset": "cpu-long-state"})
+    assert "--router-input=state" in offline.train_cmd(c, tmp_path, "moe", 4)
+    assert not any(a.startswith("--router") for a in offline.train_cmd(c, tmp_path, "dense", 0))
 
 
 def test_the_specialisation_target_counts_the_issues_baselines_only():

@@ -125,10 +125,11 @@ def test_every_moe_option_reaches_the_policy_config():
 
     c = cli.parse(tr.TrainConfig, ["--backbone=smolvla-tiny", "--init-from=", "--num-experts=3", "--top-k=2",
                                    "--lora-rank=4", "--lora-alpha=8", "--lora-targets=gate,up", "--router-hidden=32",
-                                   "--router-sees-action", "--lb-coef=0.1", "--z-coef=0.01", "--delta-action-dims=6"])
+                                   "--router-sees-action", "--router-input=state", "--lb-coef=0.1", "--z-coef=0.01",
+                                   "--delta-action-dims=6"])
     policy = tr.build(c, {"observation.state": {"shape": [8]}, "action": {"shape": [7]}})
     want = dict(num_experts=3, top_k=2, lora_rank=4, lora_alpha=8.0, lora_targets=("gate", "up"), router_hidden=32,
-                router_sees_action=True, lb_coef=0.1, z_coef=0.01, delta_action_dims=6)
+                router_sees_action=True, router_input="state", lb_coef=0.1, z_coef=0.01, delta_action_dims=6)
     assert {k: getattr(policy.config, k) for k in tr.MODEL_OPTIONS} == want
     assert policy.router.mlp[0].out_features == 32 and not hasattr(policy.backbone.expert.layers[0].mlp, "lora_A_down")
     assert "LoRA scale alpha / r" in cli.usage(tr.TrainConfig, None)  # -h text comes from VLAConfig's comments
