@@ -2,7 +2,8 @@
 
     c      = [ MaskedMeanPool(VLM(I, l, s)) || W_s s ]        (B, 2 * vlm_hidden)   paper eq. (2)
              (+ MeanPool(suffix tokens) when router_sees_action: the noised chunk a_t and time t,
-              as the paper's Fig. 1 caption allows)
+              as the paper's Fig. 1 caption allows; router_input = state: the normalised state alone,
+              an ablation, policy.encode)
     logits = MLP(c)                                            (B, E)
     p      = softmax(logits)
     R      = top-k(p);  w_e = p_e / sum_{j in R} p_j           renormalised (Mixtral)

@@ -164,6 +164,7 @@ def record(c, sets, path, seed):
 
 def train_cmd(c, out, name, num_experts):
     run_dir = out / name
+    moe_flags = ["--router-sees-action"] * c.router_sees_action + [f"--router-input={c.router_input}"]
     state = run_dir / "ckpt" / "train_state.pt"
     if state.exists():
         import torch
@@ -176,8 +177,7 @@ def train_cmd(c, out, name, num_experts):
             f"--lr={c.lr}", f"--warmup-steps={c.warmup_steps}", f"--random-shift={c.random_shift}",
             f"--val-fraction={c.val_fraction}", "--val-every=250", "--save-every=250", f"--keep-every={c.keep_every}",
             "--log-every=50", f"--seed={c.seed}", f"--threads={c.threads}", f"--device={c.device}", f"--out-dir={out}",
-            f"--run-name={name}"] + ((["--router-sees-action"] if c.router_sees_action else [])
-                                     + [f"--router-input={c.router_input}"] if num_experts else [])
+            f"--run-name={name}"] + (moe_flags if num_experts else [])
 
 
 def stage_train(c, out, log):
