@@ -83,6 +83,9 @@ PRESETS = {
     # cpu-long with a router that sees the normalised state alone (an ablation: what the VLM features add or cost)
     "cpu-long-state": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6",
                            random_shift=0.0625, router_input="state"),
+    # cpu-long-state with 8 experts: does its catch-all expert split? (the baselines' k follows E)
+    "cpu-long-state8": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6",
+                            random_shift=0.0625, router_input="state", num_experts=8),
     # its predecessor: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000 steps
     # (libero_object: MoE 50/100, dense 46/100; cpu: 37/100, 18/100)
     "cpu-shift": dict(CPU_SCALE, steps=15000, keep_every=5000, test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),

@@ -10,7 +10,8 @@ never a false "survived". The real code must pass every entry's tests first (the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
 Last full run (2026-12-17, 2 quiet cores, ~3 min): caught 25/25 (with lora_moe's four hand-written-backward
 bugs). 2026-12-18, after lora_moe's TopOneHidden: its 7 entries (5 re-targeted or new) run alone, all
-caught. The one before (2026-12-15): 20/21, attention_scale_plus_half survived: it still targeted the
+caught. 2026-12-18 (later): the two new entries (chunk_expert_first_step, chunk_actions_cross_episodes),
+run alone, both caught. The one before (2026-12-15): 20/21, attention_scale_plus_half survived: it still targeted the
 einsum reference after attention moved to SDPA; re-targeted to the SDPA scale, caught.
 """
 
