@@ -8,10 +8,9 @@ Each entry is one realistic bug (issue 8's list): (id, file, old, new, tests). `
 once in `file`: after a refactor moves the code, the runner says "pattern not found" (update the entry),
 never a false "survived". The real code must pass every entry's tests first (the baseline), else the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
-Last full run (2026-12-17, 2 quiet cores, ~3 min): caught 25/25 (with lora_moe's four hand-written-backward
-bugs). 2026-12-18, after lora_moe's TopOneHidden: its 7 entries (5 re-targeted or new) run alone, all
-caught. 2026-12-18 (later): the two new entries (chunk_expert_first_step, chunk_actions_cross_episodes),
-run alone, both caught. The one before (2026-12-15): 20/21, attention_scale_plus_half survived: it still targeted the
+Last full run (2026-12-18, one core busy with a training, ~4 min): caught 30/30 (with lora_moe's
+hand-written backwards and TopOneHidden, router.chunk_expert, chunks.chunk_actions). The one before
+(2026-12-17): 25/25. Earlier (2026-12-15): 20/21, attention_scale_plus_half survived: it still targeted the
 einsum reference after attention moved to SDPA; re-targeted to the SDPA scale, caught.
 """
 
