@@ -296,3 +296,32 @@ def test_a_router_that_sees_the_chunk_is_scored_by_the_expert_most_steps_used(tm
     assert any((s != s[:, :1]).any() for s in seen)  # the steps disagree somewhere: the mode is not the first pick
     assert "init_router" not in report["groups"]["all"]["scores"]  # its input would lack a_t
 
+
+def test_interval_of_a_random_assignment_covers_zero():
+    """Bootstrap intervals over episodes do not inherit the upward shift that repeated episodes give AMI."""
+    rng = np.random.default_rng(2)
+    cfg = al.AlignConfig(permutations=10, bootstrap=200, seed=0)
+    covered = []
+    for _ in range(10):
+        ch = two_object_episodes(rng, n_episodes=30)
+        rep = al.score_group(ch, {"random": rng.integers(4, size=len(ch))}, 4, 4, cfg)["random"]
+        assert rep["ami_resample_mean"] > rep["ami"]  # the shift the percentile interval would keep
+        covered.append(rep["ami_ci"][0] <= 0 <= rep["ami_ci"][1])
+    assert sum(covered) >= 8
+
+
+def test_nulls_keep_each_episode_and_task():
+    # episodes out of id order, of unequal length; episodes 5 and 2 share task 0, episode 9 is task 1
+    episode = np.array([5, 5, 5, 5, 2, 2, 9, 9, 9])
+    ch = chunks.Chunks(np.zeros(9), episode, [0, 0, 0, 0, 0, 0, 1, 1, 1], [0, 1, 2, 3, 0, 1, 0, 1, 2], [4] * 4 + [2] * 2 + [3] * 3, 2)
+    labels = np.arange(9)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        idx = ch.circular_shifts(rng)
+        for e in (5, 2, 9):  # a rotation of the episode's own sequence
+            seq, own = labels[idx][episode == e].tolist(), labels[episode == e].tolist()
+            assert sorted(seq) == own and any(seq == own[r:] + own[:r] for r in range(len(own)))
+        swapped = labels[ch.task_swaps(rng)]
+        assert swapped[6:].tolist() == [6, 7, 8]  # task 1 has one episode: its own sequence
+        assert set(swapped[:6]) <= set(range(6))  # task 0 reads only task 0's sequences ...
+        assert swapped[4] in (0, 4) and swapped[0] in (0, 4)  # ... from their start at normalised time 0
