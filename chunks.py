@@ -8,6 +8,7 @@ executes frames [start, start + n_action_steps) of that episode only.
 
 import numpy as np
 
+
 def chunk_rows(ds, n_action_steps, max_chunks):
     """Dataset positions of the frames where a chunk starts: frame_index % n_action_steps == 0."""
     frame = ds.column("frame_index")
@@ -83,4 +84,3 @@ class Chunks:
         """Chunk indices of a bootstrap resample of whole episodes (with replacement)."""
         eps = rng.integers(0, len(self.start), len(self.start))
         return np.concatenate([np.arange(self.start[e], self.start[e] + self.count[e]) for e in eps])
-
