@@ -90,6 +90,7 @@ class AlignConfig:
     bootstrap: int = 1000  # resamples of held-out episodes for the 95% intervals
     device: str = "auto"  # auto = cuda > mps > cpu
     dtype: str = "auto"  # auto (bf16 autocast on CUDA, fp32 elsewhere) | fp32 | bf16 (autocast, any device)
+    oracle_draws: int = 4  # MoE: (noise, time) pairs per chunk for each forced expert's loss (0 = no oracle)
 
 
 def teacher_forced(policy, ds, positions, batch_size, seed, device, dtype="auto"):
@@ -117,6 +118,42 @@ def teacher_forced(policy, ds, positions, batch_size, seed, device, dtype="auto"
             elif policy.router is not None:
                 experts.append(policy.route(context, None).indices[:, 0].cpu().numpy())  # (B,) top-1
     return (np.concatenate(experts) if experts else None), np.concatenate(feats)
+
+
+def forced_losses(policy, ds, positions, batch_size, draws, seed, device, dtype="auto"):
+    """Each chunk's flow-matching loss on its demonstrated actions with every expert forced, and with none
+    (the base FFN): -> (N, E + 1) mean over `draws` (noise, time) pairs, the same pairs for every column.
+
+    Its argmin over the experts is the expert that fits the chunk best (the "oracle" assignment): what the
+    experts learnt, apart from how well the router picks among them. It reads the chunk's future actions,
+    as action_kmeans does, so it is a diagnostic, not a baseline a router could reach from its input."""
+    import torch
+
+    import flow_matching as fm
+
+    g, cfg = torch.Generator().manual_seed(seed), policy.config
+    out = []
+    with torch.no_grad(), cli.autocast(device, dtype):
+        for i in range(0, len(positions), batch_size):
+            samples = [ds[int(p)] for p in positions[i:i + batch_size]]
+            batch = {k: torch.stack([s[k] for s in samples]) for k in (*cfg.image_keys, "observation.state", "action",
+                                                                         "action_is_pad")}
+            inp = policy.prepare(batch | {"task": [s["task"] for s in samples]}, train=True)
+            actions, B = inp["actions"], len(samples)  # (B, H, D)
+            cache, pad, context = policy.encode(inp)
+            valid = (~inp["is_pad"][:, :, None] & (torch.arange(cfg.max_action_dim, device=device) < cfg.action_dim)).float()
+            loss = torch.zeros(B, cfg.num_experts + 1)
+            for _ in range(draws):
+                noise = torch.randn(actions.shape, generator=g).to(actions)  # (B, H, D)
+                time = fm.sample_time(B, generator=g).to(actions)  # (B,)
+                x_t, u = fm.interpolate(actions, noise, time), fm.velocity_target(actions, noise)  # (B, H, D)
+                suffix = policy.backbone.embed_suffix(x_t, time, inp["state"])
+                for e in range(cfg.num_experts + 1):  # column E: no expert, the base FFN
+                    routing = None if e == cfg.num_experts else policy.route(context, suffix, e)
+                    v = policy.backbone.suffix_forward(suffix, cache, pad, routing).float()  # (B, H, D)
+                    loss[:, e] += (((v - u) ** 2 * valid).sum((1, 2)) / valid.sum((1, 2))).cpu() / draws
+            out.append(loss.numpy())
+    return np.concatenate(out)
 
 
 def held_out_episodes(cfg, ds):
@@ -275,7 +312,11 @@ def align(cfg):
         _, dfeats = teacher_forced(dense, ds, positions, cfg.batch_size, cfg.seed, device, cfg.dtype)
         assignments["dense_kmeans"] = kmeans(zscore(dfeats.astype(np.float64)), k, cfg.seed)
     executed = chunk_actions(ds.column("action"), episode, positions, cfg.n_action_steps).astype(np.float64)
-    assignments["action_kmeans"] = kmeans(zscore(executed), k, cfg.seed)  # last: the earlier draws stay as they were
+    assignments["action_kmeans"] = kmeans(zscore(executed), k, cfg.seed)  # after the others: their draws stay as they were
+    losses = None
+    if experts is not None and cfg.oracle_draws > 0:  # (N, E + 1): every expert forced, and the base FFN
+        losses = forced_losses(policy, ds, positions, cfg.batch_size, cfg.oracle_draws, cfg.seed, device, cfg.dtype)
+        assignments["oracle"] = losses[:, :E].argmin(1)  # the best-fitting expert per chunk
     # groups: all chunks, and each suite alone (demos.py names every episode's source "<suite>_taskNN_...")
     sources = ds_all.info.get("episode_sources")
     suite = np.array([sources[e].split("_task")[0] if sources else "all" for e in ch.episode])
@@ -299,6 +340,12 @@ def align(cfg):
         report["groups"][g] = {"episodes": n_ep, "chunks": int(sel.sum()), "share_crossing_skill_boundary": float(crosses[sel].mean()),
                                "meets_size_target": bool(sel.sum() >= 300 and n_ep >= 30),
                                "skill_counts": np.bincount(sub.skill, minlength=S).tolist(), "scores": scored}
+        if losses is not None:  # how much of the oracle's gain over the base FFN the router's picks get
+            L = losses[sel]
+            report["groups"][g]["forced_loss"] = {
+                "base": float(L[:, E].mean()), "router": float(L[np.arange(len(L)), experts[sel]].mean()),
+                "oracle": float(L[:, :E].min(1).mean()), "per_expert": L[:, :E].mean(0).tolist(),
+                "router_picks_oracle": float((experts[sel] == L[:, :E].argmin(1)).mean()), "draws": cfg.oracle_draws}
     if experts is not None:  # per-task expert usage on the held-out demonstrations (analyze.py's figure)
         from analyze import plot_frequency
 

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry
 
 import cli
 from backbone import VLAConfig
@@ -79,6 +81,29 @@ def once(fn, device: str) -> float:
     if device == "cuda":
         torch.cuda.synchronize()
     return time.perf_counter() - t
+
+
+class FlopCount(TorchDispatchMode):
+    """Counts the FLOPs of every op torch's flop formulas know (matmuls, convolutions, attention), forward
+    and backward alike, by dispatch (FlopCounterMode's module hooks break on a no_grad block inside a graph).
+    A MoE/dense FLOP ratio is the floor under its time ratio: what no fusion of ops can remove."""
+
+    def __init__(self):
+        super().__init__()
+        self.total = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        formula = flop_registry.get(func._overloadpacket)
+        if formula is not None:
+            self.total += formula(*args, **(kwargs or {}), out_val=out)
+        return out
+
+
+def flops(fn) -> int:
+    with FlopCount() as count:
+        fn()
+    return count.total
 
 
 def median(times: list) -> float:
@@ -180,6 +205,7 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     with cli.autocast(dev, "bf16"):  # bf16's effect on actions: the same inputs and noise
         out["bf16_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
     out["action_max_abs"] = a32.abs().max().item()
+    out["moe_dense_chunk_flop_ratio"] = flops(runs["moe_fp32"][0]) / flops(runs["dense_fp32"][0])
     out.update({f"{k}_s": median(v) for k, v in times.items()})
     out["uncached_chunk_s"] = dense.config.num_steps * out.pop("uncached_step_s")
     out["peak_rss_mb_all"] = peak_rss_mb()
@@ -239,7 +265,9 @@ def run_tiny(cfg: BenchConfig) -> dict:
             t.append(once(lambda: train_step(policies[name][i], name), dev))
     for name in policies:
         out.update({f"tiny_{name}_dense_s": median(times[name, 0]), f"tiny_{name}_moe_s": median(times[name, 1]),
-                    f"tiny_{name}_ratio": median([m / d for d, m in zip(times[name, 0], times[name, 1])])})  # paired
+                    f"tiny_{name}_ratio": median([m / d for d, m in zip(times[name, 0], times[name, 1])]),  # paired
+                    f"tiny_{name}_flop_ratio": flops(lambda: train_step(policies[name][1], name)) /
+                    flops(lambda: train_step(policies[name][0], name))})
     return out
 
 
@@ -266,6 +294,7 @@ def ratios(r: dict) -> list:
     if real:
         n = r["config"]["real_repeats"] + r["config"]["pairs"]
         rows += [(f"MoE / dense, real size, fp32 chunk (median of {n} pairs)", real["moe_dense_fp32_chunk_ratio"], 1.03, "<="),
+                 ("MoE / dense, real size, chunk FLOPs: the floor under the time ratio", real["moe_dense_chunk_flop_ratio"], None, ""),
                  (f"MoE / dense, real size, fp32 step (median of {n} pairs)", real["moe_dense_fp32_step_ratio"], 1.05, "<="),
                  ("MoE / dense, real size, bf16 chunk", real["moe_bf16_chunk_s"] / real["dense_bf16_chunk_s"], None, ""),
                  ("MoE / dense, real size, bf16 step", real["moe_bf16_step_s"] / real["dense_bf16_step_s"], None, ""),
@@ -276,8 +305,10 @@ def ratios(r: dict) -> list:
     if tiny:
         rows += [("MoE / dense FFN fwd+bwd, 720 -> 2048, E=16 r=16 k=1", tiny["ffn_moe_s"] / tiny["ffn_dense_s"], None, ""),
                  ("MoE / dense, smolvla-tiny train step (VLM frozen, E=16, batch 8)", tiny["tiny_step_ratio"], 1.10, "<="),
+                 ("MoE / dense, smolvla-tiny train step FLOPs: the floor under its time ratio", tiny["tiny_step_flop_ratio"], None, ""),
                  ("MoE / dense, smolvla-tiny as the offline recipe trains it (all, E=4, batch 16, + AdamW)",
-                  tiny["tiny_recipe_step_ratio"], None, "")]
+                  tiny["tiny_recipe_step_ratio"], None, ""),
+                 ("MoE / dense, the same step's FLOPs", tiny["tiny_recipe_step_flop_ratio"], None, "")]
     if ev and len(ev) > 1:
         rows.append((f"eval env steps/s, {ev[-1]['workers']} workers / {ev[0]['workers']}", ev[-1]["speedup"], 1.8, ">="))
     return rows

@@ -359,6 +359,19 @@ class ResizedFrames(torch.utils.data.Dataset):
         return {**sample, **dict(zip(keys, self.frames[i]))}
 
 
+def suite_balanced_pool(ds) -> np.ndarray:
+    """Sample ids of one epoch in which every suite weighs about the same: each frame repeated
+    round(largest suite's frames / its suite's frames) times. Suites from demos.py's episode_sources
+    ("<suite>_taskNN_..."), so a mix of, say, 120 libero_object and 30 libero_10 demos trains half on each."""
+    sources = ds.info.get("episode_sources")
+    if not sources:
+        raise SystemExit(f"{ds.root}: --balance-suites needs a demos.py dataset (meta/info.json episode_sources)")
+    suite = np.array([sources[e].split("_task")[0] for e in ds.column("episode_index")])  # (frames,)
+    names, of, counts = np.unique(suite, return_inverse=True, return_counts=True)
+    repeats = np.rint(counts.max() / counts).astype(np.int64)[of]  # (frames,)
+    return np.repeat(np.arange(len(suite)), repeats)
+
+
 class BatchStream(torch.utils.data.Sampler):
     """An endless stream of batches, epoch e shuffled by seed + e; starts at batch `start`.
 
@@ -367,15 +380,17 @@ class BatchStream(torch.utils.data.Sampler):
     """
 
     def __init__(self, n: int, batch_size: int, seed: int, start: int = 0, rank: int = 0, world: int = 1,
-                 fixed: bool = False):
-        self.n, self.B, self.seed, self.start, self.rank, self.world, self.fixed = n, batch_size, seed, start, rank, world, fixed
+                 fixed: bool = False, pool=None):
+        # pool: the sample ids one epoch visits (suite_balanced_pool repeats a smaller suite's); default each once
+        self.pool = np.arange(n) if pool is None else np.asarray(pool)
+        self.n, self.B, self.seed, self.start, self.rank, self.world, self.fixed = len(self.pool), batch_size, seed, start, rank, world, fixed
 
     def indices(self, b: int) -> list:
         b = 0 if self.fixed else b
         pos = np.arange(b * self.B * self.world, (b + 1) * self.B * self.world)
         epochs = {e: torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed + int(e))).numpy()
                   for e in np.unique(pos // self.n)}
-        out = [int(epochs[p // self.n][p % self.n]) for p in pos]
+        out = [int(self.pool[epochs[p // self.n][p % self.n]]) for p in pos]
         return out[self.rank::self.world]
 
     def __iter__(self):

@@ -36,7 +36,7 @@ import cli
 import flow_matching as fm
 from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny
 from checkpoint import load_weights, save_policy
-from data import BatchStream, DatasetError, LeRobotDataset, ResizedFrames, read_json, resolve_dataset
+from data import BatchStream, DatasetError, LeRobotDataset, ResizedFrames, read_json, resolve_dataset, suite_balanced_pool
 from policy import VLAPolicy, random_shift, resize_with_pad
 from router import routing_stats
 
@@ -76,6 +76,7 @@ class TrainConfig(ModelOptions):
     num_workers: int = 4  # DataLoader worker processes
     cache_frames: bool = False  # decode each frame once, kept at the policy's input size (data.ResizedFrames)
     random_shift: float = 0.0  # augmentation: translate each training image by up to this fraction of its width (DrQ)
+    balance_suites: bool = False  # oversample: each suite of a demos.py mix about equally often (data.suite_balanced_pool)
     fixed_batch: bool = False  # overfit one batch with fixed noise and time: a learning check, not training
     seed: int = 0  # one seed for init, data order, noise and time
     device: str = "auto"  # auto = cuda > mps > cpu
@@ -294,7 +295,7 @@ def main(argv):
     frames = ResizedFrames(train_ds, lambda im: resize_with_pad(im, policy.config.image_size)) if cfg.cache_frames else train_ds
     loader = torch.utils.data.DataLoader(
         frames, batch_sampler=BatchStream(len(train_ds), cfg.batch_size, cfg.seed, start * cfg.grad_accum, rank, world,
-                                            cfg.fixed_batch),
+                                            cfg.fixed_batch, suite_balanced_pool(train_ds) if cfg.balance_suites else None),
         num_workers=cfg.num_workers, persistent_workers=cfg.num_workers > 0, pin_memory=device.startswith("cuda"))
     val_loader = (torch.utils.data.DataLoader(val_ds, batch_size=cfg.batch_size, shuffle=False, num_workers=0)
                   if val_ds and cfg.val_every else None)

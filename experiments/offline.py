@@ -52,6 +52,7 @@ class RecipeConfig:
     val_fraction: float = 0.25  # held-out episodes: validation loss and alignment
     seed: int = 0  # one seed for both runs: init, data order, noise
     random_shift: float = 0.0  # train.py --random-shift: images translated by up to this fraction of their width
+    balance_suites: bool = False  # train.py --balance-suites (both runs): each demo suite about equally often
     n_action_steps: int = 10  # chunk actions executed before replanning (eval and alignment alike)
     threads: int = 1  # torch threads per training process (the two trainings run side by side)
     workers: int = 2  # simulator processes for the demos; each of the two side-by-side evaluations gets half
@@ -86,6 +87,11 @@ PRESETS = {
     # cpu-long-state with 8 experts: does its catch-all expert split? (the baselines' k follows E)
     "cpu-long-state8": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6",
                             random_shift=0.0625, router_input="state", num_experts=8),
+    # cpu-long-state trained on a suite-balanced stream (both runs: the dense one is its own): libero_10's 30 demos
+    # (34% of the frames) drawn twice per epoch, about half of the batches. Its test is whether the expert the
+    # state router gives libero_10 (alignment's oracle: the best fit on its chunks) splits into skill experts
+    "cpu-long-state-bal": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6",
+                               random_shift=0.0625, router_input="state", balance_suites=True),
     # its predecessor: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000 steps
     # (libero_object: MoE 50/100, dense 46/100; cpu: 37/100, 18/100)
     "cpu-shift": dict(CPU_SCALE, steps=15000, keep_every=5000, test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),
@@ -180,7 +186,7 @@ def train_cmd(c, out, name, num_experts):
             f"--lr={c.lr}", f"--warmup-steps={c.warmup_steps}", f"--random-shift={c.random_shift}",
             f"--val-fraction={c.val_fraction}", "--val-every=250", "--save-every=250", f"--keep-every={c.keep_every}",
             "--log-every=50", f"--seed={c.seed}", f"--threads={c.threads}", f"--device={c.device}", f"--out-dir={out}",
-            f"--run-name={name}"] + (moe_flags if num_experts else [])
+            f"--run-name={name}"] + ["--balance-suites"] * c.balance_suites + (moe_flags if num_experts else [])
 
 
 def stage_train(c, out, log):

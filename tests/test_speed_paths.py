@@ -100,3 +100,19 @@ def test_bf16_autocast_on_the_cpu_samples_and_trains_close_to_fp32(top_k):
     l16.backward()
     assert l16.item() == pytest.approx(l32.item(), rel=0.05)
     assert all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
+
+
+def test_bench_flop_count_is_the_matmul_arithmetic_of_the_lora_moe_ffn():
+    """bench.py's FLOP floor: the MoE FFN's forward costs 2 (3 d F + 3 r (d + F)) per token at k = 1
+    (base gate, up, down + one rank-r delta on each), the dense one 2 (3 d F); the backward twice each."""
+    from bench import flops
+    from lora_moe import LoRAMoEFFN
+    from router import Routing
+
+    B, T, d, F, r = 2, 5, 48, 256, 16
+    x = torch.randn(B, T, d, requires_grad=True)
+    dense, moe = LoRAMoEFFN(d, F), LoRAMoEFFN(d, F, num_experts=4, rank=r)
+    routing = Routing(torch.tensor([[1], [3]]), torch.ones(B, 1, requires_grad=True))
+    assert flops(lambda: dense(x)) == 2 * B * T * 3 * d * F
+    assert flops(lambda: moe(x, routing)) == 2 * B * T * (3 * d * F + 3 * r * (d + F))
+    assert flops(lambda: dense(x).sum().backward()) == 3 * flops(lambda: dense(x))
