@@ -166,7 +166,8 @@ def held_out_episodes(cfg, ds):
             raise SystemExit(f"--policy={cfg.policy} is not a training run's checkpoint: give --val-fraction (1 = all)")
         val = ds.episode_ids if cfg.val_fraction >= 1 else split_episodes(ds.episode_ids, cfg.val_fraction, cfg.split_seed)[1]
         return val, {"source": f"--val-fraction={cfg.val_fraction} --split-seed={cfg.split_seed}"}
-    path = os.path.join(os.path.dirname(os.path.abspath(cfg.policy.rstrip("/"))), "split.json")
+    parent = os.path.dirname(os.path.abspath(cfg.policy.rstrip("/")))  # run/ckpt -> run; run/snapshots/step_N -> run
+    path = os.path.join(os.path.dirname(parent) if os.path.basename(parent) == "snapshots" else parent, "split.json")
     if not os.path.isfile(path):
         raise SystemExit(f"{path} not found: alignment reads the held-out episodes from the training run's saved "
                          "split (train.py writes run/split.json); retrain with this train.py")

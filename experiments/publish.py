@@ -262,6 +262,12 @@ def table_md(doc):
                       f"{v['cmi_null_mean']:.3f}, {v['p_cmi']:.3f} | " + (
                           f"{v['cmi_state']:.3f} ({v['cmi_state_null_mean']:.3f}, {v['p_cmi_state']:.3f}) |" if "cmi_state" in v else "- |")
                       for n, v in r.items()]
+            forced = size and size.get("forced_loss")
+            if forced:  # alignment.forced_losses: is the limit the router's picks or what the experts learnt?
+                lines += ["", f"Flow-matching loss with each chunk's expert forced ({forced['draws']} draws): base FFN "
+                              f"{forced['base']:.3f}, the router's picks {forced['router']:.3f}, the best-fitting expert "
+                              f"(oracle) {forced['oracle']:.3f}; the router picks the oracle's expert for "
+                              f"{100 * forced['router_picks_oracle']:.0f}% of chunks"]
             margins = size and size.get("margins_over_baselines")
             if margins:
                 lines += ["", "MoE's AMI margin [95%, paired]: " + "; ".join(

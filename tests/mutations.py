@@ -94,6 +94,12 @@ MUTATIONS = [
       "tests/test_alignment.py::test_a_router_that_sees_the_chunk_is_scored_by_the_expert_most_steps_used"]),
     ("chunk_actions_cross_episodes", "chunks.py", "last[starts][:, None])", "len(action) - 1)",
      ["tests/test_alignment.py::test_chunk_actions_are_the_executed_frames_of_its_own_episode"]),
+    ("forced_loss_ignores_padding", "alignment.py", 'valid = (~inp["is_pad"][:, :, None] & ', "valid = (True & ",
+     ["tests/test_alignment.py::test_forced_losses_are_each_forced_experts_flow_matching_loss"]),
+    ("forced_loss_not_forced", "alignment.py", "policy.route(context, suffix, e)", "policy.route(context, suffix)",
+     ["tests/test_alignment.py::test_forced_losses_are_each_forced_experts_flow_matching_loss"]),
+    ("suite_pool_unbalanced", "data.py", "np.rint(counts.max() / counts)", "np.rint(counts / counts)",
+     ["tests/test_data.py::test_suite_balanced_stream_draws_each_suite_about_equally"]),
 ]
 
 IGNORE = shutil.ignore_patterns(".git", ".ci-venv", ".venv", "__pycache__", ".pytest_cache", "runs", "outputs",

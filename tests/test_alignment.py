@@ -200,6 +200,9 @@ def test_held_out_episodes_come_from_the_run_and_a_mismatch_is_refused(tmp_path)
     cfg = al.AlignConfig(policy=str(ckpt), dataset=str(ds_path))
     assert al.held_out_episodes(cfg, ds)[0] == [1]
     assert al.held_out_episodes(al.AlignConfig(policy=str(ckpt), dataset=str(ds_path), episodes="train"), ds)[0] == [0, 2]
+    snapshot = tmp_path / "run" / "snapshots" / "step_000100"  # train.py --keep-every: the run's split too
+    snapshot.mkdir(parents=True)
+    assert al.held_out_episodes(al.AlignConfig(policy=str(snapshot), dataset=str(ds_path)), ds)[0] == [1]
     with pytest.raises(SystemExit, match="differs from the run"):
         al.held_out_episodes(al.AlignConfig(policy=str(ckpt), dataset=str(ds_path), val_fraction=0.5), ds)
     other = LeRobotDataset(write_tiny_demos(tmp_path / "other", episodes=4))
@@ -325,3 +328,39 @@ def test_nulls_keep_each_episode_and_task():
         assert swapped[6:].tolist() == [6, 7, 8]  # task 1 has one episode: its own sequence
         assert set(swapped[:6]) <= set(range(6))  # task 0 reads only task 0's sequences ...
         assert swapped[4] in (0, 4) and swapped[0] in (0, 4)  # ... from their start at normalised time 0
+
+
+def test_forced_losses_are_each_forced_experts_flow_matching_loss(tmp_path, monkeypatch):
+    """alignment.forced_losses (the oracle's input): column e is policy.forward's loss with expert e forced,
+    per chunk, on the same (noise, time) draw and padding mask; the last column is the base FFN's."""
+    import torch
+
+    import flow_matching as fm
+    from data import LeRobotDataset
+    from policy import VLAPolicy
+
+    ds = LeRobotDataset(write_tiny_demos(tmp_path / "ds"))
+    policy = VLAPolicy.from_preset("smolvla-tiny", num_experts=3, top_k=1)
+    policy.set_normalization(ds.stats)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():  # experts that differ (B = 0 would make every column the base's)
+        for name, p in policy.named_parameters():
+            if ".lora_B_" in name:
+                p.copy_(0.3 * torch.randn(p.shape, generator=g))
+    ds.chunk_size = policy.config.chunk_size
+    pos = chunks.chunk_rows(ds, 4, 0)  # 6 chunks; the later ones' 50-step chunks are mostly padding
+    L = al.forced_losses(policy.eval(), ds, pos, batch_size=4, draws=1, seed=3, device="cpu")
+    assert L.shape == (6, 4)
+    samples = [ds[int(p)] for p in pos]
+    batch = {k: torch.stack([s[k] for s in samples]) for k in (*policy.config.image_keys, "observation.state", "action",
+                                                                 "action_is_pad")} | {"task": [s["task"] for s in samples]}
+    g = torch.Generator().manual_seed(3)  # forced_losses' draws: batches of 4, then 2
+    draws = [(torch.randn(n, 50, 32, generator=g), fm.sample_time(n, generator=g)) for n in (4, 2)]
+    noise, time = torch.cat([d[0] for d in draws]), torch.cat([d[1] for d in draws])
+    valid = (~batch["action_is_pad"])[:, :, None].expand(-1, -1, 7)  # (6, 50, 7)
+    for e in range(4):
+        force = None if e == 3 else e
+        monkeypatch.setattr(policy, "route", lambda c, s, f=None: None if force is None else VLAPolicy.route(policy, c, s, force))
+        per = policy(batch, noise=noise, time=time)["per_element"][..., :7]  # (6, 50, 7)
+        assert np.allclose(L[:, e], ((per * valid).sum((1, 2)) / valid.sum((1, 2))).numpy(), rtol=1e-4)
+    assert np.ptp(L[:, :3], axis=1).min() > 0  # the experts fit differently

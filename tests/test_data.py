@@ -307,3 +307,21 @@ def test_mp4_cameras(tmp_path, monkeypatch, layout):
     monkeypatch.setitem(sys.modules, "av", None)  # as if PyAV were not installed
     with pytest.raises(DatasetError, match=r"MP4 video.*pip install -e \.\[video\]"):
         LeRobotDataset(tmp_path / "ds")
+
+
+def test_suite_balanced_stream_draws_each_suite_about_equally(tmp_path):
+    """train.py --balance-suites: 3 episodes of one suite, 1 of another -> the small suite's frames repeated
+    3 times per epoch, so each suite fills about half of the batches; a dataset without sources is refused."""
+    from test_alignment import write_tiny_demos
+
+    sources = [f"libero_object_task0{i}_seed0" for i in range(3)] + ["libero_10_task00_seed0"]
+    ds = data.LeRobotDataset(write_tiny_demos(tmp_path / "ds", episodes=4, sources=sources))
+    pool = data.suite_balanced_pool(ds)
+    assert sorted(np.bincount(pool).tolist()) == [1] * 36 + [3] * 12  # 12 frames per episode
+    stream = data.BatchStream(len(ds), 8, seed=0, pool=pool)
+    drawn = np.concatenate([stream.indices(b) for b in range(90)])  # 10 epochs of 72
+    small = ds.column("episode_index")[drawn] == 3
+    assert abs(small.mean() - 0.5) < 0.01
+    assert data.BatchStream(len(ds), 8, seed=0).indices(4) == data.BatchStream(len(ds), 8, 0, pool=np.arange(48)).indices(4)
+    with pytest.raises(SystemExit, match="episode_sources"):
+        data.suite_balanced_pool(data.LeRobotDataset(write_tiny_demos(tmp_path / "bare")))

@@ -114,6 +114,9 @@ def test_train_command_carries_the_recipes_backbone_and_what_is_trained(tmp_path
     c = offline.RecipeConfig(**{**offline.PRESETS["cpu-long-state"], "preset": "cpu-long-state"})
     assert "--router-input=state" in offline.train_cmd(c, tmp_path, "moe", 4)
     assert not any(a.startswith("--router") for a in offline.train_cmd(c, tmp_path, "dense", 0))
+    assert "--balance-suites" not in offline.train_cmd(c, tmp_path, "moe", 4)
+    c = offline.RecipeConfig(**{**offline.PRESETS["cpu-long-state-bal"], "preset": "cpu-long-state-bal"})
+    assert all("--balance-suites" in offline.train_cmd(c, tmp_path, n, e) for n, e in (("moe", 4), ("dense", 0)))  # both
 
 
 def test_the_specialisation_target_counts_the_issues_baselines_only():
@@ -147,3 +150,5 @@ def test_publish_reads_the_held_out_and_the_test_set_alignment(tmp_path):
     assert "test set" not in publish.table_md(doc)
     doc["alignment_test_set"] = publish.condensed(report)
     assert "Alignment, test set (recorded apart), group `libero_10` (2 episodes, 6 chunks)" in publish.table_md(doc)
+    assert "the router picks the oracle's expert for" in publish.table_md(doc)  # alignment's forced-expert losses
+    assert "oracle" in doc["alignment"]["summary"]["libero_10"]
