@@ -3,6 +3,7 @@
     nice -n 5 python bench.py                          # CPU, everything below; JSON + markdown table
     LEROBOT_PYTHON=/path/to/python python bench.py     # + lerobot 0.3.2's SmolVLA on the same inputs
     python bench.py --device=cuda --real-batch=32      # on a GPU (bf16 autocast)
+    python bench.py --real-dtypes=fp32                 # the real size in fp32 only (a CPU without native bf16)
 
 1. The real size: SmolVLA at SmolVLM2-500M's architecture (16 VLM layers, 2 cameras at 512 px = 2 x 64
    image tokens, 48 language tokens, state: a 177-token prefix; 50 actions), random weights, no
@@ -59,6 +60,7 @@ class BenchConfig:
     batch_size: int = 8  # smolvla-tiny: samples per call
     real: bool = True  # time the real size (slow on a CPU: ~5-10 s per step)
     real_repeats: int = 2  # real size: timed rounds after one warm-up round
+    real_dtypes: str = "fp32,bf16"  # real size: fp32 alone skips bf16 (~6x slower than fp32 on a CPU without native bf16)
     pairs: int = 6  # real size: extra (dense, MoE) fp32 chunk and step pairs; their ratio is near 1, so it needs more
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
     lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
@@ -139,7 +141,7 @@ def freeze_vlm(policy: VLAPolicy) -> VLAPolicy:
 
 
 def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
-    """Part 1 in this process: dense and MoE, fp32 and bf16, interleaved; returns seconds and MB."""
+    """Part 1 in this process: dense and MoE in each of --real-dtypes, interleaved; returns seconds and MB."""
     dev = cfg.device
     t = {k: v.to(dev) for k, v in load_file(batch_file).items()}
     batch = {**t, "task": [TASK] * cfg.real_batch}
@@ -160,7 +162,7 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             opt.step()
             opt.zero_grad(set_to_none=True)
 
-        return {d: (lambda d=d: chunk(d), lambda d=d: step(d)) for d in ("fp32", "bf16")}
+        return {d: (lambda d=d: chunk(d), lambda d=d: step(d)) for d in cfg.real_dtypes.split(",")}
 
     torch.manual_seed(0)
     dense = real_policy(0, dev)
@@ -202,9 +204,10 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
         out[f"moe_dense_fp32_{w}_ratio"] = median([m / d for d, m in pairs])
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
-    with cli.autocast(dev, "bf16"):  # bf16's effect on actions: the same inputs and noise
-        out["bf16_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
     out["action_max_abs"] = a32.abs().max().item()
+    if "bf16" in cfg.real_dtypes.split(","):
+        with cli.autocast(dev, "bf16"):  # bf16's effect on actions: the same inputs and noise
+            out["bf16_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
     out["moe_dense_chunk_flop_ratio"] = flops(runs["moe_fp32"][0]) / flops(runs["dense_fp32"][0])
     out.update({f"{k}_s": median(v) for k, v in times.items()})
     out["uncached_chunk_s"] = dense.config.num_steps * out.pop("uncached_step_s")
@@ -284,11 +287,12 @@ def ratios(r: dict) -> list:
     """(what, measured, target, comparison) rows; a target is None where there is nothing to compare."""
     rows = []
     real, lr, tiny, ev = r.get("real"), r.get("lerobot"), r.get("tiny"), r.get("eval")
+    bf16 = bool(real and "moe_bf16_step_s" in real)  # --real-dtypes=fp32 skips bf16
     if real and lr:
         rows += [("fp32 step, ours dense / lerobot", real["dense_fp32_step_s"] / lr["step_s"], 0.85, "<="),
                  ("fp32 chunk, ours dense / lerobot", real["dense_fp32_chunk_s"] / lr["chunk_s"], 1.0, "<="),
-                 ("bf16 step, ours MoE / lerobot fp32", real["moe_bf16_step_s"] / lr["step_s"], 0.55, "<="),
-                 ("bf16 chunk, ours MoE / lerobot fp32", real["moe_bf16_chunk_s"] / lr["chunk_s"], 0.55, "<="),
+                 *([("bf16 step, ours MoE / lerobot fp32", real["moe_bf16_step_s"] / lr["step_s"], 0.55, "<="),
+                   ("bf16 chunk, ours MoE / lerobot fp32", real["moe_bf16_chunk_s"] / lr["chunk_s"], 0.55, "<=")] if bf16 else []),
                  ("peak RSS, ours dense / lerobot (chunk + step)",
                   real["peak_rss_mb_dense_fp32"] / lr["step_peak_rss_mb"], None, "")]
     if real:
@@ -296,10 +300,10 @@ def ratios(r: dict) -> list:
         rows += [(f"MoE / dense, real size, fp32 chunk (median of {n} pairs)", real["moe_dense_fp32_chunk_ratio"], 1.03, "<="),
                  ("MoE / dense, real size, chunk FLOPs: the floor under the time ratio", real["moe_dense_chunk_flop_ratio"], None, ""),
                  (f"MoE / dense, real size, fp32 step (median of {n} pairs)", real["moe_dense_fp32_step_ratio"], 1.05, "<="),
-                 ("MoE / dense, real size, bf16 chunk", real["moe_bf16_chunk_s"] / real["dense_bf16_chunk_s"], None, ""),
-                 ("MoE / dense, real size, bf16 step", real["moe_bf16_step_s"] / real["dense_bf16_step_s"], None, ""),
-                 ("bf16 / fp32, MoE chunk", real["moe_bf16_chunk_s"] / real["moe_fp32_chunk_s"], None, ""),
-                 ("bf16 / fp32, MoE step", real["moe_bf16_step_s"] / real["moe_fp32_step_s"], None, ""),
+                 *([("MoE / dense, real size, bf16 chunk", real["moe_bf16_chunk_s"] / real["dense_bf16_chunk_s"], None, ""),
+                   ("MoE / dense, real size, bf16 step", real["moe_bf16_step_s"] / real["dense_bf16_step_s"], None, ""),
+                   ("bf16 / fp32, MoE chunk", real["moe_bf16_chunk_s"] / real["moe_fp32_chunk_s"], None, ""),
+                   ("bf16 / fp32, MoE step", real["moe_bf16_step_s"] / real["moe_fp32_step_s"], None, "")] if bf16 else []),
                  ("SigLIP (vision, no grad) / dense fp32 step: code lerobot shares", real["vision_s"] / real["dense_fp32_step_s"], None, ""),
                  ("prefix recomputed / cached, MoE fp32 chunk", real["uncached_chunk_s"] / real["moe_fp32_chunk_s"], 3.0, ">=")]
     if tiny:
@@ -321,13 +325,15 @@ def markdown(r: dict) -> str:
         lines += ["| seconds (real size) | lerobot fp32 | dense fp32 | MoE fp32 | dense bf16 | MoE bf16 |",
                   "|---|---|---|---|---|---|"]
         for w, b in (("chunk", 1), ("step", r["config"]["real_batch"])):
-            cells = [f"{real[f'{m}_{d}_{w}_s']:.2f}" for d in ("fp32", "bf16") for m in ("dense", "moe")]
+            cells = [f"{real[f'{m}_{d}_{w}_s']:.2f}" if f"{m}_{d}_{w}_s" in real else "-" for d in ("fp32", "bf16")
+                     for m in ("dense", "moe")]
             lr_cell = f"{lr[f'{w}_s']:.2f}" if lr else "-"
             lines.append(f"| {w}, batch {b} | {lr_cell} | {cells[0]} | {cells[1]} | {cells[2]} | {cells[3]} |")
         lines += [f"| peak RSS, dense chunk + step (MB) | {lr.get('step_peak_rss_mb', 0):.0f} | "
-                  f"{real['peak_rss_mb_dense_fp32']:.0f} | | | |", "",
-                  f"bf16 vs fp32 actions (dense, same noise): max abs error {real['bf16_action_max_abs_err']:.3g} "
-                  f"at max |action| {real['action_max_abs']:.3g}", ""]
+                  f"{real['peak_rss_mb_dense_fp32']:.0f} | | | |", ""]
+        if "bf16_action_max_abs_err" in real:
+            lines += [f"bf16 vs fp32 actions (dense, same noise): max abs error {real['bf16_action_max_abs_err']:.3g} "
+                      f"at max |action| {real['action_max_abs']:.3g}", ""]
     lines += ["| ratio | measured | target | met |", "|---|---|---|---|"]
     for what, v, target, op in ratios(r):
         met = "" if target is None else ("yes" if (v <= target if op == "<=" else v >= target) else "NO")
@@ -337,6 +343,8 @@ def markdown(r: dict) -> str:
 
 def main(argv):
     cfg = cli.parse(BenchConfig, argv, doc=__doc__)
+    if cfg.real_dtypes not in ("fp32", "fp32,bf16"):
+        raise SystemExit(f"--real-dtypes={cfg.real_dtypes}: fp32 or fp32,bf16 (the ratios are against fp32)")
     torch.set_num_threads(cfg.threads)
     if cfg.part == "real":
         print(json.dumps(run_real(cfg, Path(os.environ["BENCH_BATCH"]))))
