@@ -88,7 +88,8 @@ def once(fn, device: str) -> float:
 class FlopCount(TorchDispatchMode):
     """Counts the FLOPs of every op torch's flop formulas know (matmuls, convolutions, attention), forward
     and backward alike, by dispatch (FlopCounterMode's module hooks break on a no_grad block inside a graph).
-    A MoE/dense FLOP ratio is the floor under its time ratio: what no fusion of ops can remove."""
+    A MoE/dense FLOP ratio is where the time ratio goes as per-op costs vanish: with no overhead in either
+    step, time follows arithmetic. Overhead in the dense step can put the time ratio below it."""
 
     def __init__(self):
         super().__init__()
@@ -298,7 +299,7 @@ def ratios(r: dict) -> list:
     if real:
         n = r["config"]["real_repeats"] + r["config"]["pairs"]
         rows += [(f"MoE / dense, real size, fp32 chunk (median of {n} pairs)", real["moe_dense_fp32_chunk_ratio"], 1.03, "<="),
-                 ("MoE / dense, real size, chunk FLOPs: the floor under the time ratio", real["moe_dense_chunk_flop_ratio"], None, ""),
+                 ("MoE / dense, real size, chunk FLOPs (the time ratio without per-op costs)", real["moe_dense_chunk_flop_ratio"], None, ""),
                  (f"MoE / dense, real size, fp32 step (median of {n} pairs)", real["moe_dense_fp32_step_ratio"], 1.05, "<="),
                  *([("MoE / dense, real size, bf16 chunk", real["moe_bf16_chunk_s"] / real["dense_bf16_chunk_s"], None, ""),
                    ("MoE / dense, real size, bf16 step", real["moe_bf16_step_s"] / real["dense_bf16_step_s"], None, ""),
@@ -309,7 +310,7 @@ def ratios(r: dict) -> list:
     if tiny:
         rows += [("MoE / dense FFN fwd+bwd, 720 -> 2048, E=16 r=16 k=1", tiny["ffn_moe_s"] / tiny["ffn_dense_s"], None, ""),
                  ("MoE / dense, smolvla-tiny train step (VLM frozen, E=16, batch 8)", tiny["tiny_step_ratio"], 1.10, "<="),
-                 ("MoE / dense, smolvla-tiny train step FLOPs: the floor under its time ratio", tiny["tiny_step_flop_ratio"], None, ""),
+                 ("MoE / dense, smolvla-tiny train step FLOPs (the time ratio without per-op costs)", tiny["tiny_step_flop_ratio"], None, ""),
                  ("MoE / dense, smolvla-tiny as the offline recipe trains it (all, E=4, batch 16, + AdamW)",
                   tiny["tiny_recipe_step_ratio"], None, ""),
                  ("MoE / dense, the same step's FLOPs", tiny["tiny_recipe_step_flop_ratio"], None, "")]
@@ -329,7 +330,8 @@ def markdown(r: dict) -> str:
                      for m in ("dense", "moe")]
             lr_cell = f"{lr[f'{w}_s']:.2f}" if lr else "-"
             lines.append(f"| {w}, batch {b} | {lr_cell} | {cells[0]} | {cells[1]} | {cells[2]} | {cells[3]} |")
-        lines += [f"| peak RSS, dense chunk + step (MB) | {lr.get('step_peak_rss_mb', 0):.0f} | "
+        lr_rss = f"{lr['step_peak_rss_mb']:.0f}" if lr else "-"
+        lines += [f"| peak RSS, dense chunk + step (MB) | {lr_rss} | "
                   f"{real['peak_rss_mb_dense_fp32']:.0f} | | | |", ""]
         if "bf16_action_max_abs_err" in real:
             lines += [f"bf16 vs fp32 actions (dense, same noise): max abs error {real['bf16_action_max_abs_err']:.3g} "

@@ -367,7 +367,7 @@ def suite_balanced_pool(ds) -> np.ndarray:
     if not sources:
         raise SystemExit(f"{ds.root}: --balance-suites needs a demos.py dataset (meta/info.json episode_sources)")
     suite = np.array([sources[e].split("_task")[0] for e in ds.column("episode_index")])  # (frames,)
-    names, of, counts = np.unique(suite, return_inverse=True, return_counts=True)
+    _, of, counts = np.unique(suite, return_inverse=True, return_counts=True)  # of: (frames,) suite number
     repeats = np.rint(counts.max() / counts).astype(np.int64)[of]  # (frames,)
     return np.repeat(np.arange(len(suite)), repeats)
 
