@@ -93,6 +93,14 @@ class AlignConfig:
     oracle_draws: int = 4  # MoE: (noise, time) pairs per chunk for each forced expert's loss (0 = no oracle)
 
 
+def frames(ds, rows, keys) -> dict:
+    """The dataset rows as one batch: each key stacked, plus their task strings."""
+    import torch
+
+    samples = [ds[int(p)] for p in rows]
+    return {k: torch.stack([s[k] for s in samples]) for k in keys} | {"task": [s["task"] for s in samples]}
+
+
 def teacher_forced(policy, ds, positions, batch_size, seed, device, dtype="auto"):
     """-> (top-1 expert per chunk (N,) or None for dense, router-input features (N, D))."""
     import torch
@@ -104,9 +112,7 @@ def teacher_forced(policy, ds, positions, batch_size, seed, device, dtype="auto"
     cfg = policy.config
     with torch.no_grad(), cli.autocast(device, dtype):
         for i in range(0, len(positions), batch_size):
-            samples = [ds[int(p)] for p in positions[i:i + batch_size]]
-            batch = {k: torch.stack([s[k] for s in samples]) for k in (*cfg.image_keys, "observation.state")}
-            batch["task"] = [s["task"] for s in samples]
+            batch = frames(ds, positions[i:i + batch_size], (*cfg.image_keys, "observation.state"))
             inp = policy.prepare(batch)
             _, _, context = policy.encode(inp)  # (B, 2 D_vlm): the router's input, eq. (2)
             feats.append(context.float().cpu().numpy())
@@ -135,11 +141,9 @@ def forced_losses(policy, ds, positions, batch_size, draws, seed, device, dtype=
     out = []
     with torch.no_grad(), cli.autocast(device, dtype):
         for i in range(0, len(positions), batch_size):
-            samples = [ds[int(p)] for p in positions[i:i + batch_size]]
-            batch = {k: torch.stack([s[k] for s in samples]) for k in (*cfg.image_keys, "observation.state", "action",
-                                                                         "action_is_pad")}
-            inp = policy.prepare(batch | {"task": [s["task"] for s in samples]}, train=True)
-            actions, B = inp["actions"], len(samples)  # (B, H, D)
+            batch = frames(ds, positions[i:i + batch_size], (*cfg.image_keys, "observation.state", "action", "action_is_pad"))
+            inp = policy.prepare(batch, train=True)
+            actions, B = inp["actions"], len(batch["task"])  # (B, H, D)
             cache, pad, context = policy.encode(inp)
             valid = (~inp["is_pad"][:, :, None] & (torch.arange(cfg.max_action_dim, device=device) < cfg.action_dim)).float()
             loss = torch.zeros(B, cfg.num_experts + 1)
