@@ -92,6 +92,11 @@ PRESETS = {
     # state router gives libero_10 (alignment's oracle: the best fit on its chunks) splits into skill experts
     "cpu-long-state-bal": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6",
                                random_shift=0.0625, router_input="state", balance_suites=True),
+    # cpu-long-state with libero_10 as the larger share of *different* demonstrations: 18 per task (90, ~59% of the
+    # frames) instead of 6 (34%). Its test: whether the majority suite gets skill experts (as libero_object did)
+    "cpu-long-state-l10": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6",
+                               random_shift=0.0625, router_input="state",
+                               demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:18"),
     # its predecessor: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000 steps
     # (libero_object: MoE 50/100, dense 46/100; cpu: 37/100, 18/100)
     "cpu-shift": dict(CPU_SCALE, steps=15000, keep_every=5000, test_sets="libero_10:0,2,3,6,7:6", random_shift=0.0625),
