@@ -201,7 +201,9 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             times[name] += [s] if r else []
     for i, w in enumerate(("chunk", "step")):  # paired: a slow spell hits one pair, not a median of 2
         pairs = list(zip(times[f"dense_fp32_{w}"], times[f"moe_fp32_{w}"]))
-        pairs += [(once(runs["dense_fp32"][i], dev), once(runs["moe_fp32"][i], dev)) for _ in range(cfg.pairs)]
+        for j in range(cfg.pairs):  # alternating which goes first: the second of a pair pays for what the first left
+            t = {k: once(runs[f"{k}_fp32"][i], dev) for k in (("dense", "moe"), ("moe", "dense"))[j % 2]}
+            pairs.append((t["dense"], t["moe"]))
         out[f"moe_dense_fp32_{w}_ratio"] = median([m / d for d, m in pairs])
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
