@@ -201,7 +201,7 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             times[name] += [s] if r else []
     for i, w in enumerate(("chunk", "step")):  # paired: a slow spell hits one pair, not a median of 2
         pairs = list(zip(times[f"dense_fp32_{w}"], times[f"moe_fp32_{w}"]))
-        for j in range(cfg.pairs):  # alternating which goes first: the second of a pair pays for what the first left
+        for j in range(cfg.pairs):  # each goes first in turn, so an order effect cancels (MoE always second: 1.04)
             t = {k: once(runs[f"{k}_fp32"][i], dev) for k in (("dense", "moe"), ("moe", "dense"))[j % 2]}
             pairs.append((t["dense"], t["moe"]))
         out[f"moe_dense_fp32_{w}_ratio"] = median([m / d for d, m in pairs])
