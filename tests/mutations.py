@@ -8,11 +8,12 @@ Each entry is one realistic bug (issue 8's list): (id, file, old, new, tests). `
 once in `file`: after a refactor moves the code, the runner says "pattern not found" (update the entry),
 never a false "survived". The real code must pass every entry's tests first (the baseline), else the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
-Added 2026-12-18 (second session): forced_loss_ignores_padding, forced_loss_not_forced, suite_pool_unbalanced,
-caught 3/3 (`--only`, ~1 min). Last full run (2026-12-18, one core busy with a training, ~4 min): caught 30/30 (with lora_moe's
-hand-written backwards and TopOneHidden, router.chunk_expert, chunks.chunk_actions). The one before
-(2026-12-17): 25/25. Earlier (2026-12-15): 20/21, attention_scale_plus_half survived: it still targeted the
-einsum reference after attention moved to SDPA; re-targeted to the SDPA scale, caught.
+Added 2026-12-18 (second session): forced_loss_ignores_padding, forced_loss_not_forced,
+suite_pool_unbalanced, caught 3/3 (`--only`, ~1 min). Last full run (2026-12-18, one core busy with a
+training, ~4 min): caught 30/30 (with lora_moe's hand-written backwards and TopOneHidden,
+router.chunk_expert, chunks.chunk_actions). The one before (2026-12-17): 25/25. Earlier (2026-12-15):
+20/21, attention_scale_plus_half survived: it still targeted the einsum reference after attention moved
+to SDPA; re-targeted to the SDPA scale, caught.
 """
 
 import argparse

@@ -143,10 +143,10 @@ def test_lora_shapes_scale_and_equation_one():
     for b in range(2):
         want = base[b] + sum(w2[b, j] * (naive_expert_ffn(ffn, x[b], idx2[b, j]) - base[b]) for j in range(2))
         torch.testing.assert_close(out2[b], want, atol=1e-5, rtol=1e-5)
-    with torch.no_grad():  # sampling: the rank-r deltas add into the base projections in place (k = 1)
+    with torch.no_grad():  # sampling: the forward without a graph gives the grad-mode forward's values
         torch.testing.assert_close(ffn(x, Routing(idx, w)), out1, atol=1e-6, rtol=1e-6)
         torch.testing.assert_close(ffn(x, Routing(idx2, w2)), out2, atol=1e-6, rtol=1e-6)
-    ffn.targets = ("up", "down")  # k = 1 without TopOneHidden: adapted() reads views of g and u
+    ffn.targets = ("up", "down")  # k = 1 without gate: TopOneHidden is skipped, eq. (1) through adapted()
     out3 = ffn(x, Routing(idx, w))
     with torch.no_grad():
         torch.testing.assert_close(ffn(x, Routing(idx, w)), out3, atol=1e-6, rtol=1e-6)
