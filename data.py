@@ -96,9 +96,13 @@ def read_json(path: Path) -> dict:
 
 
 def read_parquet(path: Path, columns=None) -> pa.Table:
-    """pq.read_table; a truncated or corrupt file is a DatasetError naming it."""
+    """The file's columns, read one row group at a time; a truncated or corrupt file is a DatasetError naming it.
+    Why by row group: pq.read_table of a whole file holds its decompression buffers beside the result, 2x its
+    size at the peak (12.3 GB RSS for the 5.5 GB parquet of cpu-long-state-l10; by row group 6.5 GB)."""
     try:
-        return pq.read_table(path, columns=columns)
+        f = pq.ParquetFile(path)
+        groups = range(f.metadata.num_row_groups)
+        return pa.concat_tables([f.read_row_group(i, columns=columns) for i in groups]) if groups else f.read(columns)
     except (pa.ArrowException, OSError) as e:
         raise DatasetError(f"{path} is not a readable parquet file ({type(e).__name__}: {e}): it is truncated or "
                            "corrupt; re-download or re-write the dataset") from e
@@ -197,8 +201,7 @@ class LeRobotDataset(torch.utils.data.Dataset):
                          for f, t in (("bytes", pa.binary()), ("path", pa.string()))] for k in pngs}
         self._videos = {k: self._video_index(k) for k in self.image_keys if features[k]["dtype"] == "video"}
         self._containers, self._pid = {}, None  # open MP4 files, per worker process
-        # Arrow's allocator keeps the decompression buffers it freed: 7.1 -> 4.2 GB RSS once handed back
-        # (the offline recipe's 23.5k-frame dataset, 3.5 GB of PNGs)
+        # Arrow's allocator keeps the buffers it freed (mimalloc): hand them back to the OS
         pa.default_memory_pool().release_unused()
 
         # Episode bounds per frame: the action chunk of frame t stops at its episode's last frame.

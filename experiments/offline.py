@@ -94,8 +94,8 @@ PRESETS = {
                                random_shift=0.0625, router_input="state", balance_suites=True),
     # cpu-long-state with libero_10 as the larger share of *different* demonstrations: 18 per task (90, ~59% of the
     # frames) instead of 6 (34%). Its test: whether the majority suite gets skill experts (as libero_object did).
-    # Memory: each training peaks at ~13 GB while loading this 5.5 GB dataset, ~9.5 GB after; on 24 GB the two
-    # side by side can be OOM-killed at the start (it happened once; rerun the train stage once the other ends)
+    # Memory: its 5.5 GB of PNGs are held by each training, plus the 3.8 GB frame cache (data.read_parquet reads by
+    # row group: the load peaked at 12.3 GB when it read the whole file at once, and one of two trainings was OOM-killed)
     "cpu-long-state-l10": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6",
                                random_shift=0.0625, router_input="state",
                                demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:18"),
