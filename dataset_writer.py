@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +41,9 @@ def _feature(arr: np.ndarray) -> dict:
 
 
 def _arrow(arr: np.ndarray, ft: dict) -> pa.Array:
-    if ft["dtype"] == "image":
-        return pa.array([{"bytes": _png_bytes(f), "path": None} for f in arr], type=IMAGE_TYPE)
+    if ft["dtype"] == "image":  # PIL lets go of the GIL while it compresses: one thread per core
+        with ThreadPoolExecutor(len(os.sched_getaffinity(0))) as pool:  # (the recipe's 80k frames: 7.7 min on one)
+            return pa.array([{"bytes": b, "path": None} for b in pool.map(_png_bytes, arr)], type=IMAGE_TYPE)
     if arr.ndim == 2:  # (T, d) -> fixed_size_list<d>, what `datasets` makes of lerobot's (d,) features
         return pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1).astype(ft["dtype"])), arr.shape[1])
     return pa.array(arr.astype(ft["dtype"]))
