@@ -96,9 +96,8 @@ def read_json(path: Path) -> dict:
 
 
 def read_parquet(path: Path, columns=None) -> pa.Table:
-    """The file's columns, read one row group at a time; a truncated or corrupt file is a DatasetError naming it.
-    Why by row group: pq.read_table of a whole file holds its decompression buffers beside the result, 2x its
-    size at the peak (12.3 GB RSS for the 5.5 GB parquet of cpu-long-state-l10; by row group 6.5 GB)."""
+    """The file's columns by row group (pq.read_table holds its buffers beside the result: 12.3 GB RSS at the peak
+    for cpu-long-state-l10's 5.5 GB, 6.5 by row group); a truncated or corrupt file is a DatasetError naming it."""
     try:
         f = pq.ParquetFile(path)
         groups = range(f.metadata.num_row_groups)
