@@ -27,7 +27,9 @@ Nulls that keep the episode structure (p = (1 + #{null >= observed}) / (1 + draw
                     upwards with few chunks per bin and cell (a random labelling scores well above 0), so
                     its interval alone says little: read it against this null's mean (cmi_null_mean) and p
 Baselines (k = E labels each), with the paired bootstrap interval of the router's AMI margin over each;
-the first three are the ones the router must beat (issue 13), the others are reported beside them:
+the first three are the ones the router must beat (issue 13), the others are reported beside them. Each
+k-means is fit (and z-scored) within the group it is scored on: fit on both suites at once, its k clusters
+go to telling the suites apart and a suite alone is left with fewer (libero_10 got 1 of 4, AMI 0):
     time_quantile   E bins of normalised episode time (a pure clock)
     state_kmeans    k-means of the z-scored 8-d state
     dense_kmeans    (--dense) k-means of a dense policy's z-scored router-input features
@@ -268,6 +270,12 @@ def score_group(ch, assignments, k, S, cfg):
     return out
 
 
+def cluster_within(features, sel, k, seed):
+    """k-means of each z-scored (N, D) feature matrix on the rows `sel` (N,) alone -> name -> labels (sel.sum(),)."""
+    zscore = lambda x: (x - x.mean(0)) / (x.std(0) + 1e-8)  # comparable scales
+    return {name: kmeans(zscore(x[sel]), k, seed) for name, x in features.items()}
+
+
 # ------------------------------------------------------------------------------ the run
 def align(cfg):
     from data import LeRobotDataset
@@ -294,10 +302,9 @@ def align(cfg):
           f"frames), E={E}, {S} skills, device {device}")
     experts, feats = teacher_forced(policy, ds, positions, cfg.batch_size, cfg.seed, device, cfg.dtype)
     state = ds.column("observation.state")[positions].astype(np.float64)  # (N, 8)
-    zscore = lambda x: (x - x.mean(0)) / (x.std(0) + 1e-8)  # k-means on comparable scales
     rng = np.random.default_rng(cfg.seed)
-    assignments = {"time_quantile": ch.tbin, "state_kmeans": kmeans(zscore(state), k, cfg.seed),
-                   "random": rng.integers(k, size=len(ch))}
+    assignments = {"time_quantile": ch.tbin, "random": rng.integers(k, size=len(ch))}
+    clustered = {"state_kmeans": state}  # name -> (N, D) features, k-means'd within each group
     if experts is not None:
         assignments["moe"] = experts
         if not policy.config.router_sees_action:  # the same features through a freshly initialised router
@@ -311,13 +318,12 @@ def align(cfg):
                 assignments["init_router"] = fresh(torch.from_numpy(feats)).indices[:, 0].numpy()
     else:
         print("the policy is dense (no router): scoring k-means of its router-input features instead")
-        assignments["features_kmeans"] = kmeans(zscore(feats.astype(np.float64)), k, cfg.seed)
+        clustered["features_kmeans"] = feats.astype(np.float64)
     if cfg.dense:
         dense = cli.load_policy(cfg.dense, device, 0, 1, ds_all.stats)
         _, dfeats = teacher_forced(dense, ds, positions, cfg.batch_size, cfg.seed, device, cfg.dtype)
-        assignments["dense_kmeans"] = kmeans(zscore(dfeats.astype(np.float64)), k, cfg.seed)
-    executed = chunk_actions(ds.column("action"), episode, positions, cfg.n_action_steps).astype(np.float64)
-    assignments["action_kmeans"] = kmeans(zscore(executed), k, cfg.seed)  # after the others: their draws stay as they were
+        clustered["dense_kmeans"] = dfeats.astype(np.float64)
+    clustered["action_kmeans"] = chunk_actions(ds.column("action"), episode, positions, cfg.n_action_steps).astype(np.float64)
     losses = None
     if experts is not None and cfg.oracle_draws > 0:  # (N, E + 1): every expert forced, and the base FFN
         losses = forced_losses(policy, ds, positions, cfg.batch_size, cfg.oracle_draws, cfg.seed, device, cfg.dtype)
@@ -336,11 +342,13 @@ def align(cfg):
                            "bootstrap": f"{cfg.bootstrap} resamples of whole held-out episodes, 95% intervals centred on the estimate",
                            "nulls": f"{cfg.permutations} circular shifts of each episode's sequence; as many swaps of "
                                     "whole sequences between episodes of the same task at equal normalised time; "
-                                    "CMI: permutations within time bins"},
+                                    "CMI: permutations within time bins",
+                           "kmeans": "fit on the z-scored features of each group (all, each suite) alone"},
               "groups": {}}
     for g, sel in groups.items():
         sub = ch.subset(sel)
-        scored = score_group(sub, {n: a[sel] for n, a in assignments.items()}, k, S, cfg)
+        scored = score_group(sub, {n: a[sel] for n, a in assignments.items()} | cluster_within(clustered, sel, k, cfg.seed),
+                             k, S, cfg)
         n_ep = len(np.unique(sub.episode))
         report["groups"][g] = {"episodes": n_ep, "chunks": int(sel.sum()), "share_crossing_skill_boundary": float(crosses[sel].mean()),
                                "meets_size_target": bool(sel.sum() >= 300 and n_ep >= 30),

@@ -364,3 +364,17 @@ def test_forced_losses_are_each_forced_experts_flow_matching_loss(tmp_path, monk
         per = policy(batch, noise=noise, time=time)["per_element"][..., :7]  # (6, 50, 7)
         assert np.allclose(L[:, e], ((per * valid).sum((1, 2)) / valid.sum((1, 2))).numpy(), rtol=1e-4)
     assert np.ptp(L[:, :3], axis=1).min() > 0  # the experts fit differently
+
+
+def test_kmeans_baselines_are_fit_within_the_group_they_are_scored_on():
+    """Two suites far apart in state, each with 2 skills in state clusters: fit on both suites at once, k = 2
+    clusters would split the suites and score AMI 0 on each; fit within a suite, they find its skills."""
+    rng = np.random.default_rng(0)
+    skill = np.tile(np.repeat([0, 1], 25), 2)  # (100,) suite 0's 50 chunks, then suite 1's
+    suite = np.repeat([0, 1], 50)
+    state = rng.normal(scale=0.1, size=(100, 8)) + 100.0 * suite[:, None] + 1.0 * skill[:, None]
+    score = lambda labels, s: inf.ami(inf.contingency(labels, skill[suite == s]))
+    assert score(inf.kmeans(state, 2)[suite == 0], 0) == pytest.approx(0.0, abs=1e-9)  # the trap
+    for s in (0, 1):
+        labels = al.cluster_within({"state_kmeans": state}, suite == s, 2, 0)["state_kmeans"]
+        assert labels.shape == (50,) and score(labels, s) == pytest.approx(1.0)
