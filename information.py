@@ -108,9 +108,17 @@ def inverse_purity(table):
     return float(table.max(0).sum() / table.sum())
 
 
-def kmeans(x, k, seed=0, iters=50):
-    """Plain Lloyd's k-means (k-means++ start) on rows of x (N, D) -> labels (N,)."""
+def kmeans(x, k, seed=0, iters=50, restarts=10):
+    """Lloyd's k-means on rows of x (N, D) -> labels (N,): the lowest-inertia sum_i |x_i - c_(label i)|^2 of
+    `restarts` k-means++ starts (sklearn's n_init=10). One start is a noisy baseline: on 555 libero_10
+    chunks its AMI with skill ranged 0.15-0.27 over ten seeds."""
     rng = np.random.default_rng(seed)
+    runs = [lloyd(x, k, rng, iters) for _ in range(restarts)]
+    return min(runs, key=lambda r: r[1])[0]
+
+
+def lloyd(x, k, rng, iters):
+    """One k-means++ start and up to `iters` Lloyd steps -> (labels (N,), inertia)."""
     centres = [x[rng.integers(len(x))]]
     for _ in range(1, k):
         d = np.min([((x - c) ** 2).sum(1) for c in centres], axis=0)
@@ -122,7 +130,8 @@ def kmeans(x, k, seed=0, iters=50):
         if np.allclose(new, centres):
             break
         centres = new
-    return labels
+    labels = ((x[:, None] - centres[None]) ** 2).sum(-1).argmin(1)  # the final centres' assignment
+    return labels, float(((x - centres[labels]) ** 2).sum())
 
 
 # ---- nulls and intervals for these measures

@@ -77,6 +77,17 @@ def test_kmeans_separates_clusters():
     assert len(set(labels[:30])) == 1 and len(set(labels[30:])) == 1 and labels[0] != labels[-1]
 
 
+def test_kmeans_keeps_the_lowest_inertia_of_its_restarts():
+    """Six overlapping blobs: one k-means++ start often stops in a poor local minimum (inertia up to 2x);
+    the best of 10 lands within 1% of the best single start seen over 20 seeds, at every seed."""
+    rng = np.random.default_rng(0)
+    x = np.concatenate([c + rng.normal(0, 0.6, (n, 2)) for c, n in zip(rng.uniform(-3, 3, (6, 2)), [60, 10, 40, 15, 30, 50])])
+    inertia = lambda labels: sum(((x[labels == j] - x[labels == j].mean(0)) ** 2).sum() for j in np.unique(labels))
+    single = [inertia(inf.kmeans(x, 6, s, restarts=1)) for s in range(20)]
+    assert max(single) > 1.3 * min(single)  # the trap is real
+    assert all(inertia(inf.kmeans(x, 6, s)) <= 1.01 * min(single) for s in range(5))
+
+
 def test_nmi_and_ami_of_a_hand_built_table():
     t = np.array([[2, 0], [1, 1]])  # N = 4: P = [[1/2, 0], [1/4, 1/4]], P(e) = (1/2, 1/2), P(s) = (3/4, 1/4)
     mi = 0.5 * np.log(0.5 / (0.5 * 0.75)) + 0.25 * np.log(0.25 / (0.5 * 0.75)) + 0.25 * np.log(0.25 / (0.5 * 0.25))
