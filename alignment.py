@@ -28,8 +28,8 @@ Nulls that keep the episode structure (p = (1 + #{null >= observed}) / (1 + draw
                     its interval alone says little: read it against this null's mean (cmi_null_mean) and p
 Baselines (k = E labels each), with the paired bootstrap interval of the router's AMI margin over each;
 the first three are the ones the router must beat (issue 13), the others are reported beside them. Each
-k-means is fit (and z-scored) within the group it is scored on: fit on both suites at once, its k clusters
-go to telling the suites apart and a suite alone is left with fewer (libero_10 got 1 of 4, AMI 0):
+k-means (best of 10 starts, information.kmeans) is fit and z-scored within the group it is scored on: fit
+on both suites at once, its clusters go to telling the suites apart (libero_10 got 1 of 4, AMI 0):
     time_quantile   E bins of normalised episode time (a pure clock)
     state_kmeans    k-means of the z-scored 8-d state
     dense_kmeans    (--dense) k-means of a dense policy's z-scored router-input features
@@ -343,7 +343,7 @@ def align(cfg):
                            "nulls": f"{cfg.permutations} circular shifts of each episode's sequence; as many swaps of "
                                     "whole sequences between episodes of the same task at equal normalised time; "
                                     "CMI: permutations within time bins",
-                           "kmeans": "fit on the z-scored features of each group (all, each suite) alone"},
+                           "kmeans": "fit on the z-scored features of each group (all, each suite) alone; lowest inertia of 10 k-means++ starts"},
               "groups": {}}
     for g, sel in groups.items():
         sub = ch.subset(sel)
