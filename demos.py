@@ -38,9 +38,9 @@ staging, the cores otherwise free; the offline recipe's cpu run): libero_object 
 episode ~45%, env resets (robosuite rebuilds the sim and its EGL context) ~18%, physics ~17%.
 Disk: ~11 MB per episode in the dataset (PNG), ~50 MB per staged .npz (uncompressed) (delete <out>_staging once the
 dataset is final, if space is short).
-Expert success per task (10 fresh placements each, --render=false): libero_object 10/10 tasks at 100%;
-libero_spatial 100% but task 4 (bowl in the drawer) 60% and task 6 90%; libero_goal and libero_10: see
-scripted_expert.py's docstring.
+Expert success per task (10 fresh placements each, --render=false; docs/expert_success.json): libero_object
+10/10 tasks at 100%; libero_spatial 100% but task 4 (bowl in the drawer) 60% and task 6 90%; libero_goal
+and libero_10: see scripted_expert.py's docstring.
 """
 
 import contextlib

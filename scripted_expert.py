@@ -25,7 +25,8 @@ top-down orientation turned by a yaw; it ends at the waypoint or when the arm st
 Grasps, place points and wrist yaws are chosen among candidates by scene.hand_cost (what the hand would
 hit); placements onto regions and into slots are closed-loop on the held object's own position.
 
-Success over 10 fresh placements per task (demos.py --render=false; the env's own check):
+Success over 10 fresh placements per task (demos.py --render=false; the env's own check; this code,
+2026-12-18: docs/expert_success.json):
     libero_object   all 10 tasks 100%
     libero_spatial  100% except task 4 (bowl in the open drawer, 60%) and task 6 (90%)
     libero_goal     tasks 0 1 6 7 8 9 100%, 2 (wine bottle on the cabinet) 90%, 4 (bowl on the cabinet,
@@ -33,7 +34,7 @@ Success over 10 fresh placements per task (demos.py --render=false; the env's ow
                     ends 1-2 cm from the bowl, no top-down rim grasp clears it), 5 (push: the fingertips
                     ride over the plate's low rim, the hand meets the cabinet's handles behind it)
     libero_10       tasks 0 2 3 6 7 100%, 4 90%, 1 80%, 5 (book into the caddy slot) 50%, 8 (two moka pots
-                    by the handle, 520-step budget) 30%; not covered: 9 (mug into the microwave: a roofed
+                    by the handle, 520-step budget) 50%; not covered: 9 (mug into the microwave: a roofed
                     cavity needs a sideways insertion, and a door hinge to close)
 """
 
