@@ -100,7 +100,7 @@ PRESETS = {
                                random_shift=0.0625, router_input="state",
                                demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:18"),
     # cpu-long-state-l10 with the paper's context router (eq. 2: pooled prefix || W_s s): the same data, dense run
-    # and test set, so it can reuse that run's folders (docs/offline.md: "The context router at this mix")
+    # and test set, so it can reuse that run's folders (docs/offline.md: "The context router at this mix": AMI 0.166)
     "cpu-long-l10": dict(CPU_SCALE, steps=30000, keep_every=10000, test_sets="libero_10:0,2,3,6,7:6",
                          random_shift=0.0625, demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:18"),
     # its predecessor: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000 steps
