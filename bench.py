@@ -149,7 +149,7 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     obs = {k: v[:1] for k, v in t.items() if k.startswith("observation.")} | {"task": [TASK]}
     def fns(p):  # (chunk, step) callables per dtype, each step with its own AdamW on the trainable weights
         params = [q for q in p.parameters() if q.requires_grad]
-        opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.95), eps=1e-8, weight_decay=1e-10)
+        opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.95), eps=1e-8, weight_decay=1e-10, fused=True)  # as train.py
 
         def chunk(dtype):
             with cli.autocast(dev, dtype):
@@ -255,7 +255,7 @@ def run_tiny(cfg: BenchConfig) -> dict:
     policies = {"step": [freeze_vlm(VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1)).to(dev) for e in (0, 16)],
                 "recipe_step": [VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1).to(dev) for e in (0, 4)]}
     recipe_batch = {k: torch.cat([v, v]) if torch.is_tensor(v) else v + v for k, v in batch.items()}  # batch 16
-    opts = {id(p): torch.optim.AdamW(p.parameters(), lr=1e-5) for p in policies["recipe_step"]}
+    opts = {id(p): torch.optim.AdamW(p.parameters(), lr=1e-5, fused=True) for p in policies["recipe_step"]}
 
     def train_step(p, name):
         with amp:

@@ -108,7 +108,9 @@ class SmolVLABackbone(nn.Module):
         """
         vision = self.vlm.vision_model
         x = vision.embeddings.patch_embedding(image.to(vision.embeddings.patch_embedding.weight.dtype))  # (B, D, n, n)
-        x = x.flatten(2).transpose(1, 2)  # (B, n*n, D_vis)
+        # contiguous: else the residual stream keeps the conv's channel-first strides and every LayerNorm
+        # copies it (the same numbers; SigLIP 0.94x the time, median of 10 pairs at 512 px, batch 2)
+        x = x.flatten(2).transpose(1, 2).contiguous()  # (B, n*n, D_vis)
         x = x + vision.embeddings.position_embedding(torch.arange(x.shape[1], device=x.device))[None]
         return vision.post_layernorm(vision.encoder(inputs_embeds=x).last_hidden_state)
 

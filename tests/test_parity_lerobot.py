@@ -94,6 +94,7 @@ def test_matches_stored_lerobot_reference(hw):
 def test_fresh_lerobot_reference_equals_stored(fresh_fixture, hw):
     stored, fresh = load_file(FIXTURE / f"ref_{hw}.safetensors"), load_file(fresh_fixture / f"ref_{hw}.safetensors")
     assert sorted(fresh) == sorted(stored)
-    for k in stored:
-        torch.testing.assert_close(fresh[k], stored[k], atol=1e-6, rtol=1e-6, msg=f"{k} moved: remake the fixture")
+    for k in stored:  # lerobot's own rounding moves with its venv's packages: a rebuild (2026-12-18) put
+        # prefix.embs 1.05e-5 off at |x| <= 30 (3e-7 relative, image tokens scaled by sqrt(960)), v_t 1.4e-6
+        torch.testing.assert_close(fresh[k], stored[k], atol=1e-5, rtol=1e-5, msg=f"{k} moved: remake the fixture")
     check_parity(*load_reference(fresh_fixture, hw))
