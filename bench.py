@@ -10,14 +10,17 @@
    download. A chunk (sample_actions, batch 1) and a training step (batch 2, VLM frozen: forward,
    backward, clip, AdamW) for dense and MoE (E=16, k=1, r=16, sharing one VLM), each in fp32 and under
    bf16 autocast, interleaved round by round so machine load hits all alike; the median is reported.
-   The prefix cache: a chunk against num_steps x (prefix pass + one suffix pass), what a cache-less
-   sampler pays. Peak memory: the process's peak RSS after the dense chunk + step (one policy, its
-   AdamW state), comparable with lerobot's, which runs in its own process (tests/lerobot_ref/).
+   With LEROBOT_PYTHON, lerobot's SmolVLA is a server in its own process (tests/lerobot_ref/), timed in
+   the same rounds; the fp32 ratios (MoE / dense, ours / lerobot) are medians over sets timed back to
+   back, the rounds plus --pairs extra sets in rotating order. The prefix cache: a chunk against
+   num_steps x (prefix pass + one suffix pass), what a cache-less sampler pays. Peak memory: the
+   process's peak RSS after the dense chunk + step (one policy, its AdamW state), as lerobot's own.
 2. smolvla-tiny (the offline preset): the FFN alone and the training step, MoE vs dense; the step as
    bench has always timed it (VLM frozen, E=16, batch 8) and as the offline recipe trains (all, E=4, batch 16).
 3. LIBERO evaluation, env steps/s with 1 and 2 workers (eval_libero.py --bench-workers, a subprocess).
 """
 
+import itertools
 import json
 import os
 import platform
@@ -61,7 +64,7 @@ class BenchConfig:
     real: bool = True  # time the real size (slow on a CPU: ~5-10 s per step)
     real_repeats: int = 2  # real size: timed rounds after one warm-up round
     real_dtypes: str = "fp32,bf16"  # real size: fp32 alone skips bf16 (~6x slower than fp32 on a CPU without native bf16)
-    pairs: int = 6  # real size: extra (dense, MoE) fp32 chunk and step pairs; their ratio is near 1, so it needs more
+    pairs: int = 6  # real size: extra fp32 (dense, MoE[, lerobot]) chunk and step sets; ratios near 1 need more
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
     lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
     eval_workers: str = "1,2"  # LIBERO eval throughput per worker count ("" = skip; needs the libero extra)
@@ -144,6 +147,7 @@ def freeze_vlm(policy: VLAPolicy) -> VLAPolicy:
 def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     """Part 1 in this process: dense and MoE in each of --real-dtypes, interleaved; returns seconds and MB."""
     dev = cfg.device
+    lerobot = Lerobot(cfg, batch_file) if cfg.lerobot_python else None
     t = {k: v.to(dev) for k, v in load_file(batch_file).items()}
     batch = {**t, "task": [TASK] * cfg.real_batch}
     obs = {k: v[:1] for k, v in t.items() if k.startswith("observation.")} | {"task": [TASK]}
@@ -190,7 +194,9 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             for img in images:
                 dense.backbone.vision_features(img)
 
-    times = {f"{k}_{w}": [] for k in runs for w in ("chunk", "step")} | {"uncached_step": [], "vision": []}
+    names = ["dense", "moe"] + (["lerobot"] if lerobot else [])  # timed side by side in fp32
+    times = {f"{k}_{w}": [] for k in [*runs, *(["lerobot_fp32"] if lerobot else [])] for w in ("chunk", "step")}
+    times |= {"uncached_step": [], "vision": []}
     for r in range(cfg.real_repeats + 1):  # round 0 is the warm-up
         for k, (chunk, step) in runs.items():
             for w, fn in (("chunk", chunk), ("step", step)):
@@ -199,12 +205,19 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
         for name, fn in (("uncached_step", uncached), ("vision", vision)):
             s = once(fn, dev)
             times[name] += [s] if r else []
-    for i, w in enumerate(("chunk", "step")):  # paired: a slow spell hits one pair, not a median of 2
-        pairs = list(zip(times[f"dense_fp32_{w}"], times[f"moe_fp32_{w}"]))
-        for j in range(cfg.pairs):  # each goes first in turn, so an order effect cancels (MoE always second: 1.04)
-            t = {k: once(runs[f"{k}_fp32"][i], dev) for k in (("dense", "moe"), ("moe", "dense"))[j % 2]}
-            pairs.append((t["dense"], t["moe"]))
-        out[f"moe_dense_fp32_{w}_ratio"] = median([m / d for d, m in pairs])
+        for w in ("chunk", "step") if lerobot else ():
+            s = lerobot(w)
+            times[f"lerobot_fp32_{w}"] += [s] if r else []
+    orders = list(itertools.permutations(names))
+    for i, w in enumerate(("chunk", "step")):  # paired sets: a slow spell (this machine drifts ~20% over
+        sets = [dict(zip(names, s)) for s in zip(*(times[f"{k}_fp32_{w}"] for k in names))]  # minutes) hits one set
+        for j in range(cfg.pairs):  # each order in turn, so an order effect cancels (MoE always second: 1.04)
+            sets.append({k: lerobot(w) if k == "lerobot" else once(runs[f"{k}_fp32"][i], dev) for k in orders[j % len(orders)]})
+        out[f"moe_dense_fp32_{w}_ratio"] = median([s["moe"] / s["dense"] for s in sets])
+        if lerobot:
+            out[f"dense_lerobot_fp32_{w}_ratio"] = median([s["dense"] / s["lerobot"] for s in sets])
+    if lerobot:  # its table cells: medians of the rounds, as ours
+        out["lerobot"] = lerobot.close() | {f"{w}_s": median(times.pop(f"lerobot_fp32_{w}")) for w in ("chunk", "step")}
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
     out["action_max_abs"] = a32.abs().max().item()
@@ -219,15 +232,32 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     return out
 
 
-def run_lerobot(cfg: BenchConfig, batch_file: Path, tmp: Path) -> dict:
-    out = tmp / "lerobot.json"
-    cmd = [cfg.lerobot_python, "bench_smolvla.py", "--inputs", str(batch_file), "--task", TASK, "--out", str(out),
-           "--repeats", str(cfg.real_repeats), "--threads", str(cfg.threads)]
-    p = subprocess.run(cmd, cwd=ROOT / "tests" / "lerobot_ref", capture_output=True, text=True,
-                       env={**os.environ, "HF_HUB_OFFLINE": "1"})
-    if p.returncode != 0:
-        raise SystemExit(f"lerobot benchmark failed ({' '.join(cmd)}):\n{p.stderr[-3000:]}")
-    return json.loads(out.read_text())
+class Lerobot:
+    """lerobot 0.3.2's SmolVLA, a server in its own venv and process (tests/lerobot_ref/bench_smolvla.py):
+    lerobot("chunk") and lerobot("step") time one call there, so its calls interleave with ours."""
+
+    def __init__(self, cfg: BenchConfig, batch_file: Path):
+        cmd = [cfg.lerobot_python, "bench_smolvla.py", "--inputs", str(batch_file), "--task", TASK,
+               "--threads", str(cfg.threads)]  # its stderr goes where ours goes
+        self.proc = subprocess.Popen(cmd, cwd=ROOT / "tests" / "lerobot_ref", stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+        self.info = json.loads(self.read())  # peak RSS after its warm-up chunk and step, versions
+
+    def read(self) -> str:
+        while line := self.proc.stdout.readline():
+            if line.startswith("bench: "):  # anything else on its stdout is lerobot's own printing
+                return line[len("bench: "):]
+        raise SystemExit(f"lerobot benchmark failed (exit {self.proc.wait()}; its stderr is above)")
+
+    def __call__(self, what: str) -> float:
+        self.proc.stdin.write(what + "\n")
+        self.proc.stdin.flush()
+        return float(self.read())
+
+    def close(self) -> dict:
+        self.proc.stdin.close()
+        self.proc.wait()
+        return self.info
 
 
 def run_tiny(cfg: BenchConfig) -> dict:
@@ -292,8 +322,9 @@ def ratios(r: dict) -> list:
     real, lr, tiny, ev = r.get("real"), r.get("lerobot"), r.get("tiny"), r.get("eval")
     bf16 = bool(real and "moe_bf16_step_s" in real)  # --real-dtypes=fp32 skips bf16
     if real and lr:
-        rows += [("fp32 step, ours dense / lerobot", real["dense_fp32_step_s"] / lr["step_s"], 0.85, "<="),
-                 ("fp32 chunk, ours dense / lerobot", real["dense_fp32_chunk_s"] / lr["chunk_s"], 1.0, "<="),
+        n = r["config"]["real_repeats"] + r["config"]["pairs"]
+        rows += [(f"fp32 step, ours dense / lerobot (median of {n} sets)", real["dense_lerobot_fp32_step_ratio"], 0.85, "<="),
+                 (f"fp32 chunk, ours dense / lerobot (median of {n} sets)", real["dense_lerobot_fp32_chunk_ratio"], 1.0, "<="),
                  *([("bf16 step, ours MoE / lerobot fp32", real["moe_bf16_step_s"] / lr["step_s"], 0.55, "<="),
                    ("bf16 chunk, ours MoE / lerobot fp32", real["moe_bf16_chunk_s"] / lr["chunk_s"], 0.55, "<=")] if bf16 else []),
                  ("peak RSS, ours dense / lerobot (chunk + step)",
@@ -360,16 +391,15 @@ def main(argv):
     with tempfile.TemporaryDirectory() as tmp:
         batch_file = Path(tmp) / "batch.safetensors"
         real_batch(cfg.real_batch, batch_file)
-        if cfg.real and cfg.lerobot_python:
-            r["lerobot"] = run_lerobot(cfg, batch_file, Path(tmp))
-            print("lerobot:", r["lerobot"], flush=True)
         if cfg.real:  # its own process: the peak RSS is this part's alone
             p = subprocess.run([sys.executable, "bench.py", "--part=real", *argv], cwd=ROOT, capture_output=True,
                                text=True, env={**os.environ, "BENCH_BATCH": str(batch_file)})
             if p.returncode != 0:
                 raise SystemExit(f"real-size benchmark failed:\n{p.stderr[-3000:]}")
             r["real"] = json.loads(p.stdout.strip().splitlines()[-1])
-            print("real size:", r["real"], flush=True)
+            if "lerobot" in r["real"]:
+                r["lerobot"] = r["real"].pop("lerobot")
+            print("real size:", r["real"], "\nlerobot:", r.get("lerobot"), flush=True)
     r["tiny"] = run_tiny(cfg)
     if cfg.eval_workers:
         r["eval"] = run_eval(cfg)

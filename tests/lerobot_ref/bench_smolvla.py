@@ -1,6 +1,11 @@
 """Time lerobot 0.3.2's SmolVLA at the published size, random weights, for bench.py (runs in the lerobot venv).
 
-    python bench_smolvla.py --inputs batch.safetensors --out lerobot.json --repeats 2 --threads 1
+    python bench_smolvla.py --inputs batch.safetensors --task "..." --threads 1   # then: chunk, step, ... on stdin
+
+A server, so that bench.py can interleave it with ours round by round (this machine's speed drifts by
+~20% over minutes; lerobot timed before ours once read 0.81-0.88 for the same code): after a warm-up
+chunk and step it prints one JSON line (peak RSS, versions), then answers each stdin line "chunk" or
+"step" with that call's seconds (lines "bench: ..."), until stdin closes.
 
 The VLM folder is written here, offline: SmolVLM2-500M's config (vision 768 x 12 layers at 512 px,
 text 960 x 32 layers, 15 heads, 5 KV heads, head_dim 64) with build_tiny_smolvlm's tokenizer (token ids
@@ -10,6 +15,7 @@ the expert trained (lerobot's defaults); the step is forward + backward + clip 1
 import argparse
 import json
 import resource
+import sys
 import tempfile
 import time
 
@@ -41,22 +47,10 @@ def write_real_vlm(out: str):
     SmolVLMProcessor(image_processor=improc, tokenizer=tok, image_seq_len=64).save_pretrained(out)
 
 
-def timed(fn, repeats):
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return sorted(times)[len(times) // 2]
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--inputs", required=True)  # bench.py's batch: images, state, action, action_is_pad
     ap.add_argument("--task", required=True)
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--chunk-batch", type=int, default=1)
     args = ap.parse_args()
@@ -72,28 +66,33 @@ def main():
     batch = {**t, "task": [args.task] * t["observation.state"].shape[0]}
     obs = {k: v[: args.chunk_batch] for k, v in t.items() if k.startswith("observation.")}
     obs["task"] = [args.task] * args.chunk_batch
-    out = {"chunk_s": timed(lambda: policy.predict_action_chunk(dict(obs)), args.repeats),
-           "chunk_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    policy.train()
+    chunk = lambda: policy.predict_action_chunk(dict(obs))  # noqa: E731
+    chunk()  # warm-up, and the peak RSS of inference alone
+    out = {"chunk_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     params = [p for p in policy.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.95), eps=1e-8, weight_decay=1e-10)
+    opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.95), eps=1e-8, weight_decay=1e-10)  # lerobot's own
 
     def step():
+        policy.train()  # predict_action_chunk switched it to eval
         loss, _ = policy.forward(dict(batch))
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 10.0)
         opt.step()
         opt.zero_grad(set_to_none=True)
 
-    out["step_s"] = timed(step, args.repeats)
+    step()
     out["step_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out["trainable"] = sum(p.numel() for p in params)
     import lerobot
     import transformers
     out["versions"] = {"lerobot": lerobot.__version__, "transformers": transformers.__version__,
                        "torch": torch.__version__}
-    with open(args.out, "w") as f:
-        json.dump(out, f)
+    print("bench:", json.dumps(out), flush=True)  # the prefix: lerobot may print on stdout too
+    for line in sys.stdin:  # one timed call per request
+        fn = {"chunk": chunk, "step": step}[line.strip()]
+        t = time.perf_counter()
+        fn()
+        print("bench:", time.perf_counter() - t, flush=True)
 
 
 if __name__ == "__main__":
