@@ -213,11 +213,12 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
         sets = [dict(zip(names, s)) for s in zip(*(times[f"{k}_fp32_{w}"] for k in names))]  # minutes) hits one set
         for j in range(cfg.pairs):  # each order in turn, so an order effect cancels (MoE always second: 1.04)
             sets.append({k: lerobot(w) if k == "lerobot" else once(runs[f"{k}_fp32"][i], dev) for k in orders[j % len(orders)]})
+        out[f"sets_fp32_{w}"] = sets  # the raw seconds, each set's keys in the order they ran
         out[f"moe_dense_fp32_{w}_ratio"] = median([s["moe"] / s["dense"] for s in sets])
         if lerobot:
             out[f"dense_lerobot_fp32_{w}_ratio"] = median([s["dense"] / s["lerobot"] for s in sets])
     if lerobot:  # its table cells: medians of the rounds, as ours
-        out["lerobot"] = lerobot.close() | {f"{w}_s": median(times.pop(f"lerobot_fp32_{w}")) for w in ("chunk", "step")}
+        out["lerobot"] = lerobot.info | {f"{w}_s": median(times.pop(f"lerobot_fp32_{w}")) for w in ("chunk", "step")}
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
     out["action_max_abs"] = a32.abs().max().item()
@@ -252,12 +253,7 @@ class Lerobot:
     def __call__(self, what: str) -> float:
         self.proc.stdin.write(what + "\n")
         self.proc.stdin.flush()
-        return float(self.read())
-
-    def close(self) -> dict:
-        self.proc.stdin.close()
-        self.proc.wait()
-        return self.info
+        return float(self.read())  # it exits when our stdin to it closes, with this process
 
 
 def run_tiny(cfg: BenchConfig) -> dict:
