@@ -317,8 +317,8 @@ def ratios(r: dict) -> list:
     rows = []
     real, lr, tiny, ev = r.get("real"), r.get("lerobot"), r.get("tiny"), r.get("eval")
     bf16 = bool(real and "moe_bf16_step_s" in real)  # --real-dtypes=fp32 skips bf16
+    n = r["config"]["real_repeats"] + r["config"]["pairs"]  # paired sets behind each fp32 ratio
     if real and lr:
-        n = r["config"]["real_repeats"] + r["config"]["pairs"]
         rows += [(f"fp32 step, ours dense / lerobot (median of {n} sets)", real["dense_lerobot_fp32_step_ratio"], 0.85, "<="),
                  (f"fp32 chunk, ours dense / lerobot (median of {n} sets)", real["dense_lerobot_fp32_chunk_ratio"], 1.0, "<="),
                  *([("bf16 step, ours MoE / lerobot fp32", real["moe_bf16_step_s"] / lr["step_s"], 0.55, "<="),
@@ -326,7 +326,6 @@ def ratios(r: dict) -> list:
                  ("peak RSS, ours dense / lerobot (chunk + step)",
                   real["peak_rss_mb_dense_fp32"] / lr["step_peak_rss_mb"], None, "")]
     if real:
-        n = r["config"]["real_repeats"] + r["config"]["pairs"]
         rows += [(f"MoE / dense, real size, fp32 chunk (median of {n} pairs)", real["moe_dense_fp32_chunk_ratio"], 1.03, "<="),
                  ("MoE / dense, real size, chunk FLOPs (the time ratio without per-op costs)", real["moe_dense_chunk_flop_ratio"], None, ""),
                  (f"MoE / dense, real size, fp32 step (median of {n} pairs)", real["moe_dense_fp32_step_ratio"], 1.05, "<="),
