@@ -262,8 +262,8 @@ def main(argv):
             if not p.requires_grad:
                 p.data = p.data.to(torch.bfloat16)
     params = [p for p in policy.parameters() if p.requires_grad]
-    # fused: one kernel over every tensor, not a loop of small ops (bench.py: 6.7x faster at smolvla-tiny,
-    # ~8% of the offline recipe's step; 3.9x at the real expert's 100M weights); the same update rule
+    # fused: one kernel over every tensor, not a loop of small ops; the same update rule. Measured on 2 CPU
+    # cores: 6.2 -> 2.0 ms of the offline recipe's ~72 ms MoE step, 296 -> 77 ms at the real expert's 100M weights
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), eps=1e-8, weight_decay=cfg.weight_decay, fused=True)
     gen = torch.Generator().manual_seed(cfg.seed + 1)  # noise and flow time, independent of the loaders
     start = 0
