@@ -178,6 +178,8 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     moe.backbone.vlm = dense.backbone.vlm  # one frozen VLM for both (as the paper's same start)
     moe.load_state_dict(dense.state_dict(), strict=False)
     runs |= {f"moe_{d}": f for d, f in fns(moe).items()}
+    if lerobot:  # timed as ours are, by the wall clock around the call (its pipe round trip: < 1 ms)
+        runs["lerobot_fp32"] = (lambda: lerobot("chunk"), lambda: lerobot("step"))
 
     def uncached():  # one Euler step as a cache-less sampler pays it: the prefix pass + one suffix pass
         with torch.no_grad():
@@ -194,9 +196,7 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             for img in images:
                 dense.backbone.vision_features(img)
 
-    names = ["dense", "moe"] + (["lerobot"] if lerobot else [])  # timed side by side in fp32
-    times = {f"{k}_{w}": [] for k in [*runs, *(["lerobot_fp32"] if lerobot else [])] for w in ("chunk", "step")}
-    times |= {"uncached_step": [], "vision": []}
+    times = {f"{k}_{w}": [] for k in runs for w in ("chunk", "step")} | {"uncached_step": [], "vision": []}
     for r in range(cfg.real_repeats + 1):  # round 0 is the warm-up
         for k, (chunk, step) in runs.items():
             for w, fn in (("chunk", chunk), ("step", step)):
@@ -205,20 +205,16 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
         for name, fn in (("uncached_step", uncached), ("vision", vision)):
             s = once(fn, dev)
             times[name] += [s] if r else []
-        for w in ("chunk", "step") if lerobot else ():
-            s = lerobot(w)
-            times[f"lerobot_fp32_{w}"] += [s] if r else []
+    names = ["dense", "moe"] + (["lerobot"] if lerobot else [])  # timed side by side in fp32
     orders = list(itertools.permutations(names))
     for i, w in enumerate(("chunk", "step")):  # paired sets: a slow spell (this machine drifts ~20% over
         sets = [dict(zip(names, s)) for s in zip(*(times[f"{k}_fp32_{w}"] for k in names))]  # minutes) hits one set
         for j in range(cfg.pairs):  # each order in turn, so an order effect cancels (MoE always second: 1.04)
-            sets.append({k: lerobot(w) if k == "lerobot" else once(runs[f"{k}_fp32"][i], dev) for k in orders[j % len(orders)]})
+            sets.append({k: once(runs[f"{k}_fp32"][i], dev) for k in orders[j % len(orders)]})
         out[f"sets_fp32_{w}"] = sets  # the raw seconds, each set's keys in the order they ran
         out[f"moe_dense_fp32_{w}_ratio"] = median([s["moe"] / s["dense"] for s in sets])
         if lerobot:
             out[f"dense_lerobot_fp32_{w}_ratio"] = median([s["dense"] / s["lerobot"] for s in sets])
-    if lerobot:  # its table cells: medians of the rounds, as ours
-        out["lerobot"] = lerobot.info | {f"{w}_s": median(times.pop(f"lerobot_fp32_{w}")) for w in ("chunk", "step")}
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
     out["action_max_abs"] = a32.abs().max().item()
@@ -227,6 +223,8 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             out["bf16_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
     out["moe_dense_chunk_flop_ratio"] = flops(runs["moe_fp32"][0]) / flops(runs["dense_fp32"][0])
     out.update({f"{k}_s": median(v) for k, v in times.items()})
+    if lerobot:  # its table cells: medians of the rounds, as ours
+        out["lerobot"] = lerobot.info | {f"{w}_s": out.pop(f"lerobot_fp32_{w}_s") for w in ("chunk", "step")}
     out["uncached_chunk_s"] = dense.config.num_steps * out.pop("uncached_step_s")
     out["peak_rss_mb_all"] = peak_rss_mb()
     out["trainable_dense"] = sum(q.numel() for q in dense.parameters() if q.requires_grad)
@@ -375,6 +373,8 @@ def main(argv):
     cfg = cli.parse(BenchConfig, argv, doc=__doc__)
     if cfg.real_dtypes not in ("fp32", "fp32,bf16"):
         raise SystemExit(f"--real-dtypes={cfg.real_dtypes}: fp32 or fp32,bf16 (the ratios are against fp32)")
+    if cfg.lerobot_python and cfg.device != "cpu":  # its server runs on the CPU: the ratios would mix devices
+        raise SystemExit(f"lerobot is timed on the CPU only: unset LEROBOT_PYTHON for --device={cfg.device}")
     torch.set_num_threads(cfg.threads)
     if cfg.part == "real":
         print(json.dumps(run_real(cfg, Path(os.environ["BENCH_BATCH"]))))

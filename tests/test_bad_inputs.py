@@ -298,3 +298,12 @@ def test_bad_demo_flags_are_refused(tmp_path, argv, message):
     with pytest.raises(SystemExit, match=message):
         demos.main([f"--out={tmp_path / 'd'}", *argv])
     assert not (tmp_path / "d_staging").exists()
+
+
+# ---- 13. bench.py: refused before anything is timed -------------------------------------------------------
+@pytest.mark.parametrize("argv,message", [(["--real-dtypes=bf16"], "--real-dtypes=bf16: fp32 or fp32,bf16"),
+                                          (["--device=cuda", "--lerobot-python=python"], "lerobot is timed on the CPU only")])
+def test_bad_bench_flags_are_refused(argv, message):
+    import bench
+    with pytest.raises(SystemExit, match=message):
+        bench.main(argv)
