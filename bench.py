@@ -207,8 +207,9 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             times[name] += [s] if r else []
     names = ["dense", "moe"] + (["lerobot"] if lerobot else [])  # timed side by side in fp32
     orders = list(itertools.permutations(names))
-    for i, w in enumerate(("chunk", "step")):  # paired sets: a slow spell (this machine drifts ~20% over
-        sets = [dict(zip(names, s)) for s in zip(*(times[f"{k}_fp32_{w}"] for k in names))]  # minutes) hits one set
+    # paired sets: a slow spell (this machine's speed drifts ~20% within minutes) hits one set, not a median
+    for i, w in enumerate(("chunk", "step")):
+        sets = [dict(zip(names, s)) for s in zip(*(times[f"{k}_fp32_{w}"] for k in names))]  # the rounds first
         for j in range(cfg.pairs):  # each order in turn, so an order effect cancels (MoE always second: 1.04)
             sets.append({k: once(runs[f"{k}_fp32"][i], dev) for k in orders[j % len(orders)]})
         out[f"sets_fp32_{w}"] = sets  # the raw seconds, each set's keys in the order they ran
@@ -233,7 +234,8 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
 
 class Lerobot:
     """lerobot 0.3.2's SmolVLA, a server in its own venv and process (tests/lerobot_ref/bench_smolvla.py):
-    lerobot("chunk") and lerobot("step") time one call there, so its calls interleave with ours."""
+    lerobot("chunk") and lerobot("step") run one call there (returning its own timing), so that its calls
+    interleave with ours; run_real times them by the wall clock, as it times ours."""
 
     def __init__(self, cfg: BenchConfig, batch_file: Path):
         cmd = [cfg.lerobot_python, "bench_smolvla.py", "--inputs", str(batch_file), "--task", TASK,
