@@ -10,7 +10,7 @@ STAMP="$VENV/.vla-moe-installed"
 if [ ! -f "$STAMP" ] || [ pyproject.toml -nt "$STAMP" ]; then
     [ -x "$VENV/bin/python" ] || python3 -m venv "$VENV"
     "$VENV/bin/pip" install -q --upgrade pip
-    "$VENV/bin/pip" install -q torch==2.13.0           # first: the CPU build we test with (any torch >= 2.2 works)
+    "$VENV/bin/pip" install -q torch==2.13.0           # first: the CPU build we test with (any torch >= 2.4 works)
     "$VENV/bin/pip" install -q -e ".[test,libero,video]"
     touch "$STAMP"
 fi

@@ -307,6 +307,7 @@ def main(argv):
     window = []
     t_start = t0 = time.time()
     done = start
+    failed = None
     for step in range(start, cfg.steps):
         lr = get_lr(step, cfg)
         for group in opt.param_groups:
@@ -351,9 +352,12 @@ def main(argv):
                     torch.distributed.all_gather(parts, idx)
                     idx = torch.cat(parts)  # (B * world, k)
                 window.append(idx.cpu())
-        if not all(math.isfinite(v) for v in sums.values()):
-            raise SystemExit(f"step {step}: non-finite loss {sums}; stopping. The last good checkpoint is "
-                             f"{run / 'ckpt'}; start a new run from it with a lower lr: --init-from={run / 'ckpt'} --lr=...")
+        if not all(math.isfinite(v) for v in sums.values()):  # every rank sees the same (all-reduced) sums
+            last = atomic_folder.newest_complete(run / "ckpt")
+            failed = f"step {step}: non-finite loss {sums}; stopping. " + (
+                f"The last good checkpoint is {last}; start a new run from it with a lower lr: --init-from={last} "
+                "--lr=..." if last else "No checkpoint was saved yet: rerun with a lower --lr")
+            break
         norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip).item()
         opt.step()
         opt.zero_grad(set_to_none=True)
@@ -389,8 +393,15 @@ def main(argv):
     bar.close()
     if rank == 0 and done == cfg.steps:
         print(f"done: {run / 'ckpt'} (python eval_libero.py --policy={run / 'ckpt'})")
-    if ddp:
+    if ddp:  # the DDP wrapper goes first: were its Reducer the process group's last owner, the group's destructor
+        # would join gloo's worker threads holding the GIL, which a worker needs to free its last finished work
+        # (a deadlock at exit, 1 run in ~20 at torch 2.13). `pg`'s Python holder frees the group with the GIL released.
+        pg = torch.distributed.group.WORLD
+        del model
         torch.distributed.destroy_process_group()
+        del pg
+    if failed:
+        raise SystemExit(failed)
 
 
 if __name__ == "__main__":

@@ -41,3 +41,15 @@ def test_two_ranks_equal_one_process_with_the_doubled_batch(tmp_path):
     assert wa.keys() == wb.keys()
     # Adam amplifies fp32 reduction-order rounding; the weights move ~3e-3 in these 3 steps
     assert max((wa[k] - wb[k]).abs().max().item() for k in wa) < 3e-5
+
+
+def test_a_non_finite_loss_stops_every_rank_with_the_message(tmp_path):
+    # lr 1e30 sends the weights to inf after one step; every rank sees the same all-reduced loss, stops there,
+    # and leaves through the same teardown as a finished run (which once deadlocked at exit, 1 run in ~20)
+    ds = write_dataset(tmp_path / "ds", make_episodes(lengths=(30, 20)))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", *ARGS, "--lr=1e30",
+           f"--dataset={ds}", "--batch-size=2", f"--out-dir={tmp_path}", "--run-name=nan"]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode != 0
+    assert (p.stdout + p.stderr).count("step 1: non-finite loss") == 2, p.stdout[-2000:] + p.stderr[-3000:]
+    assert "No checkpoint was saved yet: rerun with a lower --lr" in p.stderr
