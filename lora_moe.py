@@ -20,7 +20,9 @@ i.e. proportional to FFN_e - FFN_base, so at init (B = 0) the router sees no spu
 At small widths the cost is per op and per (B, T, F) pass, not per FLOP, so two autograd nodes have
 hand-written backwards (tested against autograd through eq. (1) in tests/test_maths.py): TopOneHidden, the
 expert's hidden at k = 1 (w = 1 in value, so the forward never forms h_0), and LoRADelta, one rank-r delta
-(the down projection's at k = 1, every projection's at k > 1).
+(the down projection's at k = 1, every projection's at k > 1). Without a graph (sampling) the same maths
+runs as plain ops, the k = 1 deltas added in place into the base projections: bit-identical, and at
+SmolVLA's expert size, batch 1, it cuts the MoE's extra time per FFN by ~25% (~1.1 -> ~0.8 ms on 1 CPU core).
 
 num_experts = 0 is the dense baseline: exactly the backbone's FFN, no extra parameters.
 Parameter names keep the checkpoint's (`gate_proj`, `up_proj`, `down_proj`); the experts are stacked
@@ -36,13 +38,16 @@ import torch.nn.functional as F
 PROJECTIONS = ("gate", "up", "down")
 
 
-def delta(x, base, A, B, w, scale):
+def delta(x, base, A, B, w, scale, inplace=False):
     """base + s (w z) B^T with z = x A^T: x (N, T, in), A (N, r, in), B (N, out, r), base (N, T, out) or None
-    (0), w (N, 1, 1) or None (1) -> (y (N, T, out), z (N, T, r))."""
+    (0), w (N, 1, 1) or None (1) -> (y (N, T, out), z (N, T, r)). inplace: y is base, overwritten (sampling,
+    where no graph keeps base: at batch 1 the copy costs half the rank-r matmul)."""
     z = torch.bmm(x, A.transpose(1, 2))  # (N, T, r)
     zw = z if w is None else z * w  # (N, T, r)
     if base is None:
         return torch.bmm(zw, B.transpose(1, 2)) * scale, z  # (N, T, out)
+    if inplace:
+        return base.baddbmm_(zw, B.transpose(1, 2), alpha=scale), z
     return torch.baddbmm(base, zw, B.transpose(1, 2), alpha=scale), z  # (N, T, out): the add rides in the matmul
 
 
@@ -86,6 +91,15 @@ class LoRADelta(torch.autograd.Function):
         return dx if ctx.needs_input_grad[0] else None, grad if ctx.needs_input_grad[1] else None, dA, dB, dw, None
 
 
+def top_one_hidden(x, g, u, A_g, B_g, A_u, B_u, scale, activation, inplace=False):
+    """p = base + s (x A^T) B^T for gate and up, and h_e = act(p_g) * p_u: x (B, T, in), g, u (B, T, F) ->
+    p_g, p_u, z_g, z_u, act(p_g), h_e. inplace (sampling): p_g, p_u overwrite g, u."""
+    p_g, z_g = delta(x, g, A_g, B_g, None, scale, inplace)  # (B, T, F), (B, T, r)
+    p_u, z_u = delta(x, u, A_u, B_u, None, scale, inplace)
+    a = activation(p_g)  # (B, T, F)
+    return p_g, p_u, z_g, z_u, a, a * p_u
+
+
 class TopOneHidden(torch.autograd.Function):
     """k = 1: the expert's hidden h_e = act(p_g) * p_u, p = base + s (x A^T) B^T (gate, up), as one node.
 
@@ -101,10 +115,7 @@ class TopOneHidden(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, g, u, A_g, B_g, A_u, B_u, w, scale, activation):  # x (B, T, in); g, u (B, T, F); w (B, 1)
-        p_g, z_g = delta(x, g, A_g, B_g, None, scale)  # (B, T, F), (B, T, r)
-        p_u, z_u = delta(x, u, A_u, B_u, None, scale)
-        a = activation(p_g)  # (B, T, F)
-        h_e = a * p_u  # (B, T, F)
+        p_g, p_u, z_g, z_u, a, h_e = top_one_hidden(x, g, u, A_g, B_g, A_u, B_u, scale, activation)
         ctx.save_for_backward(x, g, u, A_g, B_g, A_u, B_u, z_g, z_u, p_g, p_u, a, h_e)
         ctx.scale, ctx.activation = scale, activation
         return h_e, h_e.view_as(h_e)  # the mix h, and FFN_e's own hidden for the down delta (same values)
@@ -150,12 +161,16 @@ class LoRAMoEFFN(nn.Module):
         """Each pick's (A (N, r, in), B (N, out, r)), gathered (index_select: no loop) and cast to `dtype`."""
         return tuple(getattr(self, f"lora_{ab}_{name}").index_select(0, picks).to(dtype) for ab in "AB")
 
-    def lora(self, name: str, x: torch.Tensor, base, indices: torch.Tensor, w=None) -> torch.Tensor:
+    def lora(self, name: str, x: torch.Tensor, base, indices: torch.Tensor, w=None, inplace=False) -> torch.Tensor:
         """base + w (alpha/r) B_e A_e x, pick by pick: x (B k, T, in), base (B k, T, out) or None, indices (B, k),
-        w (B k,) or None -> (B k, T, out). Picks are sample-major: row b k + j is sample b's j-th pick."""
+        w (B k,) or None -> (B k, T, out). Picks are sample-major: row b k + j is sample b's j-th pick.
+        inplace: without a graph, the result overwrites base (which must be no other tensor's view)."""
         dtype = x.dtype if base is None else base.dtype  # bf16 under autocast: the projection's output
         w = None if w is None else w.to(dtype)[:, None, None]  # (B k, 1, 1)
-        return LoRADelta.apply(x.to(dtype), base, *self.experts(name, indices.flatten(), dtype), w, self.scale)
+        args = (x.to(dtype), base, *self.experts(name, indices.flatten(), dtype), w, self.scale)
+        if torch.is_grad_enabled():
+            return LoRADelta.apply(*args)
+        return delta(*args, inplace=inplace)[0]  # sampling: no graph, no node
 
     def adapted(self, name: str, x: torch.Tensor, base: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
         """The projection of each pick's expert: x (B, T, in), base (B, T, out) -> (B, k, T, out)."""
@@ -173,8 +188,12 @@ class LoRAMoEFFN(nn.Module):
         indices, w = routing.indices, routing.weights.to(x.dtype)  # (B, k) each
         batch, k = indices.shape
         if k == 1 and {"gate", "up"} <= set(self.targets):  # h = h_e in value, and one node (TopOneHidden)
-            h_mix, h_e = TopOneHidden.apply(x.to(g.dtype), g, u, *self.experts("gate", indices[:, 0], g.dtype),
-                                            *self.experts("up", indices[:, 0], g.dtype), w, self.scale, self.activation)
+            args = (x.to(g.dtype), g, u, *self.experts("gate", indices[:, 0], g.dtype),
+                    *self.experts("up", indices[:, 0], g.dtype))
+            if torch.is_grad_enabled():
+                h_mix, h_e = TopOneHidden.apply(*args, w, self.scale, self.activation)
+            else:  # sampling: no graph, no node, and the deltas land in g and u in place
+                h_mix = h_e = top_one_hidden(*args, self.scale, self.activation, inplace=True)[-1]
         else:  # eq. (1) as written: h = h_0 + sum_e w_e (h_e - h_0)
             h_e = self.activation(self.adapted("gate", x, g, indices)) * self.adapted("up", x, u, indices)  # (B, k, T, F)
             h0 = self.activation(g) * u  # (B, T, F): the base FFN's hidden
@@ -185,6 +204,6 @@ class LoRAMoEFFN(nn.Module):
             return out
         # + sum_e w_e (alpha/r) B_e A_e h_e: w_e scales the rank-r codes; at k = 1 the add rides in the matmul
         if k == 1:
-            return self.lora("down", h_e, out, indices, w.flatten())  # (B, T, hidden)
+            return self.lora("down", h_e, out, indices, w.flatten(), inplace=True)  # (B, T, hidden)
         deltas = self.lora("down", h_e.flatten(0, 1), None, indices, w.flatten())  # (B k, T, hidden)
         return out + deltas.view(batch, k, *out.shape[1:]).sum(dim=1)

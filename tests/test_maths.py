@@ -143,13 +143,12 @@ def test_lora_shapes_scale_and_equation_one():
     for b in range(2):
         want = base[b] + sum(w2[b, j] * (naive_expert_ffn(ffn, x[b], idx2[b, j]) - base[b]) for j in range(2))
         torch.testing.assert_close(out2[b], want, atol=1e-5, rtol=1e-5)
-    with torch.no_grad():  # sampling: the forward without a graph gives the grad-mode forward's values
-        torch.testing.assert_close(ffn(x, Routing(idx, w)), out1, atol=1e-6, rtol=1e-6)
-        torch.testing.assert_close(ffn(x, Routing(idx2, w2)), out2, atol=1e-6, rtol=1e-6)
+    with torch.no_grad():  # sampling (no graph, no autograd nodes, deltas added in place): the same values, exactly
+        assert torch.equal(ffn(x, Routing(idx, w)), out1) and torch.equal(ffn(x, Routing(idx2, w2)), out2)
     ffn.targets = ("up", "down")  # k = 1 without gate: TopOneHidden is skipped, eq. (1) through adapted()
     out3 = ffn(x, Routing(idx, w))
     with torch.no_grad():
-        torch.testing.assert_close(ffn(x, Routing(idx, w)), out3, atol=1e-6, rtol=1e-6)
+        assert torch.equal(ffn(x, Routing(idx, w)), out3)
 
 
 @pytest.mark.parametrize("top_k,activation,targets", [
