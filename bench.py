@@ -300,6 +300,13 @@ def run_tiny(cfg: BenchConfig) -> dict:
                     f"tiny_{name}_ratio": median([m / d for d, m in zip(times[name, 0], times[name, 1])]),  # paired
                     f"tiny_{name}_flop_ratio": flops(lambda: train_step(policies[name][1], name)) /
                     flops(lambda: train_step(policies[name][0], name))})
+    obs = {k: v[:1] for k, v in batch.items() if k.startswith("observation.")} | {"task": batch["task"][:1]}
+    chunks = ([], [])  # the recipe's dense and MoE sampling a chunk at batch 1, as the offline evaluation does
+    with torch.no_grad():
+        for _ in range(cfg.repeats):
+            for i in (0, 1):
+                chunks[i].append(once(lambda: policies["recipe_step"][i].sample_actions(obs), dev))
+    out["tiny_chunk_ratio"] = median([m / d for d, m in zip(*chunks)])
     return out
 
 
@@ -341,7 +348,9 @@ def ratios(r: dict) -> list:
                  ("MoE / dense, smolvla-tiny train step FLOPs (the time ratio without per-op costs)", tiny["tiny_step_flop_ratio"], None, ""),
                  ("MoE / dense, smolvla-tiny as the offline recipe trains it (all, E=4, batch 16, + AdamW)",
                   tiny["tiny_recipe_step_ratio"], None, ""),
-                 ("MoE / dense, the same step's FLOPs", tiny["tiny_recipe_step_flop_ratio"], None, "")]
+                 ("MoE / dense, the same step's FLOPs", tiny["tiny_recipe_step_flop_ratio"], None, ""),
+                 ("MoE / dense, smolvla-tiny chunk at batch 1 (the recipe's E=4, as the offline evaluation samples)",
+                  tiny["tiny_chunk_ratio"], None, "")]
     if ev and len(ev) > 1:
         rows.append((f"eval env steps/s, {ev[-1]['workers']} workers / {ev[0]['workers']}", ev[-1]["speedup"], 1.8, ">="))
     return rows

@@ -21,8 +21,8 @@ At small widths the cost is per op and per (B, T, F) pass, not per FLOP, so two 
 hand-written backwards (tested against autograd through eq. (1) in tests/test_maths.py): TopOneHidden, the
 expert's hidden at k = 1 (w = 1 in value, so the forward never forms h_0), and LoRADelta, one rank-r delta
 (the down projection's at k = 1, every projection's at k > 1). Without a graph (sampling) the same maths
-runs as plain ops, the k = 1 deltas added in place into the base projections: bit-identical, and at
-SmolVLA's expert size, batch 1, it cuts the MoE's extra time per FFN by ~25% (~1.1 -> ~0.8 ms on 1 CPU core).
+runs as plain ops, the k = 1 deltas added in place into the base projections: bit-identical, and the
+smolvla-tiny chunk (batch 1, 1 CPU thread) goes from 1.28x to 1.18x dense (SmolVLA's size: ~0.1 ms per FFN).
 
 num_experts = 0 is the dense baseline: exactly the backbone's FFN, no extra parameters.
 Parameter names keep the checkpoint's (`gate_proj`, `up_proj`, `down_proj`); the experts are stacked
@@ -40,8 +40,8 @@ PROJECTIONS = ("gate", "up", "down")
 
 def delta(x, base, A, B, w, scale, inplace=False):
     """base + s (w z) B^T with z = x A^T: x (N, T, in), A (N, r, in), B (N, out, r), base (N, T, out) or None
-    (0), w (N, 1, 1) or None (1) -> (y (N, T, out), z (N, T, r)). inplace: y is base, overwritten (sampling,
-    where no graph keeps base: at batch 1 the copy costs half the rank-r matmul)."""
+    (0), w (N, 1, 1) or None (1) -> (y (N, T, out), z (N, T, r)). inplace: y is base, overwritten (sampling:
+    no graph keeps base, so its copy is saved)."""
     z = torch.bmm(x, A.transpose(1, 2))  # (N, T, r)
     zw = z if w is None else z * w  # (N, T, r)
     if base is None:

@@ -9,7 +9,8 @@ once in `file`: after a refactor moves the code, the runner says "pattern not fo
 never a false "survived". The real code must pass every entry's tests first (the baseline), else the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
 Added 2026-12-18 (second session): forced_loss_ignores_padding, forced_loss_not_forced,
-suite_pool_unbalanced, caught 3/3 (`--only`, ~1 min). Last full run (2026-12-18, one core busy with a
+suite_pool_unbalanced, caught 3/3 (`--only`, ~1 min). Added 2026-12-19: sampling_top_one_unscaled,
+sampling_in_place_on_a_view (lora_moe's graph-free sampling path), caught 2/2 (`--only`). Last full run (2026-12-18, one core busy with a
 training, ~4 min): caught 30/30 (with lora_moe's hand-written backwards and TopOneHidden,
 router.chunk_expert, chunks.chunk_actions). The one before (2026-12-17): 25/25. Earlier (2026-12-15):
 20/21, attention_scale_plus_half survived: it still targeted the einsum reference after attention moved
@@ -88,6 +89,10 @@ MUTATIONS = [
      ["tests/test_maths.py::test_moe_gradients_are_equation_one"]),
     ("lora_delta_dA_unweighted", "lora_moe.py", "dz = dzw if w is None else dzw * w", "dz = dzw",
      ["tests/test_maths.py::test_moe_gradients_are_equation_one"]),
+    ("sampling_top_one_unscaled", "lora_moe.py", "top_one_hidden(*args, self.scale, self.activation, inplace=True)",
+     "top_one_hidden(*args, 1.0, self.activation, inplace=True)", ["tests/test_maths.py::test_lora_shapes_scale_and_equation_one"]),
+    ("sampling_in_place_on_a_view", "lora_moe.py", "self.lora(name, picks(x), picks(base), indices)",
+     "self.lora(name, picks(x), picks(base), indices, inplace=True)", ["tests/test_maths.py::test_lora_shapes_scale_and_equation_one"]),
     ("router_sees_action_ignored_at_sampling", "policy.py", "if not decisions or cfg.router_sees_action:",
      "if not decisions:", [f"{MODEL}::test_router_can_see_the_noised_chunk"]),
     ("chunk_expert_first_step", "router.py", "    if routing.steps is None:\n        return routing.indices[:, 0]",
