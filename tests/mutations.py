@@ -10,8 +10,8 @@ never a false "survived". The real code must pass every entry's tests first (the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
 Added 2026-12-18 (second session): forced_loss_ignores_padding, forced_loss_not_forced,
 suite_pool_unbalanced, caught 3/3 (`--only`, ~1 min). Added 2026-12-19: sampling_top_one_unscaled,
-sampling_in_place_on_a_view (lora_moe's graph-free sampling path), caught 2/2 (`--only`). Last full run (2026-12-18, one core busy with a
-training, ~4 min): caught 30/30 (with lora_moe's hand-written backwards and TopOneHidden,
+sampling_in_place_on_a_view (lora_moe's graph-free sampling path), caught 2/2 (`--only`). Last full run
+(2026-12-18, one core busy with a training, ~4 min): caught 30/30 (with lora_moe's hand-written backwards and TopOneHidden,
 router.chunk_expert, chunks.chunk_actions). The one before (2026-12-17): 25/25. Earlier (2026-12-15):
 20/21, attention_scale_plus_half survived: it still targeted the einsum reference after attention moved
 to SDPA; re-targeted to the SDPA scale, caught.
