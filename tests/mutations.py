@@ -8,11 +8,10 @@ Each entry is one realistic bug (issue 8's list): (id, file, old, new, tests). `
 once in `file`: after a refactor moves the code, the runner says "pattern not found" (update the entry),
 never a false "survived". The real code must pass every entry's tests first (the baseline), else the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
-Added 2026-12-18 (second session): forced_loss_ignores_padding, forced_loss_not_forced,
-suite_pool_unbalanced, caught 3/3 (`--only`, ~1 min). Added 2026-12-19: sampling_top_one_unscaled,
-sampling_in_place_on_a_view (lora_moe's graph-free sampling path), caught 2/2 (`--only`). Last full run
-(2026-12-18, one core busy with a training, ~4 min): caught 30/30 (with lora_moe's hand-written backwards and TopOneHidden,
-router.chunk_expert, chunks.chunk_actions). The one before (2026-12-17): 25/25. Earlier (2026-12-15):
+Last full run (2026-12-19, quiet, ~5 min): caught 35/35, with the 2026-12-19 additions
+sampling_top_one_unscaled and sampling_in_place_on_a_view (lora_moe's graph-free sampling path). Before it
+(2026-12-18, one core busy with a training, ~4 min): 30/30 (with lora_moe's hand-written backwards and
+TopOneHidden, router.chunk_expert, chunks.chunk_actions); 2026-12-17: 25/25. Earlier (2026-12-15):
 20/21, attention_scale_plus_half survived: it still targeted the einsum reference after attention moved
 to SDPA; re-targeted to the SDPA scale, caught.
 """
