@@ -23,6 +23,8 @@ from typing import NamedTuple
 
 import torch
 
+from layers import onednn_linears
+
 
 class Prefix(NamedTuple):
     tokens: torch.Tensor  # (B, Lp, D_vlm): image, language (and for SmolVLA state) embeddings
@@ -101,7 +103,9 @@ def backbone_class(preset: str):
 
 
 def build_backbone(cfg: "VLAConfig"):
-    return backbone_class(cfg.backbone)(cfg)
+    backbone = backbone_class(cfg.backbone)(cfg)
+    onednn_linears(backbone.vlm)  # its large gradient-free fp32 CPU products on oneDNN (layers.OneDNNLinear)
+    return backbone
 
 
 def config_from_dict(d: dict) -> "VLAConfig":

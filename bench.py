@@ -11,8 +11,9 @@
    backward, clip, AdamW) for dense and MoE (E=16, k=1, r=16, sharing one VLM), each in fp32 and under
    bf16 autocast, interleaved round by round so machine load hits all alike; the median is reported.
    With LEROBOT_PYTHON, lerobot's SmolVLA is a server in its own process (tests/lerobot_ref/), timed in
-   the same rounds; the fp32 ratios (MoE / dense, ours / lerobot) are medians over sets timed back to
-   back, the rounds plus --pairs extra sets in rotating order. The prefix cache: a chunk against
+   the same rounds; the ratios (MoE / dense, ours / lerobot in fp32, our bf16 MoE / lerobot's fp32) are
+   medians over sets timed back to back, the rounds plus --pairs extra sets in rotating order. SigLIP
+   with the VLM's linears on oneDNN and on torch's default (layers.OneDNNLinear). The prefix cache: a chunk against
    num_steps x (prefix pass + one suffix pass), what a cache-less sampler pays. Peak memory: the
    process's peak RSS after the dense chunk + step (one policy, its AdamW state), as lerobot's own.
 2. smolvla-tiny (the offline preset): the FFN alone and the training step, MoE vs dense; the step as
@@ -20,7 +21,7 @@
 3. LIBERO evaluation, env steps/s with 1 and 2 workers (eval_libero.py --bench-workers, a subprocess).
 """
 
-import itertools
+import contextlib
 import json
 import os
 import platform
@@ -38,6 +39,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import flop_registry
 
 import cli
+import layers
 from backbone import VLAConfig
 from lora_moe import LoRAMoEFFN
 from policy import VLAPolicy, byte_tokenizer
@@ -64,7 +66,7 @@ class BenchConfig:
     real: bool = True  # time the real size (slow on a CPU: ~5-10 s per step)
     real_repeats: int = 2  # real size: timed rounds after one warm-up round
     real_dtypes: str = "fp32,bf16"  # real size: fp32 alone skips bf16 (~6x slower than fp32 on a CPU without native bf16)
-    pairs: int = 6  # real size: extra fp32 (dense, MoE[, lerobot]) chunk and step sets; ratios near 1 need more
+    pairs: int = 8  # real size: extra (dense, MoE[, lerobot] fp32[, MoE bf16]) chunk and step sets; ratios near 1 need more
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
     lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
     eval_workers: str = "1,2"  # LIBERO eval throughput per worker count ("" = skip; needs the libero extra)
@@ -110,6 +112,16 @@ def flops(fn) -> int:
     with FlopCount() as count:
         fn()
     return count.total
+
+
+@contextlib.contextmanager
+def default_matmuls():
+    """layers.OneDNNLinear off: torch's own CPU matmuls (MKL's sgemm), what the VLM ran before it."""
+    available, layers.ONEDNN = layers.ONEDNN, False
+    try:
+        yield
+    finally:
+        layers.ONEDNN = available
 
 
 def median(times: list) -> float:
@@ -196,29 +208,41 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             for img in images:
                 dense.backbone.vision_features(img)
 
-    times = {f"{k}_{w}": [] for k in runs for w in ("chunk", "step")} | {"uncached_step": [], "vision": []}
+    def vision_mkl():
+        with default_matmuls():
+            vision()
+
+    times = {f"{k}_{w}": [] for k in runs for w in ("chunk", "step")} | {"uncached_step": [], "vision": [], "vision_mkl": []}
     for r in range(cfg.real_repeats + 1):  # round 0 is the warm-up
         for k, (chunk, step) in runs.items():
             for w, fn in (("chunk", chunk), ("step", step)):
                 s = once(fn, dev)
                 times[f"{k}_{w}"] += [s] if r else []
-        for name, fn in (("uncached_step", uncached), ("vision", vision)):
+        for name, fn in (("uncached_step", uncached), ("vision", vision), ("vision_mkl", vision_mkl)):
             s = once(fn, dev)
             times[name] += [s] if r else []
-    names = ["dense", "moe"] + (["lerobot"] if lerobot else [])  # timed side by side in fp32
-    orders = list(itertools.permutations(names))
+    # timed side by side: each set's name -> its run
+    names = {"dense": "dense_fp32", "moe": "moe_fp32"} | ({"lerobot": "lerobot_fp32"} if lerobot else {}) | (
+        {"moe_bf16": "moe_bf16"} if "moe_bf16" in runs else {})
+    order = list(names)  # its rotations, forwards and backwards: each name in each place equally often
+    orders = [order[i:] + order[:i] for i in range(len(order))]
+    orders += [o[::-1] for o in orders]
     # paired sets: a slow spell (this machine's speed drifts ~20% within minutes) hits one set, not a median
     for i, w in enumerate(("chunk", "step")):
-        sets = [dict(zip(names, s)) for s in zip(*(times[f"{k}_fp32_{w}"] for k in names))]  # the rounds first
+        sets = [dict(zip(names, s)) for s in zip(*(times[f"{k}_{w}"] for k in names.values()))]  # the rounds first
         for j in range(cfg.pairs):  # each order in turn, so an order effect cancels (MoE always second: 1.04)
-            sets.append({k: once(runs[f"{k}_fp32"][i], dev) for k in orders[j % len(orders)]})
-        out[f"sets_fp32_{w}"] = sets  # the raw seconds, each set's keys in the order they ran
+            sets.append({k: once(runs[names[k]][i], dev) for k in orders[j % len(orders)]})
+        out[f"sets_{w}"] = sets  # the raw seconds, each set's keys in the order they ran
         out[f"moe_dense_fp32_{w}_ratio"] = median([s["moe"] / s["dense"] for s in sets])
         if lerobot:
             out[f"dense_lerobot_fp32_{w}_ratio"] = median([s["dense"] / s["lerobot"] for s in sets])
+        if lerobot and "moe_bf16" in names:
+            out[f"moe_bf16_lerobot_fp32_{w}_ratio"] = median([s["moe_bf16"] / s["lerobot"] for s in sets])
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
     out["action_max_abs"] = a32.abs().max().item()
+    with default_matmuls():  # oneDNN's effect on actions: the same inputs and noise
+        out["onednn_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
     if "bf16" in cfg.real_dtypes.split(","):
         with cli.autocast(dev, "bf16"):  # bf16's effect on actions: the same inputs and noise
             out["bf16_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
@@ -328,8 +352,9 @@ def ratios(r: dict) -> list:
     if real and lr:
         rows += [(f"fp32 step, ours dense / lerobot (median of {n} sets)", real["dense_lerobot_fp32_step_ratio"], 0.85, "<="),
                  (f"fp32 chunk, ours dense / lerobot (median of {n} sets)", real["dense_lerobot_fp32_chunk_ratio"], 1.0, "<="),
-                 *([("bf16 step, ours MoE / lerobot fp32", real["moe_bf16_step_s"] / lr["step_s"], 0.55, "<="),
-                   ("bf16 chunk, ours MoE / lerobot fp32", real["moe_bf16_chunk_s"] / lr["chunk_s"], 0.55, "<=")] if bf16 else []),
+                 *([(f"bf16 step, ours MoE / lerobot fp32 (median of {n} sets)", real["moe_bf16_lerobot_fp32_step_ratio"], 0.55, "<="),
+                   (f"bf16 chunk, ours MoE / lerobot fp32 (median of {n} sets)", real["moe_bf16_lerobot_fp32_chunk_ratio"], 0.55, "<=")]
+                   if bf16 else []),
                  ("peak RSS, ours dense / lerobot (chunk + step)",
                   real["peak_rss_mb_dense_fp32"] / lr["step_peak_rss_mb"], None, "")]
     if real:
@@ -341,6 +366,7 @@ def ratios(r: dict) -> list:
                    ("bf16 / fp32, MoE chunk", real["moe_bf16_chunk_s"] / real["moe_fp32_chunk_s"], None, ""),
                    ("bf16 / fp32, MoE step", real["moe_bf16_step_s"] / real["moe_fp32_step_s"], None, "")] if bf16 else []),
                  ("SigLIP (vision, no grad) / dense fp32 step: code lerobot shares", real["vision_s"] / real["dense_fp32_step_s"], None, ""),
+                 ("SigLIP, the VLM's linears on oneDNN / on torch's default (MKL)", real["vision_s"] / real["vision_mkl_s"], None, ""),
                  ("prefix recomputed / cached, MoE fp32 chunk", real["uncached_chunk_s"] / real["moe_fp32_chunk_s"], 3.0, ">=")]
     if tiny:
         rows += [("MoE / dense FFN fwd+bwd, 720 -> 2048, E=16 r=16 k=1", tiny["ffn_moe_s"] / tiny["ffn_dense_s"], None, ""),
@@ -370,14 +396,26 @@ def markdown(r: dict) -> str:
         lr_rss = f"{lr['step_peak_rss_mb']:.0f}" if lr else "-"
         lines += [f"| peak RSS, dense chunk + step (MB) | {lr_rss} | "
                   f"{real['peak_rss_mb_dense_fp32']:.0f} | | | |", ""]
-        if "bf16_action_max_abs_err" in real:
-            lines += [f"bf16 vs fp32 actions (dense, same noise): max abs error {real['bf16_action_max_abs_err']:.3g} "
-                      f"at max |action| {real['action_max_abs']:.3g}", ""]
+        for key, what in (("bf16", "bf16 vs fp32"), ("onednn", "the VLM's linears on oneDNN vs on MKL, fp32,")):
+            if f"{key}_action_max_abs_err" in real:
+                lines += [f"{what} actions (dense, same noise): max abs error {real[f'{key}_action_max_abs_err']:.3g} "
+                          f"at max |action| {real['action_max_abs']:.3g}", ""]
     lines += ["| ratio | measured | target | met |", "|---|---|---|---|"]
     for what, v, target, op in ratios(r):
         met = "" if target is None else ("yes" if (v <= target if op == "<=" else v >= target) else "NO")
         lines.append(f"| {what} | {v:.2f} | {'' if target is None else f'{op} {target}'} | {met} |")
     return "\n".join(lines) + "\n"
+
+
+def machine(device: str) -> str:
+    """The CPU (model, cores, the ISA torch's kernels use, native bf16: it decides every bf16 ratio) or the card."""
+    if device == "cuda":
+        return f"{torch.cuda.get_device_name()}, {torch.cuda.get_device_properties(0).total_memory / 2**30:.0f} GiB"
+    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")),
+                 platform.processor() or platform.machine())
+    bf16 = "+".join(f for f in ("avx512_bf16", "amx_bf16") if f" {f}" in info) or "none"
+    return f"{model}, {os.cpu_count()} cores, torch CPU kernels {torch.backends.cpu.get_cpu_capability()}, native bf16: {bf16}"
 
 
 def main(argv):
@@ -390,8 +428,7 @@ def main(argv):
     if cfg.part == "real":
         print(json.dumps(run_real(cfg, Path(os.environ["BENCH_BATCH"]))))
         return
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
-    r = {"config": asdict(cfg) | {"lerobot_python": bool(cfg.lerobot_python)}, "machine": machine,
+    r = {"config": asdict(cfg) | {"lerobot_python": bool(cfg.lerobot_python)}, "machine": machine(cfg.device),
          "torch": torch.__version__, "threads": cfg.threads, "load": [round(x, 1) for x in os.getloadavg()],
          "started": time.strftime("%Y-%m-%d %H:%M:%S")}
     with tempfile.TemporaryDirectory() as tmp:

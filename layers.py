@@ -21,6 +21,35 @@ from lora_moe import LoRAMoEFFN
 SDPA_GQA = "enable_gqa" in (F.scaled_dot_product_attention.__doc__ or "")
 
 
+# oneDNN's fp32 GEMM beside torch's default (MKL's sgemm), for products of at least this many multiply-adds
+ONEDNN = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+ONEDNN_MIN_MACS = 1 << 24
+
+
+class OneDNNLinear(nn.Linear):
+    """nn.Linear that runs a large fp32 product on oneDNN on a CPU when no gradient flows through it (the
+    frozen VLM: SigLIP, the prefix pass). Why: torch's CPU F.linear calls MKL's sgemm, which on an AMD Zen 4
+    runs at ~0.7-0.8x oneDNN's speed at SigLIP's and the VLM's sizes (~1e-6 relative difference, rounding);
+    bench.py times SigLIP both ways. Small products stay on F.linear (oneDNN's ~20 us per call costs more),
+    and so does anything with autograd, autocast (its bf16 matmuls are oneDNN's already) or a GPU."""
+
+    def forward(self, x):
+        if (ONEDNN and x.device.type == "cpu" and x.dtype == self.weight.dtype == torch.float32
+                and not torch.is_autocast_enabled("cpu") and x.numel() * self.out_features >= ONEDNN_MIN_MACS
+                and not (torch.is_grad_enabled() and any(t.requires_grad for t in (x, self.weight, self.bias)
+                                                         if t is not None))):
+            return torch.ops.mkldnn._linear_pointwise(x, self.weight, self.bias, "none", [], "")  # (..., out)
+        return super().forward(x)
+
+
+def onednn_linears(module: nn.Module) -> nn.Module:
+    """Every plain nn.Linear in `module` becomes a OneDNNLinear (the same weights, names and state dict)."""
+    for m in module.modules():
+        if type(m) is nn.Linear:
+            m.__class__ = OneDNNLinear
+    return module
+
+
 def rope(x: torch.Tensor, positions: torch.Tensor, base: float) -> torch.Tensor:
     """Rotary embedding on halves: x (B, L, heads, d), positions (B, L) -> (B, L, heads, d).
 

@@ -1,11 +1,12 @@
 """The fast paths compute what the reference paths compute: the frozen prefix without a graph, SDPA
-attention, bf16 autocast on the CPU."""
+attention, bf16 autocast on the CPU, the frozen VLM's linears on oneDNN."""
 
 import pytest
 import torch
 
 from conftest import make_batch
-from layers import attend, attend_einsum, attention_mask
+import layers
+from layers import OneDNNLinear, attend, attend_einsum, attention_mask, onednn_linears
 from test_model import fixed_noise_time, tiny
 
 
@@ -116,3 +117,49 @@ def test_bench_flop_count_is_the_matmul_arithmetic_of_the_lora_moe_ffn():
     assert flops(lambda: dense(x)) == 2 * B * T * 3 * d * F
     assert flops(lambda: moe(x, routing)) == 2 * B * T * (3 * d * F + 3 * r * (d + F))
     assert flops(lambda: dense(x).sum().backward()) == 3 * flops(lambda: dense(x))
+
+
+class OpNames(torch.utils._python_dispatch.TorchDispatchMode):
+    """Records the name of every op that reaches the dispatcher."""
+
+    def __init__(self):
+        super().__init__()
+        self.names = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.names.append(str(func))
+        return func(*args, **(kwargs or {}))
+
+
+def ran_onednn(fn):
+    with OpNames() as ops:
+        out = fn()
+    return out, any("_linear_pointwise" in name for name in ops.names)
+
+
+@pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
+def test_onednn_linear_runs_only_without_a_gradient_and_equals_f_linear():
+    torch.manual_seed(0)
+    plain = torch.nn.Sequential(torch.nn.Linear(512, 256), torch.nn.ReLU(), torch.nn.Linear(256, 64))
+    fast = onednn_linears(torch.nn.Sequential(torch.nn.Linear(512, 256), torch.nn.ReLU(), torch.nn.Linear(256, 64)))
+    fast.load_state_dict(plain.state_dict())  # the same keys
+    assert isinstance(fast[0], OneDNNLinear) and not isinstance(fast[1], OneDNNLinear)
+    x = torch.randn(4, 40, 512)  # 160 x 512 x 256 = 21M multiply-adds: above ONEDNN_MIN_MACS
+    with torch.no_grad():
+        out, used = ran_onednn(lambda: fast[0](x))
+        assert used
+        torch.testing.assert_close(out, plain[0](x), atol=1e-5, rtol=1e-5)
+        assert not ran_onednn(lambda: fast[0](x[:, :2]))[1]  # 8 rows: too small, F.linear
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # autocast's own bf16 matmul
+            out, used = ran_onednn(lambda: fast[0](x))
+        assert out.dtype == torch.bfloat16 and not used
+    out, used = ran_onednn(lambda: fast(x).square().sum())  # weights trainable: autograd's F.linear
+    assert not used
+    out.backward()
+    plain(x).square().sum().backward()
+    for (name, p), q in zip(fast.named_parameters(), plain.parameters()):
+        torch.testing.assert_close(p.grad, q.grad, msg=name)
+    fast.requires_grad_(False)  # frozen, but the input needs its gradient (the state token's pass)
+    x.requires_grad_(True)
+    out, used = ran_onednn(lambda: fast[0](x))
+    assert out.requires_grad and not used
