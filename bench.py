@@ -128,6 +128,15 @@ def median(times: list) -> float:
     return sorted(times)[len(times) // 2]
 
 
+def paired(out: dict, key: str, ratios: list):
+    """out[key]: the median of paired ratios; out[key_ci]: its 95% percentile-bootstrap interval (the sets
+    resampled with replacement, 2000 times): this machine's noise, not a second measurement."""
+    r = torch.tensor(ratios, dtype=torch.float64)
+    resampled = r[torch.randint(len(r), (2000, len(r)), generator=torch.Generator().manual_seed(0))]
+    medians = resampled.sort(dim=1).values[:, len(r) // 2]  # the upper median, as median()
+    out[key], out[f"{key}_ci"] = median(ratios), [medians.quantile(q).item() for q in (0.025, 0.975)]
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
 
@@ -233,11 +242,10 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
         for j in range(cfg.pairs):  # each order in turn, so an order effect cancels (MoE always second: 1.04)
             sets.append({k: once(runs[names[k]][i], dev) for k in orders[j % len(orders)]})
         out[f"sets_{w}"] = sets  # the raw seconds, each set's keys in the order they ran
-        out[f"moe_dense_fp32_{w}_ratio"] = median([s["moe"] / s["dense"] for s in sets])
-        if lerobot:
-            out[f"dense_lerobot_fp32_{w}_ratio"] = median([s["dense"] / s["lerobot"] for s in sets])
-        if lerobot and "moe_bf16" in names:
-            out[f"moe_bf16_lerobot_fp32_{w}_ratio"] = median([s["moe_bf16"] / s["lerobot"] for s in sets])
+        for a, b, key in (("moe", "dense", "moe_dense_fp32"), ("dense", "lerobot", "dense_lerobot_fp32"),
+                          ("moe_bf16", "lerobot", "moe_bf16_lerobot_fp32")):
+            if a in names and b in names:
+                paired(out, f"{key}_{w}_ratio", [s[a] / s[b] for s in sets])
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
     out["action_max_abs"] = a32.abs().max().item()
@@ -320,8 +328,8 @@ def run_tiny(cfg: BenchConfig) -> dict:
         for (name, i), t in times.items():
             t.append(once(lambda: train_step(policies[name][i], name), dev))
     for name in policies:
+        paired(out, f"tiny_{name}_ratio", [m / d for d, m in zip(times[name, 0], times[name, 1])])
         out.update({f"tiny_{name}_dense_s": median(times[name, 0]), f"tiny_{name}_moe_s": median(times[name, 1]),
-                    f"tiny_{name}_ratio": median([m / d for d, m in zip(times[name, 0], times[name, 1])]),  # paired
                     f"tiny_{name}_flop_ratio": flops(lambda: train_step(policies[name][1], name)) /
                     flops(lambda: train_step(policies[name][0], name))})
     obs = {k: v[:1] for k, v in batch.items() if k.startswith("observation.")} | {"task": batch["task"][:1]}
@@ -330,7 +338,7 @@ def run_tiny(cfg: BenchConfig) -> dict:
         for _ in range(cfg.repeats):
             for i in (0, 1):
                 chunks[i].append(once(lambda: policies["recipe_step"][i].sample_actions(obs), dev))
-    out["tiny_chunk_ratio"] = median([m / d for d, m in zip(*chunks)])
+    paired(out, "tiny_chunk_ratio", [m / d for d, m in zip(*chunks)])
     return out
 
 
@@ -343,24 +351,29 @@ def run_eval(cfg: BenchConfig) -> list:
     return json.loads(p.stdout.strip().splitlines()[-1])["bench"]
 
 
+def val(d: dict, key: str):
+    """A ratio, with its interval (value, [lo, hi]) where bench recorded one (paired())."""
+    return (d[key], d[f"{key}_ci"]) if f"{key}_ci" in d else d[key]
+
+
 def ratios(r: dict) -> list:
-    """(what, measured, target, comparison) rows; a target is None where there is nothing to compare."""
+    """(what, measured or (measured, interval), target, comparison) rows; target None: nothing to compare."""
     rows = []
     real, lr, tiny, ev = r.get("real"), r.get("lerobot"), r.get("tiny"), r.get("eval")
     bf16 = bool(real and "moe_bf16_step_s" in real)  # --real-dtypes=fp32 skips bf16
     n = r["config"]["real_repeats"] + r["config"]["pairs"]  # paired sets behind each fp32 ratio
     if real and lr:
-        rows += [(f"fp32 step, ours dense / lerobot (median of {n} sets)", real["dense_lerobot_fp32_step_ratio"], 0.85, "<="),
-                 (f"fp32 chunk, ours dense / lerobot (median of {n} sets)", real["dense_lerobot_fp32_chunk_ratio"], 1.0, "<="),
-                 *([(f"bf16 step, ours MoE / lerobot fp32 (median of {n} sets)", real["moe_bf16_lerobot_fp32_step_ratio"], 0.55, "<="),
-                   (f"bf16 chunk, ours MoE / lerobot fp32 (median of {n} sets)", real["moe_bf16_lerobot_fp32_chunk_ratio"], 0.55, "<=")]
+        rows += [(f"fp32 step, ours dense / lerobot (median of {n} sets)", val(real, "dense_lerobot_fp32_step_ratio"), 0.85, "<="),
+                 (f"fp32 chunk, ours dense / lerobot (median of {n} sets)", val(real, "dense_lerobot_fp32_chunk_ratio"), 1.0, "<="),
+                 *([(f"bf16 step, ours MoE / lerobot fp32 (median of {n} sets)", val(real, "moe_bf16_lerobot_fp32_step_ratio"), 0.55, "<="),
+                   (f"bf16 chunk, ours MoE / lerobot fp32 (median of {n} sets)", val(real, "moe_bf16_lerobot_fp32_chunk_ratio"), 0.55, "<=")]
                    if bf16 else []),
                  ("peak RSS, ours dense / lerobot (chunk + step)",
                   real["peak_rss_mb_dense_fp32"] / lr["step_peak_rss_mb"], None, "")]
     if real:
-        rows += [(f"MoE / dense, real size, fp32 chunk (median of {n} pairs)", real["moe_dense_fp32_chunk_ratio"], 1.03, "<="),
+        rows += [(f"MoE / dense, real size, fp32 chunk (median of {n} pairs)", val(real, "moe_dense_fp32_chunk_ratio"), 1.03, "<="),
                  ("MoE / dense, real size, chunk FLOPs (the time ratio without per-op costs)", real["moe_dense_chunk_flop_ratio"], None, ""),
-                 (f"MoE / dense, real size, fp32 step (median of {n} pairs)", real["moe_dense_fp32_step_ratio"], 1.05, "<="),
+                 (f"MoE / dense, real size, fp32 step (median of {n} pairs)", val(real, "moe_dense_fp32_step_ratio"), 1.05, "<="),
                  *([("MoE / dense, real size, bf16 chunk", real["moe_bf16_chunk_s"] / real["dense_bf16_chunk_s"], None, ""),
                    ("MoE / dense, real size, bf16 step", real["moe_bf16_step_s"] / real["dense_bf16_step_s"], None, ""),
                    ("bf16 / fp32, MoE chunk", real["moe_bf16_chunk_s"] / real["moe_fp32_chunk_s"], None, ""),
@@ -370,13 +383,13 @@ def ratios(r: dict) -> list:
                  ("prefix recomputed / cached, MoE fp32 chunk", real["uncached_chunk_s"] / real["moe_fp32_chunk_s"], 3.0, ">=")]
     if tiny:
         rows += [("MoE / dense FFN fwd+bwd, 720 -> 2048, E=16 r=16 k=1", tiny["ffn_moe_s"] / tiny["ffn_dense_s"], None, ""),
-                 ("MoE / dense, smolvla-tiny train step (VLM frozen, E=16, batch 8)", tiny["tiny_step_ratio"], 1.10, "<="),
+                 ("MoE / dense, smolvla-tiny train step (VLM frozen, E=16, batch 8)", val(tiny, "tiny_step_ratio"), 1.10, "<="),
                  ("MoE / dense, smolvla-tiny train step FLOPs (the time ratio without per-op costs)", tiny["tiny_step_flop_ratio"], None, ""),
                  ("MoE / dense, smolvla-tiny as the offline recipe trains it (all, E=4, batch 16, + AdamW)",
-                  tiny["tiny_recipe_step_ratio"], None, ""),
+                  val(tiny, "tiny_recipe_step_ratio"), None, ""),
                  ("MoE / dense, the same step's FLOPs", tiny["tiny_recipe_step_flop_ratio"], None, ""),
                  ("MoE / dense, smolvla-tiny chunk at batch 1 (the recipe's E=4, as the offline evaluation samples)",
-                  tiny["tiny_chunk_ratio"], None, "")]
+                  val(tiny, "tiny_chunk_ratio"), None, "")]
     if ev and len(ev) > 1:
         rows.append((f"eval env steps/s, {ev[-1]['workers']} workers / {ev[0]['workers']}", ev[-1]["speedup"], 1.8, ">="))
     return rows
@@ -400,10 +413,12 @@ def markdown(r: dict) -> str:
             if f"{key}_action_max_abs_err" in real:
                 lines += [f"{what} actions (dense, same noise): max abs error {real[f'{key}_action_max_abs_err']:.3g} "
                           f"at max |action| {real['action_max_abs']:.3g}", ""]
-    lines += ["| ratio | measured | target | met |", "|---|---|---|---|"]
+    lines += ["| ratio | measured [95% interval] | target | met |", "|---|---|---|---|"]
     for what, v, target, op in ratios(r):
+        v, ci = v if isinstance(v, tuple) else (v, None)
         met = "" if target is None else ("yes" if (v <= target if op == "<=" else v >= target) else "NO")
-        lines.append(f"| {what} | {v:.2f} | {'' if target is None else f'{op} {target}'} | {met} |")
+        cell = f"{v:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
+        lines.append(f"| {what} | {cell} | {'' if target is None else f'{op} {target}'} | {met} |")
     return "\n".join(lines) + "\n"
 
 

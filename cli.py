@@ -141,7 +141,7 @@ DTYPES = ("auto", "fp32", "bf16")
 
 
 def autocast(device: str, dtype: str = "auto"):
-    """--dtype: "bf16" = bf16 autocast on any device (CPUs with AVX512-BF16/AMX run it ~2x faster; weights
+    """--dtype: "bf16" = bf16 autocast on any device (CPUs with AVX512-BF16/AMX run it 1.4-2x faster; weights
     stay fp32 for the optimiser), "fp32" = none, "auto" = bf16 on CUDA, fp32 elsewhere."""
     import contextlib
 
