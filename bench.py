@@ -66,6 +66,7 @@ class BenchConfig:
     real: bool = True  # time the real size (slow on a CPU: ~5-10 s per step)
     real_repeats: int = 2  # real size: timed rounds after one warm-up round
     real_dtypes: str = "fp32,bf16"  # real size: fp32 alone skips bf16 (~6x slower than fp32 on a CPU without native bf16)
+    euler_pairs: int = 60  # real size: (dense, MoE) pairs of one Euler step, for MoE / dense per chunk by its parts
     pairs: int = 8  # real size: extra (dense, MoE[, lerobot] fp32[, MoE bf16]) chunk and step sets; ratios near 1 need more
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
     lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
@@ -246,6 +247,7 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
                           ("moe_bf16", "lerobot", "moe_bf16_lerobot_fp32")):
             if a in names and b in names:
                 paired(out, f"{key}_{w}_ratio", [s[a] / s[b] for s in sets])
+    euler_steps(cfg, out, dense, moe, obs)
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
     out["action_max_abs"] = a32.abs().max().item()
@@ -262,6 +264,32 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     out["peak_rss_mb_all"] = peak_rss_mb()
     out["trainable_dense"] = sum(q.numel() for q in dense.parameters() if q.requires_grad)
     return out
+
+
+def euler_steps(cfg: BenchConfig, out: dict, dense: VLAPolicy, moe: VLAPolicy, obs: dict):
+    """MoE / dense per chunk by its parts: the two chunks differ only in their Euler steps (one VLM, one
+    prefix), so chunk ratio = 1 + num_steps (t_moe - t_dense) / t_dense_chunk, with t the time of one step
+    (embed_suffix, route, suffix_forward; the MoE's routing counted at every step, not once: an upper bound).
+    Timed as --euler-pairs short pairs, alternating which goes first: drift between the two halves of a
+    0.2 s pair is small, where a whole chunk set's 8-10 s span it (run P's chunk pairs: 0.82-1.21)."""
+    with torch.no_grad():
+        inp = dense.prepare(obs)
+        cache, pad, ctx = dense.encode(inp)  # the same prefix for both: one VLM, W_s copied
+        x_t, t = torch.randn(1, 50, 32, device=cfg.device), torch.ones(1, device=cfg.device)
+
+        def step(p):
+            suffix = p.backbone.embed_suffix(x_t, t, inp["state"])
+            p.backbone.suffix_forward(suffix, cache, pad, p.route(ctx, suffix))
+
+        times = {"dense": [], "moe": []}
+        for j in range(cfg.euler_pairs + 2):  # the first 2 pairs warm up
+            for name in ("dense", "moe")[:: 1 if j % 2 else -1]:
+                s = once(lambda: step(dense if name == "dense" else moe), cfg.device)
+                times[name] += [s] if j >= 2 else []
+    chunk = median([s["dense"] for s in out["sets_chunk"]])
+    extra = [(m - d) * dense.config.num_steps / chunk for d, m in zip(times["dense"], times["moe"])]
+    paired(out, "moe_dense_chunk_by_parts", [1 + e for e in extra])
+    out["euler_step_s"] = {k: median(v) for k, v in times.items()}
 
 
 class Lerobot:
@@ -372,6 +400,8 @@ def ratios(r: dict) -> list:
                   real["peak_rss_mb_dense_fp32"] / lr["step_peak_rss_mb"], None, "")]
     if real:
         rows += [(f"MoE / dense, real size, fp32 chunk (median of {n} pairs)", val(real, "moe_dense_fp32_chunk_ratio"), 1.03, "<="),
+                 (f"MoE / dense, real size, fp32 chunk by its parts (1 + steps x the median of {r['config']['euler_pairs']} "
+                  "Euler-step differences / the dense chunk)", val(real, "moe_dense_chunk_by_parts"), 1.03, "<="),
                  ("MoE / dense, real size, chunk FLOPs (the time ratio without per-op costs)", real["moe_dense_chunk_flop_ratio"], None, ""),
                  (f"MoE / dense, real size, fp32 step (median of {n} pairs)", val(real, "moe_dense_fp32_step_ratio"), 1.05, "<="),
                  *([("MoE / dense, real size, bf16 chunk", real["moe_bf16_chunk_s"] / real["dense_bf16_chunk_s"], None, ""),
