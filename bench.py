@@ -41,6 +41,7 @@ from torch.utils.flop_counter import flop_registry
 import cli
 import layers
 from backbone import VLAConfig
+from bench_report import markdown
 from lora_moe import LoRAMoEFFN
 from policy import VLAPolicy, byte_tokenizer
 from router import Routing
@@ -377,79 +378,6 @@ def run_eval(cfg: BenchConfig) -> list:
     if p.returncode != 0:
         raise SystemExit(f"eval benchmark failed ({' '.join(cmd)}):\n{p.stderr[-3000:]}")
     return json.loads(p.stdout.strip().splitlines()[-1])["bench"]
-
-
-def val(d: dict, key: str):
-    """A ratio, with its interval (value, [lo, hi]) where bench recorded one (paired())."""
-    return (d[key], d[f"{key}_ci"]) if f"{key}_ci" in d else d[key]
-
-
-def ratios(r: dict) -> list:
-    """(what, measured or (measured, interval), target, comparison) rows; target None: nothing to compare."""
-    rows = []
-    real, lr, tiny, ev = r.get("real"), r.get("lerobot"), r.get("tiny"), r.get("eval")
-    bf16 = bool(real and "moe_bf16_step_s" in real)  # --real-dtypes=fp32 skips bf16
-    n = r["config"]["real_repeats"] + r["config"]["pairs"]  # paired sets behind each fp32 ratio
-    if real and lr:
-        rows += [(f"fp32 step, ours dense / lerobot (median of {n} sets)", val(real, "dense_lerobot_fp32_step_ratio"), 0.85, "<="),
-                 (f"fp32 chunk, ours dense / lerobot (median of {n} sets)", val(real, "dense_lerobot_fp32_chunk_ratio"), 1.0, "<="),
-                 *([(f"bf16 step, ours MoE / lerobot fp32 (median of {n} sets)", val(real, "moe_bf16_lerobot_fp32_step_ratio"), 0.55, "<="),
-                   (f"bf16 chunk, ours MoE / lerobot fp32 (median of {n} sets)", val(real, "moe_bf16_lerobot_fp32_chunk_ratio"), 0.55, "<=")]
-                   if bf16 else []),
-                 ("peak RSS, ours dense / lerobot (chunk + step)",
-                  real["peak_rss_mb_dense_fp32"] / lr["step_peak_rss_mb"], None, "")]
-    if real:
-        rows += [(f"MoE / dense, real size, fp32 chunk (median of {n} pairs)", val(real, "moe_dense_fp32_chunk_ratio"), 1.03, "<="),
-                 (f"MoE / dense, real size, fp32 chunk by its parts (1 + steps x the median of {r['config']['euler_pairs']} "
-                  "Euler-step differences / the dense chunk)", val(real, "moe_dense_chunk_by_parts"), 1.03, "<="),
-                 ("MoE / dense, real size, chunk FLOPs (the time ratio without per-op costs)", real["moe_dense_chunk_flop_ratio"], None, ""),
-                 (f"MoE / dense, real size, fp32 step (median of {n} pairs)", val(real, "moe_dense_fp32_step_ratio"), 1.05, "<="),
-                 *([("MoE / dense, real size, bf16 chunk", real["moe_bf16_chunk_s"] / real["dense_bf16_chunk_s"], None, ""),
-                   ("MoE / dense, real size, bf16 step", real["moe_bf16_step_s"] / real["dense_bf16_step_s"], None, ""),
-                   ("bf16 / fp32, MoE chunk", real["moe_bf16_chunk_s"] / real["moe_fp32_chunk_s"], None, ""),
-                   ("bf16 / fp32, MoE step", real["moe_bf16_step_s"] / real["moe_fp32_step_s"], None, "")] if bf16 else []),
-                 ("SigLIP (vision, no grad) / dense fp32 step: code lerobot shares", real["vision_s"] / real["dense_fp32_step_s"], None, ""),
-                 ("SigLIP, the VLM's linears on oneDNN / on torch's default (MKL)", real["vision_s"] / real["vision_mkl_s"], None, ""),
-                 ("prefix recomputed / cached, MoE fp32 chunk", real["uncached_chunk_s"] / real["moe_fp32_chunk_s"], 3.0, ">=")]
-    if tiny:
-        rows += [("MoE / dense FFN fwd+bwd, 720 -> 2048, E=16 r=16 k=1", tiny["ffn_moe_s"] / tiny["ffn_dense_s"], None, ""),
-                 ("MoE / dense, smolvla-tiny train step (VLM frozen, E=16, batch 8)", val(tiny, "tiny_step_ratio"), 1.10, "<="),
-                 ("MoE / dense, smolvla-tiny train step FLOPs (the time ratio without per-op costs)", tiny["tiny_step_flop_ratio"], None, ""),
-                 ("MoE / dense, smolvla-tiny as the offline recipe trains it (all, E=4, batch 16, + AdamW)",
-                  val(tiny, "tiny_recipe_step_ratio"), None, ""),
-                 ("MoE / dense, the same step's FLOPs", tiny["tiny_recipe_step_flop_ratio"], None, ""),
-                 ("MoE / dense, smolvla-tiny chunk at batch 1 (the recipe's E=4, as the offline evaluation samples)",
-                  val(tiny, "tiny_chunk_ratio"), None, "")]
-    if ev and len(ev) > 1:
-        rows.append((f"eval env steps/s, {ev[-1]['workers']} workers / {ev[0]['workers']}", ev[-1]["speedup"], 1.8, ">="))
-    return rows
-
-
-def markdown(r: dict) -> str:
-    lines = [f"{r['machine']}; torch {r['torch']}, {r['threads']} thread(s); load average {r['load']}", ""]
-    if r.get("real"):
-        real, lr = r["real"], r.get("lerobot") or {}
-        lines += ["| seconds (real size) | lerobot fp32 | dense fp32 | MoE fp32 | dense bf16 | MoE bf16 |",
-                  "|---|---|---|---|---|---|"]
-        for w, b in (("chunk", 1), ("step", r["config"]["real_batch"])):
-            cells = [f"{real[f'{m}_{d}_{w}_s']:.2f}" if f"{m}_{d}_{w}_s" in real else "-" for d in ("fp32", "bf16")
-                     for m in ("dense", "moe")]
-            lr_cell = f"{lr[f'{w}_s']:.2f}" if lr else "-"
-            lines.append(f"| {w}, batch {b} | {lr_cell} | {cells[0]} | {cells[1]} | {cells[2]} | {cells[3]} |")
-        lr_rss = f"{lr['step_peak_rss_mb']:.0f}" if lr else "-"
-        lines += [f"| peak RSS, dense chunk + step (MB) | {lr_rss} | "
-                  f"{real['peak_rss_mb_dense_fp32']:.0f} | | | |", ""]
-        for key, what in (("bf16", "bf16 vs fp32"), ("onednn", "the VLM's linears on oneDNN vs on MKL, fp32,")):
-            if f"{key}_action_max_abs_err" in real:
-                lines += [f"{what} actions (dense, same noise): max abs error {real[f'{key}_action_max_abs_err']:.3g} "
-                          f"at max |action| {real['action_max_abs']:.3g}", ""]
-    lines += ["| ratio | measured [95% interval] | target | met |", "|---|---|---|---|"]
-    for what, v, target, op in ratios(r):
-        v, ci = v if isinstance(v, tuple) else (v, None)
-        met = "" if target is None else ("yes" if (v <= target if op == "<=" else v >= target) else "NO")
-        cell = f"{v:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
-        lines.append(f"| {what} | {cell} | {'' if target is None else f'{op} {target}'} | {met} |")
-    return "\n".join(lines) + "\n"
 
 
 def machine(device: str) -> str:
