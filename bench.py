@@ -223,13 +223,14 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
         with default_matmuls():
             vision()
 
-    times = {f"{k}_{w}": [] for k in runs for w in ("chunk", "step")} | {"uncached_step": [], "vision": [], "vision_mkl": []}
+    extras = {"uncached_step": uncached, "vision": vision} | ({"vision_mkl": vision_mkl} if dev == "cpu" else {})
+    times = {f"{k}_{w}": [] for k in runs for w in ("chunk", "step")} | {k: [] for k in extras}
     for r in range(cfg.real_repeats + 1):  # round 0 is the warm-up
         for k, (chunk, step) in runs.items():
             for w, fn in (("chunk", chunk), ("step", step)):
                 s = once(fn, dev)
                 times[f"{k}_{w}"] += [s] if r else []
-        for name, fn in (("uncached_step", uncached), ("vision", vision), ("vision_mkl", vision_mkl)):
+        for name, fn in extras.items():
             s = once(fn, dev)
             times[name] += [s] if r else []
     # timed side by side: each set's name -> its run
@@ -252,8 +253,9 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
     out["action_max_abs"] = a32.abs().max().item()
-    with default_matmuls():  # oneDNN's effect on actions: the same inputs and noise
-        out["onednn_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
+    if dev == "cpu":
+        with default_matmuls():  # oneDNN's effect on actions: the same inputs and noise
+            out["onednn_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
     if "bf16" in cfg.real_dtypes.split(","):
         with cli.autocast(dev, "bf16"):  # bf16's effect on actions: the same inputs and noise
             out["bf16_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
