@@ -96,6 +96,8 @@ MUTATIONS = [
      "and not (False and any(", ["tests/test_speed_paths.py::test_onednn_linear_runs_only_without_a_gradient_and_equals_f_linear"]),
     ("onednn_under_autocast", "layers.py", 'and not torch.is_autocast_enabled("cpu") and',
      "and", ["tests/test_speed_paths.py::test_onednn_linear_runs_only_without_a_gradient_and_equals_f_linear"]),
+    ("onednn_drops_bias", "layers.py", "_linear_pointwise(x, self.weight, self.bias,", "_linear_pointwise(x, self.weight, None,",
+     ["tests/test_parity_lerobot.py::test_matches_stored_lerobot_reference_with_every_vlm_linear_on_onednn"]),
     ("router_sees_action_ignored_at_sampling", "policy.py", "if not decisions or cfg.router_sees_action:",
      "if not decisions:", [f"{MODEL}::test_router_can_see_the_noised_chunk"]),
     ("chunk_expert_first_step", "router.py", "    if routing.steps is None:\n        return routing.indices[:, 0]",

@@ -19,7 +19,9 @@ import torch.nn.functional as F
 from safetensors import safe_open
 from safetensors.torch import load_file
 
+import layers
 from policy import VLAPolicy
+from test_speed_paths import ran_onednn
 
 LEROBOT_PYTHON = os.environ.get("LEROBOT_PYTHON")
 HERE = Path(__file__).parent
@@ -87,6 +89,16 @@ def check_parity(policy, ref, batch):
 def test_matches_stored_lerobot_reference(hw):
     policy, ref, batch = load_reference(FIXTURE, hw)
     assert ref["sample.v_t"].abs().mean() > 0.1 and ref["prefix.embs"].std() > 1  # big enough to expose bugs
+    check_parity(policy, ref, batch)
+
+
+@pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
+def test_matches_stored_lerobot_reference_with_every_vlm_linear_on_onednn(monkeypatch):
+    """The tiny reference never reaches layers.ONEDNN_MIN_MACS; with it at 0, every gradient-free VLM
+    linear runs on oneDNN (as SigLIP's and the prefix's do at the real size), and parity must still hold."""
+    monkeypatch.setattr(layers, "ONEDNN_MIN_MACS", 0)
+    policy, ref, batch = load_reference(FIXTURE, LAYOUTS[0])
+    assert ran_onednn(lambda: policy.sample_actions(batch, noise=ref["in.noise"].clone()))[1]
     check_parity(policy, ref, batch)
 
 
