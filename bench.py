@@ -12,8 +12,9 @@
    bf16 autocast, interleaved round by round so machine load hits all alike; the median is reported.
    With LEROBOT_PYTHON, lerobot's SmolVLA is a server in its own process (tests/lerobot_ref/), timed in
    the same rounds; the ratios (MoE / dense, ours / lerobot in fp32, our bf16 MoE / lerobot's fp32) are
-   medians over sets timed back to back, the rounds plus --pairs extra sets in rotating order. SigLIP
-   with the VLM's linears on oneDNN and on torch's default (layers.OneDNNLinear). The prefix cache: a chunk against
+   medians over sets timed back to back, the rounds plus --pairs extra sets in rotating order, each with a
+   bootstrap interval; MoE / dense per chunk also by its parts (euler_steps). SigLIP with the VLM's
+   linears on oneDNN and on torch's default (layers.OneDNNLinear). The prefix cache: a chunk against
    num_steps x (prefix pass + one suffix pass), what a cache-less sampler pays. Peak memory: the
    process's peak RSS after the dense chunk + step (one policy, its AdamW state), as lerobot's own.
 2. smolvla-tiny (the offline preset): the FFN alone and the training step, MoE vs dense; the step as
@@ -274,7 +275,7 @@ def euler_steps(cfg: BenchConfig, out: dict, dense: VLAPolicy, moe: VLAPolicy, o
     prefix), so chunk ratio = 1 + num_steps (t_moe - t_dense) / t_dense_chunk, with t the time of one step
     (embed_suffix, route, suffix_forward; the MoE's routing counted at every step, not once: an upper bound).
     Timed as --euler-pairs short pairs, alternating which goes first: drift between the two halves of a
-    0.2 s pair is small, where a whole chunk set's 8-10 s span it (run P's chunk pairs: 0.82-1.21)."""
+    0.5 s pair is small, where a whole chunk set's ~35 s spans it (run P's direct chunk ratios: 0.82-1.21)."""
     with torch.no_grad():
         inp = dense.prepare(obs)
         cache, pad, ctx = dense.encode(inp)  # the same prefix for both: one VLM, W_s copied
