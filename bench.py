@@ -287,8 +287,8 @@ def euler_steps(cfg: BenchConfig, out: dict, dense: VLAPolicy, moe: VLAPolicy, o
 
         times = {"dense": [], "moe": []}
         for j in range(cfg.euler_pairs + 2):  # the first 2 pairs warm up
-            for name in ("dense", "moe")[:: 1 if j % 2 else -1]:
-                s = once(lambda: step(dense if name == "dense" else moe), cfg.device)
+            for name, p in (("dense", dense), ("moe", moe))[:: 1 if j % 2 else -1]:
+                s = once(lambda: step(p), cfg.device)
                 times[name] += [s] if j >= 2 else []
     chunk = median([s["dense"] for s in out["sets_chunk"]])
     extra = [(m - d) * dense.config.num_steps / chunk for d, m in zip(times["dense"], times["moe"])]

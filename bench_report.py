@@ -20,7 +20,7 @@ def ratios(r: dict) -> list:
     rows = []
     real, lr, tiny, ev = r.get("real"), r.get("lerobot"), r.get("tiny"), r.get("eval")
     bf16 = bool(real and "moe_bf16_step_s" in real)  # --real-dtypes=fp32 skips bf16
-    n = r["config"]["real_repeats"] + r["config"]["pairs"]  # paired sets behind each fp32 ratio
+    n = r["config"]["real_repeats"] + r["config"]["pairs"]  # paired sets behind each set-based ratio
     if real and lr:
         rows += [(f"fp32 step, ours dense / lerobot (median of {n} sets)", val(real, "dense_lerobot_fp32_step_ratio"), 0.85, "<="),
                  (f"fp32 chunk, ours dense / lerobot (median of {n} sets)", val(real, "dense_lerobot_fp32_chunk_ratio"), 1.0, "<="),

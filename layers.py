@@ -34,10 +34,10 @@ class OneDNNLinear(nn.Linear):
     and so does anything with autograd, autocast (its bf16 matmuls are oneDNN's already) or a GPU."""
 
     def forward(self, x):
-        if (ONEDNN and x.device.type == "cpu" and x.dtype == self.weight.dtype == torch.float32
-                and not torch.is_autocast_enabled("cpu") and x.numel() * self.out_features >= ONEDNN_MIN_MACS
-                and not (torch.is_grad_enabled() and any(t.requires_grad for t in (x, self.weight, self.bias)
-                                                         if t is not None))):
+        tensors = [t for t in (x, self.weight, self.bias) if t is not None]
+        graph = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+        if (ONEDNN and not graph and x.device.type == "cpu" and x.dtype == self.weight.dtype == torch.float32
+                and not torch.is_autocast_enabled("cpu") and x.numel() * self.out_features >= ONEDNN_MIN_MACS):
             return torch.ops.mkldnn._linear_pointwise(x, self.weight, self.bias, "none", [], "")  # (..., out)
         return super().forward(x)
 
