@@ -14,7 +14,7 @@
    the same rounds; the ratios (MoE / dense, ours / lerobot in fp32, our bf16 MoE / lerobot's fp32) are
    medians over sets timed back to back, the rounds plus --pairs extra sets in rotating order, each with a
    bootstrap interval; MoE / dense per chunk also by its parts (euler_steps). SigLIP with the VLM's
-   linears on oneDNN and on torch's default (layers.OneDNNLinear). The prefix cache: a chunk against
+   linears on oneDNN (with SigLIP's fused GELU) and on torch's default (layers.OneDNNLinear, OneDNNGeluMLP). The prefix cache: a chunk against
    num_steps x (prefix pass + one suffix pass), what a cache-less sampler pays. Peak memory: the
    process's peak RSS after the dense chunk + step (one policy, its AdamW state), as lerobot's own.
 2. smolvla-tiny (the offline preset): the FFN alone and the training step, MoE vs dense; the step as
@@ -119,7 +119,7 @@ def flops(fn) -> int:
 
 @contextlib.contextmanager
 def default_matmuls():
-    """layers.OneDNNLinear off: torch's own CPU matmuls (MKL's sgemm), what the VLM ran before it."""
+    """layers.OneDNNLinear and OneDNNGeluMLP off: torch's own CPU matmuls (MKL's sgemm), GELU apart."""
     available, layers.ONEDNN = layers.ONEDNN, False
     try:
         yield

@@ -41,7 +41,7 @@ def ratios(r: dict) -> list:
                    ("bf16 / fp32, MoE chunk", real["moe_bf16_chunk_s"] / real["moe_fp32_chunk_s"], None, ""),
                    ("bf16 / fp32, MoE step", real["moe_bf16_step_s"] / real["moe_fp32_step_s"], None, "")] if bf16 else []),
                  ("SigLIP (vision, no grad) / dense fp32 step: code lerobot shares", real["vision_s"] / real["dense_fp32_step_s"], None, ""),
-                 *([("SigLIP, the VLM's linears on oneDNN / on torch's default (MKL)", real["vision_s"] / real["vision_mkl_s"],
+                 *([("SigLIP, the VLM's linears on oneDNN (GELU fused) / on torch's default (MKL)", real["vision_s"] / real["vision_mkl_s"],
                      None, "")] if "vision_mkl_s" in real else []),
                  ("prefix recomputed / cached, MoE fp32 chunk", real["uncached_chunk_s"] / real["moe_fp32_chunk_s"], 3.0, ">=")]
     if tiny:
@@ -72,7 +72,7 @@ def markdown(r: dict) -> str:
         lr_rss = f"{lr['step_peak_rss_mb']:.0f}" if lr else "-"
         lines += [f"| peak RSS, dense chunk + step (MB) | {lr_rss} | "
                   f"{real['peak_rss_mb_dense_fp32']:.0f} | | | |", ""]
-        for key, what in (("bf16", "bf16 vs fp32"), ("onednn", "the VLM's linears on oneDNN vs on MKL, fp32,")):
+        for key, what in (("bf16", "bf16 vs fp32"), ("onednn", "the VLM's linears on oneDNN (GELU fused) vs on MKL, fp32,")):
             if f"{key}_action_max_abs_err" in real:
                 lines += [f"{what} actions (dense, same noise): max abs error {real[f'{key}_action_max_abs_err']:.3g} "
                           f"at max |action| {real['action_max_abs']:.3g}", ""]

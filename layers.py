@@ -26,6 +26,19 @@ ONEDNN = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_li
 ONEDNN_MIN_MACS = 1 << 24
 
 
+def onednn_dtype(linear: nn.Linear, x: torch.Tensor, autocast_bf16: bool = False):
+    """The dtype in which `linear(x)` runs on oneDNN, or None for F.linear: a CPU product of at least
+    ONEDNN_MIN_MACS multiply-adds with no gradient through it, in fp32 outside autocast, or (autocast_bf16)
+    in bf16 under CPU bf16 autocast, whose casts it then makes itself."""
+    tensors = [t for t in (x, linear.weight, linear.bias) if t is not None]
+    graph = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+    if not ONEDNN or graph or x.device.type != "cpu" or x.numel() * linear.out_features < ONEDNN_MIN_MACS:
+        return None
+    if torch.is_autocast_enabled("cpu"):
+        return torch.bfloat16 if autocast_bf16 and torch.get_autocast_dtype("cpu") == torch.bfloat16 else None
+    return torch.float32 if x.dtype == linear.weight.dtype == torch.float32 else None
+
+
 class OneDNNLinear(nn.Linear):
     """nn.Linear that runs a large fp32 product on oneDNN on a CPU when no gradient flows through it (the
     frozen VLM: SigLIP, the prefix pass). Why: torch's CPU F.linear calls MKL's sgemm, which on an AMD Zen 4
@@ -34,19 +47,34 @@ class OneDNNLinear(nn.Linear):
     and so does anything with autograd, autocast (its bf16 matmuls are oneDNN's already) or a GPU."""
 
     def forward(self, x):
-        tensors = [t for t in (x, self.weight, self.bias) if t is not None]
-        graph = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
-        if (ONEDNN and not graph and x.device.type == "cpu" and x.dtype == self.weight.dtype == torch.float32
-                and not torch.is_autocast_enabled("cpu") and x.numel() * self.out_features >= ONEDNN_MIN_MACS):
+        if onednn_dtype(self, x) is not None:
             return torch.ops.mkldnn._linear_pointwise(x, self.weight, self.bias, "none", [], "")  # (..., out)
         return super().forward(x)
 
 
+class OneDNNGeluMLP(nn.Module):
+    """transformers' SigLIP MLP, fc2(gelu_tanh(fc1(x))), with fc1 and its GELU fused into one oneDNN call
+    wherever onednn_dtype allows, bf16 autocast included. Why: the GELU is a separate pass over a
+    (tokens, 3072) tensor, ~20% of fc1's time in bf16; fused, it is applied to the fp32 accumulator and
+    rounded once (autocast's linear-then-GELU rounds twice, so the fused bf16 output is nearer fp32's)."""
+
+    def forward(self, x):
+        fc1, dtype = self.fc1, onednn_dtype(self.fc1, x, autocast_bf16=True)
+        if dtype is None:
+            return self.fc2(self.activation_fn(fc1(x)))
+        bias = None if fc1.bias is None else fc1.bias.to(dtype)
+        h = torch.ops.mkldnn._linear_pointwise(x.to(dtype), fc1.weight.to(dtype), bias, "gelu", [], "tanh")
+        return self.fc2(h)  # h (..., intermediate)
+
+
 def onednn_linears(module: nn.Module) -> nn.Module:
-    """Every plain nn.Linear in `module` becomes a OneDNNLinear (the same weights, names and state dict)."""
+    """Every plain nn.Linear in `module` becomes a OneDNNLinear, and every transformers MLP with fc1, a tanh
+    GELU and fc2 (SigLIP's) a OneDNNGeluMLP: the same weights, names and state dict."""
     for m in module.modules():
         if type(m) is nn.Linear:
             m.__class__ = OneDNNLinear
+        elif getattr(getattr(m, "config", None), "hidden_act", None) == "gelu_pytorch_tanh" and hasattr(m, "fc1"):
+            m.__class__ = OneDNNGeluMLP
     return module
 
 

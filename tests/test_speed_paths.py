@@ -1,12 +1,12 @@
 """The fast paths compute what the reference paths compute: the frozen prefix without a graph, SDPA
-attention, bf16 autocast on the CPU, the frozen VLM's linears on oneDNN."""
+attention, bf16 autocast on the CPU, the frozen VLM's linears and SigLIP's fused GELU on oneDNN."""
 
 import pytest
 import torch
 
 from conftest import make_batch
 import layers
-from layers import OneDNNLinear, attend, attend_einsum, attention_mask, onednn_linears
+from layers import OneDNNGeluMLP, OneDNNLinear, attend, attend_einsum, attention_mask, onednn_linears
 from test_model import fixed_noise_time, tiny
 
 
@@ -163,3 +163,32 @@ def test_onednn_linear_runs_only_without_a_gradient_and_equals_f_linear():
     x.requires_grad_(True)
     out, used = ran_onednn(lambda: fast[0](x))
     assert out.requires_grad and not used
+
+
+@pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
+def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_transformers():
+    from transformers.models.smolvlm.modeling_smolvlm import SmolVLMVisionConfig, SmolVLMVisionMLP
+    cfg = SmolVLMVisionConfig(hidden_size=256, intermediate_size=512)  # SigLIP's gelu_pytorch_tanh
+    torch.manual_seed(0)
+    plain, fast = SmolVLMVisionMLP(cfg), onednn_linears(SmolVLMVisionMLP(cfg))
+    fast.load_state_dict(plain.state_dict())  # the same keys
+    assert isinstance(fast, OneDNNGeluMLP)
+    x = torch.randn(2, 100, 256)  # 200 x 256 x 512 = 26M multiply-adds: above ONEDNN_MIN_MACS
+    with torch.no_grad():
+        want = plain(x)
+        out, used = ran_onednn(lambda: fast(x))
+        assert used
+        torch.testing.assert_close(out, want, atol=1e-5, rtol=1e-5)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out16, used = ran_onednn(lambda: fast(x))
+            plain16 = plain(x)
+        assert used and out16.dtype == torch.bfloat16
+        fused_err, plain_err = ((o.float() - want).abs().mean() for o in (out16, plain16))
+        assert fused_err < plain_err  # one rounding fewer than autocast's linear-then-GELU (~13% less here)
+        torch.testing.assert_close(out16.float(), want, atol=0.05, rtol=0.02)
+    out, used = ran_onednn(lambda: fast(x).square().sum())  # weights trainable: autograd's path
+    assert not used
+    out.backward()
+    plain(x).square().sum().backward()
+    for (name, p), q in zip(fast.named_parameters(), plain.parameters()):
+        torch.testing.assert_close(p.grad, q.grad, msg=name)
