@@ -14,7 +14,7 @@
    the same rounds; the ratios (MoE / dense, ours / lerobot in fp32, our bf16 MoE / lerobot's fp32) are
    medians over sets timed back to back, the rounds plus --pairs extra sets in rotating order, each with a
    bootstrap interval; MoE / dense per chunk also by its parts (euler_steps). SigLIP with the VLM's
-   linears on oneDNN (with SigLIP's fused GELU) and on torch's default (layers.OneDNNLinear, OneDNNGeluMLP). The prefix cache: a chunk against
+   linears on oneDNN and its GELU fused, against torch's default, in paired runs per dtype (vision_pairs). The prefix cache: a chunk against
    num_steps x (prefix pass + one suffix pass), what a cache-less sampler pays. Peak memory: the
    process's peak RSS after the dense chunk + step (one policy, its AdamW state), as lerobot's own.
 2. smolvla-tiny (the offline preset): the FFN alone and the training step, MoE vs dense; the step as
@@ -69,6 +69,7 @@ class BenchConfig:
     real_repeats: int = 2  # real size: timed rounds after one warm-up round
     real_dtypes: str = "fp32,bf16"  # real size: fp32 alone skips bf16 (~6x slower than fp32 on a CPU without native bf16)
     euler_pairs: int = 60  # real size: (dense, MoE) pairs of one Euler step, for MoE / dense per chunk by its parts
+    vision_pairs: int = 8  # real size, CPU: (oneDNN, torch's default) pairs of SigLIP per dtype
     pairs: int = 8  # real size: extra (dense, MoE[, lerobot] fp32[, MoE bf16]) chunk and step sets; ratios near 1 need more
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
     lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
@@ -220,11 +221,7 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             for img in images:
                 dense.backbone.vision_features(img)
 
-    def vision_mkl():
-        with default_matmuls():
-            vision()
-
-    extras = {"uncached_step": uncached, "vision": vision} | ({"vision_mkl": vision_mkl} if dev == "cpu" else {})
+    extras = {"uncached_step": uncached, "vision": vision}
     times = {f"{k}_{w}": [] for k in runs for w in ("chunk", "step")} | {k: [] for k in extras}
     for r in range(cfg.real_repeats + 1):  # round 0 is the warm-up
         for k, (chunk, step) in runs.items():
@@ -251,6 +248,8 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             if a in names and b in names:
                 paired(out, f"{key}_{w}_ratio", [s[a] / s[b] for s in sets])
     euler_steps(cfg, out, dense, moe, obs)
+    if dev == "cpu":
+        vision_pairs(cfg, out, vision)
     noise = torch.randn(1, 50, 32, generator=torch.Generator().manual_seed(1)).to(dev)
     a32 = dense.sample_actions(obs, noise=noise)[0]
     out["action_max_abs"] = a32.abs().max().item()
@@ -294,6 +293,20 @@ def euler_steps(cfg: BenchConfig, out: dict, dense: VLAPolicy, moe: VLAPolicy, o
     extra = [(m - d) * dense.config.num_steps / chunk for d, m in zip(times["dense"], times["moe"])]
     paired(out, "moe_dense_chunk_by_parts", [1 + e for e in extra])
     out["euler_step_s"] = {k: median(v) for k, v in times.items()}
+
+
+def vision_pairs(cfg: BenchConfig, out: dict, vision):
+    """SigLIP on oneDNN (layers.OneDNNLinear, OneDNNGeluMLP's fused GELU) / on torch's default (MKL, GELU
+    apart), per dtype: --vision-pairs interleaved pairs of the step's SigLIP (~5-10 s), each side first in turn."""
+    for dtype in cfg.real_dtypes.split(","):
+        ratios = []
+        for j in range(cfg.vision_pairs):
+            t = {}
+            for default in (False, True)[:: 1 if j % 2 else -1]:
+                with cli.autocast(cfg.device, dtype), default_matmuls() if default else contextlib.nullcontext():
+                    t[default] = once(vision, cfg.device)
+            ratios.append(t[False] / t[True])
+        paired(out, f"vision_onednn_default_{dtype}_ratio", ratios)
 
 
 class Lerobot:

@@ -41,8 +41,11 @@ def ratios(r: dict) -> list:
                    ("bf16 / fp32, MoE chunk", real["moe_bf16_chunk_s"] / real["moe_fp32_chunk_s"], None, ""),
                    ("bf16 / fp32, MoE step", real["moe_bf16_step_s"] / real["moe_fp32_step_s"], None, "")] if bf16 else []),
                  ("SigLIP (vision, no grad) / dense fp32 step: code lerobot shares", real["vision_s"] / real["dense_fp32_step_s"], None, ""),
-                 *([("SigLIP, the VLM's linears on oneDNN (GELU fused) / on torch's default (MKL)", real["vision_s"] / real["vision_mkl_s"],
-                     None, "")] if "vision_mkl_s" in real else []),
+                 *([("SigLIP, the VLM's linears on oneDNN / on torch's default (MKL)", real["vision_s"] / real["vision_mkl_s"],
+                     None, "")] if "vision_mkl_s" in real else []),  # runs O to Q: median of 2 rounds each
+                 *[(f"SigLIP {d}, the VLM's linears on oneDNN, GELU fused / torch's default (MKL), GELU apart (median of "
+                    f"{r['config']['vision_pairs']} pairs)", val(real, f"vision_onednn_default_{d}_ratio"), None, "")
+                   for d in ("fp32", "bf16") if f"vision_onednn_default_{d}_ratio" in real],
                  ("prefix recomputed / cached, MoE fp32 chunk", real["uncached_chunk_s"] / real["moe_fp32_chunk_s"], 3.0, ">=")]
     if tiny:
         rows += [("MoE / dense FFN fwd+bwd, 720 -> 2048, E=16 r=16 k=1", tiny["ffn_moe_s"] / tiny["ffn_dense_s"], None, ""),
