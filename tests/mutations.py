@@ -8,8 +8,9 @@ Each entry is one realistic bug (issue 8's list): (id, file, old, new, tests). `
 once in `file`: after a refactor moves the code, the runner says "pattern not found" (update the entry),
 never a false "survived". The real code must pass every entry's tests first (the baseline), else the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
-Last full run (2026-12-19, second session, quiet, ~5 min): caught 38/38, with onednn_under_autograd,
-onednn_under_autocast and onednn_drops_bias (layers.OneDNNLinear). Before it (2026-12-19): 35/35, with
+Last full run (2026-12-20, quiet, ~5 min): caught 39/39, with onednn_gelu_dropped (layers.OneDNNGeluMLP)
+and the guards' entries re-targeted at layers.onednn_dtype. Before it (2026-12-19, second session): 38/38, with
+onednn_under_autograd, onednn_under_autocast and onednn_drops_bias (layers.OneDNNLinear). Before it (2026-12-19): 35/35, with
 sampling_top_one_unscaled and sampling_in_place_on_a_view (lora_moe's graph-free sampling path). Before it
 (2026-12-18, one core busy with a training, ~4 min): 30/30 (with lora_moe's hand-written backwards and
 TopOneHidden, router.chunk_expert, chunks.chunk_actions); 2026-12-17: 25/25. Earlier (2026-12-15):
