@@ -420,7 +420,8 @@ def main(argv):
         return
     r = {"config": asdict(cfg) | {"lerobot_python": bool(cfg.lerobot_python)}, "machine": machine(cfg.device),
          "torch": torch.__version__, "threads": cfg.threads, "load": [round(x, 1) for x in os.getloadavg()],
-         "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+         "started": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": subprocess.run(
+             ["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True, text=True).stdout.strip()}
     with tempfile.TemporaryDirectory() as tmp:
         batch_file = Path(tmp) / "batch.safetensors"
         real_batch(cfg.real_batch, batch_file)

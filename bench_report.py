@@ -62,7 +62,8 @@ def ratios(r: dict) -> list:
 
 
 def markdown(r: dict) -> str:
-    lines = [f"{r['machine']}; torch {r['torch']}, {r['threads']} thread(s); load average {r['load']}", ""]
+    lines = [f"{r['machine']}; torch {r['torch']}, {r['threads']} thread(s); load average {r['load']}"
+             + (f"; commit {r['commit']}" if r.get("commit") else ""), ""]
     if r.get("real"):
         real, lr = r["real"], r.get("lerobot") or {}
         lines += ["| seconds (real size) | lerobot fp32 | dense fp32 | MoE fp32 | dense bf16 | MoE bf16 |",
