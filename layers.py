@@ -24,6 +24,8 @@ SDPA_GQA = "enable_gqa" in (F.scaled_dot_product_attention.__doc__ or "")
 # oneDNN's fp32 GEMM beside torch's default (MKL's sgemm), for products of at least this many multiply-adds
 ONEDNN = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
 ONEDNN_MIN_MACS = 1 << 24
+# its bf16 products need AVX512 (BW, VL, DQ) or AVX-NE-CONVERT; elsewhere _linear_pointwise refuses bf16
+ONEDNN_BF16 = ONEDNN and getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)()
 
 
 def onednn_dtype(linear: nn.Linear, x: torch.Tensor, autocast_bf16: bool = False):
@@ -35,7 +37,8 @@ def onednn_dtype(linear: nn.Linear, x: torch.Tensor, autocast_bf16: bool = False
     if not ONEDNN or graph or x.device.type != "cpu" or x.numel() * linear.out_features < ONEDNN_MIN_MACS:
         return None
     if torch.is_autocast_enabled("cpu"):
-        return torch.bfloat16 if autocast_bf16 and torch.get_autocast_dtype("cpu") == torch.bfloat16 else None
+        bf16 = autocast_bf16 and ONEDNN_BF16 and torch.get_autocast_dtype("cpu") == torch.bfloat16
+        return torch.bfloat16 if bf16 else None
     return torch.float32 if x.dtype == linear.weight.dtype == torch.float32 else None
 
 

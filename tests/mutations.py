@@ -9,7 +9,7 @@ once in `file`: after a refactor moves the code, the runner says "pattern not fo
 never a false "survived". The real code must pass every entry's tests first (the baseline), else the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
 Last full run (2026-12-20, quiet, ~5 min): caught 39/39, with onednn_gelu_dropped (layers.OneDNNGeluMLP)
-and the guards' entries re-targeted at layers.onednn_dtype. Before it (2026-12-19, second session): 38/38, with
+and the guards' entries re-targeted at layers.onednn_dtype; then onednn_bf16_unchecked, run alone: caught. Before it (2026-12-19, second session): 38/38, with
 onednn_under_autograd, onednn_under_autocast and onednn_drops_bias (layers.OneDNNLinear). Before it (2026-12-19): 35/35, with
 sampling_top_one_unscaled and sampling_in_place_on_a_view (lora_moe's graph-free sampling path). Before it
 (2026-12-18, one core busy with a training, ~4 min): 30/30 (with lora_moe's hand-written backwards and
@@ -101,6 +101,8 @@ MUTATIONS = [
     ("onednn_gelu_dropped", "layers.py", '"gelu", [], "tanh")', '"none", [], "")',
      ["tests/test_speed_paths.py::test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_transformers",
       "tests/test_parity_lerobot.py::test_matches_stored_lerobot_reference_with_every_vlm_linear_on_onednn"]),
+    ("onednn_bf16_unchecked", "layers.py", "bf16 = autocast_bf16 and ONEDNN_BF16 and", "bf16 = autocast_bf16 and",
+     ["tests/test_speed_paths.py::test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_transformers"]),
     ("router_sees_action_ignored_at_sampling", "policy.py", "if not decisions or cfg.router_sees_action:",
      "if not decisions:", [f"{MODEL}::test_router_can_see_the_noised_chunk"]),
     ("chunk_expert_first_step", "router.py", "    if routing.steps is None:\n        return routing.indices[:, 0]",

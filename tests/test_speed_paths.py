@@ -182,9 +182,16 @@ def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_
         with torch.autocast("cpu", dtype=torch.bfloat16):
             out16, used = ran_onednn(lambda: fast(x))
             plain16 = plain(x)
-        assert used and out16.dtype == torch.bfloat16
+            layers.ONEDNN_BF16, available = False, layers.ONEDNN_BF16  # a CPU whose oneDNN has no bf16
+            try:
+                fallback, fallback_used = ran_onednn(lambda: fast(x))
+            finally:
+                layers.ONEDNN_BF16 = available
+        assert not fallback_used and torch.equal(fallback, plain16)  # autocast's linear, then the GELU
+        assert used == layers.ONEDNN_BF16 and out16.dtype == torch.bfloat16
         fused_err, plain_err = ((o.float() - want).abs().mean() for o in (out16, plain16))
-        assert fused_err < plain_err  # one rounding fewer than autocast's linear-then-GELU (~13% less here)
+        if used:
+            assert fused_err < plain_err  # one rounding fewer than autocast's linear-then-GELU (~13% less here)
         torch.testing.assert_close(out16.float(), want, atol=0.05, rtol=0.02)
     out, used = ran_onednn(lambda: fast(x).square().sum())  # weights trainable: autograd's path
     assert not used
