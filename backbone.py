@@ -104,7 +104,7 @@ def backbone_class(preset: str):
 
 def build_backbone(cfg: "VLAConfig"):
     backbone = backbone_class(cfg.backbone)(cfg)
-    onednn_linears(backbone.vlm)  # its large gradient-free fp32 CPU products on oneDNN (layers.OneDNNLinear)
+    onednn_linears(backbone.vlm)  # large gradient-free CPU products and SigLIP's GELU on oneDNN (layers.py)
     return backbone
 
 

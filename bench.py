@@ -129,6 +129,17 @@ def default_matmuls():
         layers.ONEDNN = available
 
 
+def alternating(fns: dict, n: int, device: str, warmup: int = 0) -> dict:
+    """warmup + n rounds of every fn once, the order reversed every other round (an order effect cancels)
+    -> name: the n timed rounds' seconds, paired by index."""
+    times = {name: [] for name in fns}
+    for j in range(warmup + n):
+        for name in list(fns)[:: 1 if j % 2 else -1]:
+            s = once(fns[name], device)
+            times[name] += [s] if j >= warmup else []
+    return times
+
+
 def median(times: list) -> float:
     return sorted(times)[len(times) // 2]
 
@@ -285,11 +296,8 @@ def euler_steps(cfg: BenchConfig, out: dict, dense: VLAPolicy, moe: VLAPolicy, o
             suffix = p.backbone.embed_suffix(x_t, t, inp["state"])
             p.backbone.suffix_forward(suffix, cache, pad, p.route(ctx, suffix))
 
-        times = {"dense": [], "moe": []}
-        for j in range(cfg.euler_pairs + 2):  # the first 2 pairs warm up
-            for name, p in (("dense", dense), ("moe", moe))[:: 1 if j % 2 else -1]:
-                s = once(lambda: step(p), cfg.device)
-                times[name] += [s] if j >= 2 else []
+        steps = {"dense": lambda: step(dense), "moe": lambda: step(moe)}
+        times = alternating(steps, cfg.euler_pairs, cfg.device, warmup=2)  # 2 warm-up pairs
     chunk = median([s["dense"] for s in out["sets_chunk"]])
     extra = [(m - d) * dense.config.num_steps / chunk for d, m in zip(times["dense"], times["moe"])]
     paired(out, "moe_dense_chunk_by_parts", [1 + e for e in extra])
@@ -299,15 +307,14 @@ def euler_steps(cfg: BenchConfig, out: dict, dense: VLAPolicy, moe: VLAPolicy, o
 def vision_pairs(cfg: BenchConfig, out: dict, vision):
     """SigLIP on oneDNN (layers.OneDNNLinear, OneDNNGeluMLP's fused GELU) / on torch's default (MKL, GELU
     apart), per dtype: --vision-pairs interleaved pairs of the step's SigLIP (~5-10 s), each side first in turn."""
+    def run(dtype, default):
+        with cli.autocast(cfg.device, dtype), default_matmuls() if default else contextlib.nullcontext():
+            vision()
+
     for dtype in cfg.real_dtypes.split(","):
-        ratios = []
-        for j in range(cfg.vision_pairs):
-            t = {}
-            for default in (False, True)[:: 1 if j % 2 else -1]:
-                with cli.autocast(cfg.device, dtype), default_matmuls() if default else contextlib.nullcontext():
-                    t[default] = once(vision, cfg.device)
-            ratios.append(t[False] / t[True])
-        paired(out, f"vision_onednn_default_{dtype}_ratio", ratios)
+        t = alternating({"onednn": lambda: run(dtype, False), "default": lambda: run(dtype, True)}, cfg.vision_pairs,
+                        cfg.device)
+        paired(out, f"vision_onednn_default_{dtype}_ratio", [a / b for a, b in zip(t["onednn"], t["default"])])
 
 
 class Lerobot:

@@ -76,7 +76,7 @@ def markdown(r: dict) -> str:
         lr_rss = f"{lr['step_peak_rss_mb']:.0f}" if lr else "-"
         lines += [f"| peak RSS, dense chunk + step (MB) | {lr_rss} | "
                   f"{real['peak_rss_mb_dense_fp32']:.0f} | | | |", ""]
-        for key, what in (("bf16", "bf16 vs fp32"), ("onednn", "the VLM's linears on oneDNN (GELU fused) vs on MKL, fp32,")):
+        for key, what in (("bf16", "bf16 vs fp32"), ("onednn", "the VLM's linears on oneDNN (from run R with SigLIP's GELU fused) vs on MKL, fp32,")):
             if f"{key}_action_max_abs_err" in real:
                 lines += [f"{what} actions (dense, same noise): max abs error {real[f'{key}_action_max_abs_err']:.3g} "
                           f"at max |action| {real['action_max_abs']:.3g}", ""]
