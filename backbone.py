@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import torch
 
-from layers import onednn_linears
+from layers import cpu_fast_paths
 
 
 class Prefix(NamedTuple):
@@ -104,7 +104,7 @@ def backbone_class(preset: str):
 
 def build_backbone(cfg: "VLAConfig"):
     backbone = backbone_class(cfg.backbone)(cfg)
-    onednn_linears(backbone.vlm)  # large gradient-free CPU products and SigLIP's GELU on oneDNN (layers.py)
+    cpu_fast_paths(backbone.vlm)  # gradient-free CPU products on oneDNN, SigLIP's GELU fused, its bf16 attention
     return backbone
 
 

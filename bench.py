@@ -121,7 +121,8 @@ def flops(fn) -> int:
 
 @contextlib.contextmanager
 def default_matmuls():
-    """layers.OneDNNLinear and OneDNNGeluMLP off: torch's own CPU matmuls (MKL's sgemm), GELU apart."""
+    """Every CPU fast path in layers.py off (OneDNNLinear, OneDNNGeluMLP, bf16_product_attention): torch's own
+    CPU matmuls (MKL's sgemm), the GELU apart, SDPA's attention."""
     available, layers.ONEDNN = layers.ONEDNN, False
     try:
         yield
@@ -305,16 +306,18 @@ def euler_steps(cfg: BenchConfig, out: dict, dense: VLAPolicy, moe: VLAPolicy, o
 
 
 def vision_pairs(cfg: BenchConfig, out: dict, vision):
-    """SigLIP on oneDNN (layers.OneDNNLinear, OneDNNGeluMLP's fused GELU) / on torch's default (MKL, GELU
-    apart), per dtype: --vision-pairs interleaved pairs of the step's SigLIP (~5-10 s), each side first in turn."""
+    """SigLIP on layers.py's CPU paths (oneDNN linears, the fused GELU, in bf16 bf16_product_attention where
+    layers.BF16_PRODUCTS) / on torch's default (MKL, GELU apart, SDPA), per dtype: --vision-pairs interleaved
+    pairs of the step's SigLIP (~5-10 s), each side first in turn."""
     def run(dtype, default):
         with cli.autocast(cfg.device, dtype), default_matmuls() if default else contextlib.nullcontext():
             vision()
 
+    out["bf16_products"] = layers.BF16_PRODUCTS
     for dtype in cfg.real_dtypes.split(","):
-        t = alternating({"onednn": lambda: run(dtype, False), "default": lambda: run(dtype, True)}, cfg.vision_pairs,
+        t = alternating({"fast": lambda: run(dtype, False), "default": lambda: run(dtype, True)}, cfg.vision_pairs,
                         cfg.device)
-        paired(out, f"vision_onednn_default_{dtype}_ratio", [a / b for a, b in zip(t["onednn"], t["default"])])
+        paired(out, f"vision_fast_default_{dtype}_ratio", [a / b for a, b in zip(t["fast"], t["default"])])
 
 
 class Lerobot:

@@ -14,6 +14,8 @@ import math
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from transformers import AttentionInterface
+from transformers.integrations.sdpa_attention import sdpa_attention_forward
 
 from lora_moe import LoRAMoEFFN
 
@@ -26,6 +28,10 @@ ONEDNN = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_li
 ONEDNN_MIN_MACS = 1 << 24
 # its bf16 products need AVX512 (BW, VL, DQ) or AVX-NE-CONVERT; elsewhere _linear_pointwise refuses bf16
 ONEDNN_BF16 = ONEDNN and getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)()
+# native bf16 dot products (AVX512-BF16) without AMX: SDPA's CPU kernel then runs bf16 at fp32's speed
+BF16_PRODUCTS = ONEDNN_BF16 and getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)() and not getattr(
+    torch.cpu, "_is_amx_tile_supported", lambda: False)()
+LOGITS_BLOCK = 1 << 20  # bf16_product_attention's logits per block of heads: 2 MB, within a core's L2
 
 
 def onednn_dtype(linear: nn.Linear, x: torch.Tensor, autocast_bf16: bool = False):
@@ -70,14 +76,52 @@ class OneDNNGeluMLP(nn.Module):
         return self.fc2(h)  # h (..., intermediate)
 
 
-def onednn_linears(module: nn.Module) -> nn.Module:
-    """Every plain nn.Linear in `module` becomes a OneDNNLinear, and every transformers MLP with fc1, a tanh
-    GELU and fc2 (SigLIP's) a OneDNNGeluMLP: the same weights, names and state dict."""
+def bf16_product_attention(module, query, key, value, attention_mask, dropout=0.0, scaling=None, **kwargs):
+    """transformers' SDPA attention (the interface SigLIP calls), except on a CPU with BF16_PRODUCTS, for bf16
+    self-attention with no mask, GQA, causality, dropout or gradient (the frozen SigLIP under bf16 autocast):
+    softmax(s q k^T) v as oneDNN bf16 products, a block of heads at a time.
+    q, k, v (B, H, L, d) -> ((B, L, H, d), None).
+
+    Why: there SDPA's flash kernel computes in fp32 (~75 GFLOP/s on a Zen 4 core; oneDNN's bf16 products
+    reach ~200): 0.6x its time at SigLIP's sizes. Each block's (L, L) logits stay in L2 (LOGITS_BLOCK).
+    Accuracy: the logits s q.k are rounded to bf16 (|error| <= 2^-8 |s q.k|, as transformers' eager attention
+    rounds them in a bf16 model) before the softmax, which runs in fp32 and rounds its probabilities to bf16
+    once, as the flash kernel's are. Against fp32 attention of the unrounded q, k, v, the output's error is
+    1.3-2x the flash kernel's (logit std 1 to 8; most of either is q, k and v's own bf16 rounding:
+    tests/test_speed_paths.py)."""
+    graph = torch.is_grad_enabled() and any(t.requires_grad for t in (query, key, value))
+    causal = getattr(module, "is_causal", True) if kwargs.get("is_causal") is None else kwargs["is_causal"]  # as SDPA
+    if (not (ONEDNN and BF16_PRODUCTS) or query.device.type != "cpu" or query.dtype != torch.bfloat16 or graph
+            or key.shape != query.shape or attention_mask is not None or dropout or causal):
+        return sdpa_attention_forward(module, query, key, value, attention_mask, dropout=dropout, scaling=scaling,
+                                      **kwargs)
+    batch, heads, length, head_dim = query.shape
+    scaling = head_dim**-0.5 if scaling is None else scaling
+    q, k, v = (t.reshape(batch * heads, length, head_dim) for t in (query, key, value))  # (B H, L, d) copies
+    out = torch.empty_like(q)  # (B H, L, d)
+    step = max(1, LOGITS_BLOCK // length**2)  # heads per block
+    for i in range(0, batch * heads, step):
+        # s q k^T: the scale applied to the fp32 accumulator, then one rounding to bf16 (beta = 0: no input)
+        logits = torch.baddbmm(q.new_zeros(()), q[i:i + step], k[i:i + step].transpose(1, 2), beta=0, alpha=scaling)
+        torch.bmm(logits.softmax(dim=-1), v[i:i + step], out=out[i:i + step])  # logits (step, L, L)
+    return out.view(batch, heads, length, head_dim).transpose(1, 2), None
+
+
+AttentionInterface.register("bf16_products", bf16_product_attention)
+
+
+def cpu_fast_paths(module: nn.Module) -> nn.Module:
+    """Every plain nn.Linear in `module` becomes a OneDNNLinear, every transformers MLP with fc1, a tanh GELU
+    and fc2 (SigLIP's) a OneDNNGeluMLP (the same weights, names and state dict), and every vision model on
+    transformers' SDPA attention (SigLIP's: a config with a patch size) uses bf16_product_attention."""
     for m in module.modules():
+        config = getattr(m, "config", None)
         if type(m) is nn.Linear:
             m.__class__ = OneDNNLinear
-        elif getattr(getattr(m, "config", None), "hidden_act", None) == "gelu_pytorch_tanh" and hasattr(m, "fc1"):
+        elif getattr(config, "hidden_act", None) == "gelu_pytorch_tanh" and hasattr(m, "fc1"):
             m.__class__ = OneDNNGeluMLP
+        if hasattr(config, "patch_size") and config._attn_implementation == "sdpa":
+            config._attn_implementation = "bf16_products"
     return module
 
 

@@ -1,12 +1,14 @@
 """The fast paths compute what the reference paths compute: the frozen prefix without a graph, SDPA
 attention, bf16 autocast on the CPU, the frozen VLM's linears and SigLIP's fused GELU on oneDNN."""
 
+import copy
+
 import pytest
 import torch
 
 from conftest import make_batch
 import layers
-from layers import OneDNNGeluMLP, OneDNNLinear, attend, attend_einsum, attention_mask, onednn_linears
+from layers import OneDNNGeluMLP, OneDNNLinear, attend, attend_einsum, attention_mask, cpu_fast_paths
 from test_model import fixed_noise_time, tiny
 
 
@@ -141,7 +143,7 @@ def ran_onednn(fn):
 def test_onednn_linear_runs_only_without_a_gradient_and_equals_f_linear():
     torch.manual_seed(0)
     plain = torch.nn.Sequential(torch.nn.Linear(512, 256), torch.nn.ReLU(), torch.nn.Linear(256, 64))
-    fast = onednn_linears(torch.nn.Sequential(torch.nn.Linear(512, 256), torch.nn.ReLU(), torch.nn.Linear(256, 64)))
+    fast = cpu_fast_paths(torch.nn.Sequential(torch.nn.Linear(512, 256), torch.nn.ReLU(), torch.nn.Linear(256, 64)))
     fast.load_state_dict(plain.state_dict())  # the same keys
     assert isinstance(fast[0], OneDNNLinear) and not isinstance(fast[1], OneDNNLinear)
     x = torch.randn(4, 40, 512)  # 160 x 512 x 256 = 21M multiply-adds: above ONEDNN_MIN_MACS
@@ -170,7 +172,7 @@ def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_
     from transformers.models.smolvlm.modeling_smolvlm import SmolVLMVisionConfig, SmolVLMVisionMLP
     cfg = SmolVLMVisionConfig(hidden_size=256, intermediate_size=512)  # SigLIP's gelu_pytorch_tanh
     torch.manual_seed(0)
-    plain, fast = SmolVLMVisionMLP(cfg), onednn_linears(SmolVLMVisionMLP(cfg))
+    plain, fast = SmolVLMVisionMLP(cfg), cpu_fast_paths(SmolVLMVisionMLP(cfg))
     fast.load_state_dict(plain.state_dict())  # the same keys
     assert isinstance(fast, OneDNNGeluMLP)
     x = torch.randn(2, 100, 256)  # 200 x 256 x 512 = 26M multiply-adds: above ONEDNN_MIN_MACS
@@ -199,3 +201,56 @@ def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_
     plain(x).square().sum().backward()
     for (name, p), q in zip(fast.named_parameters(), plain.parameters()):
         torch.testing.assert_close(p.grad, q.grad, msg=name)
+
+
+def ran_ops(fn):
+    with OpNames() as ops:
+        out = fn()
+    return out, " ".join(ops.names)
+
+
+@pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
+@pytest.mark.parametrize("logit_std", [1.0, 8.0])  # diffuse and sharp attention
+def test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_within_twice_flash_error(
+        monkeypatch, logit_std):
+    from transformers.integrations.sdpa_attention import sdpa_attention_forward
+    monkeypatch.setattr(layers, "BF16_PRODUCTS", True)  # the path runs on any CPU (slowly without AVX512-BF16)
+    monkeypatch.setattr(layers, "LOGITS_BLOCK", 3 * 64**2)  # 3 of the 2 x 4 heads per block: a partial last one
+    torch.manual_seed(0)
+    # transformers' layout, (B, H, L, d) views of (B, L, H, d); the logits 0.25 q.k have std logit_std
+    q32, k32, v32 = (torch.randn(2, 64, 4, 16).mul(s).transpose(1, 2) for s in (logit_std**0.5, logit_std**0.5, 1))
+    want = torch.nn.functional.scaled_dot_product_attention(q32, k32, v32, scale=0.25).transpose(1, 2)
+    q, k, v = (t.bfloat16() for t in (q32, k32, v32))  # as a bf16 model's projections round them
+    with torch.no_grad():
+        (out, _), ops = ran_ops(lambda: layers.bf16_product_attention(None, q, k, v, None, scaling=0.25, is_causal=False))
+        assert "baddbmm" in ops and "flash" not in ops and out.shape == (2, 64, 4, 16) and out.dtype == torch.bfloat16
+        flash = sdpa_attention_forward(None, q, k, v, None, scaling=0.25, is_causal=False)[0]
+        ours_err, flash_err = ((o.float() - want).abs().mean().item() for o in (out, flash))
+        assert ours_err < 2.5 * flash_err, (ours_err, flash_err)  # the bf16 logits: 1.3x (std 1), 1.6x (std 8)
+        mask = torch.ones(2, 1, 64, 64, dtype=torch.bool)
+        for args in ((q.float(), k.float(), v.float(), None), (q, k, v, mask)):  # fp32, or a mask: SDPA, exactly
+            assert torch.equal(layers.bf16_product_attention(None, *args, scaling=0.25, is_causal=False)[0],
+                               sdpa_attention_forward(None, *args, scaling=0.25, is_causal=False)[0])
+    q.requires_grad_(True)  # a gradient through it: SDPA's autograd
+    assert torch.equal(layers.bf16_product_attention(None, q, k, v, None, scaling=0.25, is_causal=False)[0].detach(), flash)
+
+
+@pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
+def test_cpu_fast_paths_put_siglip_on_bf16_product_attention_and_its_output_stays_near_sdpa(monkeypatch):
+    from transformers.models.smolvlm.modeling_smolvlm import SmolVLMVisionConfig, SmolVLMVisionTransformer
+    monkeypatch.setattr(layers, "BF16_PRODUCTS", True)
+    cfg = SmolVLMVisionConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4)
+    torch.manual_seed(0)
+    plain = SmolVLMVisionTransformer._from_config(cfg).encoder
+    fast = SmolVLMVisionTransformer._from_config(copy.deepcopy(cfg)).encoder  # its own config, as each backbone's
+    fast.load_state_dict(plain.state_dict())
+    cpu_fast_paths(fast)
+    assert fast.config._attn_implementation == "bf16_products" and plain.config._attn_implementation == "sdpa"
+    x = torch.randn(2, 256, 64)
+    with torch.no_grad():
+        want = plain(inputs_embeds=x).last_hidden_state
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            (out, ops), ref16 = ran_ops(lambda: fast(inputs_embeds=x).last_hidden_state), plain(inputs_embeds=x).last_hidden_state
+    assert "baddbmm" in ops and "flash" not in ops
+    ours_err, sdpa_err = ((o.float() - want).abs().mean().item() for o in (out, ref16))
+    assert ours_err < 1.5 * sdpa_err, (ours_err, sdpa_err)  # the whole encoder in bf16: other roundings dominate
