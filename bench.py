@@ -74,7 +74,9 @@ class BenchConfig:
     pairs: int = 8  # real size: extra (dense, MoE[, lerobot] fp32[, MoE bf16]) chunk and step sets; ratios near 1 need more
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
     lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
-    eval_workers: str = "1,2"  # LIBERO eval throughput per worker count ("" = skip; needs the libero extra)
+    # LIBERO eval throughput per worker count ("" = skip; needs the libero extra); 1 and 2 in adjacent pairs, each
+    # side first in turn: the ratio is the median over the pairs (one pair of ~6 s episodes: 1.69-2.07 in runs Q-T)
+    eval_workers: str = "1,2,2,1,1,2,2,1"
     eval_steps: int = 60  # policy steps per timed episode in the eval benchmark
     out: str = "outputs/bench"  # bench.json and bench.md go here
     part: str = ""  # internal: "real" runs the real-size timings in this process and prints JSON
@@ -447,6 +449,9 @@ def main(argv):
     r["tiny"] = run_tiny(cfg)
     if cfg.eval_workers:
         r["eval"] = run_eval(cfg)
+        pairs = [sorted(r["eval"][i:i + 2], key=lambda row: row["workers"]) for i in range(0, len(r["eval"]) - 1, 2)]
+        if len(pairs) > 1:  # each adjacent pair's most workers / fewest, in env steps per second
+            paired(r, "eval_pairs_ratio", [b["env_steps_per_s"] / a["env_steps_per_s"] for a, b in pairs])
     r["load_end"] = [round(x, 1) for x in os.getloadavg()]
     os.makedirs(cfg.out, exist_ok=True)
     table = markdown(r)

@@ -60,7 +60,10 @@ def ratios(r: dict) -> list:
                  ("MoE / dense, the same step's FLOPs", tiny["tiny_recipe_step_flop_ratio"], None, ""),
                  ("MoE / dense, smolvla-tiny chunk at batch 1 (the recipe's E=4, as the offline evaluation samples)",
                   val(tiny, "tiny_chunk_ratio"), None, "")]
-    if ev and len(ev) > 1:
+    if "eval_pairs_ratio" in r:
+        rows.append((f"eval env steps/s, {max(e['workers'] for e in ev)} workers / {min(e['workers'] for e in ev)} "
+                     f"(median of {len(ev) // 2} adjacent pairs)", val(r, "eval_pairs_ratio"), 1.8, ">="))
+    elif ev and len(ev) > 1:  # runs before T's: one pair
         rows.append((f"eval env steps/s, {ev[-1]['workers']} workers / {ev[0]['workers']}", ev[-1]["speedup"], 1.8, ">="))
     return rows
 
