@@ -2,6 +2,7 @@
 attention, bf16 autocast on the CPU, the frozen VLM's linears and SigLIP's fused GELU on oneDNN."""
 
 import copy
+import types
 
 import pytest
 import torch
@@ -228,9 +229,11 @@ def test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays
         ours_err, flash_err = ((o.float() - want).abs().mean().item() for o in (out, flash))
         assert ours_err < 2.5 * flash_err, (ours_err, flash_err)  # the bf16 logits: 1.3x (std 1), 1.6x (std 8)
         mask = torch.ones(2, 1, 64, 64, dtype=torch.bool)
-        for args in ((q.float(), k.float(), v.float(), None), (q, k, v, mask)):  # fp32, or a mask: SDPA, exactly
-            assert torch.equal(layers.bf16_product_attention(None, *args, scaling=0.25, is_causal=False)[0],
-                               sdpa_attention_forward(None, *args, scaling=0.25, is_causal=False)[0])
+        gqa = types.SimpleNamespace(num_key_value_groups=2)  # 2 K/V heads for 4 query heads, as transformers' modules
+        for module, args in ((None, (q.float(), k.float(), v.float(), None)), (None, (q, k, v, mask)),
+                             (gqa, (q, k[:, :2], v[:, :2], None))):  # fp32, a mask, GQA: SDPA, exactly
+            assert torch.equal(layers.bf16_product_attention(module, *args, scaling=0.25, is_causal=False)[0],
+                               sdpa_attention_forward(module, *args, scaling=0.25, is_causal=False)[0])
     q.requires_grad_(True)  # a gradient through it: SDPA's autograd
     assert torch.equal(layers.bf16_product_attention(None, q, k, v, None, scaling=0.25, is_causal=False)[0].detach(), flash)
 
