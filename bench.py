@@ -13,14 +13,15 @@
    With LEROBOT_PYTHON, lerobot's SmolVLA is a server in its own process (tests/lerobot_ref/), timed in
    the same rounds; the ratios (MoE / dense, ours / lerobot in fp32, our bf16 MoE / lerobot's fp32) are
    medians over sets timed back to back, the rounds plus --pairs extra sets in rotating order, each with a
-   bootstrap interval; MoE / dense per chunk also by its parts (euler_steps). SigLIP with the VLM's
-   linears on oneDNN and its GELU fused, against torch's default, in pairs per dtype (vision_pairs). The
+   bootstrap interval; MoE / dense per chunk also by its parts (euler_steps). SigLIP on layers.py's CPU
+   paths against torch's default, in pairs per dtype (vision_pairs). The
    prefix cache: a chunk against num_steps x (prefix pass + one suffix pass), what a cache-less sampler
    pays. Peak memory: the process's peak RSS after the dense chunk + step (one policy, its AdamW state),
    as lerobot's own.
 2. smolvla-tiny (the offline preset): the FFN alone and the training step, MoE vs dense; the step as
    bench has always timed it (VLM frozen, E=16, batch 8) and as the offline recipe trains (all, E=4, batch 16).
-3. LIBERO evaluation, env steps/s with 1 and 2 workers (eval_libero.py --bench-workers, a subprocess).
+3. LIBERO evaluation, env steps/s with 1 and 2 workers in adjacent pairs (eval_libero.py --bench-workers, a
+   subprocess): the median of the pairs' ratios, with its interval.
 """
 
 import contextlib
