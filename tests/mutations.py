@@ -9,7 +9,8 @@ once in `file`: after a refactor moves the code, the runner says "pattern not fo
 never a false "survived". The real code must pass every entry's tests first (the baseline), else the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
 Last full run (2026-12-20, second session, quiet, ~6 min): caught 44/44, with bf16_attention_* (layers.
-bf16_product_attention); bf16_attention_gqa_unchecked, added after it, caught on its own. Before it (2026-12-20):
+bf16_product_attention); bf16_attention_gqa_unchecked and bf16_products_unchecked, added after it, caught
+on their own. Before it (2026-12-20):
 39/39, with onednn_gelu_dropped (layers.OneDNNGeluMLP) and the guards' entries re-targeted at layers.onednn_dtype;
 then onednn_bf16_unchecked, run alone: caught. Before it (2026-12-19, second session): 38/38, with
 onednn_under_autograd, onednn_under_autocast and onednn_drops_bias (layers.OneDNNLinear). Before it (2026-12-19): 35/35, with
@@ -105,12 +106,13 @@ MUTATIONS = [
       "tests/test_parity_lerobot.py::test_matches_stored_lerobot_reference_with_every_vlm_linear_on_onednn"]),
     ("onednn_bf16_unchecked", "layers.py", "bf16 = autocast_bf16 and ONEDNN_BF16 and", "bf16 = autocast_bf16 and",
      ["tests/test_speed_paths.py::test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_transformers"]),
-    ("bf16_attention_unscaled", "layers.py", "beta=0, alpha=scaling)", "beta=0, alpha=1.0)", ["tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_within_twice_flash_error"]),
+    ("bf16_attention_unscaled", "layers.py", "beta=0, alpha=scaling)", "beta=0, alpha=1.0)", ["tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"]),
     ("bf16_attention_last_block_dropped", "layers.py", "range(0, batch * heads, step)", "range(0, batch * heads - step, step)",
-     ["tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_within_twice_flash_error"]),
-    ("bf16_attention_under_autograd", "layers.py", "or query.dtype != torch.bfloat16 or graph", "or query.dtype != torch.bfloat16", ["tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_within_twice_flash_error"]),
-    ("bf16_attention_gqa_unchecked", "layers.py", "or key.shape != query.shape or", "or", ["tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_within_twice_flash_error"]),
-    ("bf16_attention_ignores_mask", "layers.py", "or attention_mask is not None or dropout", "or dropout", ["tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_within_twice_flash_error"]),
+     ["tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"]),
+    ("bf16_attention_under_autograd", "layers.py", "or query.dtype != torch.bfloat16 or graph", "or query.dtype != torch.bfloat16", ["tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"]),
+    ("bf16_attention_gqa_unchecked", "layers.py", "or key.shape != query.shape or", "or", ["tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"]),
+    ("bf16_products_unchecked", "layers.py", "if (not (ONEDNN and BF16_PRODUCTS) or", "if (not ONEDNN or", ["tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"]),
+    ("bf16_attention_ignores_mask", "layers.py", "or attention_mask is not None or dropout", "or dropout", ["tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"]),
     ("router_sees_action_ignored_at_sampling", "policy.py", "if not decisions or cfg.router_sees_action:",
      "if not decisions:", [f"{MODEL}::test_router_can_see_the_noised_chunk"]),
     ("chunk_expert_first_step", "router.py", "    if routing.steps is None:\n        return routing.indices[:, 0]",

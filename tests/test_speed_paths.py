@@ -1,5 +1,6 @@
 """The fast paths compute what the reference paths compute: the frozen prefix without a graph, SDPA
-attention, bf16 autocast on the CPU, the frozen VLM's linears and SigLIP's fused GELU on oneDNN."""
+attention, bf16 autocast on the CPU, the frozen VLM's linears and SigLIP's fused GELU on oneDNN, SigLIP's
+bf16 attention as oneDNN bf16 products."""
 
 import copy
 import types
@@ -134,10 +135,16 @@ class OpNames(torch.utils._python_dispatch.TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def ran_onednn(fn):
+def ran_ops(fn):
+    """fn's result and the names of every op it dispatched, joined."""
     with OpNames() as ops:
         out = fn()
-    return out, any("_linear_pointwise" in name for name in ops.names)
+    return out, " ".join(ops.names)
+
+
+def ran_onednn(fn):
+    out, ops = ran_ops(fn)
+    return out, "_linear_pointwise" in ops
 
 
 @pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
@@ -204,15 +211,9 @@ def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_
         torch.testing.assert_close(p.grad, q.grad, msg=name)
 
 
-def ran_ops(fn):
-    with OpNames() as ops:
-        out = fn()
-    return out, " ".join(ops.names)
-
-
 @pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
 @pytest.mark.parametrize("logit_std", [1.0, 8.0])  # diffuse and sharp attention
-def test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_within_twice_flash_error(
+def test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error(
         monkeypatch, logit_std):
     from transformers.integrations.sdpa_attention import sdpa_attention_forward
     monkeypatch.setattr(layers, "BF16_PRODUCTS", True)  # the path runs on any CPU (slowly without AVX512-BF16)
@@ -222,20 +223,24 @@ def test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays
     q32, k32, v32 = (torch.randn(2, 64, 4, 16).mul(s).transpose(1, 2) for s in (logit_std**0.5, logit_std**0.5, 1))
     want = torch.nn.functional.scaled_dot_product_attention(q32, k32, v32, scale=0.25).transpose(1, 2)
     q, k, v = (t.bfloat16() for t in (q32, k32, v32))  # as a bf16 model's projections round them
+    attention = lambda module, *args: layers.bf16_product_attention(module, *args, scaling=0.25, is_causal=False)[0]
     with torch.no_grad():
-        (out, _), ops = ran_ops(lambda: layers.bf16_product_attention(None, q, k, v, None, scaling=0.25, is_causal=False))
+        out, ops = ran_ops(lambda: attention(None, q, k, v, None))
         assert "baddbmm" in ops and "flash" not in ops and out.shape == (2, 64, 4, 16) and out.dtype == torch.bfloat16
-        flash = sdpa_attention_forward(None, q, k, v, None, scaling=0.25, is_causal=False)[0]
+        sdpa = lambda module, *args: sdpa_attention_forward(module, *args, scaling=0.25, is_causal=False)[0]
+        flash = sdpa(None, q, k, v, None)
         ours_err, flash_err = ((o.float() - want).abs().mean().item() for o in (out, flash))
         assert ours_err < 2.5 * flash_err, (ours_err, flash_err)  # the bf16 logits: 1.3x (std 1), 1.6x (std 8)
         mask = torch.ones(2, 1, 64, 64, dtype=torch.bool)
         gqa = types.SimpleNamespace(num_key_value_groups=2)  # 2 K/V heads for 4 query heads, as transformers' modules
         for module, args in ((None, (q.float(), k.float(), v.float(), None)), (None, (q, k, v, mask)),
                              (gqa, (q, k[:, :2], v[:, :2], None))):  # fp32, a mask, GQA: SDPA, exactly
-            assert torch.equal(layers.bf16_product_attention(module, *args, scaling=0.25, is_causal=False)[0],
-                               sdpa_attention_forward(module, *args, scaling=0.25, is_causal=False)[0])
+            assert torch.equal(attention(module, *args), sdpa(module, *args))
+        monkeypatch.setattr(layers, "BF16_PRODUCTS", False)  # a CPU without native bf16, or with AMX
+        assert torch.equal(attention(None, q, k, v, None), flash)
+    monkeypatch.setattr(layers, "BF16_PRODUCTS", True)
     q.requires_grad_(True)  # a gradient through it: SDPA's autograd
-    assert torch.equal(layers.bf16_product_attention(None, q, k, v, None, scaling=0.25, is_causal=False)[0].detach(), flash)
+    assert torch.equal(attention(None, q, k, v, None).detach(), flash)
 
 
 @pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
@@ -253,7 +258,8 @@ def test_cpu_fast_paths_put_siglip_on_bf16_product_attention_and_its_output_stay
     with torch.no_grad():
         want = plain(inputs_embeds=x).last_hidden_state
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            (out, ops), ref16 = ran_ops(lambda: fast(inputs_embeds=x).last_hidden_state), plain(inputs_embeds=x).last_hidden_state
+            out, ops = ran_ops(lambda: fast(inputs_embeds=x).last_hidden_state)
+            ref16 = plain(inputs_embeds=x).last_hidden_state
     assert "baddbmm" in ops and "flash" not in ops
     ours_err, sdpa_err = ((o.float() - want).abs().mean().item() for o in (out, ref16))
     assert ours_err < 1.5 * sdpa_err, (ours_err, sdpa_err)  # the whole encoder in bf16: other roundings dominate
