@@ -2,7 +2,7 @@
 
     python bench_report.py docs/bench.json      # the markdown table of a saved run
 
-A target is judged on the median; a paired ratio prints its 95% bootstrap interval (bench.paired) beside it.
+A target is judged on the median; a paired ratio prints its 95% bootstrap interval (measure.paired) beside it.
 """
 
 import json

@@ -110,7 +110,7 @@ def test_bf16_autocast_on_the_cpu_samples_and_trains_close_to_fp32(top_k):
 def test_bench_flop_count_is_the_matmul_arithmetic_of_the_lora_moe_ffn():
     """bench.py's FLOP count: the MoE FFN's forward costs 2 (3 d F + 3 r (d + F)) per token at k = 1
     (base gate, up, down + one rank-r delta on each), the dense one 2 (3 d F); with the backward, 3x that."""
-    from bench import flops
+    from measure import flops
     from lora_moe import LoRAMoEFFN
     from router import Routing
 
