@@ -69,7 +69,7 @@ class BenchConfig:
     real_repeats: int = 2  # real size: timed rounds after one warm-up round
     real_dtypes: str = "fp32,bf16"  # real size: fp32 alone skips bf16 (~6x slower than fp32 on a CPU without native bf16)
     euler_pairs: int = 60  # real size: (dense, MoE) pairs of one Euler step, for MoE / dense per chunk by its parts
-    vision_pairs: int = 8  # real size, CPU: (oneDNN, torch's default) pairs of SigLIP per dtype
+    vision_pairs: int = 8  # real size, CPU: (layers.py's CPU paths, torch's default) pairs of SigLIP per dtype
     pairs: int = 8  # real size: extra (dense, MoE[, lerobot] fp32[, MoE bf16]) chunk and step sets; ratios near 1 need more
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
     lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too

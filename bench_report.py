@@ -21,6 +21,8 @@ def ratios(r: dict) -> list:
     real, lr, tiny, ev = r.get("real"), r.get("lerobot"), r.get("tiny"), r.get("eval")
     bf16 = bool(real and "moe_bf16_step_s" in real)  # --real-dtypes=fp32 skips bf16
     attention = lambda d: ", bf16-product attention" if d == "bf16" and real.get("bf16_products") else ""
+    siglip = (("onednn", lambda d: "the VLM's linears on oneDNN, GELU fused / torch's default (MKL), GELU apart ("),  # R, S
+              ("fast", lambda d: f"oneDNN linears, GELU fused{attention(d)} / torch's default (MKL, GELU apart, SDPA; "))
     n = r["config"]["real_repeats"] + r["config"]["pairs"]  # paired sets behind each set-based ratio
     if real and lr:
         rows += [(f"fp32 step, ours dense / lerobot (median of {n} sets)", val(real, "dense_lerobot_fp32_step_ratio"), 0.85, "<="),
@@ -44,12 +46,9 @@ def ratios(r: dict) -> list:
                  ("SigLIP (vision, no grad) / dense fp32 step: code lerobot shares", real["vision_s"] / real["dense_fp32_step_s"], None, ""),
                  *([("SigLIP, the VLM's linears on oneDNN / on torch's default (MKL)", real["vision_s"] / real["vision_mkl_s"],
                      None, "")] if "vision_mkl_s" in real else []),  # runs O to Q: median of 2 rounds each
-                 *[(f"SigLIP {d}, the VLM's linears on oneDNN, GELU fused / torch's default (MKL), GELU apart (median of "
-                    f"{r['config']['vision_pairs']} pairs)", val(real, f"vision_onednn_default_{d}_ratio"), None, "")
-                   for d in ("fp32", "bf16") if f"vision_onednn_default_{d}_ratio" in real],  # runs R, S
-                 *[(f"SigLIP {d}, oneDNN linears, GELU fused{attention(d)} / torch's default (MKL, GELU apart, SDPA; "
-                    f"median of {r['config']['vision_pairs']} pairs)", val(real, f"vision_fast_default_{d}_ratio"), None, "")
-                   for d in ("fp32", "bf16") if f"vision_fast_default_{d}_ratio" in real],
+                 *[(f"SigLIP {d}, {what(d)}median of {r['config']['vision_pairs']} pairs)",
+                    val(real, f"vision_{key}_default_{d}_ratio"), None, "")
+                   for key, what in siglip for d in ("fp32", "bf16") if f"vision_{key}_default_{d}_ratio" in real],
                  ("prefix recomputed / cached, MoE fp32 chunk", real["uncached_chunk_s"] / real["moe_fp32_chunk_s"], 3.0, ">=")]
     if tiny:
         rows += [("MoE / dense FFN fwd+bwd, 720 -> 2048, E=16 r=16 k=1", tiny["ffn_moe_s"] / tiny["ffn_dense_s"], None, ""),
