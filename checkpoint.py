@@ -15,10 +15,13 @@ Every load asserts that each tensor maps, fits its shape and is finite, and that
 uninitialised are new LoRA/router ones, which only a dense or lerobot start may lack (a MoE checkpoint of
 ours must hold them all); it prints `loaded N/N tensors`. It never falls back to random weights: an
 absent folder, an unreachable hub, a corrupt file or a wrong key is an error naming the file.
-Saving is one atomic swap with a completeness marker written last (atomic_folder.swap_in).
+Saving is one atomic swap with a completeness marker written last (atomic_folder.swap_in). A training run's
+checkpoint (train.py's `run/ckpt`) is a policy of ours plus `train_state.pt` (step, optimiser, config, noise
+and torch RNG states), swapped in together.
 """
 
 import json
+import os
 from dataclasses import asdict
 from pathlib import Path
 
@@ -26,7 +29,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from atomic_folder import marker, swap_in
+from atomic_folder import marker, newest_complete, remove_stale, swap_in
 from backbone import MOE_OPTIONS, VLAConfig, config_from_dict
 from smolvla import map_lerobot_key
 
@@ -312,3 +315,38 @@ def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = N
             extra(tmp)
 
     swap_in(Path(out_dir), write, step)
+
+
+# ------------------------------------------------------------------ a training run's checkpoint (train.py)
+def save_checkpoint(run: Path, policy, opt, step: int, cfg, gen: torch.Generator):
+    """run/ckpt: the policy (trainable weights + init_from, or all when random-init) and train_state.pt,
+    swapped in together as one complete checkpoint (atomic_folder.swap_in): a kill at any moment leaves
+    the previous or the new one complete, and --resume finds it."""
+    def train_state(folder):
+        torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(cfg), "noise_rng": gen.get_state(),
+                    "torch_rng": torch.get_rng_state()}, folder / "train_state.pt")
+    kind = dict(weights="trainable" if cfg.init_from else "all", init_from=cfg.init_from or None, step=step)
+    try:
+        if cfg.keep_every and step % cfg.keep_every == 0:  # a policy only, for eval_libero.py --policy; before
+            save_policy(policy, run / "snapshots" / f"step_{step:06d}", **kind)  # ckpt: a resume redoes it
+        save_policy(policy, run / "ckpt", extra=train_state, **kind)
+    except OSError as e:  # full disk, read-only, ...: the temp folder is gone, the previous checkpoint kept
+        raise SystemExit(f"could not save the step-{step} checkpoint in {run} ({e}); the previous checkpoint is "
+                         f"kept: free space or fix the folder, then: python train.py --resume {run}")
+
+
+def find_checkpoint(run: Path) -> tuple[Path, dict]:
+    """The run's newest complete checkpoint (ckpt, or ckpt.incoming / ckpt.old after a kill mid-save) and
+    its train_state. Read-only, so every DDP rank may call it; rank 0 deletes stale temp folders, and
+    the next save leaves only ckpt."""
+    ckpt = newest_complete(run / "ckpt")
+    if ckpt is None or not (ckpt / "train_state.pt").is_file():
+        raise SystemExit(f"--resume {run}: no complete checkpoint there (ckpt, ckpt.incoming, ckpt.old); the run "
+                         f"stopped before its first save: start it again without --resume")
+    if int(os.environ.get("RANK", 0)) == 0:
+        remove_stale(run / "ckpt")
+    try:
+        return ckpt, torch.load(ckpt / "train_state.pt", weights_only=False)
+    except Exception as e:
+        raise SystemExit(f"--resume {run}: cannot read {ckpt / 'train_state.pt'} ({e}); start a new run "
+                         f"from its weights instead: --init-from={ckpt}")

@@ -35,8 +35,9 @@ import atomic_folder
 import cli
 import flow_matching as fm
 from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny
-from checkpoint import load_weights, save_policy
-from data import BatchStream, DatasetError, LeRobotDataset, ResizedFrames, read_json, resolve_dataset, suite_balanced_pool
+from checkpoint import find_checkpoint, load_weights, save_checkpoint
+from batches import BatchStream, ResizedFrames, suite_balanced_pool
+from data import DatasetError, LeRobotDataset, read_json, resolve_dataset
 from policy import VLAPolicy, random_shift, resize_with_pad
 from router import routing_stats
 
@@ -74,9 +75,9 @@ class TrainConfig(ModelOptions):
     save_every: int = 1000  # checkpoint every N steps (and at the end)
     keep_every: int = 0  # also keep the policy of every N-th step in run/snapshots/step_N (learning curves); 0 = no
     num_workers: int = 4  # DataLoader worker processes
-    cache_frames: bool = False  # decode each frame once, kept at the policy's input size (data.ResizedFrames)
+    cache_frames: bool = False  # decode each frame once, kept at the policy's input size (batches.ResizedFrames)
     random_shift: float = 0.0  # augmentation: translate each training image by up to this fraction of its width (DrQ)
-    balance_suites: bool = False  # oversample: each suite of a demos.py mix about equally often (data.suite_balanced_pool)
+    balance_suites: bool = False  # oversample: each suite of a demos.py mix about equally often (batches.suite_balanced_pool)
     fixed_batch: bool = False  # overfit one batch with fixed noise and time: a learning check, not training
     seed: int = 0  # one seed for init, data order, noise and time
     device: str = "auto"  # auto = cuda > mps > cpu
@@ -116,23 +117,6 @@ def build(cfg: TrainConfig, feats: dict) -> VLAPolicy:
     return policy
 
 
-def save_checkpoint(run: Path, policy, opt, step: int, cfg: TrainConfig, gen: torch.Generator):
-    """run/ckpt: the policy (trainable weights + init_from, or all when random-init) and train_state.pt,
-    swapped in together as one complete checkpoint (atomic_folder.swap_in): a kill at any moment leaves
-    the previous or the new one complete, and --resume finds it."""
-    def train_state(folder):
-        torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(cfg), "noise_rng": gen.get_state(),
-                    "torch_rng": torch.get_rng_state()}, folder / "train_state.pt")
-    kind = dict(weights="trainable" if cfg.init_from else "all", init_from=cfg.init_from or None, step=step)
-    try:
-        if cfg.keep_every and step % cfg.keep_every == 0:  # a policy only, for eval_libero.py --policy; before
-            save_policy(policy, run / "snapshots" / f"step_{step:06d}", **kind)  # ckpt: a resume redoes it
-        save_policy(policy, run / "ckpt", extra=train_state, **kind)
-    except OSError as e:  # full disk, read-only, ...: the temp folder is gone, the previous checkpoint kept
-        raise SystemExit(f"could not save the step-{step} checkpoint in {run} ({e}); the previous checkpoint is "
-                         f"kept: free space or fix the folder, then: python train.py --resume {run}")
-
-
 def check_config(cfg: TrainConfig):
     """Refuse impossible values before any work starts; each message names the flag and the valid range."""
     rules = [("num_experts", cfg.num_experts >= 0, ">= 0 (0 = dense)"), ("steps", cfg.steps >= 0, ">= 0"),
@@ -156,23 +140,6 @@ def check_config(cfg: TrainConfig):
         raise SystemExit("; ".join(bad))
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit(f"--device={cfg.device}, but torch sees no CUDA GPU here; use --device=auto or cpu")
-
-
-def find_checkpoint(run: Path) -> tuple[Path, dict]:
-    """The run's newest complete checkpoint (ckpt, or ckpt.incoming / ckpt.old after a kill mid-save) and
-    its train_state. Read-only, so every DDP rank may call it; rank 0 deletes stale temp folders, and
-    the next save leaves only ckpt."""
-    ckpt = atomic_folder.newest_complete(run / "ckpt")
-    if ckpt is None or not (ckpt / "train_state.pt").is_file():
-        raise SystemExit(f"--resume {run}: no complete checkpoint there (ckpt, ckpt.incoming, ckpt.old); the run "
-                         f"stopped before its first save: start it again without --resume")
-    if int(os.environ.get("RANK", 0)) == 0:
-        atomic_folder.remove_stale(run / "ckpt")
-    try:
-        return ckpt, torch.load(ckpt / "train_state.pt", weights_only=False)
-    except Exception as e:
-        raise SystemExit(f"--resume {run}: cannot read {ckpt / 'train_state.pt'} ({e}); start a new run "
-                         f"from its weights instead: --init-from={ckpt}")
 
 
 @torch.no_grad()

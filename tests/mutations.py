@@ -125,7 +125,7 @@ MUTATIONS = [
      ["tests/test_alignment.py::test_forced_losses_are_each_forced_experts_flow_matching_loss"]),
     ("forced_loss_not_forced", "alignment.py", "policy.route(context, suffix, e)", "policy.route(context, suffix)",
      ["tests/test_alignment.py::test_forced_losses_are_each_forced_experts_flow_matching_loss"]),
-    ("suite_pool_unbalanced", "data.py", "np.rint(counts.max() / counts)", "np.rint(counts / counts)",
+    ("suite_pool_unbalanced", "batches.py", "np.rint(counts.max() / counts)", "np.rint(counts / counts)",
      ["tests/test_data.py::test_suite_balanced_stream_draws_each_suite_about_equally"]),
 ]
 

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import batches  # noqa: E402
 import data  # noqa: E402
 import dataset_writer  # noqa: E402
 from data import DatasetError, LeRobotDataset, split_episodes  # noqa: E402
@@ -120,7 +121,7 @@ def test_sample_shapes_and_values(v30, episodes):
 
 
 def test_resized_frames_give_the_policy_exactly_the_same_images(v30, monkeypatch):
-    from data import ResizedFrames
+    from batches import ResizedFrames
     from policy import resize_with_pad
 
     ds = LeRobotDataset(v30, state_dim=8, action_dim=7)
@@ -316,12 +317,12 @@ def test_suite_balanced_stream_draws_each_suite_about_equally(tmp_path):
 
     sources = [f"libero_object_task0{i}_seed0" for i in range(3)] + ["libero_10_task00_seed0"]
     ds = data.LeRobotDataset(write_tiny_demos(tmp_path / "ds", episodes=4, sources=sources))
-    pool = data.suite_balanced_pool(ds)
+    pool = batches.suite_balanced_pool(ds)
     assert sorted(np.bincount(pool).tolist()) == [1] * 36 + [3] * 12  # 12 frames per episode
-    stream = data.BatchStream(len(ds), 8, seed=0, pool=pool)
+    stream = batches.BatchStream(len(ds), 8, seed=0, pool=pool)
     drawn = np.concatenate([stream.indices(b) for b in range(90)])  # 10 epochs of 72
     small = ds.column("episode_index")[drawn] == 3
     assert abs(small.mean() - 0.5) < 0.01
-    assert data.BatchStream(len(ds), 8, seed=0).indices(4) == data.BatchStream(len(ds), 8, 0, pool=np.arange(48)).indices(4)
+    assert batches.BatchStream(len(ds), 8, seed=0).indices(4) == batches.BatchStream(len(ds), 8, 0, pool=np.arange(48)).indices(4)
     with pytest.raises(SystemExit, match="episode_sources"):
-        data.suite_balanced_pool(data.LeRobotDataset(write_tiny_demos(tmp_path / "bare")))
+        batches.suite_balanced_pool(data.LeRobotDataset(write_tiny_demos(tmp_path / "bare")))
