@@ -25,9 +25,9 @@
 """
 
 import contextlib
+import importlib.util
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -43,7 +43,7 @@ import layers
 from backbone import VLAConfig
 from bench_report import markdown
 from lora_moe import LoRAMoEFFN
-from measure import alternating, flops, median, once, paired, peak_rss_mb, timed
+from measure import alternating, flops, machine, median, once, paired, peak_gpu_mb, peak_rss_mb, timed
 from policy import VLAPolicy, byte_tokenizer
 from router import Routing
 
@@ -145,7 +145,7 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     dense = real_policy(0, dev)
     runs = {f"dense_{d}": f for d, f in fns(dense).items()}
     runs["dense_fp32"][0](), runs["dense_fp32"][1]()  # dense alone: this peak compares with lerobot's process
-    out = {"peak_rss_mb_dense_fp32": peak_rss_mb()}
+    out = {"peak_rss_mb_dense_fp32": peak_rss_mb()} | ({"peak_gpu_mb_dense_fp32": peak_gpu_mb()} if dev == "cuda" else {})
     moe = real_policy(16, dev)
     moe.backbone.vlm = dense.backbone.vlm  # one frozen VLM for both (as the paper's same start)
     moe.load_state_dict(dense.state_dict(), strict=False)
@@ -212,6 +212,8 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
         out["lerobot"] = lerobot.info | {f"{w}_s": out.pop(f"lerobot_fp32_{w}_s") for w in ("chunk", "step")}
     out["uncached_chunk_s"] = dense.config.num_steps * out.pop("uncached_step_s")
     out["peak_rss_mb_all"] = peak_rss_mb()
+    if dev == "cuda":
+        out["peak_gpu_mb_all"] = peak_gpu_mb()
     out["trainable_dense"] = sum(q.numel() for q in dense.parameters() if q.requires_grad)
     return out
 
@@ -341,23 +343,17 @@ def run_eval(cfg: BenchConfig) -> list:
     return json.loads(p.stdout.strip().splitlines()[-1])["bench"]
 
 
-def machine(device: str) -> str:
-    """The CPU (model, cores, the ISA torch's kernels use, native bf16: it decides every bf16 ratio) or the card."""
-    if device == "cuda":
-        return f"{torch.cuda.get_device_name()}, {torch.cuda.get_device_properties(0).total_memory / 2**30:.0f} GiB"
-    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")),
-                 platform.processor() or platform.machine())
-    bf16 = "+".join(f for f in ("avx512_bf16", "amx_bf16") if f" {f}" in info) or "none"
-    return f"{model}, {os.cpu_count()} cores, torch CPU kernels {torch.backends.cpu.get_cpu_capability()}, native bf16: {bf16}"
-
-
 def main(argv):
     cfg = cli.parse(BenchConfig, argv, doc=__doc__)
     if cfg.real_dtypes not in ("fp32", "fp32,bf16"):
         raise SystemExit(f"--real-dtypes={cfg.real_dtypes}: fp32 or fp32,bf16 (the ratios are against fp32)")
     if cfg.lerobot_python and cfg.device != "cpu":  # its server runs on the CPU: the ratios would mix devices
         raise SystemExit(f"lerobot is timed on the CPU only: unset LEROBOT_PYTHON for --device={cfg.device}")
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device=cuda, but torch sees no CUDA GPU here; leave --device out for the CPU")
+    if cfg.eval_workers and importlib.util.find_spec("libero") is None:  # found out after ~30 min of timing otherwise
+        raise SystemExit("the eval-worker benchmark needs the LIBERO simulator: pip install -e .[libero], or skip it "
+                         "with --eval-workers=")
     torch.set_num_threads(cfg.threads)
     if cfg.part == "real":
         print(json.dumps(run_real(cfg, Path(os.environ["BENCH_BATCH"]))))
@@ -378,20 +374,27 @@ def main(argv):
             if "lerobot" in r["real"]:
                 r["lerobot"] = r["real"].pop("lerobot")
             print("real size:", r["real"], "\nlerobot:", r.get("lerobot"), flush=True)
+            save(r, cfg.out)
     r["tiny"] = run_tiny(cfg)
+    save(r, cfg.out)
     if cfg.eval_workers:
         r["eval"] = run_eval(cfg)
         pairs = [sorted(r["eval"][i:i + 2], key=lambda row: row["workers"]) for i in range(0, len(r["eval"]) - 1, 2)]
         if len(pairs) > 1:  # each adjacent pair's most workers / fewest, in env steps per second
             paired(r, "eval_pairs_ratio", [b["env_steps_per_s"] / a["env_steps_per_s"] for a, b in pairs])
     r["load_end"] = [round(x, 1) for x in os.getloadavg()]
-    os.makedirs(cfg.out, exist_ok=True)
+    print(save(r, cfg.out))
+
+
+def save(r: dict, out: str) -> str:
+    """bench.json and bench.md, after each part: a later part's failure keeps the earlier parts' numbers."""
+    os.makedirs(out, exist_ok=True)
     table = markdown(r)
     for name, text in (("bench.json", json.dumps(r, indent=1)), ("bench.md", table)):
-        tmp_path = Path(cfg.out) / (name + ".tmp")
+        tmp_path = Path(out) / (name + ".tmp")
         tmp_path.write_text(text)
-        os.replace(tmp_path, Path(cfg.out) / name)  # atomic: an interrupted run leaves the last complete file
-    print(table)
+        os.replace(tmp_path, Path(out) / name)  # atomic: an interrupted run leaves the last complete file
+    return table
 
 
 if __name__ == "__main__":

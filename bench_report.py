@@ -80,8 +80,10 @@ def markdown(r: dict) -> str:
             lr_cell = f"{lr[f'{w}_s']:.2f}" if lr else "-"
             lines.append(f"| {w}, batch {b} | {lr_cell} | {cells[0]} | {cells[1]} | {cells[2]} | {cells[3]} |")
         lr_rss = f"{lr['step_peak_rss_mb']:.0f}" if lr else "-"
-        lines += [f"| peak RSS, dense chunk + step (MB) | {lr_rss} | "
-                  f"{real['peak_rss_mb_dense_fp32']:.0f} | | | |", ""]
+        lines += [f"| peak RSS, dense chunk + step (MB) | {lr_rss} | {real['peak_rss_mb_dense_fp32']:.0f} | | | |"]
+        if "peak_gpu_mb_dense_fp32" in real:  # --device=cuda: torch's allocator, fp32 chunk + step at --real-batch
+            lines += [f"| peak GPU memory, dense chunk + step (MB) | - | {real['peak_gpu_mb_dense_fp32']:.0f} | | | |"]
+        lines += [""]
         for key, what in (("bf16", "bf16 vs fp32"), ("onednn", "the VLM's linears on oneDNN (from run R with SigLIP's GELU fused) vs on MKL, fp32,")):
             if f"{key}_action_max_abs_err" in real:
                 lines += [f"{what} actions (dense, same noise): max abs error {real[f'{key}_action_max_abs_err']:.3g} "

@@ -1,8 +1,12 @@
 """How bench.py measures: wall-clock seconds of one call (synchronised on a GPU), interleaved rounds,
-medians of paired ratios with a percentile-bootstrap interval, FLOPs by dispatch, and peak RSS."""
+medians of paired ratios with a percentile-bootstrap interval, FLOPs by dispatch, peak RSS (and GPU
+memory), and the machine it all ran on."""
 
+import os
+import platform
 import resource
 import time
+from pathlib import Path
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -74,3 +78,18 @@ def paired(out: dict, key: str, ratios: list):
 
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
+
+
+def peak_gpu_mb() -> float:
+    return torch.cuda.max_memory_allocated() / 2**20  # the most torch's CUDA allocator had handed out
+
+
+def machine(device: str) -> str:
+    """The CPU (model, cores, the ISA torch's kernels use, native bf16: it decides every bf16 ratio) or the card."""
+    if device == "cuda":
+        return f"{torch.cuda.get_device_name()}, {torch.cuda.get_device_properties(0).total_memory / 2**30:.0f} GiB"
+    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")),
+                 platform.processor() or platform.machine())
+    bf16 = "+".join(f for f in ("avx512_bf16", "amx_bf16") if f" {f}" in info) or "none"
+    return f"{model}, {os.cpu_count()} cores, torch CPU kernels {torch.backends.cpu.get_cpu_capability()}, native bf16: {bf16}"

@@ -127,6 +127,12 @@ MUTATIONS = [
      ["tests/test_alignment.py::test_forced_losses_are_each_forced_experts_flow_matching_loss"]),
     ("suite_pool_unbalanced", "batches.py", "np.rint(counts.max() / counts)", "np.rint(counts / counts)",
      ["tests/test_data.py::test_suite_balanced_stream_draws_each_suite_about_equally"]),
+    ("bench_cuda_unchecked", "bench.py", 'if cfg.device == "cuda" and not torch.cuda.is_available():', "if False:",
+     ["tests/test_bad_inputs.py::test_bad_bench_flags_are_refused"]),
+    ("bench_libero_unchecked", "bench.py", 'if cfg.eval_workers and importlib.util.find_spec("libero") is None:',
+     "if False:", ["tests/test_bad_inputs.py::test_bad_bench_flags_are_refused"]),
+    ("bench_saved_only_at_the_end", "bench.py", "    save(r, cfg.out)\n    if cfg.eval_workers:", "    if cfg.eval_workers:",
+     ["tests/test_bad_inputs.py::test_bench_keeps_the_parts_it_finished_when_a_later_part_fails"]),
 ]
 
 IGNORE = shutil.ignore_patterns(".git", ".ci-venv", ".venv", "__pycache__", ".pytest_cache", "runs", "outputs",
