@@ -58,6 +58,7 @@ class RecipeConfig:
     workers: int = 2  # simulator processes for the demos; each of the two side-by-side evaluations gets half
     keep_every: int = 0  # training keeps the policy every N steps; the curve stage evaluates each (learning curve)
     curve_trials: int = 2  # init states 0..curve_trials-1 per task for each kept policy (the final one: `eval_sets`)
+    bf16_trials: int = 0  # init states per task for the final policies in bf16 (paired with fp32); 0 = curve_trials
     curve_runs: str = "moe,dense"  # the runs whose kept policies (and final one in bf16) the curve stage evaluates
     eval_max_steps: int = 0  # policy steps per evaluation episode; 0 = the suite's budget (smoke runs lower it)
     device: str = "auto"
@@ -222,7 +223,8 @@ def eval_jobs(c, out):
 
 def curve_jobs(c, out):
     """The kept policies before the last step, each on the first eval set's tasks, init states 0..curve_trials-1;
-    then the final policies on those episodes in bf16 autocast (paired with their fp32 results: bf16's effect)."""
+    then the final policies in bf16 autocast on init states 0..bf16_trials-1 of those tasks (paired with their fp32
+    results: bf16's effect)."""
     suite, tasks, _ = parse_sets(c.eval_sets)[0]
     runs = c.curve_runs.split(",")
     for name in runs:
@@ -230,7 +232,7 @@ def curve_jobs(c, out):
             if int(snap.name[5:]) < c.steps:
                 yield name, suite, tasks, c.curve_trials, out / "eval" / f"curve_{name}_{snap.name}_{suite}.jsonl", snap, []
     for name in runs:
-        yield name, suite, tasks, c.curve_trials, out / "eval" / f"bf16_{name}_{suite}.jsonl", out / name / "ckpt", ["--dtype=bf16"]
+        yield name, suite, tasks, c.bf16_trials or c.curve_trials, out / "eval" / f"bf16_{name}_{suite}.jsonl", out / name / "ckpt", ["--dtype=bf16"]
 
 
 def stage_eval(c, out, log):

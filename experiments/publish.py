@@ -126,7 +126,7 @@ def moe_vs_dense(c, out):
 
 def bf16_effect(c, out):
     """{run: {fp32, bf16: {k, n, rate, wilson95}, paired_fp32_first}}: the final policy in bf16 autocast against its own
-    fp32 evaluation, on the same episodes (init states 0..curve_trials-1 of the first eval set; same noise seeds)."""
+    fp32 evaluation, on the same episodes (init states 0..bf16_trials-1 of the first eval set; same noise seeds)."""
     import offline
 
     suite, effect = offline.parse_sets(c.eval_sets)[0][0], {}
@@ -134,7 +134,7 @@ def bf16_effect(c, out):
         paths = [out / "eval" / f"{name}_{suite}.jsonl", out / "eval" / f"bf16_{name}_{suite}.jsonl"]
         if not all(p.exists() for p in paths):
             continue
-        fp32, bf16 = (first_trials(p, c.curve_trials) for p in paths)
+        fp32, bf16 = (first_trials(p, c.bf16_trials or c.curve_trials) for p in paths)
         keys = sorted(set(fp32) & set(bf16))
         effect[name] = {"fp32": cell(fp32[x] for x in keys), "bf16": cell(bf16[x] for x in keys),
                         "paired_fp32_first": paired(fp32, bf16)}

@@ -152,3 +152,21 @@ def test_publish_reads_the_held_out_and_the_test_set_alignment(tmp_path):
     assert "Alignment, test set (recorded apart), group `libero_10` (2 episodes, 6 chunks)" in publish.table_md(doc)
     assert "the router picks the oracle's expert for" in publish.table_md(doc)  # alignment's forced-expert losses
     assert "oracle" in doc["alignment"]["summary"]["libero_10"]
+
+
+def test_bf16_trials_widens_the_bf16_evaluation_and_its_pairing_alone(tmp_path):
+    """bf16_trials: the final policy's bf16 episodes (and their pairing) grow; the kept policies' curve does not."""
+    c = offline.RecipeConfig(preset="cpu", eval_sets="libero_object:all:10", steps=300, keep_every=100, curve_trials=2,
+                             bf16_trials=3)
+    (tmp_path / "moe" / "snapshots" / "step_000100").mkdir(parents=True)
+    jobs = list(offline.curve_jobs(c, tmp_path))
+    assert [(j[4].name, j[3]) for j in jobs] == [("curve_moe_step_000100_libero_object.jsonl", 2),
+                                                 ("bf16_moe_libero_object.jsonl", 3), ("bf16_dense_libero_object.jsonl", 3)]
+    for name, rows in (("moe", [[True, False, True, True]]), ("bf16_moe", [[True, False, False]])):
+        lines = [{"type": "header", "protocol": {"suite": "libero_object"}}]
+        lines += [{"type": "episode", "task_id": 0, "trial": i, "variant": "free", "error": None, "success": ok}
+                  for i, ok in enumerate(rows[0])]
+        (tmp_path / "eval").mkdir(exist_ok=True)
+        (tmp_path / "eval" / f"{name}_libero_object.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+    e = publish.bf16_effect(c, tmp_path)["moe"]  # init states 0..2: fp32 2/3, bf16 1/3
+    assert (e["fp32"]["k"], e["fp32"]["n"], e["bf16"]["k"]) == (2, 3, 1) and e["paired_fp32_first"]["first_only"] == 1
