@@ -73,9 +73,8 @@ class BenchConfig:
     pairs: int = 8  # real size: extra (dense, MoE[, lerobot] fp32[, MoE bf16]) chunk and step sets; ratios near 1 need more
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
     lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
-    # LIBERO eval throughput per worker count ("" = skip; needs the libero extra); 1 and 2 in adjacent pairs, each
-    # side first in turn: the ratio is the median over the pairs (one pair of ~6 s episodes: 1.69-2.07 in runs Q-T)
-    eval_workers: str = "1,2,2,1,1,2,2,1"
+    # LIBERO eval throughput per worker count ("" = skip; needs the libero extra): 1 and 2 in adjacent pairs, each side
+    eval_workers: str = "1,2,2,1,1,2,2,1"  # first in turn; the ratio: the pairs' median (one pair: 1.69-2.07 in Q-T)
     eval_steps: int = 60  # policy steps per timed episode in the eval benchmark
     out: str = "outputs/bench"  # bench.json and bench.md go here
     part: str = ""  # internal: "real" runs the real-size timings in this process and prints JSON
@@ -387,13 +386,13 @@ def main(argv):
 
 
 def save(r: dict, out: str) -> str:
-    """bench.json and bench.md, after each part: a later part's failure keeps the earlier parts' numbers."""
+    """bench.json and bench.md after each part (a later part's failure keeps the earlier parts' numbers), each
+    swapped in whole: an interrupted write leaves the last complete file."""
     os.makedirs(out, exist_ok=True)
     table = markdown(r)
     for name, text in (("bench.json", json.dumps(r, indent=1)), ("bench.md", table)):
-        tmp_path = Path(out) / (name + ".tmp")
-        tmp_path.write_text(text)
-        os.replace(tmp_path, Path(out) / name)  # atomic: an interrupted run leaves the last complete file
+        (Path(out) / f"{name}.tmp").write_text(text)
+        os.replace(Path(out) / f"{name}.tmp", Path(out) / name)
     return table
 
 
