@@ -301,17 +301,23 @@ def test_bad_demo_flags_are_refused(tmp_path, argv, message):
 
 
 # ---- 13. bench.py: refused before anything is timed -------------------------------------------------------
+def libero_installed(monkeypatch, installed: bool):
+    """bench.py's check for LIBERO sees it present or absent, whatever this venv holds."""
+    import importlib.util
+
+    find_spec = importlib.util.find_spec
+    spec = object() if installed else None
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: spec if name == "libero" else find_spec(name, *a))
+
+
 @pytest.mark.parametrize("argv,message", [(["--real-dtypes=bf16"], "--real-dtypes=bf16: fp32 or fp32,bf16"),
                                           (["--device=cuda", "--lerobot-python=python"], "lerobot is timed on the CPU only"),
                                           (["--device=cuda"], "torch sees no CUDA GPU here"),
                                           (["--eval-workers=1,2", "--real=false", "--repeats=1"], r"needs the LIBERO simulator: pip install -e \.\[libero\]")])
 def test_bad_bench_flags_are_refused(argv, message, tmp_path, monkeypatch):
-    import importlib.util
-
     import bench
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on the machines CI runs on
-    find_spec = importlib.util.find_spec  # LIBERO absent, whether or not this venv has it
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "libero" else find_spec(name, *a))
+    libero_installed(monkeypatch, False)
     with pytest.raises(SystemExit, match=message):
         bench.main([*argv, f"--out={tmp_path / 'b'}"])
     assert not (tmp_path / "b").exists()  # refused before anything ran or was written
@@ -319,11 +325,8 @@ def test_bad_bench_flags_are_refused(argv, message, tmp_path, monkeypatch):
 
 def test_bench_keeps_the_parts_it_finished_when_a_later_part_fails(tmp_path, monkeypatch):
     """The eval part failing after the others (~30 min at the real size) loses nothing already measured."""
-    import importlib.util
-
     import bench
-    find_spec = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: object() if name == "libero" else find_spec(name, *a))
+    libero_installed(monkeypatch, True)
     monkeypatch.setattr(bench, "run_eval", lambda cfg: (_ for _ in ()).throw(SystemExit("eval benchmark failed")))
     out = tmp_path / "b"
     with pytest.raises(SystemExit, match="eval benchmark failed"):
