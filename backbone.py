@@ -23,7 +23,6 @@ from typing import NamedTuple
 
 import torch
 
-from layers import cpu_fast_paths
 
 
 class Prefix(NamedTuple):
@@ -100,12 +99,6 @@ def backbone_class(preset: str):
                          f"{sorted(BACKBONES)}")
     module, name = BACKBONES[family].rsplit(".", 1)
     return getattr(importlib.import_module(module), name)
-
-
-def build_backbone(cfg: "VLAConfig"):
-    backbone = backbone_class(cfg.backbone)(cfg)
-    cpu_fast_paths(backbone.vlm)  # gradient-free CPU products on oneDNN, SigLIP's GELU fused, its bf16 attention
-    return backbone
 
 
 def config_from_dict(d: dict) -> "VLAConfig":

@@ -103,7 +103,7 @@ def read_tensors(path: Path) -> dict:
     return _read(path, load_file, "a readable safetensors file")
 
 
-def load_policy(cls, id_or_dir: str, **overrides):
+def load_pretrained(cls, id_or_dir: str, **overrides):
     folder = resolve(id_or_dir)
     meta = read_json(folder / "config.json")
     if meta.get("format") == FORMAT:
@@ -263,7 +263,7 @@ def _load_ours(cls, folder: Path, meta: dict, overrides: dict):
     cfg_dict = {**meta["config"], **overrides}
     base = None
     if meta.get("init_from"):  # a trainable-only checkpoint: start from its base, then overwrite
-        base = load_policy(cls, meta["init_from"], **{k: cfg_dict[k] for k in MOE_KEYS if k in cfg_dict})
+        base = load_pretrained(cls, meta["init_from"], **{k: cfg_dict[k] for k in MOE_KEYS if k in cfg_dict})
     cfg = config_from_dict(cfg_dict)
     from transformers import AutoTokenizer
     if not (folder / "tokenizer").is_dir():

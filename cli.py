@@ -1,4 +1,4 @@
-"""`--key=value` overrides for a dataclass config (nanoGPT's configurator, without exec).
+"""Command-line options: `--key=value` overrides for a dataclass config (nanoGPT's configurator, without exec).
 
     cfg = parse(TrainConfig, sys.argv[1:], presets={"smolvla-tiny": {...}}, doc=__doc__)
 
@@ -152,20 +152,3 @@ def autocast(device: str, dtype: str = "auto"):
     if dtype == "bf16" or (dtype == "auto" and device.startswith("cuda")):
         return torch.autocast(device.split(":")[0], dtype=torch.bfloat16)
     return contextlib.nullcontext()
-
-
-def load_policy(spec: str, device: str, num_experts: int = 0, top_k: int = 1, stats: dict | None = None):
-    """--policy: a checkpoint (folder or hub id), or a preset name (RANDOM weights: smoke tests only;
-    normalised with `stats`, or identity when None) -> the policy on `device`, in eval mode."""
-    from backbone import PRESETS
-    from policy import VLAPolicy
-
-    if spec in PRESETS:
-        print(f"--policy={spec} is a preset: RANDOM weights, {'the dataset' if stats else 'identity'} "
-              f"normalisation (smoke test only)")
-        policy = VLAPolicy.from_preset(spec, num_experts=num_experts, top_k=top_k)
-        if stats is not None:
-            policy.set_normalization(stats)
-    else:
-        policy = VLAPolicy.from_pretrained(spec)
-    return policy.to(device).eval()

@@ -14,7 +14,7 @@ same init state and noise, so the two rollouts can be compared side by side (GIF
         --force-expert=3 --force-chunks=4-6 --video=all
 Throughput of the parallel workers (env steps/s, all workers together):
     python eval_libero.py --policy=smolvla-tiny --suite=libero_10 --bench-workers=1,2
-Figures and tables from the results: python analyze.py --results=outputs/eval/<name>.jsonl
+Figures and tables from the results: python -m analysis.analyze --results=outputs/eval/<name>.jsonl
 
 Protocol (upstream LIBERO / openpi): trial i starts from the task's fixed init state i (50 per task),
 10 settle steps, then the policy replans every --n-action-steps actions until success or the suite's
@@ -40,9 +40,11 @@ import torch
 from tqdm import tqdm
 
 import cli
-from analyze import read_results
+import fast
+from analysis.analyze import read_results
 from cli import parse_ids
-import libero_env as le
+from sim import libero_env as le
+from policy import VLAPolicy
 from router import chunk_expert
 
 
@@ -133,7 +135,8 @@ def check_options(cfg: EvalConfig):
 
 
 def load_policy(cfg: EvalConfig, device: str):
-    policy = cli.load_policy(cfg.policy, device, cfg.num_experts, cfg.top_k)
+    """--policy -> the policy with the fast drop-ins on (fast/: the same maths), checked to fit LIBERO."""
+    policy = fast.enable(VLAPolicy.load(cfg.policy, device, cfg.num_experts, cfg.top_k))
     check_fits_libero(policy.config, cfg.policy)
     return policy
 

@@ -23,7 +23,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import flow_matching as fm
-from backbone import PRESETS, VLAConfig, backbone_class, build_backbone, is_tiny
+from backbone import PRESETS, VLAConfig, backbone_class, is_tiny
 from router import Router, load_balancing_loss, z_loss
 
 NORM_EPS = 1e-8
@@ -75,7 +75,7 @@ class VLAPolicy(nn.Module):
         if config.delta_action_dims > min(config.state_dim, config.action_dim):
             raise ValueError(f"delta_action_dims={config.delta_action_dims} exceeds the state/action widths "
                              f"({config.state_dim}, {config.action_dim}); LIBERO's openpi convention is 6")
-        self.backbone = build_backbone(config)
+        self.backbone = backbone_class(config.backbone)(config)
         if config.router_input not in ("context", "state"):
             raise ValueError(f"router_input={config.router_input!r}: context (eq. 2) or state")
         context_dim = config.max_state_dim if config.router_input == "state" else self.backbone.context_dim
@@ -122,9 +122,24 @@ class VLAPolicy(nn.Module):
 
     @classmethod
     def from_pretrained(cls, id_or_dir: str, **overrides) -> "VLAPolicy":
-        """Load a lerobot SmolVLA checkpoint or one of ours (folder or hub id); see checkpoint.py."""
-        from checkpoint import load_policy
-        return load_policy(cls, id_or_dir, **overrides)
+        """Load a lerobot SmolVLA or pi0 checkpoint, or one of ours (folder or hub id); see checkpoint.py."""
+        from checkpoint import load_pretrained
+        return load_pretrained(cls, id_or_dir, **overrides)
+
+    @classmethod
+    def load(cls, spec: str, device: str = "cpu", num_experts: int = 0, top_k: int = 1,
+             stats: dict | None = None) -> "VLAPolicy":
+        """What a --policy flag names: a checkpoint (folder or hub id), or a preset name (RANDOM weights: smoke
+        tests only; normalised with `stats`, or identity when None) -> the policy on `device`, in eval mode."""
+        if spec in PRESETS:
+            print(f"--policy={spec} is a preset: RANDOM weights, {'the dataset' if stats else 'identity'} "
+                  f"normalisation (smoke test only)")
+            policy = cls.from_preset(spec, num_experts=num_experts, top_k=top_k)
+            if stats is not None:
+                policy.set_normalization(stats)
+        else:
+            policy = cls.from_pretrained(spec)
+        return policy.to(device).eval()
 
     def save_pretrained(self, out_dir, weights: str = "all", init_from: str | None = None):
         """Save to a folder from_pretrained reads; weights="trainable" + init_from for small checkpoints."""

@@ -18,7 +18,7 @@ bash install.sh .venv  # creates .venv if missing
 mkdir -p "$OUT"
 
 echo "== 1/5 demonstrations: libero_object tasks 0-1, 6 each, fresh placements (not the eval init states)"
-python demos.py --suites=libero_object --tasks=0,1 --episodes=6 --workers=2 --out="$OUT/demos"
+python -m sim.demos --suites=libero_object --tasks=0,1 --episodes=6 --workers=2 --out="$OUT/demos"
 
 echo "== 2/5 training: MoE smolvla-tiny, 4 experts top-1, $MINUTES minutes of CPU"
 if ls "$OUT"/moe/ckpt*/COMPLETE >/dev/null 2>&1; then  # a complete checkpoint (ckpt, or a save cut short)
@@ -35,10 +35,10 @@ python eval_libero.py --policy="$OUT/moe/ckpt" --suite=libero_object --tasks=0,1
     --video=first --out-dir="$OUT/eval" --name=quickstart $resume
 
 echo "== 4/5 the paper's analyses (expert usage per task, timelines, success)"
-python analyze.py --results="$OUT/eval/quickstart.jsonl" --out-dir="$OUT/report"
+python -m analysis.analyze --results="$OUT/eval/quickstart.jsonl" --out-dir="$OUT/report"
 
 echo "== 5/5 experts vs ground-truth skills on held-out demonstrations"
-python alignment.py --policy="$OUT/moe/ckpt" --dataset="$OUT/demos" --val-fraction=0.2 --out="$OUT/report"
+python -m analysis.alignment --policy="$OUT/moe/ckpt" --dataset="$OUT/demos" --val-fraction=0.2 --out="$OUT/report"
 
 {
     echo "# Quickstart report"

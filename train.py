@@ -1,6 +1,6 @@
 """Fine-tune a VLA on a LeRobot dataset: the paper's MoE and its dense baseline through one plain loop.
 
-CPU toy run (random-init tiny model, a local dataset, e.g. one demos.py wrote):
+CPU toy run (random-init tiny model, a local dataset, e.g. one sim/demos.py wrote):
     python train.py --backbone smolvla-tiny --dataset=outputs/demos --steps=300 --batch-size=8
 The paper's runs (one GPU, hub reachable; same start, same optimisation, only the FFN differs):
     python train.py --backbone smolvla --dataset=HuggingFaceVLA/libero --num-experts 16 --top-k 1 --run-name=moe
@@ -33,11 +33,12 @@ from tqdm import tqdm
 
 import atomic_folder
 import cli
+import fast
 import flow_matching as fm
 from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny
 from checkpoint import find_checkpoint, load_weights, save_checkpoint
-from batches import BatchStream, ResizedFrames, suite_balanced_pool
-from data import DatasetError, LeRobotDataset, read_json, resolve_dataset
+from data.batches import BatchStream, ResizedFrames, suite_balanced_pool
+from data.lerobot_dataset import DatasetError, LeRobotDataset, read_json, resolve_dataset
 from policy import VLAPolicy, random_shift, resize_with_pad
 from router import routing_stats
 
@@ -77,7 +78,7 @@ class TrainConfig(ModelOptions):
     num_workers: int = 4  # DataLoader worker processes
     cache_frames: bool = False  # decode each frame once, kept at the policy's input size (batches.ResizedFrames)
     random_shift: float = 0.0  # augmentation: translate each training image by up to this fraction of its width (DrQ)
-    balance_suites: bool = False  # oversample: each suite of a demos.py mix about equally often (batches.suite_balanced_pool)
+    balance_suites: bool = False  # oversample: each suite of a sim/demos.py mix about equally often (batches.suite_balanced_pool)
     fixed_batch: bool = False  # overfit one batch with fixed noise and time: a learning check, not training
     seed: int = 0  # one seed for init, data order, noise and time
     device: str = "auto"  # auto = cuda > mps > cpu
@@ -207,7 +208,7 @@ def main(argv):
         info = read_json(resolve_dataset(cfg.dataset) / "meta" / "info.json")
         if not {"observation.state", "action"} <= set(info.get("features", {})):
             raise DatasetError(f"{cfg.dataset}/meta/info.json lists no observation.state and action features")
-        policy = build(cfg, info["features"])
+        policy = fast.enable(build(cfg, info["features"]))  # the fast drop-ins (fast/): the same maths, faster
         ds = LeRobotDataset(cfg.dataset, chunk_size=policy.config.chunk_size, image_keys=policy.config.image_keys,
                             state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
         stats = ds.stats  # refused here when non-finite
@@ -255,7 +256,7 @@ def main(argv):
         print(f"params: trainable {n_train:,} / {n_all:,} (frozen {n_all - n_train:,}) | experts "
               f"{cfg.num_experts} x rank {cfg.lora_rank}, top-{cfg.top_k} | effective batch {eff}")
         (run / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2))
-        # the held-out episodes, for alignment.py (which refuses a dataset with another fingerprint)
+        # the held-out episodes, for analysis/alignment.py (which refuses a dataset with another fingerprint)
         (run / "split.json").write_text(json.dumps({
             "dataset": cfg.dataset, "val_fraction": cfg.val_fraction, "seed": cfg.seed, "episodes": len(ds.episode_ids),
             "fingerprint": ds.fingerprint(), "train_episodes": train_ds.episode_ids,

@@ -8,7 +8,7 @@ docs/offline_results.json and docs/ figures.
     MUJOCO_GL=egl python experiments/offline.py --preset=gpu       # a larger preset where a GPU is free
     nohup nice -n 19 python experiments/offline.py --preset=mini > runs/offline-mini.log 2>&1 &  # background
 
-Resume: run the same command again. Each stage skips what is complete: demos.py keeps its staged
+Resume: run the same command again. Each stage skips what is complete: sim/demos.py keeps its staged
 episodes, train.py resumes from its last checkpoint (or is skipped at its final step), eval_libero.py
 skips finished episodes, alignment and analysis rerun only when their outputs are older than their
 inputs. --stages=demos,train picks stages; --publish=false keeps docs/ untouched.
@@ -67,8 +67,8 @@ class RecipeConfig:
     publish: bool = True  # write docs/offline_results.json and docs/offline_<preset>_*.png
 
 
-TEST_SEED_OFFSET = 500  # demos.py --seed of the test sets: placement seeds disjoint from the training demos
-# (seed + attempt, attempts < 500), and alignment.py --episodes=test checks that no episode is shared
+TEST_SEED_OFFSET = 500  # sim/demos.py --seed of the test sets: placement seeds disjoint from the training demos
+# (seed + attempt, attempts < 500), and analysis/alignment.py --episodes=test checks that no episode is shared
 
 CPU_SCALE = dict(demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:6", eval_sets="libero_object:all:10",
                  batch_size=16, curve_runs="moe", workers=2, threads=1)  # what the cpu presets share
@@ -159,8 +159,8 @@ def stage_demos(c, out, log):
 def record(c, sets, path, seed):
     """One dataset from demo sets: each set is recorded into one shared staging area (resumable), then the
     dataset is assembled from all of it."""
-    import demos
-    import libero_env as le
+    from sim import demos
+    from sim import libero_env as le
 
     dc = demos.DemoConfig(suites=tuple(s for s, _, _ in sets), episodes=max(n for _, _, n in sets), out=str(path),
                           workers=c.workers, seed=seed)
@@ -244,8 +244,8 @@ def stage_curve(c, out, log):
 
 
 def evaluate(c, out, jobs):
-    import libero_env as le
-    from analyze import read_results
+    from sim import libero_env as le
+    from analysis.analyze import read_results
 
     procs, failed = [], 0
     for name, suite, tasks, trials, res, policy, extra in jobs:
@@ -274,7 +274,7 @@ def stage_align(c, out, log):
 
 
 def stage_testset(c, out, log):
-    """`test_sets` recorded after training with other placements (demos.py seed + TEST_SEED_OFFSET), every
+    """`test_sets` recorded after training with other placements (sim/demos.py seed + TEST_SEED_OFFSET), every
     episode held out: the alignment's size on the tasks where skill is not time, beyond the split's few."""
     if c.test_sets:
         record(c, parse_sets(c.test_sets), out / "demos_test", c.seed + TEST_SEED_OFFSET)
@@ -282,10 +282,10 @@ def stage_testset(c, out, log):
 
 
 def align(c, out, log, dataset, episodes, folder):
-    """alignment.py on the MoE run, dense features as a baseline; reruns only when older than its inputs."""
+    """analysis/alignment.py on the MoE run, dense features as a baseline; reruns only when older than its inputs."""
     inputs = [out / n / "ckpt" / "model.safetensors" for n in ("moe", "dense")] + [dataset / "meta" / "info.json"]
     if not newer([out / folder / "alignment.json"], inputs):
-        run([PY, "alignment.py", f"--policy={out / 'moe' / 'ckpt'}", f"--dataset={dataset}", f"--episodes={episodes}",
+        run([PY, "-m", "analysis.alignment", f"--policy={out / 'moe' / 'ckpt'}", f"--dataset={dataset}", f"--episodes={episodes}",
              f"--dense={out / 'dense' / 'ckpt'}", f"--n-action-steps={c.n_action_steps}", f"--device={c.device}",
              f"--out={out / folder}"], log)
 
@@ -293,7 +293,7 @@ def align(c, out, log, dataset, episodes, folder):
 def stage_analyze(c, out, log):
     files = [str(r) for *_, r in eval_jobs(c, out)]
     if not newer([out / "analysis" / "summary.json"], files):
-        run([PY, "analyze.py", f"--results={','.join(files)}", f"--out-dir={out / 'analysis'}"], log)
+        run([PY, "-m", "analysis.analyze", f"--results={','.join(files)}", f"--out-dir={out / 'analysis'}"], log)
 
 
 STAGES = {"demos": stage_demos, "train": stage_train, "eval": stage_eval, "curve": stage_curve, "align": stage_align,

@@ -44,7 +44,7 @@ def git_commit():
 
 def success(results_files):
     """{run: {suite: {"tasks": {task: {k, n, rate, wilson95}}, "pooled": {...}}}} of free, error-free episodes."""
-    from analyze import read_results
+    from analysis.analyze import read_results
 
     out = {}
     for name, path in results_files:
@@ -80,7 +80,7 @@ def training(out):
 
 def first_trials(path, trials=None):
     """{(task, trial): success} of a results file's free, error-free episodes on init states 0..trials-1 (None: all)."""
-    from analyze import read_results
+    from analysis.analyze import read_results
 
     return {(e["task_id"], e["trial"]): bool(e["success"]) for e in read_results(str(path))[1]
             if e["error"] is None and e["variant"] == "free" and (trials is None or e["trial"] < trials)}
@@ -289,7 +289,7 @@ HEADLINE = ("cpu-long", 0)  # the preset and seed behind docs/offline_results.js
 
 
 def publish(c, out, argv, timing):
-    from analyze import read_results
+    from analysis.analyze import read_results
     from eval_libero import package_versions
 
     import offline

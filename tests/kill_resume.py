@@ -104,7 +104,7 @@ def max_weight_diff(a: Path, b: Path) -> float:
 
 
 def make_dataset(root: Path) -> Path:
-    from dataset_writer import write_dataset
+    from data.writer import write_dataset
     from test_data import make_episodes
     return write_dataset(root / "demos", make_episodes(lengths=(14, 10), tasks=("pick up the bowl", "open the drawer")))
 

@@ -1,4 +1,4 @@
-"""alignment.py, chunks.py and information.py: the metrics on hand-made assignments, and the router run on a tiny synthetic dataset."""
+"""analysis/alignment.py, analysis/skill_chunks.py and analysis/mutual_information.py: the metrics on hand-made assignments, and the router run on a tiny synthetic dataset."""
 
 import itertools
 import json
@@ -6,9 +6,9 @@ import json
 import numpy as np
 import pytest
 
-import alignment as al
-import chunks
-import information as inf
+from analysis import alignment as al
+from analysis import skill_chunks as chunks
+from analysis import mutual_information as inf
 
 
 def test_contingency_counts_pairs():
@@ -199,7 +199,7 @@ def test_conditioning_on_the_state_clusters_keeps_only_what_they_miss():
 
 
 def test_held_out_episodes_come_from_the_run_and_a_mismatch_is_refused(tmp_path):
-    from data import LeRobotDataset
+    from data.lerobot_dataset import LeRobotDataset
 
     ds_path = write_tiny_demos(tmp_path / "ds", episodes=3)
     ds = LeRobotDataset(ds_path)
@@ -225,7 +225,7 @@ def test_held_out_episodes_come_from_the_run_and_a_mismatch_is_refused(tmp_path)
 
 
 def test_a_test_set_is_scored_whole_only_when_it_shares_no_episode_with_training(tmp_path):
-    from data import LeRobotDataset
+    from data.lerobot_dataset import LeRobotDataset
 
     train = write_tiny_demos(tmp_path / "train", episodes=3, sources=["t00_seed0", "t00_seed1", "t01_seed0"])
     ckpt = tmp_path / "run" / "ckpt"
@@ -246,7 +246,7 @@ def test_a_test_set_is_scored_whole_only_when_it_shares_no_episode_with_training
 
 
 def write_tiny_demos(path, episodes=2, T=12, sources=None):
-    from dataset_writer import write_dataset
+    from data.writer import write_dataset
 
     rng = np.random.default_rng(0)
     eps = [{"task": f"task {i}", "observation.images.image": rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
@@ -294,14 +294,14 @@ def test_a_router_that_sees_the_chunk_is_scored_by_the_expert_most_steps_used(tm
     import torch
     from policy import VLAPolicy
 
-    def load(spec, device, num_experts, top_k, stats=None):  # the preset, its router seeing a_t
+    def load(spec, device, num_experts, top_k, stats=None):  # VLAPolicy.load: the preset, its router seeing a_t
         p = VLAPolicy.from_preset(spec, num_experts=num_experts, top_k=top_k, router_sees_action=num_experts > 0)
         p.set_normalization(stats)
         if num_experts:  # large router logits: the Euler steps pick different experts
             torch.nn.init.normal_(p.router.mlp[2].weight, std=5.0)
         return p.eval()
 
-    monkeypatch.setattr(al.cli, "load_policy", load)
+    monkeypatch.setattr(VLAPolicy, "load", staticmethod(load))
     report = al.align(cfg)
     assert [tuple(s.shape) for s in seen] == [(4, 10), (2, 10)]  # 6 chunks in batches of 4, 10 Euler steps each
     want = np.concatenate([real(router.Routing(s[:, :1], None, steps=s)).numpy() for s in seen])
@@ -347,7 +347,7 @@ def test_forced_losses_are_each_forced_experts_flow_matching_loss(tmp_path, monk
     import torch
 
     import flow_matching as fm
-    from data import LeRobotDataset
+    from data.lerobot_dataset import LeRobotDataset
     from policy import VLAPolicy
 
     ds = LeRobotDataset(write_tiny_demos(tmp_path / "ds"))

@@ -1,4 +1,4 @@
-"""analyze.py on hand-written results files whose frequencies, roles and success rates are known."""
+"""analysis/analyze.py on hand-written results files whose frequencies, roles and success rates are known."""
 
 import json
 import subprocess
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-import analyze
+from analysis import analyze
 from conftest import colour_pixels
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,5 +82,5 @@ def test_timelines_pair_forced_rollouts_with_their_free_twin(tmp_path):
 
 
 def test_imports_nothing_of_the_model():
-    code = "import sys, analyze; bad = {'torch', 'policy', 'transformers'} & set(sys.modules); assert not bad, bad"
+    code = "import sys, analysis.analyze; bad = {'torch', 'policy', 'transformers'} & set(sys.modules); assert not bad, bad"
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)

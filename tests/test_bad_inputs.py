@@ -10,14 +10,14 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-import analyze
-import demos
+from analysis import analyze
+from sim import demos
 import eval_libero as ev
 import train
 from checkpoint import save_policy
 from conftest import make_batch
-from data import DatasetError, LeRobotDataset
-from dataset_writer import write_dataset
+from data.lerobot_dataset import DatasetError, LeRobotDataset
+from data.writer import write_dataset
 from policy import VLAPolicy
 from test_data import make_episodes
 
@@ -256,7 +256,7 @@ def test_bare_eval_takes_the_newest_trained_checkpoint_never_random_weights(tmp_
     assert cfg.policy == "runs/newer/ckpt" and "evaluating the newest trained checkpoint, runs/newer/ckpt" in capsys.readouterr().out
 
 
-# ---- 10. analyze.py --------------------------------------------------------------------------------------
+# ---- 10. analysis/analyze.py --------------------------------------------------------------------------------------
 HEADER = {"type": "header", "versions": {}, "protocol": {"suite": "libero_10", "num_experts": 2, "top_k": 1, "policy": "p"}}
 EPISODE = {"type": "episode", "suite": "libero_10", "task_id": 0, "trial": 0, "variant": "free", "success": True,
            "error": None, "steps": 10, "chunks": [{"chunk": 0, "t": 0, "forced": False, "expert": 1}]}
@@ -290,7 +290,7 @@ def test_bad_results_files_are_named(tmp_path, name, content, message):
     assert str(path) in str(e.value)
 
 
-# ---- 11. demos.py ----------------------------------------------------------------------------------------
+# ---- 11. sim/demos.py ----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("argv,message", [(["--suites="], "--suites is empty: name at least one of"),
                                           (["--episodes=0"], "--episodes=0 must be >= 1"),
                                           (["--suites=libero_11"], r"unknown suites \['libero_11'\]")])
@@ -300,9 +300,9 @@ def test_bad_demo_flags_are_refused(tmp_path, argv, message):
     assert not (tmp_path / "d_staging").exists()
 
 
-# ---- 13. bench.py: refused before anything is timed -------------------------------------------------------
+# ---- 13. bench/speed.py: refused before anything is timed -------------------------------------------------------
 def libero_installed(monkeypatch, installed: bool):
-    """bench.py's check for LIBERO sees it present or absent, whatever this venv holds."""
+    """bench/speed.py's check for LIBERO sees it present or absent, whatever this venv holds."""
     import importlib.util
 
     find_spec = importlib.util.find_spec
@@ -315,7 +315,7 @@ def libero_installed(monkeypatch, installed: bool):
                                           (["--device=cuda"], "torch sees no CUDA GPU here"),
                                           (["--eval-workers=1,2", "--real=false", "--repeats=1"], r"needs the LIBERO simulator: pip install -e \.\[libero\]")])
 def test_bad_bench_flags_are_refused(argv, message, tmp_path, monkeypatch):
-    import bench
+    from bench import speed as bench
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on the machines CI runs on
     libero_installed(monkeypatch, False)
     with pytest.raises(SystemExit, match=message):
@@ -325,7 +325,7 @@ def test_bad_bench_flags_are_refused(argv, message, tmp_path, monkeypatch):
 
 def test_bench_keeps_the_parts_it_finished_when_a_later_part_fails(tmp_path, monkeypatch):
     """The eval part failing after the others (~30 min at the real size) loses nothing already measured."""
-    import bench
+    from bench import speed as bench
     libero_installed(monkeypatch, True)
     monkeypatch.setattr(bench, "run_eval", lambda cfg: (_ for _ in ()).throw(SystemExit("eval benchmark failed")))
     out = tmp_path / "b"

@@ -1,4 +1,4 @@
-"""data.py: both LeRobot layouts read back the same frames, chunks pad at episode ends, errors say what
+"""data/lerobot_dataset.py: both LeRobot layouts read back the same frames, chunks pad at episode ends, errors say what
 to change. Every dataset here is a few tiny episodes the test writes itself (16x16 images)."""
 
 import json
@@ -13,11 +13,11 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import batches  # noqa: E402
-import data  # noqa: E402
-import dataset_writer  # noqa: E402
-from data import DatasetError, LeRobotDataset, split_episodes  # noqa: E402
-from dataset_writer import write_dataset  # noqa: E402
+from data import batches  # noqa: E402
+from data import lerobot_dataset as data  # noqa: E402
+from data import writer as dataset_writer  # noqa: E402
+from data.lerobot_dataset import DatasetError, LeRobotDataset, split_episodes  # noqa: E402
+from data.writer import write_dataset  # noqa: E402
 from conftest import require  # noqa: E402
 
 CAMS = ("observation.images.image", "observation.images.image2")
@@ -121,7 +121,7 @@ def test_sample_shapes_and_values(v30, episodes):
 
 
 def test_resized_frames_give_the_policy_exactly_the_same_images(v30, monkeypatch):
-    from batches import ResizedFrames
+    from data.batches import ResizedFrames
     from policy import resize_with_pad
 
     ds = LeRobotDataset(v30, state_dim=8, action_dim=7)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from safetensors.torch import load_file
 
-from dataset_writer import write_dataset
+from data.writer import write_dataset
 from test_data import make_episodes
 
 ROOT = Path(__file__).resolve().parents[1]

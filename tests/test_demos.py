@@ -1,5 +1,5 @@
-"""demos.py + scripted_expert.py + scene.py: one real scripted demonstration of a libero_object task, read back through
-data.py with its skill labels, and the resumable staging. One env build and one ~120-step episode,
+"""sim/demos.py + sim/scripted_expert.py + sim/task_scene.py: one real scripted demonstration of a libero_object task, read back through
+data/lerobot_dataset.py with its skill labels, and the resumable staging. One env build and one ~120-step episode,
 rendered at 64x64 to keep the test short (~40 s here)."""
 
 import json
@@ -10,9 +10,9 @@ import pytest
 from conftest import require
 
 require("libero.libero", "libero")
-import demos  # noqa: E402
-from scripted_expert import SKILLS  # noqa: E402
-from scene import hand_cost, wrap_yaw  # noqa: E402
+from sim import demos  # noqa: E402
+from sim.scripted_expert import SKILLS  # noqa: E402
+from sim.task_scene import hand_cost, wrap_yaw  # noqa: E402
 
 
 def test_hand_cost_sees_only_what_is_under_the_hand():
@@ -27,7 +27,7 @@ def test_hand_cost_sees_only_what_is_under_the_hand():
 
 
 def test_one_demo_is_recorded_and_read_back_with_skills(tmp_path):
-    from data import LeRobotDataset
+    from data.lerobot_dataset import LeRobotDataset
 
     out = tmp_path / "demos"
     argv = ["--suites=libero_object", "--tasks=0", "--episodes=1", "--max-attempts=2", "--workers=0",

@@ -15,7 +15,7 @@ from conftest import require
 
 require("libero.libero", "libero")
 import eval_libero as ev
-import libero_env as le
+from sim import libero_env as le
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -69,7 +69,7 @@ def test_real_episode_writes_results_and_resume_skips_it(tmp_path):
     gif = Image.open(ep["video"])
     assert gif.n_frames == (1 + 12) // 2 + 1 and gif.size == (512, 256 + 18)  # settled frame + 12 steps, every 2nd
 
-    import analyze  # the results file feeds the paper's analyses as is
+    from analysis import analyze  # the results file feeds the paper's analyses as is
 
     summary = analyze.analyze(analyze.AnalyzeConfig(results=str(tmp_path / "run.jsonl")))
     assert np.isclose(sum(summary["runs"][0]["frequency"][0]), 1.0)  # top-1: a task's row sums to 1

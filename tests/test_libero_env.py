@@ -1,4 +1,4 @@
-"""libero_env.py on a real LIBERO env: the dataset conventions (flip, state layout, gripper sign) and the
+"""sim/libero_env.py on a real LIBERO env: the dataset conventions (flip, state layout, gripper sign) and the
 lazy rendering that skips cameras on unobserved steps. One env for the module (~15 s to build), about
 two dozen env steps in all."""
 
@@ -8,7 +8,7 @@ import pytest
 from conftest import require
 
 require("libero.libero", "libero")
-import libero_env as le  # noqa: E402
+from sim import libero_env as le  # noqa: E402
 
 SUITE, TASK = "libero_10", 0
 

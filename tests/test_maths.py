@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 
 import flow_matching as fm
+from fast.fused_lora import FusedLoRAMoEFFN
 from lora_moe import PROJECTIONS, LoRAMoEFFN
 from router import Router, Routing, apply_override, load_balancing_loss, routing_stats, z_loss
 
@@ -122,9 +123,10 @@ def naive_expert_ffn(ffn, x, e, activation=F.silu):
     return F.linear(activation(F.linear(x, W["gate"])) * F.linear(x, W["up"]), W["down"])
 
 
-def test_lora_shapes_scale_and_equation_one():
+@pytest.mark.parametrize("cls", [LoRAMoEFFN, FusedLoRAMoEFFN])  # the maths as written, and fast/'s drop-in
+def test_lora_shapes_scale_and_equation_one(cls):
     torch.manual_seed(0)
-    ffn = LoRAMoEFFN(hidden=12, intermediate=20, num_experts=3, rank=4, alpha=8.0)
+    ffn = cls(hidden=12, intermediate=20, num_experts=3, rank=4, alpha=8.0)
     assert ffn.scale == 2.0  # alpha / r
     assert ffn.lora_A_gate.shape == (3, 4, 12) and ffn.lora_B_gate.shape == (3, 20, 4)
     assert ffn.lora_A_down.shape == (3, 4, 20) and ffn.lora_B_down.shape == (3, 12, 4)
@@ -145,7 +147,7 @@ def test_lora_shapes_scale_and_equation_one():
         torch.testing.assert_close(out2[b], want, atol=1e-5, rtol=1e-5)
     with torch.no_grad():  # sampling (no graph, no autograd nodes, deltas added in place): the same values, exactly
         assert torch.equal(ffn(x, Routing(idx, w)), out1) and torch.equal(ffn(x, Routing(idx2, w2)), out2)
-    ffn.targets = ("up", "down")  # k = 1 without gate: TopOneHidden is skipped, eq. (1) through adapted()
+    ffn.targets = ("up", "down")  # k = 1 without gate (fused: TopOneHidden is skipped, eq. (1) through adapted())
     out3 = ffn(x, Routing(idx, w))
     with torch.no_grad():
         assert torch.equal(ffn(x, Routing(idx, w)), out3)
@@ -155,8 +157,9 @@ def test_lora_shapes_scale_and_equation_one():
     (1, F.silu, PROJECTIONS), (1, lambda v: F.gelu(v, approximate="tanh"), PROJECTIONS), (2, F.silu, PROJECTIONS),
     (1, F.silu, ("up", "down"))])  # the last: k = 1 without TopOneHidden (eq. (1) as written)
 def test_moe_gradients_are_equation_one(top_k, activation, targets):
-    """lora_moe's hand-written backwards (TopOneHidden at k = 1, which skips h_0; LoRADelta) against autograd
-    through eq. (1) by definition: the loss and every gradient, the router's (through its weights) included."""
+    """lora_moe.py (eq. (1) as written) and fast/fused_lora.py's hand-written backwards (TopOneHidden at k = 1,
+    which skips h_0; LoRADelta), each against autograd through eq. (1) by definition with merged weights: the
+    loss and every gradient, the router's (through its weights) included."""
     torch.manual_seed(0)
     ffn = LoRAMoEFFN(hidden=12, intermediate=20, num_experts=3, rank=4, alpha=8.0, targets=targets,
                      activation=activation)
@@ -165,11 +168,12 @@ def test_moe_gradients_are_equation_one(top_k, activation, targets):
     x, target = torch.randn(2, 5, 12), torch.randn(2, 5, 12)
     idx = torch.tensor([[1, 0], [2, 1]])[:, :top_k]
     grads = []
-    for fast in (True, False):
+    for variant in (FusedLoRAMoEFFN, LoRAMoEFFN, None):  # None: the definition
+        ffn.__class__ = variant or LoRAMoEFFN
         xg, logits = x.clone().requires_grad_(), torch.tensor([[0.3, -0.2], [0.8, 0.1]], requires_grad=True)
         prob = logits[:, :top_k].softmax(dim=-1) if top_k > 1 else logits[:, :1].sigmoid()
         w = prob if top_k > 1 else 1.0 + prob - prob.detach()  # router.py's weights (top-1: straight-through)
-        if fast:
+        if variant is not None:
             y = ffn(xg, Routing(idx, w))
         else:  # eq. (1) by definition: base + sum_e w_e (FFN_e - base), h_0 and all
             base = ffn(xg)
@@ -178,16 +182,18 @@ def test_moe_gradients_are_equation_one(top_k, activation, targets):
         loss = (y - target).square().mean()
         grads.append([loss] + list(torch.autograd.grad(loss, [xg, logits] + list(ffn.parameters()))))
     assert grads[0][2].abs().sum(dim=1).min() > 0  # the router's gradient is there, on each sample
-    for fast, slow in zip(*grads):
-        torch.testing.assert_close(fast, slow, atol=1e-6, rtol=1e-5)
+    for fused, plain, definition in zip(*grads):
+        torch.testing.assert_close(fused, definition, atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(plain, definition, atol=1e-6, rtol=1e-5)
 
 
+@pytest.mark.parametrize("cls", [LoRAMoEFFN, FusedLoRAMoEFFN])
 @pytest.mark.parametrize("top_k", [1, 2])
-def test_router_gradient_is_exactly_zero_at_init(top_k):
+def test_router_gradient_is_exactly_zero_at_init(top_k, cls):
     """B = 0: every expert is the base FFN, so eq. (1) gives dL/dw = 0 exactly; rounding noise here would
     become lr-sized router steps under Adam (it did, when h_e - h_0 was one fused multiply-add)."""
     torch.manual_seed(0)
-    ffn = LoRAMoEFFN(hidden=48, intermediate=256, num_experts=4, rank=16)
+    ffn = cls(hidden=48, intermediate=256, num_experts=4, rank=16)
     w = torch.full((3, top_k), 1.0 / top_k, requires_grad=True)
     ffn(torch.randn(3, 50, 48), Routing(torch.tensor([[0, 1], [2, 3], [1, 0]])[:, :top_k], w)).square().sum().backward()
     assert torch.equal(w.grad, torch.zeros_like(w))

@@ -134,7 +134,7 @@ def test_the_specialisation_target_counts_the_issues_baselines_only():
 
 
 def test_publish_reads_the_held_out_and_the_test_set_alignment(tmp_path):
-    import alignment as al
+    from analysis import alignment as al
     from test_alignment import write_tiny_demos
 
     ds = write_tiny_demos(tmp_path / "ds", sources=["libero_10_task00_seed0000500", "libero_10_task07_seed0000500"])

@@ -19,7 +19,8 @@ import torch.nn.functional as F
 from safetensors import safe_open
 from safetensors.torch import load_file
 
-import layers
+import fast
+from fast import cpu_kernels
 from policy import VLAPolicy
 from test_speed_paths import ran_onednn
 
@@ -92,12 +93,13 @@ def test_matches_stored_lerobot_reference(hw):
     check_parity(policy, ref, batch)
 
 
-@pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
+@pytest.mark.skipif(not cpu_kernels.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
 def test_matches_stored_lerobot_reference_with_every_vlm_linear_on_onednn(monkeypatch):
-    """The tiny reference never reaches layers.ONEDNN_MIN_MACS; with it at 0, every gradient-free VLM
+    """The tiny reference never reaches cpu_kernels.ONEDNN_MIN_MACS; with it at 0, every gradient-free VLM
     linear runs on oneDNN (as SigLIP's and the prefix's do at the real size), and parity must still hold."""
-    monkeypatch.setattr(layers, "ONEDNN_MIN_MACS", 0)
+    monkeypatch.setattr(cpu_kernels, "ONEDNN_MIN_MACS", 0)
     policy, ref, batch = load_reference(FIXTURE, LAYOUTS[0])
+    fast.enable(policy)
     assert ran_onednn(lambda: policy.sample_actions(batch, noise=ref["in.noise"].clone()))[1]
     check_parity(policy, ref, batch)
 

@@ -258,7 +258,7 @@ def test_pi0_tiny_trains_and_runs_in_libero(tmp_path):
     pytest.importorskip("libero.libero")
     import sys
 
-    from dataset_writer import write_dataset
+    from data.writer import write_dataset
     from test_data import make_episodes
     root = Path(__file__).resolve().parents[1]
     data = write_dataset(tmp_path / "data", make_episodes(lengths=(30, 20), tasks=("pick up the bowl", "open it")))

@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from conftest import make_batch
-import layers
-from layers import OneDNNGeluMLP, OneDNNLinear, attend, attend_einsum, attention_mask, cpu_fast_paths
+from fast import cpu_kernels
+from fast.cpu_kernels import OneDNNGeluMLP, OneDNNLinear, cpu_fast_paths
+from layers import attend, attend_einsum, attention_mask
 from test_model import fixed_noise_time, tiny
 
 
@@ -108,15 +109,15 @@ def test_bf16_autocast_on_the_cpu_samples_and_trains_close_to_fp32(top_k):
 
 
 def test_bench_flop_count_is_the_matmul_arithmetic_of_the_lora_moe_ffn():
-    """bench.py's FLOP count: the MoE FFN's forward costs 2 (3 d F + 3 r (d + F)) per token at k = 1
+    """bench/speed.py's FLOP count: the MoE FFN's forward costs 2 (3 d F + 3 r (d + F)) per token at k = 1
     (base gate, up, down + one rank-r delta on each), the dense one 2 (3 d F); with the backward, 3x that."""
-    from measure import flops
-    from lora_moe import LoRAMoEFFN
+    from bench.timing import flops
+    from fast.fused_lora import FusedLoRAMoEFFN
     from router import Routing
 
     B, T, d, F, r = 2, 5, 48, 256, 16
     x = torch.randn(B, T, d, requires_grad=True)
-    dense, moe = LoRAMoEFFN(d, F), LoRAMoEFFN(d, F, num_experts=4, rank=r)
+    dense, moe = FusedLoRAMoEFFN(d, F), FusedLoRAMoEFFN(d, F, num_experts=4, rank=r)
     routing = Routing(torch.tensor([[1], [3]]), torch.ones(B, 1, requires_grad=True))
     assert flops(lambda: dense(x)) == 2 * B * T * 3 * d * F
     assert flops(lambda: moe(x, routing)) == 2 * B * T * (3 * d * F + 3 * r * (d + F))
@@ -147,7 +148,7 @@ def ran_onednn(fn):
     return out, "_linear_pointwise" in ops
 
 
-@pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
+@pytest.mark.skipif(not cpu_kernels.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
 def test_onednn_linear_runs_only_without_a_gradient_and_equals_f_linear():
     torch.manual_seed(0)
     plain = torch.nn.Sequential(torch.nn.Linear(512, 256), torch.nn.ReLU(), torch.nn.Linear(256, 64))
@@ -175,7 +176,7 @@ def test_onednn_linear_runs_only_without_a_gradient_and_equals_f_linear():
     assert out.requires_grad and not used
 
 
-@pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
+@pytest.mark.skipif(not cpu_kernels.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
 def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_transformers():
     from transformers.models.smolvlm.modeling_smolvlm import SmolVLMVisionConfig, SmolVLMVisionMLP
     cfg = SmolVLMVisionConfig(hidden_size=256, intermediate_size=512)  # SigLIP's gelu_pytorch_tanh
@@ -192,13 +193,13 @@ def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_
         with torch.autocast("cpu", dtype=torch.bfloat16):
             out16, used = ran_onednn(lambda: fast(x))
             plain16 = plain(x)
-            layers.ONEDNN_BF16, available = False, layers.ONEDNN_BF16  # a CPU whose oneDNN has no bf16
+            cpu_kernels.ONEDNN_BF16, available = False, cpu_kernels.ONEDNN_BF16  # a CPU whose oneDNN has no bf16
             try:
                 fallback, fallback_used = ran_onednn(lambda: fast(x))
             finally:
-                layers.ONEDNN_BF16 = available
+                cpu_kernels.ONEDNN_BF16 = available
         assert not fallback_used and torch.equal(fallback, plain16)  # autocast's linear, then the GELU
-        assert used == layers.ONEDNN_BF16 and out16.dtype == torch.bfloat16
+        assert used == cpu_kernels.ONEDNN_BF16 and out16.dtype == torch.bfloat16
         fused_err, plain_err = ((o.float() - want).abs().mean() for o in (out16, plain16))
         if used:
             assert fused_err < plain_err  # one rounding fewer than autocast's linear-then-GELU (~13% less here)
@@ -211,19 +212,19 @@ def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_
         torch.testing.assert_close(p.grad, q.grad, msg=name)
 
 
-@pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
+@pytest.mark.skipif(not cpu_kernels.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
 @pytest.mark.parametrize("logit_std", [1.0, 8.0])  # diffuse and sharp attention
 def test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error(
         monkeypatch, logit_std):
     from transformers.integrations.sdpa_attention import sdpa_attention_forward
-    monkeypatch.setattr(layers, "BF16_PRODUCTS", True)  # the path runs on any CPU (slowly without AVX512-BF16)
-    monkeypatch.setattr(layers, "LOGITS_BLOCK", 3 * 64**2)  # 3 of the 2 x 4 heads per block: a partial last one
+    monkeypatch.setattr(cpu_kernels, "BF16_PRODUCTS", True)  # the path runs on any CPU (slowly without AVX512-BF16)
+    monkeypatch.setattr(cpu_kernels, "LOGITS_BLOCK", 3 * 64**2)  # 3 of the 2 x 4 heads per block: a partial last one
     torch.manual_seed(0)
     # transformers' layout, (B, H, L, d) views of (B, L, H, d); the logits 0.25 q.k have std logit_std
     q32, k32, v32 = (torch.randn(2, 64, 4, 16).mul(s).transpose(1, 2) for s in (logit_std**0.5, logit_std**0.5, 1))
     want = torch.nn.functional.scaled_dot_product_attention(q32, k32, v32, scale=0.25).transpose(1, 2)
     q, k, v = (t.bfloat16() for t in (q32, k32, v32))  # as a bf16 model's projections round them
-    attention = lambda module, *args: layers.bf16_product_attention(module, *args, scaling=0.25, is_causal=False)[0]
+    attention = lambda module, *args: cpu_kernels.bf16_product_attention(module, *args, scaling=0.25, is_causal=False)[0]
     with torch.no_grad():
         out, ops = ran_ops(lambda: attention(None, q, k, v, None))
         assert "baddbmm" in ops and "flash" not in ops and out.shape == (2, 64, 4, 16) and out.dtype == torch.bfloat16
@@ -236,17 +237,17 @@ def test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays
         for module, args in ((None, (q.float(), k.float(), v.float(), None)), (None, (q, k, v, mask)),
                              (gqa, (q, k[:, :2], v[:, :2], None))):  # fp32, a mask, GQA: SDPA, exactly
             assert torch.equal(attention(module, *args), sdpa(module, *args))
-        monkeypatch.setattr(layers, "BF16_PRODUCTS", False)  # a CPU without native bf16, or with AMX
+        monkeypatch.setattr(cpu_kernels, "BF16_PRODUCTS", False)  # a CPU without native bf16, or with AMX
         assert torch.equal(attention(None, q, k, v, None), flash)
-    monkeypatch.setattr(layers, "BF16_PRODUCTS", True)
+    monkeypatch.setattr(cpu_kernels, "BF16_PRODUCTS", True)
     q.requires_grad_(True)  # a gradient through it: SDPA's autograd
     assert torch.equal(attention(None, q, k, v, None).detach(), flash)
 
 
-@pytest.mark.skipif(not layers.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
+@pytest.mark.skipif(not cpu_kernels.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
 def test_cpu_fast_paths_put_siglip_on_bf16_product_attention_and_its_output_stays_near_sdpa(monkeypatch):
     from transformers.models.smolvlm.modeling_smolvlm import SmolVLMVisionConfig, SmolVLMVisionTransformer
-    monkeypatch.setattr(layers, "BF16_PRODUCTS", True)
+    monkeypatch.setattr(cpu_kernels, "BF16_PRODUCTS", True)
     cfg = SmolVLMVisionConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4)
     torch.manual_seed(0)
     plain = SmolVLMVisionTransformer._from_config(cfg).encoder

@@ -1,8 +1,8 @@
-"""Time lerobot 0.3.2's SmolVLA at the published size, random weights, for bench.py (runs in the lerobot venv).
+"""Time lerobot 0.3.2's SmolVLA at the published size, random weights, for bench/speed.py (runs in the lerobot venv).
 
     python bench_smolvla.py --inputs batch.safetensors --task "..." --threads 1   # then: chunk, step, ... on stdin
 
-A server, so that bench.py can interleave it with ours round by round (this machine's speed drifts by
+A server, so that bench/speed.py can interleave it with ours round by round (this machine's speed drifts by
 ~20% over minutes; lerobot timed before ours once read 0.81-0.88 for the same code): after a warm-up
 chunk and step it prints one JSON line (peak RSS, versions), then answers each stdin line "chunk" or
 "step" with that call's seconds (lines "bench: ..."), until stdin closes.
@@ -49,7 +49,7 @@ def write_real_vlm(out: str):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--inputs", required=True)  # bench.py's batch: images, state, action, action_is_pad
+    ap.add_argument("--inputs", required=True)  # bench/speed.py's batch: images, state, action, action_is_pad
     ap.add_argument("--task", required=True)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--chunk-batch", type=int, default=1)

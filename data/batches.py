@@ -3,14 +3,14 @@
     BatchStream          batch b = stream positions [b B, (b+1) B) of epochs shuffled by seed + epoch: a pure
                          function of (seed, b), so a resumed run sees the batches the uninterrupted one would;
                          under DDP, rank r of W takes positions r, r + W, ... of the global batch of W B
-    suite_balanced_pool  the sample ids of one epoch in which every suite of a demos.py mix weighs the same
+    suite_balanced_pool  the sample ids of one epoch in which every suite of a sim/demos.py mix weighs the same
     ResizedFrames        each camera frame decoded once and kept at the policy's input size (exact)
 """
 
 import numpy as np
 import torch
 
-from data import LeRobotDataset
+from data.lerobot_dataset import LeRobotDataset
 
 
 class ResizedFrames(torch.utils.data.Dataset):
@@ -42,11 +42,11 @@ class ResizedFrames(torch.utils.data.Dataset):
 
 def suite_balanced_pool(ds) -> np.ndarray:
     """Sample ids of one epoch in which every suite weighs about the same: each frame repeated
-    round(largest suite's frames / its suite's frames) times. Suites from demos.py's episode_sources
+    round(largest suite's frames / its suite's frames) times. Suites from sim/demos.py's episode_sources
     ("<suite>_taskNN_..."), so a mix of, say, 120 libero_object and 30 libero_10 demos trains half on each."""
     sources = ds.info.get("episode_sources")
     if not sources:
-        raise SystemExit(f"{ds.root}: --balance-suites needs a demos.py dataset (meta/info.json episode_sources)")
+        raise SystemExit(f"{ds.root}: --balance-suites needs a sim/demos.py dataset (meta/info.json episode_sources)")
     suite = np.array([sources[e].split("_task")[0] for e in ds.column("episode_index")])  # (frames,)
     _, of, counts = np.unique(suite, return_inverse=True, return_counts=True)  # of: (frames,) suite number
     repeats = np.rint(counts.max() / counts).astype(np.int64)[of]  # (frames,)

@@ -1,8 +1,8 @@
-"""Write episodes as a LeRobot v3.0 dataset (what demos.py records and the tests build), read by data.py.
+"""Write episodes as a LeRobot v3.0 dataset (what sim/demos.py records and the tests build), read by data/lerobot_dataset.py.
 
     write_dataset(root, episodes, fps=20)   # episodes: [{"task": str, key: (T, ...) array, ...}, ...]
 
-The layout is the one data.py's docstring describes; lerobot 0.4.4 reads its output the same way as
+The layout is the one data/lerobot_dataset.py's docstring describes; lerobot 0.4.4 reads its output the same way as
 data.LeRobotDataset does. Stats are accumulated per episode, so no frame table is held whole.
 """
 
@@ -20,7 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
-from data import IMAGE_TYPE, INDEX_COLUMNS, INDEX_FEATURES, DatasetError
+from data.lerobot_dataset import IMAGE_TYPE, INDEX_COLUMNS, INDEX_FEATURES, DatasetError
 
 
 def _png_bytes(frame: np.ndarray) -> bytes:

@@ -1,4 +1,4 @@
-"""How bench.py measures: wall-clock seconds of one call (synchronised on a GPU), interleaved rounds,
+"""How bench/speed.py measures: wall-clock seconds of one call (synchronised on a GPU), interleaved rounds,
 medians of paired ratios with a percentile-bootstrap interval, FLOPs by dispatch, peak RSS (and GPU
 memory), and the machine it all ran on."""
 

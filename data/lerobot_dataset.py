@@ -1,4 +1,4 @@
-"""LeRobot datasets -> training samples (the v3.0 writer: dataset_writer.py; the batch order: batches.py).
+"""LeRobot datasets -> training samples (the v3.0 writer: data/writer.py; the batch order: data/batches.py).
 
 Two on-disk layouts are read (both are what huggingface/lerobot writes; we share no code with it):
 
@@ -24,7 +24,7 @@ One sample (LeRobot conventions, what policy.py consumes after torch's default c
     "action": (chunk_size, 7) float32, the actions of frames t .. t+chunk_size-1
     "action_is_pad": (chunk_size,) bool, True past the episode end (that action repeats the last one)
     "episode_index", "frame_index", "task_index", "index", "timestamp" and any other per-frame
-    scalar column (e.g. "skill" from demos.py) as 0-d tensors.
+    scalar column (e.g. "skill" from sim/demos.py) as 0-d tensors.
 
     ds = LeRobotDataset("path/to/dataset", state_dim=8, action_dim=7)   # or a hub repo id
     train, val = ds.split(val_fraction=0.1, seed=0)                     # by episode

@@ -1,21 +1,21 @@
 """Scripted LIBERO demonstrations with a skill label on every frame -> a LeRobot v3.0 dataset.
 
 The LIBERO datasets live on the hub; this records our own, in the real simulator, with the scripted
-expert of scripted_expert.py, exactly as the datasets were recorded (libero_env.py holds the conventions):
+expert of sim/scripted_expert.py, exactly as the datasets were recorded (sim/libero_env.py holds the conventions):
 two 256x256 cameras rotated 180 degrees, the 8-d state, 7-d delta-EEF actions at 20 Hz, the instruction,
 plus a per-frame integer column "skill" whose names are in meta/info.json ("skill_names").
 
 Quick look (one task, 2 demos, one worker; ~2 min here):
-    MUJOCO_GL=egl python demos.py --suites=libero_object --tasks=0 --episodes=2 --workers=1 --out=runs/demos_smoke
+    MUJOCO_GL=egl python -m sim.demos --suites=libero_object --tasks=0 --episodes=2 --workers=1 --out=runs/demos_smoke
 The two suites the expert covers fully, 20 demos per task, 2 workers:
-    MUJOCO_GL=egl python demos.py --suites=libero_object,libero_spatial --episodes=20 --out=runs/demos
+    MUJOCO_GL=egl python -m sim.demos --suites=libero_object,libero_spatial --episodes=20 --out=runs/demos
 Interrupted? Run the same command again: finished episodes are kept in <out>_staging/ (one .npz each,
 failures as .json) and skipped; the dataset is assembled from the staging area at the end. Only assemble:
-    python demos.py --suites=libero_object,libero_spatial --episodes=20 --out=runs/demos --assemble-only
+    python -m sim.demos --suites=libero_object,libero_spatial --episodes=20 --out=runs/demos --assemble-only
 The expert's success rate alone (physics only, ~10 s an attempt; nothing rendered or saved):
-    MUJOCO_GL=egl python demos.py --suites=libero_goal,libero_10 --episodes=10 --max-attempts=1 --render=false --out=runs/rates
+    MUJOCO_GL=egl python -m sim.demos --suites=libero_goal,libero_10 --episodes=10 --max-attempts=1 --render=false --out=runs/rates
 Read it back:
-    from data import LeRobotDataset; ds = LeRobotDataset("runs/demos"); ds[0]["skill"]
+    from data.lerobot_dataset import LeRobotDataset; ds = LeRobotDataset("runs/demos"); ds[0]["skill"]
 
 Train/test separation: every demonstration starts from a fresh placement (`env.seed(s); env.reset()`),
 never from the 50 fixed init states, which stay for evaluation. Seed of attempt a of task t:
@@ -40,7 +40,7 @@ Disk: ~11 MB per episode in the dataset (PNG), ~50 MB per staged .npz (uncompres
 dataset is final, if space is short).
 Expert success per task (10 fresh placements each, --render=false; docs/expert_success.json): libero_object
 10/10 tasks at 100%; libero_spatial 100% but task 4 (bowl in the drawer) 60% and task 6 90%; libero_goal
-and libero_10: see scripted_expert.py's docstring.
+and libero_10: see sim/scripted_expert.py's docstring.
 """
 
 import contextlib
@@ -94,8 +94,8 @@ def record_episode(env, seed, max_steps, noise, render=True):
 
     The episode dict holds per-frame arrays in dataset form: frame t is the observation before action t.
     """
-    import libero_env as le
-    from scripted_expert import ScriptedExpert, Unsupported
+    from sim import libero_env as le
+    from sim.scripted_expert import ScriptedExpert, Unsupported
 
     t0, c0 = time.time(), time.process_time()  # wall and CPU (all threads, Mesa's included) seconds
     le.set_cameras_enabled(env, False)  # the expert needs no pixels
@@ -151,7 +151,7 @@ _ENV = {}  # per worker process: the env of the last task, reused while jobs sta
 def _attempt(job):
     """Worker body: one attempt -> staged .npz (success) or .json (failure); returns the info dict."""
     suite, task_id, seed, staging, cfg = job
-    import libero_env as le
+    from sim import libero_env as le
 
     info = {"suite": suite, "task": task_id, "seed": seed}
     try:
@@ -201,7 +201,7 @@ def generate(cfg, jobs_by_task, staging):
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
-    import libero_env as le
+    from sim import libero_env as le
 
     want = cfg.episodes * len(jobs_by_task)
     have = {k: sum(i["success"] for i in staged(staging, *k).values()) for k in jobs_by_task}
@@ -285,8 +285,8 @@ def report(cfg, keys, staging, wall_run):
 
 def assemble(cfg, keys, staging, summary, per_task=None):
     """Write the dataset from the staged successes: up to cfg.episodes (or per_task[key]) per task, in task order."""
-    from dataset_writer import write_dataset
-    from scripted_expert import SKILLS
+    from data.writer import write_dataset
+    from sim.scripted_expert import SKILLS
 
     files = []
     for suite, task_id in keys:
@@ -302,14 +302,14 @@ def assemble(cfg, keys, staging, summary, per_task=None):
 
     sources = [f.stem for f in files]  # episode i of the dataset came from sources[i]
     write_dataset(cfg.out, episodes(), fps=20, robot_type="panda", overwrite=True, extra_info={
-        "skill_names": list(SKILLS), "source": "scripted expert (scripted_expert.py, demos.py), fresh placements",
+        "skill_names": list(SKILLS), "source": "scripted expert (sim/scripted_expert.py, sim/demos.py), fresh placements",
         "episode_sources": sources, "expert_success_rate": {f"{r['suite']}/{r['task']}": r["success_rate"] for r in summary["tasks"]}})
     print(f"wrote {len(files)} episodes to {cfg.out}")
 
 
 def main(argv):
     cfg = cli.parse(DemoConfig, argv, doc=__doc__)
-    import libero_env as le
+    from sim import libero_env as le
 
     if not cfg.suites:
         raise SystemExit(f"--suites is empty: name at least one of {SUITES}, e.g. --suites=libero_object")

@@ -2,7 +2,7 @@
 
 The expert cheats on purpose: it reads object poses and collision geometry from the simulator
 (privileged state), so it needs no learning and every frame it produces carries a ground-truth skill
-label. demos.py records its episodes as a LeRobot dataset; alignment.py compares a MoE router's
+label. sim/demos.py records its episodes as a LeRobot dataset; analysis/alignment.py compares a MoE router's
 expert choices with these labels.
 
     BDDL goal (env.parsed_problem["goal_state"])       plan                       skills (per frame)
@@ -25,7 +25,7 @@ top-down orientation turned by a yaw; it ends at the waypoint or when the arm st
 Grasps, place points and wrist yaws are chosen among candidates by scene.hand_cost (what the hand would
 hit); placements onto regions and into slots are closed-loop on the held object's own position.
 
-Success over 10 fresh placements per task (demos.py --render=false; the env's own check; this code,
+Success over 10 fresh placements per task (sim/demos.py --render=false; the env's own check; this code,
 2026-12-18: docs/expert_success.json):
     libero_object   all 10 tasks 100%
     libero_spatial  100% except task 4 (bowl in the open drawer, 60%) and task 6 (90%)
@@ -41,7 +41,7 @@ Success over 10 fresh placements per task (demos.py --render=false; the env's ow
 import numpy as np
 import robosuite.utils.transform_utils as T
 
-from scene import Scene, hand_cost, wrap_yaw
+from sim.task_scene import Scene, hand_cost, wrap_yaw
 
 SKILLS = ("approach", "grasp", "lift", "transport", "place", "release", "retract", "open", "close", "turn", "push")
 SKILL_ID = {name: i for i, name in enumerate(SKILLS)}

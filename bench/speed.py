@@ -1,9 +1,9 @@
 """Speed ratios, measured in one run on whatever machine runs this (never as timed tests).
 
-    nice -n 5 python bench.py                          # CPU, everything below; JSON + markdown table
-    LEROBOT_PYTHON=/path/to/python python bench.py     # + lerobot 0.3.2's SmolVLA on the same inputs
-    python bench.py --device=cuda --real-batch=32      # on a GPU (bf16 autocast)
-    python bench.py --real-dtypes=fp32                 # the real size in fp32 only (a CPU without native bf16)
+    nice -n 5 python -m bench.speed                          # CPU, everything below; JSON + markdown table
+    LEROBOT_PYTHON=/path/to/python python -m bench.speed     # + lerobot 0.3.2's SmolVLA on the same inputs
+    python -m bench.speed --device=cuda --real-batch=32      # on a GPU (bf16 autocast)
+    python -m bench.speed --real-dtypes=fp32                 # the real size in fp32 only (a CPU without native bf16)
 
 1. The real size: SmolVLA at SmolVLM2-500M's architecture (16 VLM layers, 2 cameras at 512 px = 2 x 64
    image tokens, 48 language tokens, state: a 177-token prefix; 50 actions), random weights, no
@@ -13,7 +13,7 @@
    With LEROBOT_PYTHON, lerobot's SmolVLA is a server in its own process (tests/lerobot_ref/), timed in
    the same rounds; the ratios (MoE / dense, ours / lerobot in fp32, our bf16 MoE / lerobot's fp32) are
    medians over sets timed back to back, the rounds plus --pairs extra sets in rotating order, each with a
-   bootstrap interval; MoE / dense per chunk also by its parts (euler_steps). SigLIP on layers.py's CPU
+   bootstrap interval; MoE / dense per chunk also by its parts (euler_steps). SigLIP on fast/cpu_kernels.py's CPU
    paths against torch's default, in pairs per dtype (vision_pairs). The
    prefix cache: a chunk against num_steps x (prefix pass + one suffix pass), what a cache-less sampler
    pays. Peak memory: the process's peak RSS after the dense chunk + step (one policy, its AdamW state),
@@ -39,11 +39,12 @@ import torch
 from safetensors.torch import load_file, save_file
 
 import cli
-import layers
+import fast
+from fast import cpu_kernels
 from backbone import VLAConfig
-from bench_report import markdown
-from lora_moe import LoRAMoEFFN
-from measure import alternating, flops, machine, median, once, paired, peak_gpu_mb, peak_rss_mb, timed
+from bench.report import markdown
+from fast.fused_lora import FusedLoRAMoEFFN
+from bench.timing import alternating, flops, machine, median, once, paired, peak_gpu_mb, peak_rss_mb, timed
 from policy import VLAPolicy, byte_tokenizer
 from router import Routing
 
@@ -69,7 +70,7 @@ class BenchConfig:
     real_repeats: int = 2  # real size: timed rounds after one warm-up round
     real_dtypes: str = "fp32,bf16"  # real size: fp32 alone skips bf16 (~6x slower than fp32 on a CPU without native bf16)
     euler_pairs: int = 60  # real size: (dense, MoE) pairs of one Euler step, for MoE / dense per chunk by its parts
-    vision_pairs: int = 8  # real size, CPU: (layers.py's CPU paths, torch's default) pairs of SigLIP per dtype
+    vision_pairs: int = 8  # real size, CPU: (fast/cpu_kernels.py's CPU paths, torch's default) pairs of SigLIP per dtype
     pairs: int = 8  # real size: extra (dense, MoE[, lerobot] fp32[, MoE bf16]) chunk and step sets; ratios near 1 need more
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
     lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
@@ -82,13 +83,13 @@ class BenchConfig:
 
 @contextlib.contextmanager
 def default_matmuls():
-    """Every CPU fast path in layers.py off (OneDNNLinear, OneDNNGeluMLP, bf16_product_attention): torch's own
+    """Every CPU fast path in fast/cpu_kernels.py off (OneDNNLinear, OneDNNGeluMLP, bf16_product_attention): torch's own
     CPU matmuls (MKL's sgemm), the GELU apart, SDPA's attention."""
-    available, layers.ONEDNN = layers.ONEDNN, False
+    available, cpu_kernels.ONEDNN = cpu_kernels.ONEDNN, False
     try:
         yield
     finally:
-        layers.ONEDNN = available
+        cpu_kernels.ONEDNN = available
 
 
 def real_batch(B: int, path: Path):
@@ -106,7 +107,7 @@ def real_policy(num_experts: int, device: str) -> VLAPolicy:
     cfg = VLAConfig(vlm_model_name=None, vlm_config=SMOLVLM2_500M, num_experts=num_experts)
     policy = VLAPolicy(cfg, byte_tokenizer())
     policy.set_normalization(None)
-    return freeze_vlm(policy).to(device)
+    return fast.enable(freeze_vlm(policy)).to(device)  # the fast drop-ins (fast/), as train.py runs
 
 
 def freeze_vlm(policy: VLAPolicy) -> VLAPolicy:
@@ -241,14 +242,14 @@ def euler_steps(cfg: BenchConfig, out: dict, dense: VLAPolicy, moe: VLAPolicy, o
 
 
 def vision_pairs(cfg: BenchConfig, out: dict, vision):
-    """SigLIP on layers.py's CPU paths (oneDNN linears, the fused GELU, in bf16 bf16_product_attention where
-    layers.BF16_PRODUCTS) / on torch's default (MKL, GELU apart, SDPA), per dtype: --vision-pairs interleaved
+    """SigLIP on fast/cpu_kernels.py's CPU paths (oneDNN linears, the fused GELU, in bf16 bf16_product_attention where
+    cpu_kernels.BF16_PRODUCTS) / on torch's default (MKL, GELU apart, SDPA), per dtype: --vision-pairs interleaved
     pairs of the step's SigLIP (~5-10 s), each side first in turn."""
     def run(dtype, default):
         with cli.autocast(cfg.device, dtype), default_matmuls() if default else contextlib.nullcontext():
             vision()
 
-    out["bf16_products"] = layers.BF16_PRODUCTS
+    out["bf16_products"] = cpu_kernels.BF16_PRODUCTS
     for dtype in cfg.real_dtypes.split(","):
         t = alternating({"fast": lambda: run(dtype, False), "default": lambda: run(dtype, True)}, cfg.vision_pairs,
                         cfg.device)
@@ -286,8 +287,8 @@ def run_tiny(cfg: BenchConfig) -> dict:
     torch.manual_seed(0)
     x = torch.randn(B, 50, 720, device=dev, requires_grad=True)
     idx, w = torch.randint(0, 16, (B, 1), device=dev), torch.ones(B, 1, device=dev)
-    dense = LoRAMoEFFN(720, 2048, num_experts=0).to(dev)
-    moe = LoRAMoEFFN(720, 2048, num_experts=16, rank=16).to(dev)
+    dense = FusedLoRAMoEFFN(720, 2048, num_experts=0).to(dev)
+    moe = FusedLoRAMoEFFN(720, 2048, num_experts=16, rank=16).to(dev)
     moe.load_state_dict(dense.state_dict(), strict=False)
 
     def ffn_step(m, *args):
@@ -301,8 +302,10 @@ def run_tiny(cfg: BenchConfig) -> dict:
              "action": torch.randn(B, 50, 7), "action_is_pad": torch.zeros(B, 50, dtype=torch.bool)}
     # bench's own (VLM frozen, E=16, forward + backward) and the offline recipe's (experiments/offline.py's cpu
     # presets: the whole policy trained, E=4, batch 16, + AdamW), each as dense and as MoE
-    policies = {"step": [freeze_vlm(VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1)).to(dev) for e in (0, 16)],
-                "recipe_step": [VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1).to(dev) for e in (0, 4)]}
+    policies = {"step": [fast.enable(freeze_vlm(VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1))).to(dev)
+                         for e in (0, 16)],
+                "recipe_step": [fast.enable(VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1)).to(dev)
+                                for e in (0, 4)]}
     recipe_batch = {k: torch.cat([v, v]) if torch.is_tensor(v) else v + v for k, v in batch.items()}  # batch 16
     opts = {id(p): torch.optim.AdamW(p.parameters(), lr=1e-5, fused=True) for p in policies["recipe_step"]}
 
@@ -365,7 +368,7 @@ def main(argv):
         batch_file = Path(tmp) / "batch.safetensors"
         real_batch(cfg.real_batch, batch_file)
         if cfg.real:  # its own process: the peak RSS is this part's alone
-            p = subprocess.run([sys.executable, "bench.py", "--part=real", *argv], cwd=ROOT, capture_output=True,
+            p = subprocess.run([sys.executable, "-m", "bench.speed", "--part=real", *argv], cwd=ROOT, capture_output=True,
                                text=True, env={**os.environ, "BENCH_BATCH": str(batch_file)})
             if p.returncode != 0:
                 raise SystemExit(f"real-size benchmark failed:\n{p.stderr[-3000:]}")

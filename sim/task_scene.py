@@ -1,4 +1,4 @@
-"""Privileged scene geometry for the scripted expert (scripted_expert.py): boxes and a model of the Panda hand.
+"""Privileged scene geometry for the scripted expert (sim/scripted_expert.py): boxes and a model of the Panda hand.
 
 The simulator knows where everything is; the expert reads it here instead of perceiving it:
 

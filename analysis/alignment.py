@@ -7,8 +7,8 @@ policy encodes the dataset frame and its router picks an expert. A chunk's skill
 over the frames it executes, [t, t + n_action_steps); the share of chunks whose frames cross a skill
 boundary is reported.
 
-    python alignment.py --policy=runs/moe/ckpt --dataset=runs/demos --dense=runs/dense/ckpt
-    python alignment.py --policy=smolvla-tiny --num-experts=4 --dataset=runs/demos_smoke --val-fraction=1  # smoke
+    python -m analysis.alignment --policy=runs/moe/ckpt --dataset=runs/demos --dense=runs/dense/ckpt
+    python -m analysis.alignment --policy=smolvla-tiny --num-experts=4 --dataset=runs/demos_smoke --val-fraction=1  # smoke
 
 Metrics over chunks c with expert e_c and skill s_c (C[e, s] = #{c : e_c = e, s_c = s}, N chunks):
     AMI   = (I - E[I]) / (mean(H(E), H(S)) - E[I])   the headline: 0 at chance whatever E, S and N;
@@ -52,15 +52,15 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 import cli
-from chunks import Chunks, chunk_actions, chunk_labels, chunk_rows
-from information import (ami, conditional_mi, contingency, interval, inverse_purity, kmeans, nmi, null_summary, purity,
+from analysis.skill_chunks import Chunks, chunk_actions, chunk_labels, chunk_rows
+from analysis.mutual_information import (ami, conditional_mi, contingency, interval, inverse_purity, kmeans, nmi, null_summary, purity,
                          within_strata)
 
 
 # ------------------------------------------------------------------------------ figures
 def plot_contingency(table, skill_names, path, title):
     """Heatmap of P(expert | skill): column-normalised, raw counts written in the cells."""
-    from analyze import heatmap
+    from analysis.analyze import heatmap
 
     table = np.asarray(table)
     keep = table.sum(0) > 0  # skills that occur
@@ -77,11 +77,11 @@ class AlignConfig:
     policy: str = "smolvla-tiny"  # checkpoint folder / hub id, or a preset name (random init: smoke runs)
     num_experts: int = 4  # presets only: E
     top_k: int = 1  # presets only: experts per chunk
-    dataset: str = "runs/demos"  # a demos.py dataset (needs the "skill" column and info.json skill_names)
+    dataset: str = "runs/demos"  # a sim/demos.py dataset (needs the "skill" column and info.json skill_names)
     val_fraction: float = 0.0  # presets only: held-out share (1 = every episode); a checkpoint uses its run's split
     split_seed: int = 0  # presets only: the seed that picks the held-out episodes
     episodes: str = "val"  # val: held out (the result); train: in-sample (a diagnostic); test: every episode of a
-    # --dataset recorded apart from training (demos.py --seed=<other>; refused if it shares an episode with it)
+    # --dataset recorded apart from training (sim/demos.py --seed=<other>; refused if it shares an episode with it)
     n_action_steps: int = 10  # one routing decision per this many frames (eval_libero's replanning period)
     batch_size: int = 16  # frames per forward pass
     max_chunks: int = 0  # score at most this many chunks (0 = all): quick looks
@@ -165,7 +165,7 @@ def forced_losses(policy, ds, positions, batch_size, draws, seed, device, dtype=
 def held_out_episodes(cfg, ds):
     """Validation episode ids: a checkpoint's from its training run's split.json (refused if the dataset
     is not the one it was trained on); a preset's from --val-fraction and --split-seed."""
-    from data import split_episodes
+    from data.lerobot_dataset import split_episodes
 
     if not os.path.isdir(cfg.policy):
         if cfg.val_fraction <= 0:
@@ -196,19 +196,19 @@ def held_out_episodes(cfg, ds):
 
 
 def disjoint_from_training(split, ds):
-    """--episodes=test: --dataset was recorded apart from the training dataset (demos.py --seed=<other>);
-    refused unless both name their episodes' sources (demos.py's stage names, placement seed included)
+    """--episodes=test: --dataset was recorded apart from the training dataset (sim/demos.py --seed=<other>);
+    refused unless both name their episodes' sources (sim/demos.py's stage names, placement seed included)
     and share none."""
     info = os.path.join(split["dataset"], "meta", "info.json")
     train = json.load(open(info)).get("episode_sources") if os.path.isfile(info) else None
     test = ds.info.get("episode_sources")
     if not train or not test:
-        raise SystemExit(f"--episodes=test needs demos.py datasets that name their episodes' sources: "
+        raise SystemExit(f"--episodes=test needs sim/demos.py datasets that name their episodes' sources: "
                          f"{'the training dataset ' + info if not train else 'this --dataset'} does not")
     shared = sorted(set(train) & set(test))
     if shared:
         raise SystemExit(f"--episodes=test: {len(shared)} episodes of this dataset are in the training dataset "
-                         f"({shared[:3]}...); record the test set with another demos.py --seed")
+                         f"({shared[:3]}...); record the test set with another sim/demos.py --seed")
     return {"training_dataset": split["dataset"], "training_fingerprint": split["fingerprint"], "shared_episodes": 0}
 
 
@@ -278,17 +278,19 @@ def cluster_within(features, sel, k, seed):
 
 # ------------------------------------------------------------------------------ the run
 def align(cfg):
-    from data import LeRobotDataset
+    import fast
+    from data.lerobot_dataset import LeRobotDataset
+    from policy import VLAPolicy
 
     device = cli.pick_device(cfg.device)
     ds_all = LeRobotDataset(cfg.dataset)
     names = ds_all.info.get("skill_names")
     if names is None or "skill" not in ds_all.columns:
         raise SystemExit(f"{cfg.dataset} has no skill labels (a 'skill' column and info.json 'skill_names'); "
-                         "make one with demos.py")
+                         "make one with sim/demos.py")
     val_ids, split = held_out_episodes(cfg, ds_all)
     os.makedirs(cfg.out, exist_ok=True)
-    policy = cli.load_policy(cfg.policy, device, cfg.num_experts, cfg.top_k, ds_all.stats)
+    policy = fast.enable(VLAPolicy.load(cfg.policy, device, cfg.num_experts, cfg.top_k, ds_all.stats))
     ds_all.chunk_size = policy.config.chunk_size
     ds = ds_all.select_episodes(val_ids)
     positions = chunk_rows(ds, cfg.n_action_steps, cfg.max_chunks)
@@ -320,7 +322,7 @@ def align(cfg):
         print("the policy is dense (no router): scoring k-means of its router-input features instead")
         clustered["features_kmeans"] = feats.astype(np.float64)
     if cfg.dense:
-        dense = cli.load_policy(cfg.dense, device, 0, 1, ds_all.stats)
+        dense = fast.enable(VLAPolicy.load(cfg.dense, device, 0, 1, ds_all.stats))
         _, dfeats = teacher_forced(dense, ds, positions, cfg.batch_size, cfg.seed, device, cfg.dtype)
         clustered["dense_kmeans"] = dfeats.astype(np.float64)
     clustered["action_kmeans"] = chunk_actions(ds.column("action"), episode, positions, cfg.n_action_steps).astype(np.float64)
@@ -328,7 +330,7 @@ def align(cfg):
     if experts is not None and cfg.oracle_draws > 0:  # (N, E + 1): every expert forced, and the base FFN
         losses = forced_losses(policy, ds, positions, cfg.batch_size, cfg.oracle_draws, cfg.seed, device, cfg.dtype)
         assignments["oracle"] = losses[:, :E].argmin(1)  # the best-fitting expert per chunk
-    # groups: all chunks, and each suite alone (demos.py names every episode's source "<suite>_taskNN_...")
+    # groups: all chunks, and each suite alone (sim/demos.py names every episode's source "<suite>_taskNN_...")
     sources = ds_all.info.get("episode_sources")
     suite = np.array([sources[e].split("_task")[0] if sources else "all" for e in ch.episode])
     task_key = [(sources[e].split("_task")[0], int(sources[e].split("_task")[1][:2])) if sources else ("dataset", int(t))
@@ -359,8 +361,8 @@ def align(cfg):
                 "base": float(L[:, E].mean()), "router": float(L[np.arange(len(L)), experts[sel]].mean()),
                 "oracle": float(L[:, :E].min(1).mean()), "per_expert": L[:, :E].mean(0).tolist(),
                 "router_picks_oracle": float((experts[sel] == L[:, :E].argmin(1)).mean()), "draws": cfg.oracle_draws}
-    if experts is not None:  # per-task expert usage on the held-out demonstrations (analyze.py's figure)
-        from analyze import plot_frequency
+    if experts is not None:  # per-task expert usage on the held-out demonstrations (analysis/analyze.py's figure)
+        from analysis.analyze import plot_frequency
 
         tasks = sorted(set(task_key))
         row = np.array([tasks.index(t) for t in task_key])

@@ -1,8 +1,8 @@
 """The paper's analyses (Sec. 4) from eval_libero.py results files; imports nothing of the model.
 
-    python analyze.py --results=outputs/eval/libero_10-moe.jsonl
-    python analyze.py --results=outputs/eval/libero_10-moe.jsonl,outputs/eval/libero_10-dense.jsonl
-    python analyze.py --results=outputs/eval/libero_10-moe-force3c4-6.jsonl --timelines=3
+    python -m analysis.analyze --results=outputs/eval/libero_10-moe.jsonl
+    python -m analysis.analyze --results=outputs/eval/libero_10-moe.jsonl,outputs/eval/libero_10-dense.jsonl
+    python -m analysis.analyze --results=outputs/eval/libero_10-moe-force3c4-6.jsonl --timelines=3
 
 Per MoE results file, in out_dir:
     <name>_frequency.png   per-task selection frequency of every expert (Fig. 3 as a heatmap)
@@ -33,7 +33,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import cli
-import libero_env as le
+from sim import libero_env as le
 
 
 @dataclass

@@ -1,6 +1,6 @@
-"""bench.py's table: a bench.json -> every ratio beside its target (issue 11's, in ratios()) and the seconds.
+"""bench/speed.py's table: a bench.json -> every ratio beside its target (issue 11's, in ratios()) and the seconds.
 
-    python bench_report.py docs/bench.json      # the markdown table of a saved run
+    python -m bench.report docs/bench.json      # the markdown table of a saved run
 
 A target is judged on the median; a paired ratio prints its 95% bootstrap interval (measure.paired) beside it.
 """

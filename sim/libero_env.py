@@ -20,7 +20,7 @@ observation is read (the last step of each executed chunk); the images are bit-i
 every step (tests/test_libero_env.py checks it), the physics never depends on rendering.
 
 `make_env`, `reset_to_init_state`, `settle` and `convert_obs` are the small stable API that the
-demonstration generator (demos.py) reuses; `EpisodeRunner` and the workers (one env process each,
+demonstration generator (sim/demos.py) reuses; `EpisodeRunner` and the workers (one env process each,
 a crash costs one episode) serve eval_libero.py.
 Import needs `MUJOCO_GL=egl` on a headless Linux machine (set below if unset).
 """
@@ -358,7 +358,7 @@ def make_workers(n: int, **runner_kwargs):
 
 
 def expert_color(expert):
-    """RGB colour of an expert id, the same as in analyze.py's figures; None (dense) = grey.
+    """RGB colour of an expert id, the same as in analysis/analyze.py's figures; None (dense) = grey.
 
     matplotlib's tab20 holds 10 hues in dark/light pairs: experts 0-9 get the 10 dark hues, 10-19 the
     light ones, so neighbouring ids never look alike.

@@ -1,4 +1,4 @@
-"""The chunks alignment.py scores: where a chunk starts in a demonstration, what it executes (its
+"""The chunks analysis/alignment.py scores: where a chunk starts in a demonstration, what it executes (its
 majority skill, its actions), its normalised time, and the episode structure the nulls and the bootstrap
 keep (circular shifts, task swaps, resamples of whole episodes).
 

@@ -1,0 +1,1 @@
+"""Speed ratios in one run (speed: python -m bench), how they are measured (timing), the table (report)."""

@@ -1,0 +1,4 @@
+from bench.speed import main
+import sys
+
+main(sys.argv[1:])
