@@ -15,7 +15,7 @@ Every load asserts that each tensor maps, fits its shape and is finite, and that
 uninitialised are new LoRA/router ones, which only a dense or lerobot start may lack (a MoE checkpoint of
 ours must hold them all); it prints `loaded N/N tensors`. It never falls back to random weights: an
 absent folder, an unreachable hub, a corrupt file or a wrong key is an error naming the file.
-Saving is one atomic swap with a completeness marker written last (atomic_folder.swap_in). A training run's
+Saving is one atomic swap with a completeness marker written last (fileio.swap_in). A training run's
 checkpoint (train.py's `run/ckpt`) is a policy of ours plus `train_state.pt` (step, optimiser, config, noise
 and torch RNG states), swapped in together.
 """
@@ -29,7 +29,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from atomic_folder import marker, newest_complete, remove_stale, swap_in
+import fileio
+from fileio import marker, newest_complete, remove_stale, swap_in
 from backbone import MOE_OPTIONS, VLAConfig, config_from_dict
 from smolvla import map_lerobot_key
 
@@ -95,8 +96,11 @@ def _read(path: Path, load, what: str):
                          f"checkpoint") from e
 
 
-def read_json(path: Path) -> dict:
-    return _read(path, lambda p: json.loads(p.read_text()), "valid JSON")
+def read_config(path: Path) -> dict:
+    """A checkpoint's JSON file (fileio.read_json), missing or corrupt named as a checkpoint's."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: a checkpoint folder needs config.json and model.safetensors")
+    return fileio.read_json(path, hint="re-save or re-download the checkpoint")
 
 
 def read_tensors(path: Path) -> dict:
@@ -105,7 +109,7 @@ def read_tensors(path: Path) -> dict:
 
 def load_pretrained(cls, id_or_dir: str, **overrides):
     folder = resolve(id_or_dir)
-    meta = read_json(folder / "config.json")
+    meta = read_config(folder / "config.json")
     if meta.get("format") == FORMAT:
         return _load_ours(cls, folder, meta, overrides)
     if meta.get("type") == "smolvla":
@@ -286,7 +290,7 @@ def load_weights(policy, folder):
     base, so the base is not loaded a second time.
     """
     folder = Path(folder)
-    meta = read_json(folder / "config.json")
+    meta = read_config(folder / "config.json")
     _assign(policy, read_tensors(folder / "model.safetensors"), folder, allow_missing_frozen=bool(meta.get("init_from")),
             allow_new=False)
 
@@ -320,7 +324,7 @@ def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = N
 # ------------------------------------------------------------------ a training run's checkpoint (train.py)
 def save_checkpoint(run: Path, policy, opt, step: int, cfg, gen: torch.Generator):
     """run/ckpt: the policy (trainable weights + init_from, or all when random-init) and train_state.pt,
-    swapped in together as one complete checkpoint (atomic_folder.swap_in): a kill at any moment leaves
+    swapped in together as one complete checkpoint (fileio.swap_in): a kill at any moment leaves
     the previous or the new one complete, and --resume finds it."""
     def train_state(folder):
         torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(cfg), "noise_rng": gen.get_state(),

@@ -16,13 +16,10 @@ import sys
 
 
 def field_comments(cls) -> dict:
-    """The `# comment` after each field in the dataclass sources (its bases' too): the -h text.
-
-    A base made with make_dataclass names the class whose source has its comments: `comments_from`.
-    """
+    """The `# comment` after each field in the dataclass source: the -h text (tyro reads them the same way)."""
     out = {}
     for klass in reversed(cls.__mro__[:-1]):
-        for line in inspect.getsource(klass.__dict__.get("comments_from", klass)).splitlines():
+        for line in inspect.getsource(klass).splitlines():
             m = re.match(r"\s+(\w+)\s*:.*?#\s*(.*)$", line)
             if m and m.group(1) in {f.name for f in dataclasses.fields(cls)}:
                 out[m.group(1)] = m.group(2)

@@ -96,7 +96,7 @@ TRAINED_ROOTS = ("runs", "outputs/quickstart")  # where train.py and quickstart.
 
 def newest_trained_checkpoint() -> str:
     """The most recently saved complete run checkpoint under TRAINED_ROOTS (for a bare `python eval_libero.py`)."""
-    from atomic_folder import marker, newest_complete
+    from fileio import marker, newest_complete
     found = [(marker(p)["written_ns"], str(p)) for root in TRAINED_ROOTS for run in Path(root).glob("*/")
              if (p := newest_complete(run / "ckpt")) is not None]
     if not found:

@@ -24,34 +24,45 @@ import os
 import sys
 import time
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, field, fields, make_dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-import atomic_folder
+import fileio
 import cli
 import fast
 import flow_matching as fm
 from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny
 from checkpoint import find_checkpoint, load_weights, save_checkpoint
 from data.batches import BatchStream, ResizedFrames, suite_balanced_pool
-from data.lerobot_dataset import DatasetError, LeRobotDataset, read_json, resolve_dataset
+from data.lerobot_dataset import CORRUPT, DatasetError, LeRobotDataset, resolve_dataset
+from fileio import read_json
 from policy import VLAPolicy, random_shift, resize_with_pad
 from router import routing_stats
 
-# The VLAConfig fields train.py sets (--num-experts 16, --lora-targets=gate,up, ...), one list: their
-# defaults and -h text are VLAConfig's, except that training defaults to the paper's E = 16.
+# The VLAConfig fields train.py sets (--num-experts 16, --lora-targets=gate,up, ...): TrainConfig's first block,
+# with VLAConfig's defaults except the paper's E = 16 (tests/test_train.py checks they stay in step).
 MODEL_OPTIONS = MOE_OPTIONS + ("delta_action_dims",)
-ModelOptions = make_dataclass(
-    "ModelOptions", [(f.name, f.type, field(default={"num_experts": 16}.get(f.name, f.default)))
-                     for f in fields(VLAConfig) if f.name in MODEL_OPTIONS], namespace={"comments_from": VLAConfig})
 
 
 @dataclass
-class TrainConfig(ModelOptions):
+class TrainConfig:
+    # the paper's MoE (backbone.VLAConfig holds the same fields; a checkpoint keeps its own)
+    num_experts: int = 16  # E, LoRA experts in every action-expert FFN; 0 = the dense baseline
+    top_k: int = 1  # k experts mixed per forward pass
+    lora_rank: int = 16  # r
+    lora_alpha: float = 16.0  # alpha; LoRA scale alpha / r
+    lora_targets: tuple = ("gate", "up", "down")  # which FFN projections carry expert deltas
+    router_hidden: int = 256  # router MLP width
+    router_sees_action: bool = False  # router also sees the pooled noised chunk and time (Fig. 1 caption)
+    router_input: str = "context"  # context: eq. (2)'s [pool(VLM) || W_s s] | state: the normalised state alone
+    lb_coef: float = 0.01  # lambda_LB, Switch balancing loss weight (paper: 0.01)
+    z_coef: float = 0.0  # ST-MoE router z-loss weight (off in the paper)
+    delta_action_dims: int = 0  # N action dims learnt relative to the state (openpi LIBERO: 6); 0 = off
+    # the run
     backbone: str = "smolvla"  # preset: smolvla (starts from init_from) or smolvla-tiny (random init, CPU)
     init_from: str = "lerobot/smolvla_base"  # pretrained checkpoint (folder or hub id); "" = random init
     dataset: str = "HuggingFaceVLA/libero"  # LeRobot dataset folder or hub id (v3.0 or v2.1)
@@ -175,7 +186,7 @@ def main(argv):
         check_config(cfg)
         if state["step"] >= cfg.steps:  # also a kill during the last save: nothing left to do, and that is success
             if int(os.environ.get("RANK", 0)) == 0:
-                atomic_folder.recover(run / "ckpt")  # a save cut short: its complete copy becomes ckpt
+                fileio.recover(run / "ckpt")  # a save cut short: its complete copy becomes ckpt
                 ckpt = run / "ckpt"
             print(f"{run} is finished: step {state['step']}/{cfg.steps}, nothing to resume; its policy is "
                   f"{ckpt} (to train longer, start a new run with --init-from={ckpt})")
@@ -205,7 +216,7 @@ def main(argv):
     torch.manual_seed(cfg.seed)
 
     try:  # the dataset's widths pick the policy's; then only the policy's cameras are read
-        info = read_json(resolve_dataset(cfg.dataset) / "meta" / "info.json")
+        info = read_json(resolve_dataset(cfg.dataset) / "meta" / "info.json", DatasetError, CORRUPT)
         if not {"observation.state", "action"} <= set(info.get("features", {})):
             raise DatasetError(f"{cfg.dataset}/meta/info.json lists no observation.state and action features")
         policy = fast.enable(build(cfg, info["features"]))  # the fast drop-ins (fast/): the same maths, faster
@@ -321,7 +332,7 @@ def main(argv):
                     idx = torch.cat(parts)  # (B * world, k)
                 window.append(idx.cpu())
         if not all(math.isfinite(v) for v in sums.values()):  # every rank sees the same (all-reduced) sums
-            last = atomic_folder.newest_complete(run / "ckpt")
+            last = fileio.newest_complete(run / "ckpt")
             failed = f"step {step}: non-finite loss {sums}; stopping. " + (
                 f"The last good checkpoint is {last}; start a new run from it with a lower lr: --init-from={last} "
                 "--lr=..." if last else "No checkpoint was saved yet: rerun with a lower --lr")

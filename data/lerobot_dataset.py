@@ -55,6 +55,10 @@ import pyarrow.parquet as pq
 import torch
 from PIL import Image
 
+import fileio
+
+CORRUPT = "the dataset is corrupt; re-download or re-write it"  # the hint of a corrupt file's DatasetError
+
 # Columns every LeRobot frame table carries besides the features; the writer makes them itself.
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 INDEX_FEATURES = {k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
@@ -87,14 +91,6 @@ def resolve_dataset(source: str | os.PathLike, revision: str | None = None) -> P
 
 
 # ------------------------------------------------------------------------------------ small helpers
-def read_json(path: Path) -> dict:
-    """A dataset's JSON file; a corrupt one is a DatasetError naming it."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (ValueError, UnicodeDecodeError) as e:
-        raise DatasetError(f"{path} is not valid JSON ({e}): the dataset is corrupt; re-download or re-write it") from e
-
-
 def read_parquet(path: Path, columns=None) -> pa.Table:
     """The file's columns by row group (pq.read_table holds its buffers beside the result: 12.3 GB RSS at the peak
     for cpu-long-state-l10's 5.5 GB, 6.5 by row group); a truncated or corrupt file is a DatasetError naming it."""
@@ -169,7 +165,7 @@ class LeRobotDataset(torch.utils.data.Dataset):
     def __init__(self, source, *, chunk_size: int = 50, image_keys=None, state_dim: int | None = None,
                  action_dim: int | None = None, episodes=None, revision: str | None = None):
         self.root = resolve_dataset(source, revision)
-        self.info = read_json(self.root / "meta" / "info.json")
+        self.info = fileio.read_json(self.root / "meta" / "info.json", DatasetError, CORRUPT)
         self.fps, self.chunk_size = self.info["fps"], chunk_size
         features = self.info.get("features", {})
         cameras = [k for k, f in features.items() if f["dtype"] in ("image", "video")]
@@ -247,7 +243,7 @@ class LeRobotDataset(torch.utils.data.Dataset):
         (v2.1 datasets may keep only episodes_stats.jsonl). Over the whole dataset, as lerobot does."""
         if self._stats is None:
             path = self.root / "meta" / "stats.json"
-            self._stats = read_json(path) if path.exists() else {}
+            self._stats = fileio.read_json(path, DatasetError, CORRUPT) if path.exists() else {}
             for key in ("observation.state", "action"):
                 if "mean" not in self._stats.get(key, {}):
                     self._stats[key] = compute_stats(self.columns[key])

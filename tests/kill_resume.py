@@ -33,12 +33,12 @@ def train_cmd(run: Path, dataset: Path, steps: int) -> list:
 
 
 def has_checkpoint(run: Path) -> bool:
-    from atomic_folder import marker
+    from fileio import marker
     return any(marker(run / name) for name in ("ckpt", "ckpt.incoming", "ckpt.old"))
 
 
 def saved_step(run: Path):
-    from atomic_folder import marker
+    from fileio import marker
     return (marker(run / "ckpt") or {}).get("step")
 
 

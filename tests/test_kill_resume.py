@@ -20,7 +20,7 @@ def test_kill_9_at_startup_mid_step_after_a_swap_and_twice_in_a_row_mid_save(tmp
 def test_every_state_a_kill_can_leave_resolves_to_the_newest_complete_checkpoint(tmp_path):
     """The folder states between swap_in's steps, built by hand: newest_complete finds the right one, a
     partial folder (no COMPLETE) never counts, and the next save leaves only ckpt."""
-    from atomic_folder import MARKER, newest_complete, swap_in
+    from fileio import MARKER, newest_complete, swap_in
 
     out = tmp_path / "ckpt"
 

@@ -132,4 +132,17 @@ def test_every_moe_option_reaches_the_policy_config():
                 router_sees_action=True, router_input="state", lb_coef=0.1, z_coef=0.01, delta_action_dims=6)
     assert {k: getattr(policy.config, k) for k in tr.MODEL_OPTIONS} == want
     assert policy.router.mlp[0].out_features == 32 and not hasattr(policy.backbone.expert.layers[0].mlp, "lora_A_down")
-    assert "LoRA scale alpha / r" in cli.usage(tr.TrainConfig, None)  # -h text comes from VLAConfig's comments
+    assert "LoRA scale alpha / r" in cli.usage(tr.TrainConfig, None)  # -h text from the fields' comments
+
+
+def test_train_config_moe_fields_match_the_model_config():
+    """TrainConfig writes the MoE fields out; they must stay VLAConfig's, with its defaults but E = 16."""
+    import dataclasses
+
+    import train as tr
+    from backbone import VLAConfig
+
+    model = {f.name: (f.type, f.default) for f in dataclasses.fields(VLAConfig)}
+    train = {f.name: (f.type, f.default) for f in dataclasses.fields(tr.TrainConfig)}
+    assert {k: train[k] for k in tr.MODEL_OPTIONS} == {k: model[k] if k != "num_experts" else (int, 16)
+                                                        for k in tr.MODEL_OPTIONS}

@@ -1,4 +1,5 @@
-"""Atomic checkpoint folders: one swap, a completeness marker written last, recovery after a kill.
+"""File I/O that loses nothing: atomic checkpoint folders (one swap, a completeness marker written last,
+recovery after a kill), and JSON reads whose errors name the file.
 
 A checkpoint folder X is complete when X/COMPLETE exists; it is written last, after every other file
 is flushed to disk. A save goes:   write .X.tmp.* -> mark COMPLETE -> rename to X.incoming
@@ -17,6 +18,17 @@ import time
 from pathlib import Path
 
 MARKER = "COMPLETE"
+
+
+def read_json(path, error: type = ValueError, hint: str = "re-save or re-download it") -> dict:
+    """A JSON file; a missing one is a FileNotFoundError and a corrupt one an `error` naming the file and `hint`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing")
+    try:
+        return json.loads(path.read_text())
+    except (ValueError, OSError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise error(f"{path} is not valid JSON ({e}): it is truncated or corrupt; {hint}") from e
 
 
 def marker(folder: Path) -> dict | None:
