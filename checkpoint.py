@@ -20,8 +20,10 @@ checkpoint (train.py's `run/ckpt`) is a policy of ours plus `train_state.pt` (st
 and torch RNG states), swapped in together.
 """
 
+import errno
 import json
 import os
+import shutil
 from dataclasses import asdict
 from pathlib import Path
 
@@ -107,6 +109,21 @@ def read_tensors(path: Path) -> dict:
     return _read(path, load_file, "a readable safetensors file")
 
 
+def backbone_of(id_or_dir: str) -> str | None:
+    """The backbone preset a local checkpoint folder was saved from (ours: its config's; lerobot's: smolvla or
+    pi0), read from its config.json alone; None for a hub id or a folder without a readable config."""
+    p = Path(id_or_dir).expanduser()
+    try:
+        meta = fileio.read_json(p / "config.json") if p.is_dir() else None
+    except (FileNotFoundError, ValueError):
+        return None  # the loader itself names the problem
+    if not isinstance(meta, dict):
+        return None
+    if meta.get("format") == FORMAT:
+        return (meta.get("config") or {}).get("backbone")
+    return meta.get("type") if meta.get("type") in ("smolvla", "pi0") else None
+
+
 def load_pretrained(cls, id_or_dir: str, **overrides):
     folder = resolve(id_or_dir)
     meta = read_config(folder / "config.json")
@@ -144,6 +161,7 @@ def _load_lerobot(cls, folder: Path, lerobot_cfg: dict, overrides: dict):
         cfg_fields["state_dim"] = feats_in["observation.state"]["shape"][0]
     if "action" in feats_out:
         cfg_fields["action_dim"] = feats_out["action"]["shape"][0]
+    cfg_fields |= camera_fields(feats_in, folder)
     cfg_fields.update(overrides)
     vlm_config, tokenizer = load_vlm_config_and_tokenizer(cfg_fields.get("vlm_model_name", VLAConfig.vlm_model_name))
     cfg = config_from_dict({**cfg_fields, "vlm_config": vlm_config})
@@ -170,11 +188,23 @@ def _load_lerobot_pi0(cls, folder: Path, lerobot_cfg: dict, overrides: dict):
         cfg_fields["state_dim"] = feats_in["observation.state"]["shape"][0]
     if "action" in feats_out:
         cfg_fields["action_dim"] = feats_out["action"]["shape"][0]
+    cfg_fields |= camera_fields(feats_in, folder)
     cfg_fields.update(overrides)
     cfg_fields["vlm_config"] = cfg_fields.get("vlm_config") or pi0.published_vlm_config()
     cfg_fields["num_vlm_layers"] = cfg_fields["vlm_config"]["paligemma"]["text_config"]["num_hidden_layers"]
     tokenizer = load_tokenizer(cfg_fields["vlm_model_name"])
     return _fill_from_lerobot(cls(config_from_dict(cfg_fields), tokenizer), folder, pi0.map_lerobot_key)
+
+
+def camera_fields(feats_in: dict, folder: Path) -> dict:
+    """{"image_keys": the checkpoint's cameras, in the order its input_features list them}: lerobot feeds its
+    images to the model in that order, so the order is part of the weights (camera 1's tokens come first).
+    {} when the config lists none (then VLAConfig's (image, image2))."""
+    cams = tuple(k for k, f in feats_in.items() if (f or {}).get("type") == "VISUAL" or k.startswith("observation.images."))
+    if not cams:
+        print(f"{folder}: its config.json lists no camera input_features; assuming {VLAConfig.image_keys}")
+        return {}
+    return {"image_keys": cams}
 
 
 def _fill_from_lerobot(policy, folder: Path, map_key):
@@ -334,9 +364,30 @@ def save_checkpoint(run: Path, policy, opt, step: int, cfg, gen: torch.Generator
         if cfg.keep_every and step % cfg.keep_every == 0:  # a policy only, for eval_libero.py --policy; before
             save_policy(policy, run / "snapshots" / f"step_{step:06d}", **kind)  # ckpt: a resume redoes it
         save_policy(policy, run / "ckpt", extra=train_state, **kind)
-    except OSError as e:  # full disk, read-only, ...: the temp folder is gone, the previous checkpoint kept
-        raise SystemExit(f"could not save the step-{step} checkpoint in {run} ({e}); the previous checkpoint is "
-                         f"kept: free space or fix the folder, then: python train.py --resume {run}")
+    # what a save can raise: OSError from our own writes and torch.save, SafetensorError from save_file (a
+    # full disk reaches it as "IoError(... StorageFull ...)", not as an OSError). The temp folder is gone
+    # and the previous checkpoint kept, either way.
+    except (OSError, SafetensorError) as e:
+        last = fileio.newest_complete(run / "ckpt")
+        kept = f"the last complete checkpoint, {last}, is kept" if last else "no earlier checkpoint exists"
+        need = checkpoint_bytes(policy, opt, trainable=bool(cfg.init_from)) / 2**20
+        free = shutil.disk_usage(run).free / 2**20
+        full = (getattr(e, "errno", None) == errno.ENOSPC or "StorageFull" in str(e)
+                or "No space left" in str(e) or need > free)
+        advice = (f"the disk is full: a checkpoint needs about {need:,.0f} MiB (more with --keep-every) and "
+                  f"{free:,.0f} MiB are free in {run}; free space" if full else "fix the folder")
+        raise SystemExit(f"could not save the step-{step} checkpoint in {run} ({type(e).__name__}: {e}); {kept}: "
+                         f"{advice}, then: python train.py --resume {run}")
+
+
+def checkpoint_bytes(policy, opt, trainable: bool) -> int:
+    """About what one run checkpoint takes on disk: the saved tensors and the optimiser's state."""
+    keep = ({n for n, p in policy.named_parameters() if p.requires_grad} | {n for n, _ in policy.named_buffers()}
+            if trainable else None)
+    weights = sum(t.numel() * t.element_size() for k, t in policy.state_dict().items() if keep is None or k in keep)
+    moments = sum(t.numel() * t.element_size() for st in opt.state.values() for t in st.values()
+                  if isinstance(t, torch.Tensor))
+    return weights + moments
 
 
 def find_checkpoint(run: Path) -> tuple[Path, dict]:

@@ -122,6 +122,18 @@ def parse_ids(spec: str, n: int | None = None) -> list[int]:
     return sorted(ids)
 
 
+def parse_map(text: str, flag: str) -> dict:
+    """ "a=b,c=d" -> {"a": "b", "c": "d"} (e.g. --rename-map: {dataset camera: policy camera}); "" -> {}."""
+    out = {}
+    for part in filter(None, text.split(",")):
+        key, eq, value = part.partition("=")
+        if not eq or not key or not value or key in out:
+            raise SystemExit(f"--{flag}={text}: pairs like DATASET_KEY=POLICY_KEY, comma-separated, each key once "
+                             f"(e.g. --{flag}=observation.images.top=observation.images.image)")
+        out[key] = value
+    return out
+
+
 def pick_device(name: str = "auto") -> str:
     """ "auto" = cuda > mps > cpu; "cuda" (or auto's) gets this process's index (LOCAL_RANK under torchrun:
     torch.cuda.set_device needs one); any other name as given."""

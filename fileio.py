@@ -115,3 +115,32 @@ def swap_in(out_dir: Path, write, step=None):
         os.replace(out_dir, old)
     os.replace(incoming, out_dir)
     _drop(old, out_dir)
+
+
+LOCK = "run.lock"
+
+
+def lock_folder(folder: Path, what: str = "run folder"):
+    """Own `folder` for this process's life: an exclusive flock on folder/run.lock, which holds our PID.
+
+    The OS drops the lock when the process ends, however it ends (kill -9 too), so a lock left by a dead
+    process never blocks the next owner; a live owner's lock refuses us with its PID. The file itself
+    stays (deleting it would let a third process lock a new file while a second holds the old one).
+    -> the open file; keep it referenced for as long as the folder is ours.
+    """
+    import fcntl
+
+    f = open(Path(folder) / LOCK, "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        owner = f.read().strip() or "unknown"
+        f.close()
+        raise SystemExit(f"{what} {folder} is in use by another process (PID {owner}, in {Path(folder) / LOCK}): "
+                         f"wait for it to end or stop it, or choose another folder (--run-name)") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f

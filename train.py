@@ -21,6 +21,7 @@ action expert and the MoE adds experts + router on top. "lora" = LoRA experts + 
 import json
 import math
 import os
+import signal
 import sys
 import time
 from contextlib import nullcontext
@@ -36,7 +37,7 @@ import cli
 import fast
 import flow_matching as fm
 from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny
-from checkpoint import find_checkpoint, load_weights, save_checkpoint
+from checkpoint import backbone_of, find_checkpoint, load_weights, save_checkpoint
 from data.batches import BatchStream, ResizedFrames, suite_balanced_pool
 from data.lerobot_dataset import CORRUPT, DatasetError, LeRobotDataset, resolve_dataset
 from fileio import read_json
@@ -66,6 +67,7 @@ class TrainConfig:
     backbone: str = "smolvla"  # preset: smolvla (starts from init_from) or smolvla-tiny (random init, CPU)
     init_from: str = "lerobot/smolvla_base"  # pretrained checkpoint (folder or hub id); "" = random init
     dataset: str = "HuggingFaceVLA/libero"  # LeRobot dataset folder or hub id (v3.0 or v2.1)
+    rename_map: str = ""  # dataset cameras onto the policy's: DATASET_KEY=POLICY_KEY,... (lerobot's rename_map)
     out_dir: str = "runs"  # runs are written to out_dir/run_name
     run_name: str = ""  # default: <backbone>-moe<E> or <backbone>-dense
     resume: str = ""  # a run folder to continue from its last checkpoint (its saved config is used)
@@ -129,6 +131,12 @@ def build(cfg: TrainConfig, feats: dict) -> VLAPolicy:
     return policy
 
 
+def stays_inside(run_name: str) -> bool:
+    """--run-name names a folder under --out-dir (subfolders allowed), never one outside it or out_dir itself."""
+    parts = Path(run_name).parts
+    return not run_name or (not Path(run_name).is_absolute() and ".." not in parts and bool(parts))
+
+
 def check_config(cfg: TrainConfig):
     """Refuse impossible values before any work starts; each message names the flag and the valid range."""
     rules = [("num_experts", cfg.num_experts >= 0, ">= 0 (0 = dense)"), ("steps", cfg.steps >= 0, ">= 0"),
@@ -146,12 +154,51 @@ def check_config(cfg: TrainConfig):
              ("random_shift", 0 <= cfg.random_shift < 0.5, "in [0, 0.5): a fraction of the image width"),
              ("train", cfg.train in ("expert", "lora", "all"), "expert, lora or all"),
              ("device", cfg.device in ("auto", "cpu", "cuda", "mps") or cfg.device.startswith("cuda:"),
-              "auto, cpu, cuda, cuda:N or mps")]
+              "auto, cpu, cuda, cuda:N or mps"), ("seed", cfg.seed >= 0, ">= 0"),
+             ("min_lr", cfg.min_lr <= cfg.lr, f"<= --lr ({cfg.lr}): the cosine decays from --lr down to it"),
+             ("run_name", stays_inside(cfg.run_name), f"a folder name inside --out-dir ({cfg.out_dir!r}): no "
+              f"absolute path, no '..'")]
     bad = [f"--{k.replace('_', '-')}={getattr(cfg, k)!r} must be {why}" for k, ok, why in rules if not ok]
     if bad:
         raise SystemExit("; ".join(bad))
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit(f"--device={cfg.device}, but torch sees no CUDA GPU here; use --device=auto or cpu")
+
+
+def catch_stop_signals() -> tuple[list, dict]:
+    """SIGINT and SIGTERM set a flag (the list gets the signal) that the loop checks after each step; it
+    then saves and exits 128 + the signal. A second one stops at once, as the default handlers do.
+    -> (the list, the previous handlers to restore)."""
+    got, previous = [], {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(sig, frame):
+        if got:
+            signal.signal(sig, signal.SIG_DFL)
+            os.kill(os.getpid(), sig)
+            return
+        got.append(sig)
+        print(f"\n{signal.Signals(sig).name}: stopping after this step, checkpointed (send it again to stop "
+              f"now, losing the steps since the last checkpoint)", flush=True)
+
+    for sig in previous:
+        signal.signal(sig, handler)
+    return got, previous
+
+
+def ignore_stop_signals(_worker_id):
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a DataLoader worker: the main process stops the run
+
+
+def check_batch_fits(cfg: TrainConfig, frames):
+    """Fail fast when one batch cannot fit in memory (a typo like --batch-size=1000000 would otherwise
+    decode frames for minutes and then be killed)."""
+    sample = frames[0]
+    per = sum(v.nbytes for v in sample.values() if isinstance(v, torch.Tensor))  # bytes of one sample
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if per * cfg.batch_size > total / 2:
+        raise SystemExit(f"--batch-size={cfg.batch_size}: one batch of samples alone needs "
+                         f"{per * cfg.batch_size / 2**30:.1f} GiB, more than half of this machine's "
+                         f"{total / 2**30:.0f} GiB of memory; lower --batch-size (and raise --grad-accum)")
 
 
 @torch.no_grad()
@@ -169,11 +216,36 @@ def validate(model, val_loader, cfg, device, amp):
     return float(np.mean(losses))
 
 
+PRESET_DEFAULTS = {n: TINY_DEFAULTS if is_tiny(n) else PUBLISHED_DEFAULTS.get(n, {}) for n in PRESETS}
+CKPT_NAMES = ("ckpt", "ckpt.incoming", "ckpt.old")
+
+
+def backbone_from_init(cfg: TrainConfig, argv) -> TrainConfig:
+    """--init-from's checkpoint fixes the backbone: without --backbone the run takes the checkpoint's (and its
+    preset's defaults); a --backbone that differs is refused (it would name and record the wrong network)."""
+    found = backbone_of(cfg.init_from) if cfg.init_from else None
+    if found is None or found == cfg.backbone:
+        return cfg
+    if "backbone" in cli.parse_overrides(TrainConfig, argv)[0]:
+        raise SystemExit(f"--backbone={cfg.backbone}, but --init-from={cfg.init_from} is a {found!r} checkpoint: "
+                         f"pass --backbone={found} (or leave --backbone out), or another --init-from")
+    print(f"--init-from={cfg.init_from} is a {found!r} checkpoint: --backbone={found}")
+    return cli.parse(TrainConfig, [*argv, f"--backbone={found}"], presets=PRESET_DEFAULTS)
+
+
 def main(argv):
-    cfg = cli.parse(TrainConfig, argv, presets={n: TINY_DEFAULTS if is_tiny(n) else PUBLISHED_DEFAULTS.get(n, {}) for n in PRESETS}, doc=__doc__)
+    cfg = cli.parse(TrainConfig, argv, presets=PRESET_DEFAULTS, doc=__doc__)
     check_config(cfg)
+    cli.parse_map(cfg.rename_map, "rename-map")  # its format, before any work
+    rank = int(os.environ.get("RANK", 0))
+    lock = None  # rank 0 owns the run folder (fileio.lock_folder) until this process ends
     if cfg.resume:
         run = Path(cfg.resume)
+        if run.name in CKPT_NAMES and not (run / "ckpt").exists() and (run / "train_state.pt").is_file():
+            print(f"--resume {run} is a run's checkpoint: resuming its run, {run.parent}")
+            run = run.parent
+        if rank == 0 and run.is_dir():  # before find_checkpoint, which deletes stale temp folders
+            lock = fileio.lock_folder(run)
         ckpt, state = find_checkpoint(run)
         given = cli.parse_overrides(TrainConfig, argv)[0]
         allowed = {k: v for k, v in given.items() if k in RESUME_OVERRIDES}
@@ -184,6 +256,9 @@ def main(argv):
                              f"{RESUME_OVERRIDES} may change")
         cfg = TrainConfig(**{**state["config"], "stop_at": 0, "max_minutes": 0.0, **allowed, "resume": str(run)})
         check_config(cfg)
+        if 0 < cfg.stop_at <= state["step"]:
+            raise SystemExit(f"--stop-at={cfg.stop_at}, but {run} is already at step {state['step']}: choose a "
+                             f"later step (up to --steps={cfg.steps}) or leave --stop-at out")
         if state["step"] >= cfg.steps:  # also a kill during the last save: nothing left to do, and that is success
             if int(os.environ.get("RANK", 0)) == 0:
                 fileio.recover(run / "ckpt")  # a save cut short: its complete copy becomes ckpt
@@ -194,17 +269,25 @@ def main(argv):
     elif cfg.steps == 0:
         print("--steps=0: nothing to train")
         return
-    run = Path(cfg.resume) if cfg.resume else Path(cfg.out_dir) / (cfg.run_name or (
-        f"{cfg.backbone}-moe{cfg.num_experts}" if cfg.num_experts else f"{cfg.backbone}-dense"))
-    try:  # before the dataset and the model: an unwritable output folder is a flag error
-        run.mkdir(parents=True, exist_ok=True)
-        probe = run / f".write-test.{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise SystemExit(f"cannot write the run folder {run} ({e.strerror or e}): choose a writable --out-dir")
+    else:
+        cfg = backbone_from_init(cfg, argv)
+    if not cfg.resume:
+        run = Path(cfg.out_dir) / (cfg.run_name or (
+            f"{cfg.backbone}-moe{cfg.num_experts}" if cfg.num_experts else f"{cfg.backbone}-dense"))
+        try:  # before the dataset and the model: an unwritable output folder is a flag error
+            run.mkdir(parents=True, exist_ok=True)
+            probe = run / f".write-test.{os.getpid()}"
+            probe.write_text("")
+            probe.unlink()
+        except OSError as e:
+            raise SystemExit(f"cannot write the run folder {run} ({e.strerror or e}): choose a writable --out-dir")
+        if rank == 0:
+            lock = fileio.lock_folder(run)
+            if fileio.newest_complete(run / "ckpt") is not None:  # a new run would overwrite its checkpoint
+                raise SystemExit(f"{run} already holds a run's checkpoint: continue it with python train.py "
+                                 f"--resume {run}, or choose another --run-name (or --out-dir)")
     ddp = "RANK" in os.environ
-    rank, world = (int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])) if ddp else (0, 1)
+    world = int(os.environ["WORLD_SIZE"]) if ddp else 1
     if ddp:
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     device = cli.pick_device(cfg.device)
@@ -221,6 +304,7 @@ def main(argv):
             raise DatasetError(f"{cfg.dataset}/meta/info.json lists no observation.state and action features")
         policy = fast.enable(build(cfg, info["features"]))  # the fast drop-ins (fast/): the same maths, faster
         ds = LeRobotDataset(cfg.dataset, chunk_size=policy.config.chunk_size, image_keys=policy.config.image_keys,
+                            rename_map=cli.parse_map(cfg.rename_map, "rename-map"),
                             state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
         stats = ds.stats  # refused here when non-finite
     except DatasetError as e:
@@ -277,9 +361,11 @@ def main(argv):
     loader = torch.utils.data.DataLoader(
         frames, batch_sampler=BatchStream(len(train_ds), cfg.batch_size, cfg.seed, start * cfg.grad_accum, rank, world,
                                             cfg.fixed_batch, suite_balanced_pool(train_ds) if cfg.balance_suites else None),
-        num_workers=cfg.num_workers, persistent_workers=cfg.num_workers > 0, pin_memory=device.startswith("cuda"))
+        num_workers=cfg.num_workers, persistent_workers=cfg.num_workers > 0, pin_memory=device.startswith("cuda"),
+        worker_init_fn=ignore_stop_signals)  # Ctrl-C reaches the whole process group: the main process decides
     val_loader = (torch.utils.data.DataLoader(val_ds, batch_size=cfg.batch_size, shuffle=False, num_workers=0)
                   if val_ds and cfg.val_every else None)
+    check_batch_fits(cfg, frames)
     batches = iter(loader)
     bar = tqdm(total=cfg.steps, initial=start, disable=rank != 0 or not sys.stdout.isatty(), dynamic_ncols=True)
     log = open(run / "log.jsonl", "a") if rank == 0 else None
@@ -287,6 +373,7 @@ def main(argv):
     t_start = t0 = time.time()
     done = start
     failed = None
+    signalled, previous_handlers = catch_stop_signals()  # SIGINT (Ctrl-C) / SIGTERM (a scheduler's preemption): stop checkpointed
     for step in range(start, cfg.steps):
         lr = get_lr(step, cfg)
         for group in opt.param_groups:
@@ -358,8 +445,9 @@ def main(argv):
             v = validate(policy, val_loader, cfg, device, amp)
             print(f"step {done:05d} | val fm_loss {v:.4f}", flush=True)
             log.write(json.dumps({"step": done, "val_fm_loss": v}) + "\n")
-        stop = done == cfg.stop_at or (cfg.max_minutes > 0 and time.time() - t_start > 60 * cfg.max_minutes)
-        if ddp and cfg.max_minutes > 0:  # every rank must stop at the same step
+        stop = (done == cfg.stop_at or (cfg.max_minutes > 0 and time.time() - t_start > 60 * cfg.max_minutes)
+                or bool(signalled))
+        if ddp:  # every rank must stop at the same step (a signal or the clock may reach one rank first)
             flag = torch.tensor(float(stop), device=device)
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
             stop = bool(flag.item())
@@ -367,9 +455,13 @@ def main(argv):
             save_checkpoint(run, policy, opt, done, cfg, gen)
         bar.update(1)
         if stop:
-            print(f"stopped at step {done} (--stop-at / --max-minutes); continue with: python train.py --resume {run}")
+            why = signal.Signals(signalled[0]).name if signalled else "--stop-at / --max-minutes"
+            print(f"stopped at step {done} ({why}), checkpointed; continue with: python train.py --resume {run}",
+                  flush=True)
             break
     bar.close()
+    for sig, handler in previous_handlers.items():
+        signal.signal(sig, handler)
     if rank == 0 and done == cfg.steps:
         print(f"done: {run / 'ckpt'} (python eval_libero.py --policy={run / 'ckpt'})")
     if ddp:  # the DDP wrapper goes first: were its Reducer the process group's last owner, the group's destructor
@@ -381,7 +473,13 @@ def main(argv):
         del pg
     if failed:
         raise SystemExit(failed)
+    if signalled:  # the shell's convention for a process ended by a signal: 128 + its number (130, 143)
+        raise SystemExit(128 + signalled[0])
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    try:
+        main(sys.argv[1:])
+    except KeyboardInterrupt:  # Ctrl-C before the first step (the loop itself stops checkpointed)
+        print("interrupted before training started: nothing was trained or saved", file=sys.stderr)
+        sys.exit(130)

@@ -158,22 +158,41 @@ class LeRobotDataset(torch.utils.data.Dataset):
     """Frames of a LeRobot v3.0 / v2.1 dataset as training samples (see the module docstring).
 
     source: local folder or hub repo id. chunk_size: actions per sample (policy.config.chunk_size).
-    image_keys: cameras to decode (default: every image/video feature). state_dim / action_dim: the
-    widths the policy expects; None skips the check. episodes: keep only these episode ids.
+    image_keys: cameras to decode, by the policy's names (default: every image/video feature). rename_map:
+    {dataset camera: policy camera} (lerobot's rename_map convention), for a dataset whose cameras are named
+    otherwise; samples carry the policy's names. state_dim / action_dim: the widths the policy expects; None
+    skips the check. episodes: keep only these episode ids.
     """
 
     def __init__(self, source, *, chunk_size: int = 50, image_keys=None, state_dim: int | None = None,
-                 action_dim: int | None = None, episodes=None, revision: str | None = None):
+                 action_dim: int | None = None, episodes=None, revision: str | None = None, rename_map=None):
         self.root = resolve_dataset(source, revision)
         self.info = fileio.read_json(self.root / "meta" / "info.json", DatasetError, CORRUPT)
+        if not isinstance(self.info.get("fps"), (int, float)) or not self.info["fps"] > 0:
+            raise DatasetError(f"{self.root}/meta/info.json has no valid fps (got {self.info.get('fps')!r}): a "
+                               f"LeRobot dataset records its frame rate there, e.g. \"fps\": 20")
         self.fps, self.chunk_size = self.info["fps"], chunk_size
         features = self.info.get("features", {})
         cameras = [k for k, f in features.items() if f["dtype"] in ("image", "video")]
-        self.image_keys = tuple(cameras if image_keys is None else image_keys)
-        missing = [k for k in (*REQUIRED, *self.image_keys) if k not in features]
+        self.rename_map = dict(rename_map or {})
+        unknown = sorted(set(self.rename_map) - set(cameras))
+        if unknown:
+            raise DatasetError(f"the camera rename map names {unknown}, which dataset {self.root} does not have; "
+                               f"its cameras: {cameras}")
+        self.image_keys = tuple([self.rename_map.get(k, k) for k in cameras] if image_keys is None else image_keys)
+        source_of = {v: k for k, v in self.rename_map.items()}
+        self._source = {k: source_of.get(k, k) for k in self.image_keys}  # policy camera -> dataset camera
+        missing = [k for k in REQUIRED if k not in features]
         if missing:
             raise DatasetError(f"dataset {self.root} lacks {missing} (its features: {sorted(features)}); "
-                               "write the dataset with these keys, or pass image_keys= naming its cameras")
+                               "write the dataset with these keys")
+        absent = [k for k in self.image_keys if self._source[k] not in cameras]
+        if absent:
+            named = {k: v for k, v in self._source.items() if k != v}
+            raise DatasetError(f"the policy reads cameras {list(self.image_keys)}, dataset {self.root} has "
+                               f"{cameras}" + (f" (renamed: {named})" if named else "") + f"; {absent} have no "
+                               f"dataset camera: map them with --rename-map=DATASET_KEY=POLICY_KEY,... (e.g. "
+                               f"--rename-map={cameras[0] if cameras else 'observation.images.top'}={absent[0]})")
         self.tasks = _read_tasks(self.root)
 
         files = sorted((self.root / "data").glob("*/*.parquet"))  # chunk order, then file/episode order
@@ -181,7 +200,7 @@ class LeRobotDataset(torch.utils.data.Dataset):
             raise DatasetError(f"dataset {self.root} is empty: no data/*/*.parquet files")
         # Every numeric column, once, into numpy: state, action, indices and extras such as "skill".
         numeric = [k for k, f in features.items() if f["dtype"] not in ("image", "video", "string")]
-        pngs = [k for k in self.image_keys if features[k]["dtype"] == "image"]
+        pngs = [self._source[k] for k in self.image_keys if features[self._source[k]]["dtype"] == "image"]
         table = pa.concat_tables([read_parquet(f, columns=numeric + pngs) for f in files])
         if table.num_rows == 0:
             raise DatasetError(f"dataset {self.root} is empty: its data files hold no frames")
@@ -194,7 +213,8 @@ class LeRobotDataset(torch.utils.data.Dataset):
         # PNG bytes stay in pyarrow buffers (no Python object per frame); one image is decoded per call.
         self._png = {k: [pa.chunked_array([c.field(f) for c in table.column(k).chunks], type=t)
                          for f, t in (("bytes", pa.binary()), ("path", pa.string()))] for k in pngs}
-        self._videos = {k: self._video_index(k) for k in self.image_keys if features[k]["dtype"] == "video"}
+        self._videos = {s: self._video_index(s) for s in map(self._source.get, self.image_keys)
+                        if features[s]["dtype"] == "video"}
         self._containers, self._pid = {}, None  # open MP4 files, per worker process
         # Arrow's allocator keeps the buffers it freed (mimalloc): hand them back to the OS
         pa.default_memory_pool().release_unused()
@@ -278,8 +298,9 @@ class LeRobotDataset(torch.utils.data.Dataset):
         sample["action"] = torch.from_numpy(self.columns["action"][idx].astype(np.float32))  # (H, A)
         sample["action_is_pad"] = torch.from_numpy(pad)  # (H,)
         sample["task"] = self.tasks[int(self.columns["task_index"][row])]
-        for key in image_keys:
-            sample[key] = self._video_frame(key, row) if key in self._videos else self._png_frame(key, row)
+        for key in image_keys:  # the policy's camera names; read from the dataset's (rename_map)
+            src = self._source.get(key, key)
+            sample[key] = self._video_frame(src, row) if src in self._videos else self._png_frame(src, row)
         return sample
 
     def _png_frame(self, key: str, row: int) -> torch.Tensor:

@@ -146,3 +146,72 @@ def test_train_config_moe_fields_match_the_model_config():
     train = {f.name: (f.type, f.default) for f in dataclasses.fields(tr.TrainConfig)}
     assert {k: train[k] for k in tr.MODEL_OPTIONS} == {k: model[k] if k != "num_experts" else (int, 16)
                                                         for k in tr.MODEL_OPTIONS}
+
+
+# ---- a run folder has one owner; a signal stops a run checkpointed ------------------------------------------
+def run_cmd(run_dir: Path, dataset, *args):
+    return [sys.executable, "train.py", *TINY, f"--dataset={dataset}", "--num-experts=2", "--batch-size=2",
+            f"--out-dir={run_dir.parent}", f"--run-name={run_dir.name}", *args]
+
+
+def wait_for(cond, proc, what, timeout=300):
+    import time
+    t0 = time.time()
+    while not cond():
+        assert proc.poll() is None, f"the run ended before {what}: " + proc.communicate()[0][-3000:]
+        assert time.time() - t0 < timeout, f"no {what} after {timeout} s"
+        time.sleep(0.05)
+
+
+def test_two_trainings_on_one_folder_one_runs_and_a_killed_owner_leaves_a_lock_resume_takes(tmp_path, datasets):
+    """The second training (and a --resume) on a folder in use are refused with the owner's PID, before they
+    touch it; kill -9 leaves run.lock behind, held by no one, and --resume takes the run over."""
+    import signal
+    from fileio import marker
+
+    run = tmp_path / "run"
+    owner = subprocess.Popen(run_cmd(run, datasets["v3.0"], "--steps=100000", "--save-every=1"), cwd=ROOT,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: marker(run / "ckpt") is not None, owner, "a first checkpoint")
+        rivals = [subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                  for cmd in (run_cmd(run, datasets["v3.0"], "--steps=40", "--seed=4"),
+                              [sys.executable, "train.py", "--resume", str(run)])]
+        for rival in rivals:
+            out, err = rival.communicate(timeout=300)
+            assert rival.returncode != 0 and f"in use by another process (PID {owner.pid}" in err, out + err
+            assert "step 0" not in out and "resumed" not in out, out  # refused before training or resuming
+        assert owner.poll() is None  # the owner ran on, untouched
+        wait_for(lambda: (marker(run / "ckpt") or {}).get("step", 0) >= 2, owner, "a second checkpoint")
+    finally:
+        owner.send_signal(signal.SIGKILL)
+        owner.wait()
+    assert (run / "run.lock").read_text().strip() == str(owner.pid)  # the dead owner's lock file is left
+    step = json.loads((run / "ckpt" / "COMPLETE").read_text())["step"]
+    out = subprocess.run(
+        [sys.executable, "train.py", "--resume", str(run), f"--stop-at={step + 1}"], cwd=ROOT, capture_output=True,
+        text=True, timeout=600)
+    assert out.returncode == 0 and f"resumed {run} at step {step}" in out.stdout, out.stdout[-2000:] + out.stderr[-2000:]
+    assert marker(run / "ckpt")["step"] == step + 1
+
+
+@pytest.mark.parametrize("sig,code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_stop_signal_saves_a_checkpoint_and_exits_128_plus_the_signal(tmp_path, datasets, sig, code):
+    """Ctrl-C (SIGINT) and a scheduler's preemption (SIGTERM) stop after the current step, checkpointed, with
+    the shell's exit code; no traceback; --resume continues from that step."""
+    import signal
+    from fileio import marker
+
+    run = tmp_path / "run"
+    p = subprocess.Popen(run_cmd(run, datasets["v3.0"], "--steps=100000", "--save-every=1000"), cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: (run / "log.jsonl").is_file() and (run / "log.jsonl").stat().st_size > 0, p, "a step")
+        p.send_signal(getattr(signal, sig))
+        out, err = p.communicate(timeout=300)
+    finally:
+        p.kill()
+    assert p.returncode == code, out[-2000:] + err[-2000:]
+    assert "Traceback" not in err and f"({sig}), checkpointed; continue with: python train.py --resume" in out, err
+    done = int(out.split("stopped at step ")[1].split()[0])
+    assert done >= 1 and marker(run / "ckpt")["step"] == done
