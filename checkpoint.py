@@ -43,8 +43,16 @@ NEW_PARAM_MARKERS = (".lora_A_", ".lora_B_", "router.")  # what a pretrained Smo
 def resolve(id_or_dir: str, what: str = "checkpoint", allow_patterns=None) -> Path:
     """A local folder as is, or a hub repo id downloaded with huggingface_hub; clear errors otherwise."""
     p = Path(id_or_dir).expanduser()
+    if not str(id_or_dir).strip():
+        raise FileNotFoundError(f"no {what} given (an empty name): pass a checkpoint folder or a hub id")
     if p.is_dir():
+        if not (p / "config.json").exists() and newest_complete(p / "ckpt") is not None:
+            raise FileNotFoundError(f"{p} is a training run folder, not a {what}: pass its checkpoint, "
+                                    f"{newest_complete(p / 'ckpt')}")
         return p
+    if p.is_file():
+        raise FileNotFoundError(f"{what} {str(p)!r} is a file; a {what} is a folder holding config.json and "
+                                f"model.safetensors (pass the folder)")
     looks_local = str(id_or_dir).startswith(("/", ".", "~")) or str(id_or_dir).count("/") != 1
     if looks_local or p.exists():
         kept = [str(q) for q in (p.with_name(p.name + ".incoming"), p.with_name(p.name + ".old")) if marker(q)]
@@ -250,7 +258,10 @@ def _set_stats_if_fitting(policy, stats, folder):
         print(f"{folder}: its stats are for state/action widths {widths}, the policy has "
               f"{(cfg.state_dim, cfg.action_dim)}: not loaded; set them from your dataset")
         return
-    policy.set_normalization(stats)
+    try:
+        policy.set_normalization(stats)
+    except ValueError as e:  # lerobot initialises unset stats buffers to inf: a usable policy without them
+        print(f"{folder}: its stats are not usable ({e}): not loaded; set them from your dataset")
 
 
 def _assign(policy, tensors: dict, folder, allow_missing_stats=False, allow_missing_frozen=False, allow_new=True):
@@ -352,17 +363,34 @@ def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = N
 
 
 # ------------------------------------------------------------------ a training run's checkpoint (train.py)
-def save_checkpoint(run: Path, policy, opt, step: int, cfg, gen: torch.Generator):
-    """run/ckpt: the policy (trainable weights + init_from, or all when random-init) and train_state.pt,
-    swapped in together as one complete checkpoint (fileio.swap_in): a kill at any moment leaves
-    the previous or the new one complete, and --resume finds it."""
+TRAINED_ON = "trained_on.json"  # {"dataset", "tasks": {suite: [task ids]}}: eval_libero.py's default tasks
+
+
+def trained_on(folder) -> dict | None:
+    """What a run checkpoint was trained on (save_checkpoint's TRAINED_ON file), or None."""
+    path = Path(folder) / TRAINED_ON
+    try:
+        return fileio.read_json(path) if path.is_file() else None
+    except ValueError:
+        return None
+
+
+def save_checkpoint(run: Path, policy, opt, step: int, cfg, gen: torch.Generator, tasks: dict | None = None):
+    """run/ckpt: the policy (trainable weights + init_from, or all when random-init), train_state.pt and
+    trained_on.json (the dataset and its LIBERO tasks, data.lerobot_dataset.libero_tasks), swapped in
+    together as one complete checkpoint (fileio.swap_in): a kill at any moment leaves the previous or the
+    new one complete, and --resume finds it."""
+    def provenance(folder):
+        (folder / TRAINED_ON).write_text(json.dumps({"dataset": cfg.dataset, "tasks": tasks or {}}))
+
     def train_state(folder):
+        provenance(folder)
         torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(cfg), "noise_rng": gen.get_state(),
                     "torch_rng": torch.get_rng_state()}, folder / "train_state.pt")
     kind = dict(weights="trainable" if cfg.init_from else "all", init_from=cfg.init_from or None, step=step)
     try:
-        if cfg.keep_every and step % cfg.keep_every == 0:  # a policy only, for eval_libero.py --policy; before
-            save_policy(policy, run / "snapshots" / f"step_{step:06d}", **kind)  # ckpt: a resume redoes it
+        if cfg.keep_every and step % cfg.keep_every == 0:  # a policy for eval_libero.py --policy; before ckpt:
+            save_policy(policy, run / "snapshots" / f"step_{step:06d}", extra=provenance, **kind)  # a resume redoes it
         save_policy(policy, run / "ckpt", extra=train_state, **kind)
     # what a save can raise: OSError from our own writes and torch.save, SafetensorError from save_file (a
     # full disk reaches it as "IoError(... StorageFull ...)", not as an OSError). The temp folder is gone

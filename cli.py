@@ -114,9 +114,12 @@ def parse_ids(spec: str, n: int | None = None) -> list[int]:
     for part in filter(None, str(spec).split(",")):
         lo, _, hi = part.partition("-")
         try:
-            ids.update(range(int(lo), int(hi or lo) + 1))
+            lo, hi = int(lo), int(hi or lo)
         except ValueError:
             raise SystemExit(f"{spec!r}: ids look like 3, 0,3 or 2-5 (inclusive){' or all' if n else ''}") from None
+        if hi < lo:
+            raise SystemExit(f"{spec!r}: the range {part} is empty; a range runs low-high, e.g. {hi}-{lo}")
+        ids.update(range(lo, hi + 1))
     if n is not None and any(i < 0 or i >= n for i in ids):
         raise SystemExit(f"ids {sorted(ids)} out of range: this suite has tasks 0..{n - 1}")
     return sorted(ids)

@@ -27,6 +27,7 @@ noise from its own generator seeded by (seed, task, trial), so results do not de
 
 import dataclasses
 import json
+import math
 import os
 import platform
 import sys
@@ -121,14 +122,19 @@ def check_options(cfg: EvalConfig):
     if cfg.force_chunks and cfg.force_expert < 0:
         raise SystemExit(f"--force-chunks={cfg.force_chunks} needs --force-expert=E (the expert to force)")
     parse_ids(cfg.force_chunks)
-    if cfg.tasks != "all":
-        parse_ids(cfg.tasks)
+    if cfg.tasks != "all" and not parse_ids(cfg.tasks):
+        raise SystemExit(f"--tasks={cfg.tasks!r} names no task: pass ids like 3, 0,3 or 2-5, or all")
     for key in ("n_action_steps", "workers", "max_steps", "num_steps", "bench_steps"):
         low = 1 if key in ("n_action_steps", "bench_steps") else 0
         if getattr(cfg, key) < low:
             raise SystemExit(f"--{key.replace('_', '-')}={getattr(cfg, key)} must be >= {low}")
-    if cfg.worker_timeout <= 0:
-        raise SystemExit(f"--worker-timeout={cfg.worker_timeout} must be > 0 seconds")
+    for key in ("worker_timeout", "batch_wait"):  # `not x > 0` refuses NaN too
+        low_ok = getattr(cfg, key) >= 0 if key == "batch_wait" else getattr(cfg, key) > 0
+        if not (low_ok and math.isfinite(getattr(cfg, key))):
+            raise SystemExit(f"--{key.replace('_', '-')}={getattr(cfg, key)} must be a finite number of seconds "
+                             f"{'>= 0' if key == 'batch_wait' else '> 0'}")
+    if cfg.seed < 0:
+        raise SystemExit(f"--seed={cfg.seed} must be >= 0 (it seeds the simulator and the flow noise)")
     if not cfg.policy:
         cfg.policy = newest_trained_checkpoint()
         print(f"no --policy given: evaluating the newest trained checkpoint, {cfg.policy}")
@@ -136,7 +142,10 @@ def check_options(cfg: EvalConfig):
 
 def load_policy(cfg: EvalConfig, device: str):
     """--policy -> the policy with the fast drop-ins on (fast/: the same maths), checked to fit LIBERO."""
-    policy = fast.enable(VLAPolicy.load(cfg.policy, device, cfg.num_experts, cfg.top_k))
+    try:  # checkpoint.py's errors name the file; here they name the flag too
+        policy = fast.enable(VLAPolicy.load(cfg.policy, device, cfg.num_experts, cfg.top_k))
+    except (FileNotFoundError, RuntimeError, ValueError, KeyError, NotImplementedError) as e:
+        raise SystemExit(f"--policy={cfg.policy}: {e}") from None
     check_fits_libero(policy.config, cfg.policy)
     return policy
 
@@ -366,9 +375,29 @@ def bench_workers(cfg: EvalConfig, counts: list[int]) -> list[dict]:
     return rows
 
 
+def default_to_trained_tasks(cfg: EvalConfig, given: dict):
+    """Without --suite and --tasks, a run checkpoint is evaluated on the LIBERO tasks it was trained on (its
+    trained_on.json); --suite / --tasks=all give the full protocol."""
+    from checkpoint import trained_on
+    if "suite" in given or "tasks" in given or not Path(cfg.policy).is_dir():
+        return
+    tasks = (trained_on(cfg.policy) or {}).get("tasks") or {}
+    if len(tasks) != 1 or next(iter(tasks)) not in le.SUITE_MAX_STEPS:
+        if tasks:
+            print(f"{cfg.policy} was trained on several suites {sorted(tasks)}: evaluating --suite={cfg.suite} "
+                  f"(pass --suite and --tasks to choose)")
+        return
+    (suite, ids), = tasks.items()
+    cfg.suite, cfg.tasks = suite, ",".join(map(str, ids))
+    print(f"{cfg.policy} was trained on {suite} tasks {cfg.tasks}: evaluating those (--suite={suite} "
+          f"--tasks={cfg.tasks}); pass --suite (and --tasks=all) for the full protocol")
+
+
 def main(argv):
     cfg = cli.parse(EvalConfig, argv, doc=__doc__)
     check_options(cfg)
+    if not cfg.bench_workers:
+        default_to_trained_tasks(cfg, cli.parse_overrides(EvalConfig, argv)[0])
     if cfg.bench_workers:
         try:
             counts = [int(n) for n in cfg.bench_workers.split(",")]  # repeats allowed: 1,2,1,2

@@ -65,6 +65,18 @@ def pad_to(x: torch.Tensor, width: int) -> torch.Tensor:
     return F.pad(x, (0, width - x.shape[-1]))
 
 
+def check_finite(name: str, x, shape) -> torch.Tensor:
+    """A caller's noise / time: a float tensor of `shape`, finite (NaN noise would give NaN actions)."""
+    if not isinstance(x, torch.Tensor) or not x.is_floating_point():
+        raise TypeError(f"{name} must be a float torch tensor of shape {tuple(shape)}, got "
+                        f"{getattr(x, 'dtype', type(x).__name__)}")
+    if tuple(x.shape) != tuple(shape):
+        raise ValueError(f"{name} has shape {tuple(x.shape)}, expected {tuple(shape)}")
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{name} holds NaN or inf; pass finite values (or None to draw it)")
+    return x
+
+
 class VLAPolicy(nn.Module):
     def __init__(self, config: VLAConfig, tokenizer):
         super().__init__()
@@ -73,7 +85,7 @@ class VLAPolicy(nn.Module):
         config.vlm_config = json.loads(json.dumps(config.vlm_config))  # plain JSON types, as saved
         self.config, self.tokenizer = config, tokenizer
         if config.delta_action_dims > min(config.state_dim, config.action_dim):
-            raise ValueError(f"delta_action_dims={config.delta_action_dims} exceeds the state/action widths "
+            raise ValueError(f"delta_action_dims={config.delta_action_dims} (--delta-action-dims) exceeds the state/action widths "
                              f"({config.state_dim}, {config.action_dim}); LIBERO's openpi convention is 6")
         self.backbone = backbone_class(config.backbone)(config)
         if config.router_input not in ("context", "state"):
@@ -149,8 +161,10 @@ class VLAPolicy(nn.Module):
     def set_normalization(self, stats: dict | None):
         """stats in LeRobot stats.json form ({"observation.state": {"mean", "std"}, "action": ...}).
 
-        None sets identity stats (mean 0, std 1), for random-init smoke runs.
+        None sets identity stats (mean 0, std 1), for random-init smoke runs. Bad stats (wrong width,
+        NaN, a negative std) are refused before any buffer changes.
         """
+        new = []
         for name, key in (("state", "observation.state"), ("action", "action")):
             buf_mean, buf_std = getattr(self, f"{name}_mean"), getattr(self, f"{name}_std")
             if stats is None:
@@ -158,11 +172,22 @@ class VLAPolicy(nn.Module):
             else:
                 if key not in stats:
                     raise KeyError(f"normalisation stats lack {key!r}; they have {sorted(stats)}")
-                mean = torch.as_tensor(stats[key]["mean"], dtype=torch.float32).flatten()
-                std = torch.as_tensor(stats[key]["std"], dtype=torch.float32).flatten()
+                try:
+                    mean = torch.as_tensor(stats[key]["mean"], dtype=torch.float32).flatten()
+                    std = torch.as_tensor(stats[key]["std"], dtype=torch.float32).flatten()
+                except (KeyError, TypeError, ValueError, RuntimeError) as e:
+                    raise ValueError(f"normalisation stats[{key!r}] must hold numeric 'mean' and 'std' lists "
+                                     f"({type(e).__name__}: {e})") from e
                 if mean.shape != buf_mean.shape or std.shape != buf_std.shape:
                     raise ValueError(f"{key} stats have width {mean.numel()}, the policy expects "
                                      f"{buf_mean.numel()}: set {name}_dim or use the matching dataset's stats")
+                if not (torch.isfinite(mean).all() and torch.isfinite(std).all()):
+                    raise ValueError(f"{key} stats hold NaN or inf: compute them from finite data")
+                if (std < 0).any():  # a std is >= 0; 0 (a constant dimension) is fine: NORM_EPS keeps it finite
+                    raise ValueError(f"{key} std has negative entries {std[std < 0].tolist()} at dims "
+                                     f"{torch.nonzero(std < 0).flatten().tolist()}: a standard deviation is >= 0")
+            new.append((buf_mean, mean, buf_std, std))
+        for buf_mean, mean, buf_std, std in new:
             buf_mean.copy_(mean)
             buf_std.copy_(std)
 
@@ -198,6 +223,8 @@ class VLAPolicy(nn.Module):
             return x.to(device)
 
         state = tensor("observation.state").float()
+        if state.ndim == 2 and state.shape[0] == 0:
+            raise ValueError("observation.state is empty (batch size 0): pass at least one sample")
         if state.ndim != 2 or state.shape[1] != cfg.state_dim:
             raise ValueError(f"observation.state has shape {tuple(state.shape)}, expected (B, {cfg.state_dim})")
         if not torch.isfinite(state).all():
@@ -206,8 +233,9 @@ class VLAPolicy(nn.Module):
         images = []
         for key in cfg.image_keys:
             img = tensor(key)
-            if img.ndim != 4 or img.shape[:2] != (B, 3):
-                raise ValueError(f"{key} has shape {tuple(img.shape)}, expected (B={B}, 3, H, W) in [0, 1]")
+            if img.ndim != 4 or img.shape[:2] != (B, 3) or 0 in img.shape[2:]:
+                raise ValueError(f"{key} has shape {tuple(img.shape)}, expected (B={B}, 3, H, W) with H, W >= 1, "
+                                 f"in [0, 1]")
             if img.dtype == torch.uint8:
                 img = img.float() / 255.0  # 0..255 -> [0, 1], documented above
             elif img.is_floating_point():
@@ -223,6 +251,12 @@ class VLAPolicy(nn.Module):
             raise TypeError(f"task must be a list of B={B} instruction strings, got {type(batch['task']).__name__}")
         if len(tasks) != B:
             raise ValueError(f"batch has {len(tasks)} task strings for {B} states")
+        for i, t in enumerate(tasks):
+            try:
+                t.encode("utf-8")
+            except UnicodeEncodeError as e:  # e.g. bytes decoded with errors="surrogateescape"
+                raise ValueError(f"task {i} ({t!r}) is not valid UTF-8 ({e.reason} at {e.start}): decode the "
+                                 f"instruction as UTF-8 text") from None
         tok = self.tokenizer([t if t.endswith("\n") else t + "\n" for t in tasks], padding="longest",
                              padding_side="right", max_length=cfg.tokenizer_max_length, truncation=True,
                              return_tensors="pt")
@@ -240,6 +274,11 @@ class VLAPolicy(nn.Module):
             if is_pad.shape != (B, cfg.chunk_size):
                 raise ValueError(f"action_is_pad has shape {tuple(is_pad.shape)}, expected (B, {cfg.chunk_size}) "
                                  f"with B = {B} as in observation.state")
+            if is_pad.dtype != torch.bool and not ((is_pad == 0) | (is_pad == 1)).all():
+                raise ValueError(f"action_is_pad has dtype {is_pad.dtype} with values other than 0/1: pass a bool mask")
+            if is_pad.bool().all():  # the masked loss would be 0 / 0, reported as 0: nothing would be learnt
+                raise ValueError("action_is_pad marks every action of the batch as padding: no step is left to "
+                                 "learn from (a sample needs at least its first action)")
             action = self.to_delta(action, state, sign=-1.0)  # openpi's LIBERO option (off by default)
             action = (action - self.action_mean) / (self.action_std + NORM_EPS)
             inputs["actions"] = pad_to(action, cfg.max_action_dim)  # (B, H, max_action_dim)
@@ -279,8 +318,12 @@ class VLAPolicy(nn.Module):
         inputs = self.prepare(batch, train=True)
         actions = inputs["actions"]  # (B, H, D)
         B = actions.shape[0]
-        noise = torch.randn_like(actions) if noise is None else noise.to(actions)
-        time = fm.sample_time(B, device=actions.device) if time is None else time.to(actions)
+        noise = torch.randn_like(actions) if noise is None else check_finite("noise", noise, actions.shape).to(actions)
+        time = (fm.sample_time(B, device=actions.device) if time is None
+                else check_finite("time", time, (B,)).to(actions))
+        if not ((time >= 0) & (time <= 1)).all():
+            raise ValueError(f"time has values outside [0, 1] (min {time.min().item():.3g}, max "
+                             f"{time.max().item():.3g}): flow time runs from 0 (actions) to 1 (noise)")
         x_t = fm.interpolate(actions, noise, time)  # (B, H, D)
         u = fm.velocity_target(actions, noise)  # (B, H, D)
         cache, pad, context = self.encode(inputs)
@@ -310,9 +353,7 @@ class VLAPolicy(nn.Module):
         inputs = self.prepare(batch)
         state = inputs["state"]
         shape = (state.shape[0], cfg.chunk_size, cfg.max_action_dim)
-        noise = torch.randn(shape, device=state.device) if noise is None else noise.to(state)
-        if noise.shape != shape:
-            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {shape}")
+        noise = torch.randn(shape, device=state.device) if noise is None else check_finite("noise", noise, shape).to(state)
         cache, pad, context = self.encode(inputs)
         decisions = []
 

@@ -28,25 +28,7 @@ from contextlib import nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
-import torch
-from tqdm import tqdm
-
-import fileio
-import cli
-import fast
-import flow_matching as fm
-from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny
-from checkpoint import backbone_of, find_checkpoint, load_weights, save_checkpoint
-from data.batches import BatchStream, ResizedFrames, suite_balanced_pool
-from data.lerobot_dataset import CORRUPT, DatasetError, LeRobotDataset, resolve_dataset
-from fileio import read_json
-from policy import VLAPolicy, random_shift, resize_with_pad
-from router import routing_stats
-
-# The VLAConfig fields train.py sets (--num-experts 16, --lora-targets=gate,up, ...): TrainConfig's first block,
-# with VLAConfig's defaults except the paper's E = 16 (tests/test_train.py checks they stay in step).
-MODEL_OPTIONS = MOE_OPTIONS + ("delta_action_dims",)
+import cli  # the standard library only: -h is answered before torch and transformers load
 
 
 @dataclass
@@ -97,6 +79,31 @@ class TrainConfig:
     device: str = "auto"  # auto = cuda > mps > cpu
     dtype: str = "auto"  # auto (bf16 autocast on CUDA, fp32 elsewhere) | fp32 | bf16 (autocast, any device)
     threads: int = 0  # CPU torch threads; 0 = torch's default (all cores)
+
+
+if __name__ == "__main__" and any(a in ("-h", "--help") for a in sys.argv[1:]):  # ~0.1 s instead of ~10 s
+    print(cli.usage(TrainConfig, __doc__))
+    sys.exit(0)
+
+# the heavy imports, after the -h answer above
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import fileio  # noqa: E402
+import fast  # noqa: E402
+import flow_matching as fm  # noqa: E402
+from backbone import MOE_OPTIONS, PRESETS, VLAConfig, is_tiny  # noqa: E402
+from checkpoint import backbone_of, find_checkpoint, load_weights, save_checkpoint  # noqa: E402
+from data.batches import BatchStream, ResizedFrames, suite_balanced_pool  # noqa: E402
+from data.lerobot_dataset import CORRUPT, DatasetError, LeRobotDataset, libero_tasks, resolve_dataset  # noqa: E402
+from fileio import read_json  # noqa: E402
+from policy import VLAPolicy, random_shift, resize_with_pad  # noqa: E402
+from router import routing_stats  # noqa: E402
+
+# The VLAConfig fields train.py sets (--num-experts 16, --lora-targets=gate,up, ...): TrainConfig's first block,
+# with VLAConfig's defaults except the paper's E = 16 (tests/test_train.py checks they stay in step).
+MODEL_OPTIONS = MOE_OPTIONS + ("delta_action_dims",)
 
 
 RESUME_OVERRIDES = ("stop_at", "max_minutes", "num_workers", "cache_frames", "device", "log_every", "val_every",
@@ -155,6 +162,12 @@ def check_config(cfg: TrainConfig):
              ("train", cfg.train in ("expert", "lora", "all"), "expert, lora or all"),
              ("device", cfg.device in ("auto", "cpu", "cuda", "mps") or cfg.device.startswith("cuda:"),
               "auto, cpu, cuda, cuda:N or mps"), ("seed", cfg.seed >= 0, ">= 0"),
+             ("delta_action_dims", cfg.delta_action_dims >= 0, ">= 0 (0 = off; openpi LIBERO: 6)"),
+             ("lora_targets", bool(cfg.lora_targets) and set(cfg.lora_targets) <= {"gate", "up", "down"},
+              "a comma list of gate, up, down (the FFN projections)"),
+             ("router_input", cfg.router_input in ("context", "state"), "context (eq. 2) or state"),
+             ("lora_alpha", cfg.lora_alpha > 0, "> 0"), ("router_hidden", cfg.router_hidden >= 1, ">= 1"),
+             ("lb_coef", cfg.lb_coef >= 0, ">= 0"), ("z_coef", cfg.z_coef >= 0, ">= 0"),
              ("min_lr", cfg.min_lr <= cfg.lr, f"<= --lr ({cfg.lr}): the cosine decays from --lr down to it"),
              ("run_name", stays_inside(cfg.run_name), f"a folder name inside --out-dir ({cfg.out_dir!r}): no "
               f"absolute path, no '..'")]
@@ -313,10 +326,9 @@ def main(argv):
             "\nOffline? Train on local demonstrations instead: `bash quickstart.sh` records them and trains "
             "--backbone smolvla-tiny on outputs/quickstart/demos (or: python train.py --backbone smolvla-tiny "
             "--dataset=outputs/quickstart/demos)" if hub else ""))
-    except (FileNotFoundError, RuntimeError, ValueError, KeyError) as e:  # checkpoint.py's errors for --init-from
-        if not cfg.init_from:
-            raise
-        raise SystemExit(f"--init-from={cfg.init_from}: {e}")
+    except (FileNotFoundError, RuntimeError, ValueError, KeyError) as e:  # checkpoint.py's errors for --init-from,
+        # the policy's for options that do not fit the dataset (--delta-action-dims wider than its state)
+        raise SystemExit(f"--init-from={cfg.init_from}: {e}" if cfg.init_from else f"cannot build the policy: {e}")
     policy.set_normalization(stats)  # the dataset's stats, saved with every checkpoint
     train_ds, val_ds = ds.split(cfg.val_fraction, seed=cfg.seed)
     policy.to(device).train()
@@ -452,7 +464,7 @@ def main(argv):
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
             stop = bool(flag.item())
         if rank == 0 and (done % cfg.save_every == 0 or done == cfg.steps or stop):
-            save_checkpoint(run, policy, opt, done, cfg, gen)
+            save_checkpoint(run, policy, opt, done, cfg, gen, tasks=libero_tasks(ds.info))
         bar.update(1)
         if stop:
             why = signal.Signals(signalled[0]).name if signalled else "--stop-at / --max-minutes"

@@ -351,8 +351,19 @@ def main(argv):
         raise SystemExit(f"--real-dtypes={cfg.real_dtypes}: fp32 or fp32,bf16 (the ratios are against fp32)")
     if cfg.lerobot_python and cfg.device != "cpu":  # its server runs on the CPU: the ratios would mix devices
         raise SystemExit(f"lerobot is timed on the CPU only: unset LEROBOT_PYTHON for --device={cfg.device}")
+    if cfg.device not in ("cpu", "cuda"):
+        raise SystemExit(f"--device={cfg.device}: cpu or cuda")
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device=cuda, but torch sees no CUDA GPU here; leave --device out for the CPU")
+    counts = {k: getattr(cfg, k) for k in ("repeats", "batch_size", "threads", "real_repeats", "euler_pairs",
+                                           "vision_pairs", "pairs", "real_batch", "eval_steps")}
+    low = [f"--{k.replace('_', '-')}={v}" for k, v in counts.items() if v < 1]
+    if low:  # 0 repeats would take the median of nothing (a traceback after minutes of set-up)
+        raise SystemExit(f"{', '.join(low)}: each must be >= 1")
+    try:
+        [int(n) for n in cfg.eval_workers.split(",") if n]
+    except ValueError:
+        raise SystemExit(f"--eval-workers={cfg.eval_workers}: worker counts like 1,2 (or empty to skip)") from None
     if cfg.eval_workers and importlib.util.find_spec("libero") is None:  # found out after ~30 min of timing otherwise
         raise SystemExit("the eval-worker benchmark needs the LIBERO simulator: pip install -e .[libero], or skip it "
                          "with --eval-workers=")

@@ -143,6 +143,19 @@ def compute_stats(x: np.ndarray) -> dict[str, list]:
             "max": x.max(0).tolist(), "count": [len(x)]}
 
 
+def libero_tasks(info: dict) -> dict:
+    """{suite: [task ids]} of a sim/demos.py dataset, from info.json's episode_sources ("<suite>_taskNN_seedN"),
+    {} for any other dataset: what a policy trained on it was trained on (train.py records it, eval_libero.py
+    defaults to it)."""
+    import re
+    out = {}
+    for source in info.get("episode_sources") or []:
+        m = re.match(r"(\w+?)_task(\d+)_seed", str(source))
+        if m:
+            out.setdefault(m.group(1), set()).add(int(m.group(2)))
+    return {suite: sorted(ids) for suite, ids in out.items()}
+
+
 def split_episodes(episode_ids, val_fraction: float = 0.1, seed: int = 0) -> tuple[list[int], list[int]]:
     """Deterministic train/validation split of episode ids (never of frames: neighbouring frames of one
     episode are near-copies, so a frame split would leak). At least one val episode if val_fraction > 0."""

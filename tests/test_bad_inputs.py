@@ -335,3 +335,302 @@ def test_bench_keeps_the_parts_it_finished_when_a_later_part_fails(tmp_path, mon
     assert saved["tiny"]["tiny_step_dense_s"] > 0 and "eval" not in saved
     assert "smolvla-tiny train step" in (out / "bench.md").read_text()
     assert not list(out.glob("*.tmp"))
+
+
+# ---- 1. work that can be lost or corrupted (issue 36) ---------------------------------------------------------
+@pytest.mark.parametrize("name", ["../../x", "../x", "/tmp/elsewhere", "a/../..", "."])
+def test_a_run_name_that_leaves_the_out_dir_is_refused(tmp_path, name):
+    out = tmp_path / "out" / "runs"
+    out.mkdir(parents=True)
+    with pytest.raises(SystemExit, match=r"--run-name=.* must be a folder name inside --out-dir"):
+        run_train("--dataset=/nonexistent", f"--out-dir={out}", f"--run-name={name}")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["out", "runs"]  # nothing written anywhere
+
+
+def lerobot_copy(fixture, tmp_path, first_camera):
+    """A copy of a stored lerobot fixture whose config.json lists `first_camera` first (the weights linked)."""
+    dst = tmp_path / fixture.name
+    dst.mkdir()
+    for p in fixture.iterdir():
+        if p.name != "ckpt":
+            (dst / p.name).symlink_to(p)
+    (dst / "ckpt").mkdir()
+    (dst / "ckpt" / "model.safetensors").symlink_to(fixture / "ckpt" / "model.safetensors")
+    cfg = json.loads((fixture / "ckpt" / "config.json").read_text())
+    feats = cfg["input_features"]
+    cfg["input_features"] = {first_camera: feats[first_camera], **{k: v for k, v in feats.items() if k != first_camera}}
+    (dst / "ckpt" / "config.json").write_text(json.dumps(cfg))
+    return dst
+
+
+def lerobot_reference(backbone, folder):
+    """-> (policy, the batch lerobot saw, lerobot's actions, the noise) for a fixture folder."""
+    from conftest import ROOT
+    import test_parity_lerobot as tpl
+    import test_pi0
+    if backbone == "smolvla":
+        policy, ref, batch = tpl.load_reference(folder, tpl.LAYOUTS[-1])
+    else:
+        policy = test_pi0.load_fixture_policy(folder)
+        ref, meta = test_pi0.reference(folder)
+        batch = {k[3:]: v for k, v in ref.items() if k.startswith("in.") and k not in ("in.noise", "in.time")}
+        batch["task"] = json.loads(meta["tasks"])
+    return policy, batch, ref["sample.actions"], ref["in.noise"]
+
+
+@pytest.mark.parametrize("backbone", ["smolvla", "pi0"])
+def test_a_lerobot_checkpoints_camera_order_is_followed(tmp_path, backbone):
+    """A checkpoint listing image2 first feeds image2 first: its actions equal lerobot's reference when the
+    batch's cameras are swapped, and differ from it when they are not (the order is part of the weights)."""
+    from conftest import ROOT
+    fixture = ROOT / "tests" / "fixtures" / f"{backbone}_lerobot"
+    policy, batch, want, noise = lerobot_reference(backbone, lerobot_copy(fixture, tmp_path, "observation.images.image2"))
+    assert policy.config.image_keys == ("observation.images.image2", "observation.images.image")
+    swapped = {**batch, "observation.images.image": batch["observation.images.image2"],
+               "observation.images.image2": batch["observation.images.image"]}
+    got, _ = policy.sample_actions(swapped, noise=noise.clone())
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+    unswapped, _ = policy.sample_actions(batch, noise=noise.clone())
+    assert (unswapped - want).abs().max() > 1e-2
+
+
+def test_a_dataset_with_other_camera_names_is_mapped_explicitly_or_refused(tmp_path):
+    """--rename-map {dataset camera: policy camera} (lerobot's rename_map): samples carry the policy's names;
+    without it the mismatch is refused with both sides listed."""
+    eps = [{{"observation.images.image": "observation.images.top", "observation.images.image2": "observation.images.wrist"}.get(k, k): v
+            for k, v in ep.items()} for ep in make_episodes(lengths=(6,))]
+    root = write_dataset(tmp_path / "ds", eps)
+    keys = ("observation.images.image", "observation.images.image2")
+    with pytest.raises(DatasetError, match=r"(?s)the policy reads cameras \['observation.images.image', "
+                       r"'observation.images.image2'\], dataset .* has \['observation.images.top', "
+                       r"'observation.images.wrist'\].*--rename-map="):
+        LeRobotDataset(root, chunk_size=4, image_keys=keys)
+    mapped = LeRobotDataset(root, chunk_size=4, image_keys=keys, rename_map={
+        "observation.images.wrist": "observation.images.image", "observation.images.top": "observation.images.image2"})
+    plain = LeRobotDataset(root, chunk_size=4)
+    assert torch.equal(mapped[2]["observation.images.image"], plain[2]["observation.images.wrist"])
+    assert torch.equal(mapped[2]["observation.images.image2"], plain[2]["observation.images.top"])
+    with pytest.raises(DatasetError, match=r"names \['observation.images.front'\], which dataset .* does not have"):
+        LeRobotDataset(root, chunk_size=4, image_keys=keys, rename_map={"observation.images.front": keys[0]})
+    with pytest.raises(SystemExit, match="--rename-map=a: pairs like DATASET_KEY=POLICY_KEY"):
+        run_train("--dataset=/nonexistent", f"--out-dir={tmp_path}", "--rename-map=a")
+
+
+def test_init_from_fixes_the_backbone(tmp_path, dataset, capsys):
+    """A pi0-tiny checkpoint with --backbone smolvla-tiny is refused; without --backbone the run is pi0-tiny,
+    named and recorded so."""
+    ckpt = tmp_path / "pi0ckpt"
+    save_policy(VLAPolicy.from_preset("pi0-tiny", num_experts=0), ckpt)
+    with pytest.raises(SystemExit, match=r"--backbone=smolvla-tiny, but --init-from=.* is a 'pi0-tiny' checkpoint"):
+        run_train(f"--init-from={ckpt}", f"--dataset={dataset}", f"--out-dir={tmp_path}", "--num-experts=2",
+                  "--steps=1", "--batch-size=2", "--val-every=0")
+    assert not (tmp_path / "smolvla-tiny-moe2").exists()
+    train.main([f"--init-from={ckpt}", f"--dataset={dataset}", f"--out-dir={tmp_path}", "--num-experts=2", "--steps=1",
+                "--batch-size=2", "--val-every=0"])
+    saved = json.loads((tmp_path / "pi0-tiny-moe2" / "train_config.json").read_text())
+    assert saved["backbone"] == "pi0-tiny" and saved["init_from"] == str(ckpt)
+    assert json.loads((tmp_path / "pi0-tiny-moe2" / "ckpt" / "config.json").read_text())["config"]["backbone"] == "pi0-tiny"
+
+
+@pytest.mark.parametrize("error", ["SafetensorError", "ENOSPC"])
+def test_a_full_disk_during_a_save_keeps_the_last_checkpoint_and_says_the_space_needed(tmp_path, monkeypatch, error):
+    import errno
+
+    import checkpoint
+    from fileio import marker
+    from safetensors import SafetensorError
+
+    policy = VLAPolicy.from_preset("smolvla-tiny", num_experts=2)
+    opt = torch.optim.AdamW(policy.parameters())
+    policy(make_batch(size=16))["loss"].backward()
+    opt.step()
+    cfg, gen, run = train.TrainConfig(backbone="smolvla-tiny", init_from=""), torch.Generator(), tmp_path / "run"
+    checkpoint.save_checkpoint(run, policy, opt, 1, cfg, gen)
+    full = (SafetensorError('Error while serializing: IoError(Os { code: 28, kind: StorageFull, message: "No space '
+                            'left on device" })') if error == "SafetensorError"
+            else OSError(errno.ENOSPC, "No space left on device"))
+    monkeypatch.setattr(checkpoint, "save_file", lambda *a, **k: (_ for _ in ()).throw(full))
+    with pytest.raises(SystemExit, match=r"could not save the step-2 checkpoint .*the last complete checkpoint, "
+                       r".*ckpt, is kept: the disk is full: a checkpoint needs about [\d,]+ MiB .* MiB are free "
+                       r".*python train.py --resume"):
+        checkpoint.save_checkpoint(run, policy, opt, 2, cfg, gen)
+    assert marker(run / "ckpt")["step"] == 1 and sorted(p.name for p in run.iterdir()) == ["ckpt"]
+    assert checkpoint.find_checkpoint(run)[1]["step"] == 1
+
+
+# ---- 2. every entry point validates what it is given (issue 36) -------------------------------------------------
+MORE_TRAIN_FLAGS = [
+    ("--seed=-1", "--seed=-1 must be >= 0"),
+    ("--min-lr=0.5", r"--min-lr=0.5 must be <= --lr \(0.0003\)"),
+    ("--delta-action-dims=-1", "--delta-action-dims=-1 must be >= 0"),
+    ("--lora-targets=gate,fc1", r"--lora-targets=\('gate', 'fc1'\) must be a comma list of gate, up, down"),
+    ("--router-input=vlm", "--router-input='vlm' must be context"),
+]
+
+
+@pytest.mark.parametrize("flag,message", MORE_TRAIN_FLAGS, ids=[f for f, _ in MORE_TRAIN_FLAGS])
+def test_more_bad_training_flags_are_refused_before_any_work(tmp_path, flag, message):
+    with pytest.raises(SystemExit, match=message):
+        run_train("--dataset=/nonexistent", "--num-experts=4", f"--out-dir={tmp_path}", flag)
+    assert not any(tmp_path.iterdir())
+
+
+def test_options_that_do_not_fit_the_dataset_are_messages_not_tracebacks(tmp_path, dataset):
+    with pytest.raises(SystemExit, match=r"cannot build the policy: delta_action_dims=9 \(--delta-action-dims\) "
+                       r"exceeds the state/action widths \(8, 7\)"):
+        run_train(f"--dataset={dataset}", f"--out-dir={tmp_path}", "--delta-action-dims=9", "--steps=1")
+    with pytest.raises(SystemExit, match=r"--batch-size=100000000: one batch of samples alone needs .* GiB"):
+        run_train(f"--dataset={dataset}", f"--out-dir={tmp_path}", "--batch-size=100000000", "--steps=1",
+                  "--run-name=big")
+    assert not (tmp_path / "big" / "log.jsonl").exists()
+
+
+def test_resume_accepts_the_ckpt_folder_and_refuses_a_stop_before_its_step(tmp_path, dataset, capsys):
+    common = [f"--dataset={dataset}", f"--out-dir={tmp_path}", "--run-name=r", "--batch-size=2", "--val-every=0"]
+    run_train(*common, "--steps=3", "--stop-at=2")
+    with pytest.raises(SystemExit, match="already holds a run's checkpoint: continue it with python train.py --resume"):
+        run_train(*common, "--steps=3")  # a new run in its folder would overwrite it
+    with pytest.raises(SystemExit, match=r"--stop-at=2, but .*r is already at step 2"):
+        train.main(["--resume", str(tmp_path / "r" / "ckpt"), "--stop-at=2"])
+    assert f"is a run's checkpoint: resuming its run, {tmp_path / 'r'}" in capsys.readouterr().out
+    train.main(["--resume", str(tmp_path / "r" / "ckpt")])
+    assert "resumed" in capsys.readouterr().out and json.loads((tmp_path / "r/ckpt/COMPLETE").read_text())["step"] == 3
+
+
+def test_a_dataset_without_fps_is_named(tmp_path, dataset):
+    root, path = corrupt_copy(dataset, tmp_path / "ds", "meta/info.json", "keep")
+    info = json.loads(path.read_text())
+    del info["fps"]
+    path.write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=r"info.json has no valid fps \(got None\)"):
+        LeRobotDataset(root)
+
+
+def train_help_imports():
+    import subprocess
+    import sys
+    from conftest import ROOT
+    code = ("import runpy, sys\nsys.argv = ['train.py', '-h']\ntry:\n    runpy.run_path('train.py', run_name='__main__')\n"
+            "except SystemExit:\n    pass\nprint(sorted(m for m in ('torch', 'transformers') if m in sys.modules))")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    return p.stdout
+
+
+def test_train_help_comes_before_torch_and_transformers_load():
+    out = train_help_imports()
+    assert "--lb-coef" in out and out.strip().endswith("[]"), out[-500:]
+
+
+MORE_EVAL_FLAGS = [(["--worker-timeout=nan"], "--worker-timeout=nan must be a finite number of seconds > 0"),
+                   (["--batch-wait=-1"], "--batch-wait=-1.0 must be a finite number of seconds >= 0"),
+                   (["--tasks=5-2"], "'5-2': the range 5-2 is empty; a range runs low-high, e.g. 2-5"),
+                   (["--tasks=,"], "--tasks=',' names no task"),
+                   (["--seed=-1"], "--seed=-1 must be >= 0")]
+
+
+@pytest.mark.parametrize("argv,message", MORE_EVAL_FLAGS, ids=[" ".join(a) for a, _ in MORE_EVAL_FLAGS])
+def test_more_bad_eval_flags_are_refused_before_any_work(argv, message):
+    with pytest.raises(SystemExit, match=message):
+        ev.main(["--policy=smolvla-tiny", *argv])
+
+
+def unknown_backbone(folder):
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg["config"]["backbone"] = "gr00t-tiny"
+    (folder / "config.json").write_text(json.dumps(cfg))
+    return folder
+
+
+EVAL_POLICIES = [("missing", lambda root: root / "nope", "checkpoint folder .*nope' does not exist"),
+                 ("a-file", lambda root: root / "moe" / "config.json", "config.json' is a file; a checkpoint is a folder"),
+                 ("a-run-folder", lambda root: root, "is a training run folder, not a checkpoint: pass its checkpoint, .*ckpt"),
+                 ("offline-hub-id", lambda root: "someone/policy", "could not get checkpoint 'someone/policy' from the "
+                  "Hugging Face hub"),
+                 ("unknown-backbone", lambda root: unknown_backbone(root / "moe"), "unknown backbone 'gr00t-tiny'")]
+
+
+@pytest.mark.parametrize("name,where,message", EVAL_POLICIES, ids=[c[0] for c in EVAL_POLICIES])
+def test_a_bad_eval_policy_is_a_message_naming_the_flag(tmp_path, saved, name, where, message):
+    import shutil
+    shutil.copytree(saved / "moe", tmp_path / "moe")
+    shutil.copytree(saved / "moe", tmp_path / "ckpt")  # tmp_path as a run folder: RUN/ckpt
+    cfg = ev.EvalConfig(policy=str(where(tmp_path)))
+    with pytest.raises(SystemExit, match=f"--policy=.*: .*{message}"):
+        ev.load_policy(cfg, "cpu")
+
+
+def test_bare_eval_defaults_to_the_tasks_the_checkpoint_was_trained_on(tmp_path, monkeypatch, capsys):
+    """train.py records the LIBERO tasks of a sim/demos.py dataset in the checkpoint (trained_on.json); a bare
+    eval_libero.py evaluates those, and says so; --suite gives the full protocol."""
+    sources = ["libero_object_task01_seed0000003", "libero_object_task03_seed0000007"]
+    root = write_dataset(tmp_path / "ds", make_episodes(lengths=(8, 6)), extra_info={"episode_sources": sources})
+    run_train(f"--dataset={root}", f"--out-dir={tmp_path / 'runs'}", "--run-name=r", "--steps=1", "--batch-size=2",
+              "--val-every=0", "--num-experts=2")
+    trained = json.loads((tmp_path / "runs/r/ckpt/trained_on.json").read_text())
+    assert trained == {"dataset": str(root), "tasks": {"libero_object": [1, 3]}}
+    monkeypatch.chdir(tmp_path)
+    seen = []
+    monkeypatch.setattr(ev, "evaluate", lambda cfg: seen.append((cfg.suite, cfg.tasks)))
+    ev.main([])
+    ev.main(["--suite=libero_10"])
+    assert seen == [("libero_object", "1,3"), ("libero_10", "all")]
+    assert "runs/r/ckpt was trained on libero_object tasks 1,3: evaluating those" in capsys.readouterr().out
+
+
+def test_bad_bench_counts_are_refused(tmp_path):
+    from bench import speed as bench
+    for argv, message in ((["--repeats=0"], "--repeats=0: each must be >= 1"),
+                          (["--eval-workers=a"], "--eval-workers=a: worker counts like 1,2")):
+        with pytest.raises(SystemExit, match=message):
+            bench.main([*argv, f"--out={tmp_path / 'b'}"])
+    assert not (tmp_path / "b").exists()
+
+
+# the library API: each bad argument is named, with what was expected
+def padded_everywhere(b):
+    return torch.ones_like(b["action_is_pad"])
+
+
+API_CALLS = [
+    ("nan-noise", lambda p: p.sample_actions(make_batch(), noise=torch.full((2, 50, 32), float("nan"))),
+     "noise holds NaN or inf"),
+    ("int-noise", lambda p: p.sample_actions(make_batch(), noise=torch.zeros(2, 50, 32, dtype=torch.long)),
+     "noise must be a float torch tensor"),
+    ("0x0-image", lambda p: p.sample_actions(with_("observation.images.image", torch.zeros(2, 3, 0, 0))),
+     r"has shape \(2, 3, 0, 0\), expected \(B=2, 3, H, W\) with H, W >= 1"),
+    ("empty-batch", lambda p: p.sample_actions({**make_batch(), "observation.state": torch.zeros(0, 8)}),
+     "observation.state is empty"),
+    ("non-utf8-task", lambda p: p.sample_actions(with_("task", ["open the dr\udcffawer", "x"])), "task 0 .* is not valid UTF-8"),
+    ("fully-padded", lambda p: p(with_("action_is_pad", padded_everywhere)), "marks every action of the batch as padding"),
+    ("nan-time", lambda p: p(make_batch(), time=torch.tensor([0.5, float("nan")])), "time holds NaN or inf"),
+    ("time-2", lambda p: p(make_batch(), time=torch.tensor([0.5, 2.0])), r"time has values outside \[0, 1\]"),
+    ("time-shape", lambda p: p(make_batch(), time=torch.rand(3)), r"time has shape \(3,\), expected \(2,\)"),
+    ("train-nan-noise", lambda p: p(make_batch(), noise=torch.full((2, 50, 32), float("inf"))), "noise holds NaN or inf"),
+    ("force-expert-9", lambda p: p.sample_actions(make_batch(), force_expert=9), r"force_expert must be -1 or in \[0, 1\]"),
+]
+
+
+@pytest.mark.parametrize("name,call,message", API_CALLS, ids=[c[0] for c in API_CALLS])
+def test_bad_library_calls_name_the_argument(policy, name, call, message):
+    with pytest.raises((ValueError, TypeError), match=message):
+        call(policy)
+
+
+def stats(std=1.0, mean=0.0, **extra):
+    return {"observation.state": {"mean": [mean] * 8, "std": [std] * 8},
+            "action": {"mean": [0.0] * 7, "std": [1.0] * 7}, **extra}
+
+
+@pytest.mark.parametrize("name,bad,message", [
+    ("negative-std", stats(std=-0.5), r"observation.state std has negative entries .* a standard deviation is >= 0"),
+    ("nan-mean", stats(mean=float("nan")), "observation.state stats hold NaN or inf"),
+    ("negative-action-std", {**stats(), "action": {"mean": [0.0] * 7, "std": [-1.0] * 7}}, "action std has negative"),
+    ("no-std", {"observation.state": {"mean": [0.0] * 8}, "action": stats()["action"]},
+     r"stats\['observation.state'\] must hold numeric 'mean' and 'std'"),
+    ("text", stats(std="big"), r"must hold numeric 'mean' and 'std'")], ids=lambda x: x if isinstance(x, str) else "")
+def test_bad_normalisation_stats_are_refused_and_the_old_ones_kept(name, bad, message):
+    p = VLAPolicy.from_preset("smolvla-tiny", num_experts=0)
+    p.set_normalization(stats(std=2.0))
+    with pytest.raises(ValueError, match=message):
+        p.set_normalization(bad)
+    assert torch.equal(p.state_std, torch.full((8,), 2.0))  # a refused call changes nothing
