@@ -33,6 +33,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PARITY = "tests/test_parity_lerobot.py::test_matches_stored_lerobot_reference"
 MODEL = "tests/test_model.py"
+BAD = "tests/test_bad_inputs.py"
 
 MUTATIONS = [
     # ---- caught only by the lerobot parity test before the fixture was stored ----
@@ -133,6 +134,36 @@ MUTATIONS = [
      "if False:", ["tests/test_bad_inputs.py::test_bad_bench_flags_are_refused"]),
     ("bench_saved_only_at_the_end", "bench/speed.py", "    save(r, cfg.out)\n    if cfg.eval_workers:", "    if cfg.eval_workers:",
      ["tests/test_bad_inputs.py::test_bench_keeps_the_parts_it_finished_when_a_later_part_fails"]),
+    # ---- issue 36: edits the suite let through, and the new guards ----
+    ("delta_adds_normalised_state", "policy.py", 'self.to_delta(actions, inputs["raw_state"], sign=1.0)',
+     'self.to_delta(actions, inputs["state"], sign=1.0)',
+     [f"{MODEL}::test_delta_actions_add_back_the_raw_state_under_real_stats"]),
+    ("action_norm_no_eps", "policy.py", "(action - self.action_mean) / (self.action_std + NORM_EPS)",
+     "(action - self.action_mean) / self.action_std",
+     [f"{MODEL}::test_constant_action_dimension_normalises_to_finite_values"]),
+    ("recovery_takes_the_first_complete", "fileio.py", "return Path(max(complete)[1]) if complete else None",
+     "return Path(complete[0][1]) if complete else None",
+     ["tests/test_kill_resume.py::test_a_kill_between_marking_incoming_and_moving_ckpt_aside_resumes_from_the_newer_one"]),
+    ("run_lock_shared", "fileio.py", "fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)",
+     "fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)",
+     ["tests/test_train.py::test_two_trainings_on_one_folder_one_runs_and_a_killed_owner_leaves_a_lock_resume_takes"]),
+    ("camera_order_sorted", "checkpoint.py", 'return {"image_keys": cams}', 'return {"image_keys": tuple(sorted(cams))}',
+     [f"{BAD}::test_a_lerobot_checkpoints_camera_order_is_followed"]),
+    ("save_misses_safetensor_error", "checkpoint.py", "except (OSError, SafetensorError) as e:\n        last",
+     "except OSError as e:\n        last",
+     [f"{BAD}::test_a_full_disk_during_a_save_keeps_the_last_checkpoint_and_says_the_space_needed"]),
+    ("stop_signal_ignored", "train.py", "or bool(signalled))", ")",
+     ["tests/test_train.py::test_a_stop_signal_saves_a_checkpoint_and_exits_128_plus_the_signal"]),
+    ("run_name_dotdot_accepted", "train.py", '".." not in parts and ', "",
+     [f"{BAD}::test_a_run_name_that_leaves_the_out_dir_is_refused"]),
+    ("init_from_backbone_ignored", "train.py", "    else:\n        cfg = backbone_from_init(cfg, argv)",
+     "    else:\n        pass", [f"{BAD}::test_init_from_fixes_the_backbone"]),
+    ("fully_padded_batch_accepted", "policy.py", "if is_pad.bool().all():", "if False:",
+     [f"{BAD}::test_bad_library_calls_name_the_argument"]),
+    ("negative_std_accepted", "policy.py", "if (std < 0).any():", "if False:",
+     [f"{BAD}::test_bad_normalisation_stats_are_refused_and_the_old_ones_kept"]),
+    ("nan_noise_accepted", "policy.py", "    if not torch.isfinite(x).all():", "    if False:",
+     [f"{BAD}::test_bad_library_calls_name_the_argument"]),
 ]
 
 IGNORE = shutil.ignore_patterns(".git", ".ci-venv", ".venv", "__pycache__", ".pytest_cache", "runs", "outputs",

@@ -582,7 +582,7 @@ def test_bad_bench_counts_are_refused(tmp_path):
     for argv, message in ((["--repeats=0"], "--repeats=0: each must be >= 1"),
                           (["--eval-workers=a"], "--eval-workers=a: worker counts like 1,2")):
         with pytest.raises(SystemExit, match=message):
-            bench.main([*argv, f"--out={tmp_path / 'b'}"])
+            bench.main([*argv, "--real=false", f"--out={tmp_path / 'b'}"])
     assert not (tmp_path / "b").exists()
 
 
@@ -621,13 +621,16 @@ def stats(std=1.0, mean=0.0, **extra):
             "action": {"mean": [0.0] * 7, "std": [1.0] * 7}, **extra}
 
 
-@pytest.mark.parametrize("name,bad,message", [
+STATS = [
     ("negative-std", stats(std=-0.5), r"observation.state std has negative entries .* a standard deviation is >= 0"),
     ("nan-mean", stats(mean=float("nan")), "observation.state stats hold NaN or inf"),
     ("negative-action-std", {**stats(), "action": {"mean": [0.0] * 7, "std": [-1.0] * 7}}, "action std has negative"),
     ("no-std", {"observation.state": {"mean": [0.0] * 8}, "action": stats()["action"]},
      r"stats\['observation.state'\] must hold numeric 'mean' and 'std'"),
-    ("text", stats(std="big"), r"must hold numeric 'mean' and 'std'")], ids=lambda x: x if isinstance(x, str) else "")
+    ("text", stats(std="big"), r"must hold numeric 'mean' and 'std'")]
+
+
+@pytest.mark.parametrize("name,bad,message", STATS, ids=[c[0] for c in STATS])
 def test_bad_normalisation_stats_are_refused_and_the_old_ones_kept(name, bad, message):
     p = VLAPolicy.from_preset("smolvla-tiny", num_experts=0)
     p.set_normalization(stats(std=2.0))

@@ -43,3 +43,18 @@ def test_every_state_a_kill_can_leave_resolves_to_the_newest_complete_checkpoint
     assert step_of(newest_complete(out)) == 2
     save(4)  # the next save: back to one complete ckpt, nothing else
     assert step_of(out) == 4 and sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
+
+
+def test_a_kill_between_marking_incoming_and_moving_ckpt_aside_resumes_from_the_newer_one(tmp_path):
+    """swap_in killed after `.tmp -> ckpt.incoming` (complete) and before `ckpt -> ckpt.old`: both ckpt (the
+    older save) and ckpt.incoming are complete; the newer, incoming, is the run's checkpoint, and the
+    next save keeps it as ckpt (not the older one that happens to hold the name)."""
+    from fileio import newest_complete, recover, swap_in
+
+    out = tmp_path / "ckpt"
+    swap_in(out, lambda d: (d / "step.txt").write_text("1"), step=1)
+    swap_in(tmp_path / "scratch", lambda d: (d / "step.txt").write_text("2"), step=2)
+    (tmp_path / "scratch").rename(tmp_path / "ckpt.incoming")
+    assert newest_complete(out) == tmp_path / "ckpt.incoming"
+    recover(out)
+    assert (out / "step.txt").read_text() == "2" and sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]

@@ -411,3 +411,38 @@ def test_routing_alone_equals_routing_inside_a_padded_batch(batch):
     a1, r1 = policy.sample_actions(alone, noise=noise[1:])
     torch.testing.assert_close(r.probs[1:], r1.probs, atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(a[1:], a1, atol=1e-5, rtol=1e-5)
+
+
+def test_constant_action_dimension_normalises_to_finite_values(batch):
+    """An action dimension that never moves (std 0, e.g. a gripper always open) normalises to 0 as training
+    targets, not inf/NaN; sampled back, it is exactly its one value."""
+    policy = tiny(num_experts=4)
+    std = torch.ones(7)
+    std[6] = 0.0
+    policy.set_normalization({"observation.state": {"mean": torch.zeros(8), "std": torch.ones(8)},
+                              "action": {"mean": torch.full((7,), -1.0), "std": std}})
+    action = batch["action"].clone()
+    action[..., 6] = -1.0  # the dimension's one value
+    const = {**batch, "action": action}
+    targets = policy.prepare(const, train=True)["actions"]  # (B, H, 32)
+    assert torch.equal(targets[..., 6], torch.zeros(2, 50)) and torch.isfinite(targets).all()
+    assert torch.isfinite(policy(const, *fixed_noise_time())["loss"])
+    sampled, _ = policy.sample_actions(const, noise=fixed_noise_time()[0])
+    assert torch.equal(sampled[..., 6], torch.full((2, 50), -1.0))
+
+
+def test_delta_actions_add_back_the_raw_state_under_real_stats(batch):
+    """delta_action_dims: the model learns a - s on dims 0-5 of the RAW state s, and sampling adds the raw s
+    back (not the normalised one: with identity stats the two are equal and a swap would go unseen)."""
+    stats = {"observation.state": {"mean": torch.linspace(-1, 1, 8), "std": torch.linspace(0.5, 3, 8)},
+             "action": {"mean": torch.full((7,), 0.2), "std": torch.full((7,), 0.7)}}
+    plain, delta = tiny(num_experts=2), tiny(num_experts=2, delta_action_dims=6)
+    plain.set_normalization(stats)
+    delta.set_normalization(stats)
+    noise, time = fixed_noise_time()
+    s = batch["observation.state"][:, None, :6]  # (B, 1, 6) raw
+    a_plain, a_delta = plain.sample_actions(batch, noise=noise)[0], delta.sample_actions(batch, noise=noise)[0]
+    torch.testing.assert_close(a_delta[..., :6], a_plain[..., :6] + s)
+    torch.testing.assert_close(a_delta[..., 6:], a_plain[..., 6:])
+    shifted = delta.prepare(batch, train=True)["actions"] - plain.prepare(batch, train=True)["actions"]
+    torch.testing.assert_close(shifted[..., :6], -s.expand(-1, 50, -1) / 0.7)  # (a - s - mean) / std

@@ -109,9 +109,10 @@ def test_moe_and_dense_start_from_the_same_loss(tmp_path, datasets):
 
 
 def test_bad_dataset_and_options_are_clear_errors(tmp_path, datasets):
-    p = subprocess.run([sys.executable, "train.py", *TINY, "--dataset", str(tmp_path / "missing")], cwd=ROOT,
-                       capture_output=True, text=True)
+    p = subprocess.run([sys.executable, "train.py", *TINY, "--dataset", str(tmp_path / "missing"),
+                        f"--out-dir={tmp_path / 'runs'}"], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode != 0 and "is not a LeRobot dataset folder" in p.stderr
+    assert (tmp_path / "runs" / "smolvla-tiny-moe16").is_dir()  # under the test's folder, not the repo's runs/
     p = subprocess.run([sys.executable, "train.py", "--num-expert=3"], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode != 0 and "unknown option --num_expert" in p.stderr
     p = subprocess.run([sys.executable, "train.py", "-h"], cwd=ROOT, capture_output=True, text=True)
