@@ -46,7 +46,24 @@ python -m analysis.alignment --policy="$OUT/moe/ckpt" --dataset="$OUT/demos" --v
     cat "$OUT/report/summary.md"
     echo
     echo "## Alignment (held-out demonstrations)"
-    python -c "import json,sys; a=json.load(open(sys.argv[1])); print(json.dumps(a.get('summary', a), indent=1)[:3000])" \
-        "$OUT/report/alignment.json"
+    # the table analysis.alignment prints, as markdown: one row per assignment and group of chunks
+    python - "$OUT/report/alignment.json" <<'PY'
+import json, sys
+report = json.load(open(sys.argv[1]))
+def num(r, key, ci=None):
+    if key not in r:
+        return "-"
+    return f"{r[key]:.3f}" + (f" [{r[ci][0]:.3f}, {r[ci][1]:.3f}]" if ci in r else "")
+cols = [("AMI", "ami", "ami_ci"), ("NMI", "nmi", None), ("NMI(task)", "nmi_task", None), ("p_shift", "p_shift", None),
+        ("p_swap", "p_task_swap", None), ("CMI given time", "cmi", "cmi_ci"), ("p_CMI", "p_cmi", None),
+        ("CMI given state", "cmi_state", None), ("p_CMI_state", "p_cmi_state", None)]
+for group, rows in report.get("summary", {}).items():
+    g = report.get("groups", {}).get(group, {})
+    print(f"\n**{group}**: {g.get('episodes', '?')} episodes, {g.get('chunks', '?')} chunks\n")
+    print("| assignment | " + " | ".join(c[0] for c in cols) + " |")
+    print("|---" * (len(cols) + 1) + "|")
+    for name, r in rows.items():
+        print(f"| {name} | " + " | ".join(num(r, key, ci) for _, key, ci in cols) + " |")
+PY
 } > "$OUT/report.md"
 echo "report: $OUT/report.md, figures in $OUT/report/"
