@@ -12,8 +12,7 @@ Manual routing (paper Sec. 4.4): force expert 3 on chunks 4-6; each episode also
 same init state and noise, so the two rollouts can be compared side by side (GIFs with the expert drawn):
     python eval_libero.py --policy=runs/moe/ckpt --suite=libero_10 --tasks=4 --trials=3 \\
         --force-expert=3 --force-chunks=4-6 --video=all
-Throughput of the parallel workers (env steps/s, all workers together):
-    python eval_libero.py --policy=smolvla-tiny --suite=libero_10 --bench-workers=1,2
+Throughput of the parallel workers (env steps/s, all workers together): python -m bench.eval_workers
 Figures and tables from the results: python -m analysis.analyze --results=outputs/eval/<name>.jsonl
 
 Protocol (upstream LIBERO / openpi): trial i starts from the task's fixed init state i (50 per task),
@@ -44,6 +43,7 @@ import fast
 from analysis.analyze import read_results
 from cli import parse_ids
 from sim import libero_env as le
+from sim.workers import make_workers, wait_ready
 from policy import VLAPolicy
 from router import chunk_expert
 
@@ -70,8 +70,6 @@ class EvalConfig:
     resume: bool = False  # continue an existing results file, skipping finished episodes
     worker_timeout: float = 600.0  # seconds without a reply before a worker counts as crashed
     batch_wait: float = 1.0  # after one worker replies, wait up to this long for the others: one batched policy call
-    bench_workers: str = ""  # e.g. "1,2": measure env steps/s per worker count instead of evaluating
-    bench_steps: int = 60  # bench: policy steps per episode (two episodes per worker, the second timed)
     device: str = "auto"  # auto = cuda > mps > cpu
     dtype: str = "auto"  # auto (bf16 autocast on CUDA, fp32 elsewhere) | fp32 | bf16 (autocast, any device)
 
@@ -123,8 +121,8 @@ def check_options(cfg: EvalConfig):
     parse_ids(cfg.force_chunks)
     if cfg.tasks != "all":
         parse_ids(cfg.tasks)
-    for key in ("n_action_steps", "workers", "max_steps", "num_steps", "bench_steps"):
-        low = 1 if key in ("n_action_steps", "bench_steps") else 0
+    for key in ("n_action_steps", "workers", "max_steps", "num_steps"):
+        low = 1 if key == "n_action_steps" else 0
         if getattr(cfg, key) < low:
             raise SystemExit(f"--{key.replace('_', '-')}={getattr(cfg, key)} must be >= {low}")
     if cfg.worker_timeout <= 0:
@@ -179,7 +177,7 @@ def run_episodes(cfg, policy, jobs, n_workers, max_steps, on_done, device, progr
     amp = cli.autocast(device, cfg.dtype)
     if device == "cpu":  # leave the workers their cores: oversubscribed OpenMP threads spin (measured 70x slower)
         torch.set_num_threads(max(1, (os.cpu_count() or 1) - n_workers))
-    workers = le.make_workers(n_workers, suite_name=cfg.suite, seed=cfg.seed, max_steps=max_steps)
+    workers = make_workers(n_workers, suite_name=cfg.suite, seed=cfg.seed, max_steps=max_steps)
     idle, busy, pending, stats = list(workers), {}, list(jobs), {"done": 0, "success": 0, "error": 0, "steps": 0,
                                                                   "policy_s": 0.0, "policy_calls": 0}
     bar = tqdm(total=len(jobs), desc=cfg.suite, unit="ep", disable=not progress)
@@ -192,7 +190,7 @@ def run_episodes(cfg, policy, jobs, n_workers, max_steps, on_done, device, progr
                 w.send("start", (ep["task_id"], ep["trial"], ep.get("video")))
                 busy[w] = ep
             ready = []
-            for w in le.wait_ready(list(busy), cfg.worker_timeout, cfg.batch_wait):
+            for w in wait_ready(list(busy), cfg.worker_timeout, cfg.batch_wait):
                 ep, reply = busy[w], w.recv()
                 if "error" not in reply and not reply["done"]:
                     ep["frame"], ep["steps"] = reply["frame"], reply["steps"]
@@ -327,56 +325,9 @@ def evaluate(cfg: EvalConfig) -> str:
     return path
 
 
-def bench_workers(cfg: EvalConfig, counts: list[int]) -> list[dict]:
-    """Env steps/s (all workers together) of the full loop, policy calls included, per worker count.
-
-    Per count n: 2n episodes of task 0, bench_steps policy steps each (a random policy never succeeds
-    early). Each worker's first episode builds its env (~15 s, not what we measure); the window runs
-    from the first start to the last end of the other n episodes. Env steps = settle + policy steps.
-    The policy waits for every worker at each round (batch_wait 600 s), so the n timed episodes run side
-    by side: on a busy machine one env build can take twice another's, and the timed episodes would
-    otherwise run one after the other and measure 1x.
-    """
-    check_options(cfg)
-    device = cli.pick_device(cfg.device)
-    policy = load_policy(cfg, device)
-    task = le.get_suite(cfg.suite).get_task(0).language
-    rows = []
-    for n in counts:
-        jobs = [{"task_id": 0, "trial": i, "variant": "free", "task": task} for i in range(2 * max(n, 1))]
-        ends = []
-        lockstep = dataclasses.replace(cfg, force_expert=-1, batch_wait=600.0)
-        stats = run_episodes(lockstep, policy, jobs, n, cfg.bench_steps,
-                             lambda rec: ends.append((time.time(), rec)), device, progress=False)
-        if any(rec["error"] for _, rec in ends):
-            raise SystemExit(f"bench: an episode failed: {[rec['error'] for _, rec in ends if rec['error']]}")
-        measured = [(end, rec) for end, rec in ends if rec["trial"] >= max(n, 1)]
-        seconds = max(end for end, _ in measured) - min(end - rec["wall_s"] for end, rec in measured)
-        steps = sum(rec["steps"] + le.NUM_SETTLE_STEPS for _, rec in measured)
-        t0 = min(end - rec["wall_s"] for end, rec in ends)
-        rows.append({"workers": n, "env_steps": steps, "seconds": round(seconds, 2), "timed_episodes_s": [
-                     (round(end - rec["wall_s"] - t0, 1), round(end - t0, 1)) for end, rec in measured],
-                     "env_steps_per_s": round(steps / seconds, 2), "policy_calls": stats["policy_calls"],
-                     "policy_s_per_call": round(stats["policy_s"] / max(stats["policy_calls"], 1), 3)})
-        print(f"workers {n}: {steps} env steps in {seconds:.1f} s = {steps / seconds:.2f} env steps/s")
-    for r in rows:
-        r["speedup"] = round(r["env_steps_per_s"] / rows[0]["env_steps_per_s"], 2)
-    print(json.dumps({"bench": rows, "versions": package_versions(), "n_action_steps": cfg.n_action_steps,
-                      "cpu_count": os.cpu_count(), "loadavg_1min": os.getloadavg()[0]}))
-    return rows
-
-
 def main(argv):
     cfg = cli.parse(EvalConfig, argv, doc=__doc__)
-    check_options(cfg)
-    if cfg.bench_workers:
-        try:
-            counts = [int(n) for n in cfg.bench_workers.split(",")]  # repeats allowed: 1,2,1,2
-        except ValueError:
-            raise SystemExit(f"--bench-workers={cfg.bench_workers}: worker counts like 1,2") from None
-        bench_workers(cfg, counts)
-    else:
-        evaluate(cfg)
+    evaluate(cfg)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import cli
-from sim import libero_env as le
+from sim import video
 
 
 @dataclass
@@ -170,7 +170,7 @@ def plot_frequency(freq, tasks, decisions, path, title):
 
 def expert_color(e):
     """The GIFs' colour of expert e (libero_env.expert_color), as matplotlib's 0-1 RGB."""
-    return tuple(c / 255 for c in le.expert_color(e))
+    return tuple(c / 255 for c in video.expert_color(e))
 
 
 def ranges(ids: list) -> str:

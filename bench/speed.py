@@ -1,9 +1,9 @@
 """Speed ratios, measured in one run on whatever machine runs this (never as timed tests).
 
-    nice -n 5 python -m bench.speed                          # CPU, everything below; JSON + markdown table
-    LEROBOT_PYTHON=/path/to/python python -m bench.speed     # + lerobot 0.3.2's SmolVLA on the same inputs
-    python -m bench.speed --device=cuda --real-batch=32      # on a GPU (bf16 autocast)
-    python -m bench.speed --real-dtypes=fp32                 # the real size in fp32 only (a CPU without native bf16)
+    nice -n 5 python -m bench                          # CPU, everything below; JSON + markdown table
+    LEROBOT_PYTHON=/path/to/python python -m bench     # + lerobot 0.3.2's SmolVLA on the same inputs
+    python -m bench --device=cuda --real-batch=32      # on a GPU (bf16 autocast)
+    python -m bench --real-dtypes=fp32                 # the real size in fp32 only (a CPU without native bf16)
 
 1. The real size: SmolVLA at SmolVLM2-500M's architecture (16 VLM layers, 2 cameras at 512 px = 2 x 64
    image tokens, 48 language tokens, state: a 177-token prefix; 50 actions), random weights, no
@@ -20,7 +20,7 @@
    as lerobot's own.
 2. smolvla-tiny (the offline preset): the FFN alone and the training step, MoE vs dense; the step as
    bench has always timed it (VLM frozen, E=16, batch 8) and as the offline recipe trains (all, E=4, batch 16).
-3. LIBERO evaluation, env steps/s with 1 and 2 workers in adjacent pairs (eval_libero.py --bench-workers, a
+3. LIBERO evaluation, env steps/s with 1 and 2 workers in adjacent pairs (python -m bench.eval_workers, a
    subprocess): the median of the pairs' ratios, with its interval.
 """
 
@@ -48,7 +48,7 @@ from bench.timing import alternating, flops, machine, median, once, paired, peak
 from policy import VLAPolicy, byte_tokenizer
 from router import Routing
 
-ROOT = Path(__file__).resolve().parent
+ROOT = Path(__file__).resolve().parents[1]
 # SmolVLM2-500M-Video-Instruct's architecture (its config.json, the sizes that matter for cost).
 SMOLVLM2_500M = dict(
     vision_config=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
@@ -337,8 +337,8 @@ def run_tiny(cfg: BenchConfig) -> dict:
 
 
 def run_eval(cfg: BenchConfig) -> list:
-    cmd = [sys.executable, "eval_libero.py", "--policy=smolvla-tiny", "--suite=libero_10",
-           f"--bench-workers={cfg.eval_workers}", f"--bench-steps={cfg.eval_steps}", f"--device={cfg.device}"]
+    cmd = [sys.executable, "-m", "bench.eval_workers", "--policy=smolvla-tiny", "--suite=libero_10",
+           f"--workers={cfg.eval_workers}", f"--steps={cfg.eval_steps}", f"--device={cfg.device}"]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": "egl"})
     if p.returncode != 0:
         raise SystemExit(f"eval benchmark failed ({' '.join(cmd)}):\n{p.stderr[-3000:]}")

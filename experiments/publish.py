@@ -1,5 +1,5 @@
-"""The offline recipe's last stage: its run folder -> docs/offline_results_<preset>[_seed<N>].json and
-docs/offline_<preset>[_seed<N>]_*.png; the headline run (HEADLINE: cpu-long, seed 0) writes docs/offline_results.json.
+"""The offline recipe's last stage: its run folder -> experiments/results/<preset>[_seed<N>]/ (results.json,
+table.md and the figures); the headline run (HEADLINE: cpu-long, seed 0) is the README's.
 
 Every number carries the command, the commit and the package versions that produced it. Success rates
 come with Wilson 95% intervals (k successes of n episodes):
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = ROOT / "docs"
+RESULTS = ROOT / "experiments" / "results"  # one folder per published run: <preset>[_seed<N>]/
 
 
 def wilson(k, n, z=1.96):
@@ -89,13 +89,13 @@ def first_trials(path, trials=None):
 def learning_curve(c, out):
     """{run: [{step, k, n, rate, wilson95}]}: success on init states 0..curve_trials-1 of the first eval set, for
     each kept policy and (the last point) the final one, whose full evaluation holds those same episodes."""
-    import offline
+    from experiments import recipe
 
-    suite = offline.parse_sets(c.eval_sets)[0][0]
+    suite = recipe.parse_sets(c.eval_sets)[0][0]
     curve = {}
-    points = [(name, int(path.stem.split("_step_")[1][:6]), path) for name, *_, path, _, extra in offline.curve_jobs(c, out)
+    points = [(name, int(path.stem.split("_step_")[1][:6]), path) for name, *_, path, _, extra in recipe.curve_jobs(c, out)
               if not extra]
-    points += [(name, c.steps, path) for name, s, _, _, path in offline.eval_jobs(c, out) if s == suite]
+    points += [(name, c.steps, path) for name, s, _, _, path in recipe.eval_jobs(c, out) if s == suite]
     for name, step, path in points:
         if not path.exists():
             continue
@@ -117,9 +117,9 @@ def paired(a, b):
 
 def moe_vs_dense(c, out):
     """{suite: paired(MoE, dense)} on every eval set: the same fixed init states and noise seeds."""
-    import offline
+    from experiments import recipe
 
-    files = {(n, s): path for n, s, _, _, path in offline.eval_jobs(c, out) if path.exists()}
+    files = {(n, s): path for n, s, _, _, path in recipe.eval_jobs(c, out) if path.exists()}
     return {s: paired(first_trials(files["moe", s]), first_trials(files["dense", s]))
             for n, s in files if n == "moe" and ("dense", s) in files}
 
@@ -127,9 +127,9 @@ def moe_vs_dense(c, out):
 def bf16_effect(c, out):
     """{run: {fp32, bf16: {k, n, rate, wilson95}, paired_fp32_first}}: the final policy in bf16 autocast against its own
     fp32 evaluation, on the same episodes (init states 0..bf16_trials-1 of the first eval set; same noise seeds)."""
-    import offline
+    from experiments import recipe
 
-    suite, effect = offline.parse_sets(c.eval_sets)[0][0], {}
+    suite, effect = recipe.parse_sets(c.eval_sets)[0][0], {}
     for name in ("moe", "dense"):
         paths = [out / "eval" / f"{name}_{suite}.jsonl", out / "eval" / f"bf16_{name}_{suite}.jsonl"]
         if not all(p.exists() for p in paths):
@@ -285,20 +285,20 @@ def condensed(align):
                                     for n, s in r["scores"].items()}} for g, r in align["groups"].items()}}
 
 
-HEADLINE = ("cpu-long", 0)  # the preset and seed behind docs/offline_results.json and the README's results
+HEADLINE = ("cpu-long", 0)  # the preset and seed behind the README's results: experiments/results/cpu-long/
 
 
 def publish(c, out, argv, timing):
     from analysis.analyze import read_results
     from eval_libero import package_versions
 
-    import offline
+    from experiments import recipe
 
     seed = f"_seed{c.seed}" if c.seed else ""  # a second seed of the recipe publishes beside the first
-    prefix = f"offline_{c.preset}{seed}"  # only the headline run is docs/offline_results.json
-    results = "offline_results.json" if (c.preset, c.seed) == HEADLINE else f"offline_results_{c.preset}{seed}.json"
+    folder = RESULTS / f"{c.preset}{seed}"
+    prefix = folder.relative_to(ROOT).as_posix()  # the figures' paths as the results file records them
     commit = git_commit()  # before this stage rewrites the tracked figures
-    res = success([(n, r) for n, _, _, _, r in offline.eval_jobs(c, out)])
+    res = success([(n, r) for n, _, _, _, r in recipe.eval_jobs(c, out)])
     train_runs = training(out)
     align_path, train_path = out / "alignment" / "alignment.json", out / "alignment_train" / "alignment.json"
     align = json.loads(align_path.read_text()) if align_path.exists() else None
@@ -316,31 +316,31 @@ def publish(c, out, argv, timing):
         if demos_report.exists():
             r = json.loads(demos_report.read_text())
             dataset.update(cpu_seconds_per_demo=r["cpu_seconds_per_demo"], worker_wall_seconds_per_demo=r["worker_wall_seconds_per_demo"])
-    DOCS.mkdir(exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     figures = {}
     if res or train_runs:
-        figures["success"], figures["curves"] = f"docs/{prefix}_success.png", f"docs/{prefix}_curves.png"
+        figures["success"], figures["curves"] = f"{prefix}/success.png", f"{prefix}/curves.png"
         plot(res, train_runs, ROOT / figures["success"], ROOT / figures["curves"], f"offline recipe, preset {c.preset}")
     curve = learning_curve(c, out)
     if any(len(v) > 1 for v in curve.values()):
-        figures["learning_curve"] = f"docs/{prefix}_learning_curve.png"
+        figures["learning_curve"] = f"{prefix}/learning_curve.png"
         plot_learning_curve(curve, ROOT / figures["learning_curve"], f"success vs steps, preset {c.preset}, "
                             f"init states 0..{c.curve_trials - 1} of every task")
     for folder, tag in (("alignment", ""), ("alignment_test", "test_")):
         for png in sorted((out / folder).glob("contingency_*.png")):
-            figures[tag + png.stem] = f"docs/{prefix}_{tag}{png.name}"
+            figures[tag + png.stem] = f"{prefix}/{tag}{png.name}"
             shutil.copy(png, ROOT / figures[tag + png.stem])
     if (out / "alignment" / "usage_per_task.png").exists():
-        figures["moe_expert_usage_per_task_heldout_demos"] = f"docs/{prefix}_usage_heldout.png"
+        figures["moe_expert_usage_per_task_heldout_demos"] = f"{prefix}/usage_heldout.png"
         shutil.copy(out / "alignment" / "usage_per_task.png", ROOT / figures["moe_expert_usage_per_task_heldout_demos"])
     freq = out / "analysis" / "moe_libero_object_frequency.png"
     if freq.exists():
-        figures["moe_expert_usage_per_task_rollouts"] = f"docs/{prefix}_frequency.png"
+        figures["moe_expert_usage_per_task_rollouts"] = f"{prefix}/frequency.png"
         shutil.copy(freq, ROOT / figures["moe_expert_usage_per_task_rollouts"])
     doc = {"what": "docs/offline.md", "preset": c.preset, "config": asdict(c),
-           "command": "python experiments/offline.py " + " ".join(a for a in argv if not a.startswith("--stages")),
-           "published_by": "python experiments/offline.py " + " ".join(argv), "commit": commit,
-           "eval_commands_first_invocation": {n: read_results(str(r))[0]["command"] for n, _, _, _, r in offline.eval_jobs(c, out) if r.exists()},
+           "command": "python -m experiments.offline " + " ".join(a for a in argv if not a.startswith("--stages")),
+           "published_by": "python -m experiments.offline " + " ".join(argv), "commit": commit,
+           "eval_commands_first_invocation": {n: read_results(str(r))[0]["command"] for n, _, _, _, r in recipe.eval_jobs(c, out) if r.exists()},
            "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
            "stage_wall_seconds": timing, "dataset": dataset,
            "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
@@ -349,9 +349,9 @@ def publish(c, out, argv, timing):
            "alignment_in_sample_training_episodes": in_sample and {"note": "training episodes: in-sample, not a held-out result",
                                                                    "summary": in_sample["summary"]},
            "targets": targets(res, align, test), "figures": figures}
-    (DOCS / f"{prefix}_table.md").write_text(table_md(doc))
-    tmp = DOCS / f"{results}.tmp"
+    (folder / "table.md").write_text(table_md(doc))
+    tmp = folder / "results.json.tmp"
     tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, DOCS / results)
-    print(f"wrote docs/{results} and {len(figures)} figures")
+    os.replace(tmp, folder / "results.json")  # atomic: no torn results file
+    print(f"wrote {prefix}/results.json and {len(figures)} figures")
     return doc

@@ -202,6 +202,7 @@ def generate(cfg, jobs_by_task, staging):
     from concurrent.futures.process import BrokenProcessPool
 
     from sim import libero_env as le
+    from sim.workers import worker_threads
 
     want = cfg.episodes * len(jobs_by_task)
     have = {k: sum(i["success"] for i in staged(staging, *k).values()) for k in jobs_by_task}
@@ -222,7 +223,7 @@ def generate(cfg, jobs_by_task, staging):
             if cfg.workers > 0 and pool is None:
                 pool = ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"))
             # workers spawn at submit, each with one llvmpipe/BLAS thread (n workers, n cores: no preemption mid-frame)
-            with le.worker_threads() if pool else contextlib.nullcontext():
+            with worker_threads() if pool else contextlib.nullcontext():
                 results = as_completed([pool.submit(_attempt, j) for j in jobs]) if pool else map(_attempt, jobs)
             try:
                 for info in results:

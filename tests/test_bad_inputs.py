@@ -234,14 +234,22 @@ EVAL_FLAGS = [(["--tasks=abc"], "'abc': ids look like 3, 0,3 or 2-5"),
               (["--trials=0"], "--trials=0: each task has 50 fixed init states"),
               (["--n-action-steps=0"], "--n-action-steps=0 must be >= 1"),
               (["--workers=-1"], "--workers=-1 must be >= 0"),
-              (["--suite=libero_100"], "--suite=libero_100 is not one of"),
-              (["--bench-workers=a,b"], "--bench-workers=a,b: worker counts like 1,2")]
+              (["--suite=libero_100"], "--suite=libero_100 is not one of")]
 
 
 @pytest.mark.parametrize("argv,message", EVAL_FLAGS, ids=[" ".join(a) for a, _ in EVAL_FLAGS])
 def test_bad_eval_flags_are_refused_before_any_work(argv, message):
     with pytest.raises(SystemExit, match=message):
         ev.main(["--policy=smolvla-tiny", *argv])
+
+
+@pytest.mark.parametrize("argv,message", [(["--workers=a,b"], "--workers=a,b: worker counts like 1,2"),
+                                          (["--steps=0"], "--steps=0 must be >= 1")])
+def test_bad_eval_worker_bench_flags_are_refused(argv, message):
+    from bench import eval_workers
+
+    with pytest.raises(SystemExit, match=message):
+        eval_workers.main(argv)
 
 
 def test_bare_eval_takes_the_newest_trained_checkpoint_never_random_weights(tmp_path, monkeypatch, saved, capsys):

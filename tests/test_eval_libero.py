@@ -16,6 +16,7 @@ from conftest import require
 require("libero.libero", "libero")
 import eval_libero as ev
 from sim import libero_env as le
+from sim import workers
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -152,9 +153,9 @@ def test_env_crash_marks_the_episode_and_the_run_goes_on(tmp_path, monkeypatch):
 
 def test_a_dead_worker_process_becomes_an_error_reply():
     """A worker whose process dies (here: its runner cannot even be built) answers with an error."""
-    worker = le.ProcessWorker({"no_such_argument": 1}, mp.get_context("spawn"))
+    worker = workers.ProcessWorker({"no_such_argument": 1}, mp.get_context("spawn"))
     worker.send("start", (0, 0, None))
-    (ready,) = le.wait_ready([worker], timeout=120)
+    (ready,) = workers.wait_ready([worker], timeout=120)
     reply = ready.recv()
     assert "worker process lost" in reply["error"]
     worker.proc.kill()

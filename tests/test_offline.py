@@ -1,14 +1,10 @@
 """experiments/: the recipe's set parsing, its stage skipping, and the Wilson intervals it publishes."""
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import offline  # noqa: E402
-import publish  # noqa: E402
+from experiments import offline, publish
 
 
 def test_wilson_interval_known_values():
