@@ -45,9 +45,13 @@ def time_bins(frame, length, k):
 
 class Chunks:
     """The held-out chunks, grouped by episode (chunks of an episode contiguous and in time order), with
-    their skill, task, frame, episode length and time bin (`bins` bins of normalised episode time)."""
+    their skill, task, frame, episode length and time bin (`bins` bins of normalised episode time).
 
-    def __init__(self, skill, episode, task, frame, length, bins):
+    frame_skill: optional {episode id: (length,) skill of every frame} and steps (frames a chunk executes):
+    the skill trajectories skill_swaps reads at frame resolution. Without them a chunk stands for its frames
+    and the swap reads the donor's chunk labels (chunk resolution: see skill_swaps)."""
+
+    def __init__(self, skill, episode, task, frame, length, bins, frame_skill=None, steps=1):
         self.skill, self.episode, self.task = (np.asarray(x, dtype=np.int64) for x in (skill, episode, task))
         self.frame, self.length, self.bins = np.asarray(frame), np.asarray(length), bins
         self.tbin = time_bins(self.frame, self.length, bins)
@@ -56,29 +60,96 @@ class Chunks:
         if (np.diff(self.episode) != 0).sum() != len(ids) - 1:  # as many changes as episode boundaries
             raise ValueError("chunks of one episode must be contiguous")
         self.ep_task = self.task[self.start]  # (n_ep,)
+        self.frame_skill, self.steps = frame_skill, steps
+        if frame_skill is not None:
+            traj = [np.asarray(frame_skill[e], dtype=np.int64) for e in self.episode[self.start]]  # in episode order
+            S = max(int(self.skill.max(initial=0)), max(int(t.max(initial=0)) for t in traj)) + 1
+            self.ep_frames = np.array([len(t) for t in traj])  # (n_ep,)
+            self.ep_offset = np.r_[0, np.cumsum(self.ep_frames)[:-1]]  # (n_ep,) first row of each in _cum
+            onehot = np.eye(S, dtype=np.int64)[np.concatenate(traj)]  # (F, S)
+            self._cum = np.vstack([np.zeros((1, S), np.int64), np.cumsum(onehot, 0)])  # (F + 1, S) prefix counts
+            if not np.array_equal(self._read_skill(self.ep_of), self.skill):
+                raise ValueError("frame_skill does not give the chunks' skills (majority over [frame, frame + steps))")
 
     def subset(self, sel):
-        return Chunks(self.skill[sel], self.episode[sel], self.task[sel], self.frame[sel], self.length[sel], self.bins)
+        return Chunks(self.skill[sel], self.episode[sel], self.task[sel], self.frame[sel], self.length[sel], self.bins,
+                      self.frame_skill, self.steps)
 
     def __len__(self):
         return len(self.skill)
 
-    def circular_shifts(self, rng):
-        """Index array that rolls each episode's sequence by its own uniform offset (episode structure kept)."""
+    def circular_shifts(self, rng, labels=None):
+        """Index array that rolls each episode's sequence by its own random offset (episode structure kept).
+
+        labels (N,): the offset is a uniformly drawn start of one of the episode's runs (maximal stretches of one
+        label), so the rotation never cuts a run: the episode keeps its run lengths in their cyclic order and its
+        number of switches (one fewer where its first and last run share a label). A uniform offset cuts a run
+        in two and joins the last chunk to the first, a switch the router never made: sticky skill-free labels
+        rejected against it in 7-12% of replications at 5%, 4% with run starts (tests/test_nulls.py)."""
         local = np.arange(len(self)) - self.start[self.ep_of]
-        off = rng.integers(0, self.count)[self.ep_of]
+        if labels is None:
+            off = rng.integers(0, self.count)[self.ep_of]
+        else:
+            labels = np.asarray(labels)
+            run_start = np.r_[True, labels[1:] != labels[:-1]]
+            run_start[self.start] = True  # (N,) a run starts here
+            rank = np.cumsum(run_start) - 1  # (N,) global run number
+            first = rank[self.start]  # (n_ep,) each episode's first run
+            runs = np.bincount(self.ep_of, weights=run_start, minlength=len(self.start)).astype(np.int64)
+            pick = first + (rng.random(len(self.start)) * runs).astype(np.int64)  # (n_ep,) the run to start at
+            at = np.flatnonzero(run_start)  # (R,) chunk index of each run's start
+            off = (at[pick] - self.start)[self.ep_of]
         return self.start[self.ep_of] + (local + off) % self.count[self.ep_of]
 
-    def task_swaps(self, rng):
-        """Index array giving each episode the sequence of another episode of its task (a random permutation
-        within the task), read at the same normalised time: keeps task and phase, breaks the rest."""
+    def task_donors(self, rng):
+        """(N,) each chunk's donor episode number: a uniform permutation of the episodes within each task."""
         donor = np.arange(len(self.start))
         for t in np.unique(self.ep_task):
             eps = np.flatnonzero(self.ep_task == t)
             donor[eps] = rng.permutation(eps)
-        d = donor[self.ep_of]
+        return donor[self.ep_of]
+
+    def task_swaps(self, rng):
+        """Index array giving each episode the chunk sequence of another episode of its task (a random permutation
+        within the task), read at the same normalised time by the centred map: own chunk i of n reads donor chunk
+        floor((2 i + 1) m / (2 n)) of m, the one whose centre (j + 1/2) / m is nearest (i + 1/2) / n. (The old
+        floor(i m / n) read the donor early: -0.013 of normalised time on average.)
+
+        Not the published null any more: a donor of another length is resampled (chunks repeated or dropped), so
+        its runs are not the ones the router had, and its switch times land on the own chunk grid with up to half
+        a chunk of rounding that the observed sequence never has (extra jitter in every draw: a clock beats it).
+        skill_swaps keeps the sequence and moves the skills instead."""
+        d = self.task_donors(rng)
         local = np.arange(len(self)) - self.start[self.ep_of]
-        return self.start[d] + (local * self.count[d]) // self.count[self.ep_of]
+        return self.start[d] + ((2 * local + 1) * self.count[d]) // (2 * self.count[self.ep_of])
+
+    def _read_skill(self, d):
+        """(N,) the majority skill of donor episode d (N,) over the frames that cover the normalised-time window
+        chunk c executes in its own episode, [f_c, e_c) / L_own with e_c = min(f_c + steps, L_own): donor frames
+        [round(f_c L_d / L_own), round(e_c L_d / L_own)), at least one. With d = own episode: the chunk's skill."""
+        own = self.ep_of
+        L_own, L_d = self.ep_frames[own], self.ep_frames[d]
+        end = np.minimum(self.frame + self.steps, L_own)
+        a = np.minimum(np.floor(self.frame * L_d / L_own + 0.5).astype(np.int64), L_d - 1)
+        b = np.clip(np.floor(end * L_d / L_own + 0.5).astype(np.int64), a + 1, L_d)
+        counts = self._cum[self.ep_offset[d] + b] - self._cum[self.ep_offset[d] + a]  # (N, S)
+        return counts.argmax(1)  # ties: the lowest id, as chunk_labels
+
+    def skill_swaps(self, rng):
+        """(N,) skills under the task-swap null: each episode keeps its own expert sequence (its runs, switch times,
+        length and task exactly) and is scored against the skill trajectory of another episode of its task (a
+        uniform permutation within the task), read at the same normalised time at frame resolution (_read_skill).
+
+        H0: the labels say nothing of the skill beyond the task and the normalised time (phase). Under it the
+        episodes' skill trajectories are exchangeable within a task and independent of the labels, so the observed
+        pairing is one draw among the permuted ones (up to one frame of rounding): a clock, a task + phase
+        labelling or sticky skill-free experts all pass it at the nominal rate (tests/test_nulls.py). Without
+        frame_skill the donor's chunk skills are read by the centred map of task_swaps (chunk resolution)."""
+        d = self.task_donors(rng)
+        if self.frame_skill is None:
+            local = np.arange(len(self)) - self.start[self.ep_of]
+            return self.skill[self.start[d] + ((2 * local + 1) * self.count[d]) // (2 * self.count[self.ep_of])]
+        return self._read_skill(d)
 
     def resample(self, rng):
         """Chunk indices of a bootstrap resample of whole episodes (with replacement)."""

@@ -5,8 +5,9 @@ C[e, s] = #{items with label e in one labelling and s in the other}; N = sum C; 
     NMI    = I / mean(H(a), H(b))                      arithmetic normalisation (sklearn's default)
     AMI    = (I - E[I]) / (mean(H(a), H(b)) - E[I])    E[I] under the permutation model (Vinh et al. 2010)
     I(E; S | B) = sum_b P(b) I(E; S | B = b)
-Checked against sklearn's documented values and an exact enumeration (tests/test_alignment.py); sklearn
-is not a dependency.
+Checked against sklearn's documented values and an exact enumeration (tests/test_alignment.py), and against
+sklearn itself where it is installed (tests/test_crosscheck.py); sklearn is not a dependency.
+Every p-value here is one-sided (upper tail): p = (1 + #{null >= observed}) / (1 + N) over N null draws.
 """
 
 import numpy as np
@@ -74,8 +75,11 @@ def expected_mutual_info(table):
 def ami(table):
     """Adjusted mutual information (I - E[I]) / (mean(H(E), H(S)) - E[I]): 0 at chance, 1 when perfect.
 
-    sklearn's conventions: both labellings constant is perfect agreement (1); the denominator keeps its
-    sign but is at least 1e-16 in size.
+    0/0 cases, explicit: both labellings constant (H(E) = H(S) = I = E[I] = 0) is perfect agreement, 1 (sklearn's
+    convention; alignment.py reads AMI beside its excess over the nulls, which is 0 there: a constant router
+    tells nothing). Every pairing as informative as the observed one (I = E[I] = mean(H), e.g. all singletons):
+    nothing beyond chance, 0, where rounding would give (tiny) / (tiny). Otherwise sklearn's rule: the
+    denominator keeps its sign but is at least 1e-16 in size.
     """
     t = np.asarray(table)
     a, b = t.sum(1), t.sum(0)
@@ -83,6 +87,8 @@ def ami(table):
         return 1.0
     mi, emi = mutual_info(t), expected_mutual_info(t)
     den = (_entropy(a) + _entropy(b)) / 2 - emi
+    if abs(den) < 1e-12 and abs(mi - emi) < 1e-12:
+        return 0.0
     den = min(den, -1e-16) if den < 0 else max(den, 1e-16)
     return (mi - emi) / den
 
@@ -136,10 +142,19 @@ def lloyd(x, k, rng, iters):
 
 # ---- nulls and intervals for these measures
 def null_summary(observed, null):
-    """Mean, 95th percentile and the permutation p-value (1 + #{null >= observed}) / (1 + n)."""
-    null = np.asarray(null)
-    return {"observed": float(observed), "mean": float(null.mean()), "p95": float(np.percentile(null, 95)),
-            "p": float((1 + (null >= observed - 1e-12).sum()) / (1 + len(null))), "n": int(len(null))}
+    """Mean, standard deviation, 95th percentile of the null draws, and the observed value's one-sided (upper
+    tail) permutation p = (1 + #{null >= observed}) / (1 + N), ties counted against (1e-12 slack for rounding).
+
+    excess = observed - mean is the chance-corrected value for the structure the null keeps (runs, task,
+    phase): an i.i.d. adjustment such as AMI's E[I] leaves sticky labels above 0, this reads 0 there; z is
+    excess / sd (sd 0: z 0 if the excess is 0, else +-inf)."""
+    null = np.asarray(null, dtype=np.float64)
+    mean, sd = float(null.mean()), float(null.std(ddof=1)) if len(null) > 1 else 0.0
+    excess = float(observed) - mean
+    z = excess / sd if sd > 0 else (0.0 if abs(excess) < 1e-12 else float(np.sign(excess) * np.inf))
+    return {"observed": float(observed), "mean": mean, "sd": sd, "p95": float(np.percentile(null, 95)),
+            "excess": excess, "z": z, "p": float((1 + (null >= observed - 1e-12).sum()) / (1 + len(null))),
+            "n": int(len(null)), "p_rule": "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)"}
 
 
 def interval(observed, resamples):
@@ -157,7 +172,12 @@ def interval(observed, resamples):
 
 
 def within_strata(strata, rng):
-    """Index array permuting chunks only within each stratum (time bin): keeps P(expert | bin)."""
+    """Index array permuting chunks only within each stratum (time bin): keeps P(expert | bin).
+
+    No longer a published null: it makes chunks exchangeable within a bin, which routing's runs are not
+    (a sticky expert's chunks come in runs). Sticky skill-free experts reject against it in most replications
+    and a clock with other bin edges looks "beyond time" (tests/test_nulls.py keeps that failure in view);
+    alignment.py tests the CMI against Chunks.skill_swaps instead."""
     idx = np.arange(len(strata))
     for b in np.unique(strata):
         sel = np.flatnonzero(strata == b)

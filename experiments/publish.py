@@ -1,9 +1,18 @@
 """The offline recipe's last stage: its run folder -> docs/offline_results_<preset>[_seed<N>].json and
 docs/offline_<preset>[_seed<N>]_*.png; the headline run (HEADLINE: cpu-long, seed 0) writes docs/offline_results.json.
 
-Every number carries the command, the commit and the package versions that produced it. Success rates
-come with Wilson 95% intervals (k successes of n episodes):
-    centre = (k + z^2/2) / (n + z^2),  half = z / (n + z^2) * sqrt(k (n - k) / n + z^2 / 4),  z = 1.96
+Every number carries the command, the commit and the package versions that produced it. A tree with
+uncommitted changes to tracked files is refused; --allow-dirty publishes anyway, to names with a _dirty suffix
+(docs/offline_results_dirty.json, docs/offline_<preset>_dirty_*), never over a clean record.
+
+Success rates come with Wilson 95% intervals (k successes of n episodes), z = Phi^-1(0.975) = 1.959963984540054:
+    centre = (k + z^2/2) / (n + z^2),  half = z / (n + z^2) * sqrt(k (n - k) / n + z^2 / 4)
+Competence claims are read off intervals, not point estimates (competence()):
+    ">= 50%"                 the Wilson 95% lower bound >= 0.5 (beside it the exact one-sided binomial
+                             p = P(X >= k | n, 1/2), upper tail)
+    "MoE within 10 points"   the lower bound of the paired 95% interval for MoE - dense (Newcombe's hybrid score
+                             interval for paired proportions, his method 10) above -0.10: non-inferiority
+episodes_for_rate and episodes_for_paired_margin size an evaluation for those claims (docs/offline.md).
 """
 
 import json
@@ -20,8 +29,11 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 
 
-def wilson(k, n, z=1.96):
-    """(low, high) Wilson score interval of a binomial proportion k/n."""
+Z95 = 1.959963984540054  # Phi^-1(0.975): the two-sided 95% normal quantile, exactly (1.96 is its rounding)
+
+
+def wilson(k, n, z=Z95):
+    """(low, high) Wilson score interval of a binomial proportion k/n (the module docstring's formula)."""
     if n == 0:
         return [0.0, 1.0]
     centre = (k + z * z / 2) / (n + z * z)
@@ -35,11 +47,27 @@ def cell(outcomes):
     return {"k": int(sum(v)), "n": len(v), "rate": float(np.mean(v)) if v else 0.0, "wilson95": wilson(sum(v), len(v))}
 
 
-def git_commit():
+def git_state():
+    """-> (HEAD commit, whether tracked files differ from it): the record names its code."""
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
                            text=True).stdout.strip()
+    return head, bool(dirty)
+
+
+def git_commit():
+    head, dirty = git_state()
     return head + ("+uncommitted changes" if dirty else "")
+
+
+def record_suffix(allow_dirty):
+    """"" on a clean tree; "_dirty" with allow_dirty; otherwise refused: a results file names the code it ran."""
+    if not git_state()[1]:
+        return ""
+    if not allow_dirty:
+        raise SystemExit("publish: the tree has uncommitted changes to tracked files; commit them (the record "
+                         "names its commit) or pass --allow-dirty to publish to *_dirty files")
+    return "_dirty"
 
 
 def success(results_files):
@@ -105,14 +133,99 @@ def learning_curve(c, out):
 
 def paired(a, b):
     """Two policies' outcomes {episode: success} on the same episodes (same init state and noise seed): the
-    counts, and the exact McNemar p: two-sided binomial(n_a_only + n_b_only, 1/2) on the discordant pairs,
-    p = min(1, 2 P(X <= min(n_a_only, n_b_only)))."""
+    counts, the exact McNemar p: two-sided binomial(n_a_only + n_b_only, 1/2) on the discordant pairs,
+    p = min(1, 2 P(X <= min(n_a_only, n_b_only))), and the paired 95% interval for rate(a) - rate(b)."""
     keys = sorted(set(a) & set(b))
     a_only, b_only = sum(a[x] and not b[x] for x in keys), sum(b[x] and not a[x] for x in keys)
+    both = sum(a[x] and b[x] for x in keys)
     n = a_only + b_only
     p = min(1.0, 2 * sum(math.comb(n, i) for i in range(min(a_only, b_only) + 1)) / 2 ** n)
-    return {"episodes": len(keys), "both": int(sum(a[x] and b[x] for x in keys)), "first_only": int(a_only),
-            "second_only": int(b_only), "same_outcome": len(keys) - n, "mcnemar_exact_p": p}
+    return {"episodes": len(keys), "both": int(both), "first_only": int(a_only),
+            "second_only": int(b_only), "same_outcome": len(keys) - n, "mcnemar_exact_p": p,
+            "difference": (a_only - b_only) / len(keys) if keys else 0.0,
+            "difference_ci95_newcombe": paired_difference_ci(both, a_only, b_only, len(keys) - n - both)}
+
+
+def paired_difference_ci(both, first_only, second_only, neither, z=Z95):
+    """95% interval for p1 - p2 of paired binary outcomes (p1 = first's success rate, p2 = second's), Newcombe
+    (1998, Stat Med 17:2635, method 10: the hybrid score interval). With a, b, c, d = both, first only, second
+    only, neither and n their sum: p1 = (a + b) / n, p2 = (a + c) / n, [l_i, u_i] their Wilson intervals and
+    phi = (a d - b c) / sqrt((a + b)(c + d)(a + c)(b + d)) (0 when a margin is empty),
+        low  = (p1 - p2) - sqrt((p1 - l1)^2 - 2 phi (p1 - l1)(u2 - p2) + (u2 - p2)^2)
+        high = (p1 - p2) + sqrt((u1 - p1)^2 - 2 phi (u1 - p1)(p2 - l2) + (p2 - l2)^2)
+    Within [-1, 1]; 95% coverage at 100 pairs in simulation (tests/test_offline.py). Its known corner: no
+    discordant pair (b = c = 0) makes phi = 1 and the interval as narrow as |Wilson(p1) - Wilson(p2)| widths
+    differ (zero at p1 = 1/2): read it beside the discordant counts."""
+    a, b, c, d = both, first_only, second_only, neither
+    n = a + b + c + d
+    if n == 0:
+        return [-1.0, 1.0]
+    p1, p2 = (a + b) / n, (a + c) / n
+    (l1, u1), (l2, u2) = wilson(a + b, n, z), wilson(a + c, n, z)
+    den = (a + b) * (c + d) * (a + c) * (b + d)
+    phi = (a * d - b * c) / math.sqrt(den) if den > 0 else 0.0
+    low = p1 - p2 - math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2))
+    high = p1 - p2 + math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2))
+    return [max(-1.0, low), min(1.0, high)]
+
+
+def binomial_upper_p(k, n, p0=0.5):
+    """Exact one-sided (upper tail) binomial p = P(X >= k), X ~ Bin(n, p0): is the rate above p0?"""
+    return float(sum(math.comb(n, i) * p0 ** i * (1 - p0) ** (n - i) for i in range(k, n + 1)))
+
+
+def competence(moe, dense, pair, target=0.5, margin=0.10):
+    """The competence claims read off intervals: ">= target" when the Wilson 95% lower bound is (the exact
+    one-sided binomial p beside it), "MoE within `margin` of dense" when the paired 95% interval's lower bound
+    for MoE - dense is above -margin (non-inferiority). moe, dense: cell()s; pair: paired(MoE, dense)."""
+    out = {}
+    if moe:
+        out["moe_rate_test"] = {"rate": moe["rate"], "wilson95": moe["wilson95"], "target": target,
+                                "reached": bool(moe["wilson95"][0] >= target),
+                                "p_one_sided_binomial": binomial_upper_p(moe["k"], moe["n"], target),
+                                "rule": f"Wilson 95% lower bound >= {target}; p one-sided (upper tail), P(X >= k | n, {target})"}
+    if pair:
+        lo, hi = pair["difference_ci95_newcombe"]
+        out["moe_minus_dense"] = {"difference": pair["difference"], "ci95": [lo, hi], "margin": -margin,
+                                  "non_inferior": bool(lo > -margin), "episodes": pair["episodes"],
+                                  "rule": f"paired 95% interval (Newcombe method 10): lower bound > {-margin}"}
+    return out
+
+
+def rate_power(n, rate, target=0.5, z=Z95):
+    """P(Wilson 95% lower bound >= target) for X ~ Bin(n, rate). The bound reaches the target exactly when the
+    score test rejects p = target on the upper side: k >= n t + z sqrt(n t (1 - t)), so the power is an exact
+    binomial tail P(X >= k_min)."""
+    k_min = math.ceil(n * target + z * math.sqrt(n * target * (1 - target)) - 1e-9)
+    k = np.arange(k_min, n + 1)
+    if len(k) == 0:
+        return 0.0
+    if rate >= 1.0:
+        return 1.0
+    log_pmf = (math.lgamma(n + 1) - np.array([math.lgamma(i + 1) + math.lgamma(n - i + 1) for i in k])
+               + k * math.log(rate) + (n - k) * math.log1p(-rate)) if rate > 0 else np.full(len(k), -np.inf)
+    return float(np.exp(log_pmf).sum())
+
+
+def episodes_for_rate(rate, target=0.5, power=0.8, n_max=5000):
+    """Fewest episodes n with rate_power(n, rate, target) >= power (the power saw-tooths in n, so this is the
+    first such n, not a threshold beyond which it always holds); None if none up to n_max."""
+    if rate <= target:
+        return None
+    return next((n for n in range(1, n_max + 1) if rate_power(n, rate, target) >= power), None)
+
+
+def episodes_for_paired_margin(difference, discordant, margin=0.10, power=0.8, z=Z95):
+    """Pairs n for the paired 95% lower bound of MoE - dense to clear -margin with probability `power`, if the
+    true difference is `difference` and a share `discordant` of the pairs differ (normal approximation: each pair
+    gives D in {+1, 0, -1}, var D = discordant - difference^2, so n = (z + z_power)^2 var D / (difference +
+    margin)^2). None when difference <= -margin: no n shows non-inferiority then."""
+    from statistics import NormalDist
+
+    if difference <= -margin:
+        return None
+    var = discordant - difference ** 2
+    return math.ceil((z + NormalDist().inv_cdf(power)) ** 2 * var / (difference + margin) ** 2)
 
 
 def moe_vs_dense(c, out):
@@ -204,13 +317,17 @@ def plot(results, train_runs, out_png_success, out_png_curves, title):
     plt.close(fig)
 
 
-def targets(res, align, test=None):
-    """The issue's targets, each with what was reached (specialisation on the held-out and the test set)."""
+def targets(res, align, test=None, pairs=None):
+    """The issue's targets, each with what was reached (specialisation on the held-out and the test set).
+    Competence from intervals (competence()): pairs is moe_vs_dense()'s {suite: paired(MoE, dense)}."""
     moe = res.get("moe", {}).get("libero_object", {}).get("pooled")
     dense = res.get("dense", {}).get("libero_object", {}).get("pooled")
-    t = {"competence": {"moe_libero_object": moe, "dense_libero_object": dense,
-                        "reached_50pct_over_100_episodes": bool(moe and moe["n"] >= 100 and moe["rate"] >= 0.5),
-                        "moe_within_10_points_of_dense": bool(moe and dense and moe["rate"] >= dense["rate"] - 0.10)}}
+    pair = (pairs or {}).get("libero_object")
+    judged = competence(moe, dense, pair)
+    t = {"competence": {"moe_libero_object": moe, "dense_libero_object": dense, **judged,
+                        "reached_50pct_over_100_episodes": bool(moe and moe["n"] >= 100
+                                                                and judged["moe_rate_test"]["reached"]),
+                        "moe_within_10_points_of_dense": bool(judged.get("moe_minus_dense", {}).get("non_inferior"))}}
     for key, a in (("specialisation_libero_10", align), ("specialisation_libero_10_test_set", test)):
         g = (a or {}).get("groups", {}).get("libero_10")
         if g:
@@ -222,16 +339,21 @@ TARGET_BASELINES = ("time_quantile", "state_kmeans", "dense_kmeans")  # issue 13
 
 
 def specialisation(g):
+    """Issue 13's specialisation target on one group's scores. Every p is one-sided (upper tail),
+    p = (1 + #{null >= observed}) / (1 + N), against nulls that keep each episode's runs, task and length
+    (alignment.ami_nulls, alignment.cmi_null; docs/offline.md, "How the nulls are chosen")."""
     m = g["scores"]["moe"]
-    return {"ami": m["ami"], "ami_ci": m["ami_ci"], "p_circular_shift": m["null_circular_shift"]["p"],
-            "p_task_swap": m["null_task_swap"]["p"], "beats": {b: v["beats"] for b, v in m["margin_over"].items()},
-            "cmi": m["cmi_given_time"]["value"], "cmi_ci": m["cmi_given_time"]["ci"],
-            "cmi_null_within_time_bin": m["cmi_given_time"]["null_within"],
+    shift, swap, cmi = m["null_circular_shift"], m["null_task_swap"], m["cmi_given_time"]
+    cmi_null = cmi["null_task_swap"]
+    return {"ami": m["ami"], "ami_ci": m["ami_ci"], "p_circular_shift": shift["p"], "p_task_swap": swap["p"],
+            "ami_excess_over_shift_null": shift["excess"], "ami_excess_over_task_swap_null": swap["excess"],
+            "beats": {b: v["beats"] for b, v in m["margin_over"].items()},
+            "cmi": cmi["value"], "cmi_ci": cmi["ci"], "cmi_null_task_swap": cmi_null,
             # CMI counts as > 0 only above its null (the plug-in estimate is biased up), with p < 0.01
-            "cmi_excess_over_null_ci": [x - m["cmi_given_time"]["null_within"]["mean"] for x in m["cmi_given_time"]["ci"]],
-            "reached": bool(m["null_circular_shift"]["p"] < 0.01 and all(m["margin_over"].get(b, {}).get("beats") for b in TARGET_BASELINES)
-                            and m["cmi_given_time"]["ci"][0] > m["cmi_given_time"]["null_within"]["mean"]
-                            and m["cmi_given_time"]["null_within"]["p"] < 0.01),
+            "cmi_excess_over_null_ci": [x - cmi_null["mean"] for x in cmi["ci"]],
+            "reached": bool(shift["p"] < 0.01 and all(m["margin_over"].get(b, {}).get("beats") for b in TARGET_BASELINES)
+                            and cmi["ci"][0] > cmi_null["mean"] and cmi_null["p"] < 0.01),
+            "p_rule": "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)",
             # not a target: what the expert says of the skill that the state's k-means clusters do not
             "cmi_given_state_cluster": m.get("cmi_given_state"),
             "size": {"episodes": g["episodes"], "chunks": g["chunks"], "meets_300_chunks_30_episodes": g["meets_size_target"]}}
@@ -243,10 +365,22 @@ def table_md(doc):
     lines = [f"Preset `{doc['preset']}`, `{doc['command']}`, commit {doc['commit']}.", "",
              "| success (Wilson 95%) | " + " | ".join(doc["success"]) + " |", "|---|" + "---|" * len(doc["success"])]
     rows = sorted({(s, t) for r in doc["success"].values() for s, v in r.items() for t in list(v["tasks"]) + ["all"]})
+    comp = doc.get("targets", {}).get("competence", {})
     for s, t in rows:
         cells = [doc["success"][n].get(s, {}) for n in doc["success"]]
         lines.append(f"| {s} {'T' + t if t != 'all' else '**all**'} | " + " | ".join(
             pct(c["pooled"] if t == "all" else c["tasks"][t]) if c and (t == "all" or t in c["tasks"]) else "-" for c in cells) + " |")
+    if comp.get("moe_rate_test"):
+        r = comp["moe_rate_test"]
+        lines += ["", f"Competence: MoE {100 * r['rate']:.0f}%, Wilson 95% [{100 * r['wilson95'][0]:.1f}, "
+                      f"{100 * r['wilson95'][1]:.1f}]: >= {100 * r['target']:.0f}% "
+                      f"{'shown' if r['reached'] else 'not shown'} (lower bound); exact binomial p = "
+                      f"{r['p_one_sided_binomial']:.3f}, one-sided (upper tail), P(X >= k | n, {r['target']})"]
+    if comp.get("moe_minus_dense"):
+        r = comp["moe_minus_dense"]
+        lines += ["", f"MoE - dense on the same {r['episodes']} episodes: {100 * r['difference']:+.0f} points, paired 95% "
+                      f"[{100 * r['ci95'][0]:+.1f}, {100 * r['ci95'][1]:+.1f}] (Newcombe, method 10): within "
+                      f"{-100 * r['margin']:.0f} points {'shown' if r['non_inferior'] else 'not shown'} (lower bound)"]
     for name, rows_ in (("held-out", doc["alignment"]), ("test set (recorded apart)", doc.get("alignment_test_set")),
                         ("in-sample (training episodes)", doc.get("alignment_in_sample_training_episodes"))):
         if not rows_:
@@ -254,13 +388,17 @@ def table_md(doc):
         for g, r in rows_["summary"].items():
             size = rows_.get("groups", {}).get(g)
             lines += ["", f"Alignment, {name}, group `{g}`" + (f" ({size['episodes']} episodes, {size['chunks']} chunks)"
-                                                             if size else ""), "",
-                      "| labels | AMI [95%] | NMI | NMI(task) | p shift | p task swap | CMI given time [95%] | CMI null mean, p "
-                      "| CMI given state cluster (null mean, p) |", "|---|---|---|---|---|---|---|---|---|"]
-            lines += [f"| {n} | {v['ami']:.3f} [{v['ami_ci'][0]:.3f}, {v['ami_ci'][1]:.3f}] | {v['nmi']:.3f} | {v['nmi_task']:.3f} | "
-                      f"{v['p_shift']:.3f} | {v['p_task_swap']:.3f} | {v['cmi']:.3f} [{v['cmi_ci'][0]:.3f}, {v['cmi_ci'][1]:.3f}] | "
+                                                             if size else ""), "", P_RULE, "",
+                      "| labels | AMI [95%] | AMI - shift null | AMI - swap null | NMI | NMI(task) | p shift | p task swap "
+                      "| CMI given time [95%] | CMI swap-null mean, p | CMI given state cluster (null mean, p) |",
+                      "|---|---|---|---|---|---|---|---|---|---|---|"]
+            num = lambda v, key, f="+.3f": format(v[key], f) if key in v else "-"  # older records lack the excess
+            lines += [f"| {n} | {v['ami']:.3f} [{v['ami_ci'][0]:.3f}, {v['ami_ci'][1]:.3f}] | {num(v, 'ami_excess_shift')} | "
+                      f"{num(v, 'ami_excess_swap')} | {v['nmi']:.3f} | {v['nmi_task']:.3f} | {v['p_shift']:.3f} | "
+                      f"{v['p_task_swap']:.3f} | {v['cmi']:.3f} [{v['cmi_ci'][0]:.3f}, {v['cmi_ci'][1]:.3f}] | "
                       f"{v['cmi_null_mean']:.3f}, {v['p_cmi']:.3f} | " + (
-                          f"{v['cmi_state']:.3f} ({v['cmi_state_null_mean']:.3f}, {v['p_cmi_state']:.3f}) |" if "cmi_state" in v else "- |")
+                          f"{v['cmi_state']:.3f} ({v['cmi_state_null_mean']:.3f}, {v['p_cmi_state']:.3f}) |"
+                          if "cmi_state" in v else "- |")
                       for n, v in r.items()]
             forced = size and size.get("forced_loss")
             if forced:  # alignment.forced_losses: is the limit the router's picks or what the experts learnt?
@@ -285,6 +423,8 @@ def condensed(align):
                                     for n, s in r["scores"].items()}} for g, r in align["groups"].items()}}
 
 
+P_RULE = ("p: one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N); nulls that keep each episode's "
+          "expert runs, task and length (alignment.py)")
 HEADLINE = ("cpu-long", 0)  # the preset and seed behind docs/offline_results.json and the README's results
 
 
@@ -294,11 +434,14 @@ def publish(c, out, argv, timing):
 
     import offline
 
+    dirty = record_suffix(getattr(c, "allow_dirty", False))  # refused on a dirty tree unless --allow-dirty
     seed = f"_seed{c.seed}" if c.seed else ""  # a second seed of the recipe publishes beside the first
-    prefix = f"offline_{c.preset}{seed}"  # only the headline run is docs/offline_results.json
-    results = "offline_results.json" if (c.preset, c.seed) == HEADLINE else f"offline_results_{c.preset}{seed}.json"
+    prefix = f"offline_{c.preset}{seed}{dirty}"  # only the headline run is docs/offline_results.json
+    results = (f"offline_results{dirty}.json" if (c.preset, c.seed) == HEADLINE
+               else f"offline_results_{c.preset}{seed}{dirty}.json")
     commit = git_commit()  # before this stage rewrites the tracked figures
     res = success([(n, r) for n, _, _, _, r in offline.eval_jobs(c, out)])
+    pairs = moe_vs_dense(c, out)
     train_runs = training(out)
     align_path, train_path = out / "alignment" / "alignment.json", out / "alignment_train" / "alignment.json"
     align = json.loads(align_path.read_text()) if align_path.exists() else None
@@ -344,11 +487,11 @@ def publish(c, out, argv, timing):
            "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
            "stage_wall_seconds": timing, "dataset": dataset,
            "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
-           "success": res, "moe_vs_dense_paired": moe_vs_dense(c, out), "learning_curve": curve, "bf16_vs_fp32_success": bf16_effect(c, out),
+           "success": res, "moe_vs_dense_paired": pairs, "learning_curve": curve, "bf16_vs_fp32_success": bf16_effect(c, out),
            "alignment": condensed(align), "alignment_test_set": condensed(test),
            "alignment_in_sample_training_episodes": in_sample and {"note": "training episodes: in-sample, not a held-out result",
                                                                    "summary": in_sample["summary"]},
-           "targets": targets(res, align, test), "figures": figures}
+           "targets": targets(res, align, test, pairs), "figures": figures}
     (DOCS / f"{prefix}_table.md").write_text(table_md(doc))
     tmp = DOCS / f"{results}.tmp"
     tmp.write_text(json.dumps(doc, indent=1))

@@ -176,7 +176,7 @@ def test_skill_aligned_router_passes_nulls_and_a_clock_has_no_conditional_mi():
     assert moe["ami"] == pytest.approx(1.0)
     assert moe["null_circular_shift"]["p"] < 0.01 and moe["null_task_swap"]["p"] < 0.01
     assert moe["null_circular_shift"]["p95"] < 0.5
-    assert moe["cmi_given_time"]["ci"][0] > 0.1 and moe["cmi_given_time"]["null_within"]["p"] < 0.01
+    assert moe["cmi_given_time"]["ci"][0] > 0.1 and moe["cmi_given_time"]["null_task_swap"]["p"] < 0.01
     assert moe["margin_over"]["time_quantile"]["beats"] and moe["ami_ci"][0] > 0.99
     assert clock["cmi_given_time"]["value"] == pytest.approx(0.0, abs=1e-12)  # a function of the bin
     assert clock["ami"] > 0.05  # the clock does carry skill (skills come in order) ...
@@ -194,7 +194,7 @@ def test_conditioning_on_the_state_clusters_keeps_only_what_they_miss():
     assert out["state_kmeans"]["cmi_given_state"]["value"] == pytest.approx(0.0, abs=1e-12)
     assert out["coarser"]["cmi_given_state"]["value"] == pytest.approx(0.0, abs=1e-12)  # a function of the cluster
     fine = out["moe"]["cmi_given_state"]
-    assert fine["value"] == pytest.approx(np.log(2), abs=0.05) and fine["null_within"]["p"] < 0.01
+    assert fine["value"] == pytest.approx(np.log(2), abs=0.05) and fine["null_task_swap"]["p"] < 0.01
     assert al.summarise(out["moe"])["cmi_state"] == fine["value"]
 
 
@@ -338,7 +338,12 @@ def test_nulls_keep_each_episode_and_task():
         swapped = labels[ch.task_swaps(rng)]
         assert swapped[6:].tolist() == [6, 7, 8]  # task 1 has one episode: its own sequence
         assert set(swapped[:6]) <= set(range(6))  # task 0 reads only task 0's sequences ...
-        assert swapped[4] in (0, 4) and swapped[0] in (0, 4)  # ... from their start at normalised time 0
+        # ... at the centred normalised time: own chunk i of n reads donor chunk floor((2i + 1) m / (2n))
+        assert swapped[:4].tolist() in ([0, 1, 2, 3], [4, 4, 5, 5]) and swapped[4:6].tolist() in ([4, 5], [1, 3])
+        runs = np.array([0, 0, 1, 1, 2, 2, 2, 3, 3])  # runs within episodes: 5 -> 0 0 1 1; 2 -> 2 2; 9 -> 2 3 3
+        rolled = runs[ch.circular_shifts(rng, runs)]  # at a run start: runs stay whole
+        assert rolled[:4].tolist() in ([0, 0, 1, 1], [1, 1, 0, 0]) and rolled[4:6].tolist() == [2, 2]
+        assert rolled[6:].tolist() in ([2, 3, 3], [3, 3, 2])
 
 
 def test_forced_losses_are_each_forced_experts_flow_matching_loss(tmp_path, monkeypatch):

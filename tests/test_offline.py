@@ -4,6 +4,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
@@ -121,8 +122,9 @@ def test_train_command_carries_the_recipes_backbone_and_what_is_trained(tmp_path
 
 def test_the_specialisation_target_counts_the_issues_baselines_only():
     margin = lambda lo: {"ami_diff": 0.1, "ci": [lo, 0.2], "beats": lo > 0}
-    m = {"ami": 0.3, "ami_ci": [0.2, 0.4], "null_circular_shift": {"p": 0.001}, "null_task_swap": {"p": 0.001},
-         "cmi_given_time": {"value": 0.3, "ci": [0.2, 0.4], "null_within": {"mean": 0.04, "p": 0.001}},
+    null = lambda p, mean: {"p": p, "mean": mean, "excess": 0.3 - mean}
+    m = {"ami": 0.3, "ami_ci": [0.2, 0.4], "null_circular_shift": null(0.001, 0.01), "null_task_swap": null(0.001, 0.1),
+         "cmi_given_time": {"value": 0.3, "ci": [0.2, 0.4], "null_task_swap": null(0.001, 0.04)},
          "margin_over": {b: margin(0.01) for b in ("time_quantile", "state_kmeans", "dense_kmeans")}
          | {"init_router": margin(-0.1), "action_kmeans": margin(-0.1)}}  # reported, not targets
     g = {"scores": {"moe": m}, "episodes": 30, "chunks": 300, "meets_size_target": True}
@@ -131,6 +133,88 @@ def test_the_specialisation_target_counts_the_issues_baselines_only():
     assert not publish.specialisation(g)["reached"]
     del m["margin_over"]["state_kmeans"]  # not computed: not reached
     assert not publish.specialisation(g)["reached"]
+    m["margin_over"]["state_kmeans"] = margin(0.01)
+    m["cmi_given_time"]["null_task_swap"]["mean"] = 0.25  # the CMI's interval reaches below its null's mean
+    assert not publish.specialisation(g)["reached"]
+    assert "one-sided (upper tail)" in publish.specialisation(g)["p_rule"]
+
+
+def test_wilson_uses_the_exact_normal_quantile():
+    from statistics import NormalDist
+
+    assert publish.Z95 == pytest.approx(NormalDist().inv_cdf(0.975), abs=1e-15)
+    assert publish.wilson(51, 100) == pytest.approx(publish.wilson(51, 100, z=NormalDist().inv_cdf(0.975)), abs=1e-15)
+    assert publish.wilson(51, 100) != publish.wilson(51, 100, z=1.96)
+
+
+def test_competence_is_judged_on_intervals():
+    """Issue 32's numbers: 51/100 does not show >= 50% (lower bound 41.3%, one-sided p = 0.46); the re-run's
+    MoE 61 vs dense 64 (both 46, MoE only 15, dense only 18) has the paired interval [-14, +8]: not within 10."""
+    cell = lambda k, n: publish.cell([True] * k + [False] * (n - k))
+    pair = {"episodes": 100, "difference": -0.03, "difference_ci95_newcombe": publish.paired_difference_ci(46, 15, 18, 21)}
+    c = publish.competence(cell(51, 100), cell(47, 100), pair)
+    assert not c["moe_rate_test"]["reached"] and c["moe_rate_test"]["p_one_sided_binomial"] == pytest.approx(0.460, abs=1e-3)
+    assert c["moe_minus_dense"]["ci95"] == pytest.approx([-0.140, 0.081], abs=1e-3)
+    assert not c["moe_minus_dense"]["non_inferior"]
+    assert publish.competence(cell(61, 100), None, None)["moe_rate_test"]["reached"]  # lower bound 51.2%
+    t = publish.targets({"moe": {"libero_object": {"pooled": cell(61, 100)}},
+                         "dense": {"libero_object": {"pooled": cell(64, 100)}}}, None, None, {"libero_object": pair})
+    assert t["competence"]["reached_50pct_over_100_episodes"] and not t["competence"]["moe_within_10_points_of_dense"]
+    a = {i: i < 61 for i in range(100)}  # paired() carries the interval: 46 both, 15 first only, 18 second only
+    b = {i: i < 46 or 61 <= i < 79 for i in range(100)}
+    r = publish.paired(a, b)
+    assert (r["both"], r["first_only"], r["second_only"]) == (46, 15, 18)
+    assert r["difference"] == pytest.approx(-0.03) and r["difference_ci95_newcombe"] == pair["difference_ci95_newcombe"]
+
+
+def test_the_paired_interval_covers_at_about_95_percent():
+    """Newcombe's method 10 on 100 pairs (success 0.6 and 0.63, discordant 0.33): coverage of the true
+    difference over 2000 simulated tables near 95%; the same interval with phi = 0 (unpaired) is wider."""
+    rng = np.random.default_rng(0)
+    probs = [0.45, 0.15, 0.18, 0.22]  # both, first only, second only, neither: p1 - p2 = -0.03
+    tables = rng.multinomial(100, probs, size=2000)
+    cis = np.array([publish.paired_difference_ci(*t) for t in tables])
+    cover = ((cis[:, 0] <= -0.03) & (-0.03 <= cis[:, 1])).mean()
+    print(f"paired 95% interval coverage at 100 pairs: {cover:.3f}")
+    assert 0.93 <= cover <= 0.97
+    # no discordant pair at p1 = p2 = 1/2: phi = 1 and a zero-width interval (the docstring says so)
+    assert publish.paired_difference_ci(50, 0, 0, 50) == pytest.approx([0.0, 0.0], abs=1e-9)
+    assert publish.paired_difference_ci(0, 0, 0, 0) == [-1.0, 1.0]
+
+
+def test_episodes_a_claim_needs():
+    """Power: the first n at which a true rate clears the Wilson lower bound >= 50% w.p. 0.8, checked by
+    simulation; and the normal-approximation pairs for non-inferiority at -10 points."""
+    n = publish.episodes_for_rate(0.6)
+    assert publish.rate_power(n, 0.6) >= 0.8 and all(publish.rate_power(m, 0.6) < 0.8 for m in range(1, n))
+    rng = np.random.default_rng(0)
+    k = rng.binomial(n, 0.6, size=20000)
+    simulated = np.mean([publish.wilson(int(x), n)[0] >= 0.5 for x in k])
+    assert simulated == pytest.approx(publish.rate_power(n, 0.6), abs=0.01)
+    assert publish.episodes_for_rate(0.5) is None and publish.rate_power(500, 0.563) >= 0.8
+    pairs = publish.episodes_for_paired_margin(0.0, 0.33)
+    assert 240 <= pairs <= 280  # (1.96 + 0.84)^2 0.33 / 0.1^2 = 259
+    assert publish.episodes_for_paired_margin(-0.10, 0.33) is None
+    assert publish.episodes_for_paired_margin(-0.03, 0.33) > 500 > publish.episodes_for_paired_margin(-0.02, 0.33)
+
+
+def test_publishing_refuses_a_dirty_tree_unless_allowed(tmp_path, monkeypatch):
+    import subprocess
+
+    run = lambda *a: subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True)
+    run("init", "-q")
+    (tmp_path / "f.py").write_text("x = 1\n")
+    run("add", "f.py")
+    run("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "one")
+    monkeypatch.setattr(publish, "ROOT", tmp_path)
+    assert publish.record_suffix(False) == "" and "+" not in publish.git_commit()
+    (tmp_path / "f.py").write_text("x = 2\n")  # an uncommitted change to a tracked file
+    with pytest.raises(SystemExit, match="uncommitted changes"):
+        publish.record_suffix(False)
+    assert publish.record_suffix(True) == "_dirty" and publish.git_commit().endswith("+uncommitted changes")
+    c = offline.RecipeConfig(preset="cpu-long", seed=0, allow_dirty=False)
+    with pytest.raises(SystemExit, match="uncommitted changes"):  # the stage itself stops before writing anything
+        publish.publish(c, tmp_path / "run", [], {})
 
 
 def test_publish_reads_the_held_out_and_the_test_set_alignment(tmp_path):
