@@ -75,11 +75,11 @@ def expected_mutual_info(table):
 def ami(table):
     """Adjusted mutual information (I - E[I]) / (mean(H(E), H(S)) - E[I]): 0 at chance, 1 when perfect.
 
-    0/0 cases, explicit: both labellings constant (H(E) = H(S) = I = E[I] = 0) is perfect agreement, 1 (sklearn's
-    convention; alignment.py reads AMI beside its excess over the nulls, which is 0 there: a constant router
-    tells nothing). Every pairing as informative as the observed one (I = E[I] = mean(H), e.g. all singletons):
-    nothing beyond chance, 0, where rounding would give (tiny) / (tiny). Otherwise sklearn's rule: the
-    denominator keeps its sign but is at least 1e-16 in size.
+    0/0 cases, explicit (sklearn's conventions, so tests/test_crosscheck.py matches it): both labellings
+    constant (H(E) = H(S) = I = E[I] = 0) is perfect agreement, 1; so is every pairing scoring the observed I
+    (I = E[I] = mean(H): identical all-singleton labellings), where rounding gave (tiny) / (tiny), -2.2 for
+    three singletons. A constant router is not "aligned" for all that: alignment.py reads AMI beside its excess
+    over the nulls, which is 0 in both cases. Otherwise the denominator keeps its sign but is at least 1e-16.
     """
     t = np.asarray(table)
     a, b = t.sum(1), t.sum(0)
@@ -88,7 +88,7 @@ def ami(table):
     mi, emi = mutual_info(t), expected_mutual_info(t)
     den = (_entropy(a) + _entropy(b)) / 2 - emi
     if abs(den) < 1e-12 and abs(mi - emi) < 1e-12:
-        return 0.0
+        return 1.0
     den = min(den, -1e-16) if den < 0 else max(den, 1e-16)
     return (mi - emi) / den
 
