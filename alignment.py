@@ -19,21 +19,22 @@ Metrics over chunks c with expert e_c and skill s_c (C[e, s] = #{c : e_c = e, s_
             that the clock does not; and I(E; S | K), K = the state's k-means cluster: what it says
             that the state does not
     purity / inverse purity                          majority shares, for reading the heatmaps
-Nulls that keep each episode's expert runs (run lengths, switch times), its task and its length (docs/offline.md,
-"How the nulls are chosen"; simulated in tests/test_nulls.py). Every p is one-sided (upper tail),
-p = (1 + #{null >= observed}) / (1 + N) over N draws; each null's mean, sd and the excess value - mean are reported:
-    circular shift  each episode's expert sequence rolled to start at one of its own run starts (a uniform offset
-                    cut a run and joined the last chunk to the first: it leaked for sticky labels): chance given
-                    the runs; its mean is the run-corrected chance level
-    task swap       each episode keeps its expert sequence and is scored against the skill trajectory of another
-                    episode of its task (a permutation within the task), read at equal normalised time at frame
-                    resolution (Chunks.skill_swaps): keeps task and phase, so a clock passes it
+Nulls that keep each episode's expert runs (run lengths, switch times), its task and its length
+(docs/offline.md, "How the nulls are chosen"; simulated in tests/test_nulls.py). Every p is one-sided (upper
+tail), p = (1 + #{null >= observed}) / (1 + N) over N draws; each null's mean, sd and excess (value - mean):
+    circular shift  each episode's expert sequence rolled to start at one of its own run starts: chance
+                    given the runs; its mean is the run-corrected chance level. (A uniform offset cut a run
+                    and joined the last chunk to the first: it leaked for sticky labels)
+    task swap       each episode keeps its expert sequence and is scored against the skill trajectory of
+                    another episode of its task (a permutation within the task), read at equal normalised
+                    time at frame resolution (Chunks.skill_swaps): keeps task and phase: a clock passes it
     CMI's null      the task swap again. The plug-in CMI is biased upwards with few chunks per bin and cell (a
                     random labelling scores well above 0), so its interval alone says little: read it against
                     the null's mean (cmi_null_mean, cmi_excess = CMI - mean) and p. The within-bin shuffle it
-                    replaces broke the runs: sticky skill-free experts "passed" it in 9 replications of 10
-AMI beside its excess over each null (ami_excess_shift, ami_excess_swap; z-scores too): AMI's own adjustment is
-for i.i.d. labels, and sticky labels at chance score +0.01 to +0.02; the excess reads 0 there.
+                    replaces broke the runs: sticky skill-free experts "passed" it in most replications
+AMI beside its excess over each null (ami_excess_shift, ami_excess_swap; z-scores too): AMI's own adjustment
+is for i.i.d. labels, and sticky labels at chance score above 0 (+0.008 in tests/test_nulls.py); the excess
+reads 0 there.
 Baselines (k = E labels each), with the paired bootstrap interval of the router's AMI margin over each;
 the first three are the ones the router must beat (issue 13), the others are reported beside them. Each
 k-means (best of 10 starts, information.kmeans) is fit and z-scored within the group it is scored on: fit
@@ -61,7 +62,8 @@ import numpy as np
 
 import cli
 from chunks import Chunks, chunk_actions, chunk_labels, chunk_rows
-from information import ami, conditional_mi, contingency, interval, inverse_purity, kmeans, nmi, null_summary, purity
+from information import (ami, conditional_mi, contingency, interval, inverse_purity, kmeans, nmi,
+                         null_summary, purity)
 
 
 # ------------------------------------------------------------------------------ figures
@@ -223,7 +225,8 @@ def disjoint_from_training(split, ds):
 def conditional(labels, ch, strata, boot, perms, rng):
     """I(labels; skill | strata), its bootstrap interval and its null: the task-swap null (Chunks.skill_swaps:
     each episode keeps its labels, its skill trajectory is another same-task episode's at the same normalised
-    time). The within-stratum shuffle it replaces broke the labels' runs (anti-conservative: tests/test_nulls.py)."""
+    time). The within-stratum shuffle it replaces broke the labels' runs (anti-conservative:
+    tests/test_nulls.py)."""
     value = conditional_mi(labels, ch.skill, strata)
     iv = interval(value, [conditional_mi(labels[i], ch.skill[i], strata[i]) for i in boot])
     return {"value": value, "ci": iv["ci"], "resample_mean": iv["resample_mean"],
@@ -231,7 +234,7 @@ def conditional(labels, ch, strata, boot, perms, rng):
 
 
 def cmi_null(labels, ch, strata, perms, rng):
-    """null_summary of I(labels; skill | strata) against `perms` task swaps of the skills (Chunks.skill_swaps)."""
+    """null_summary of I(labels; skill | strata) against `perms` task swaps of the skills (skill_swaps)."""
     value = conditional_mi(labels, ch.skill, strata)
     return null_summary(value, [conditional_mi(labels, ch.skill_swaps(rng), strata) for _ in range(perms)])
 
@@ -241,12 +244,13 @@ def ami_nulls(labels, ch, k, S, perms, rng):
 
     task swap       Chunks.skill_swaps: nothing beyond task and phase. Sticky skill-free experts, clocks and
                     task + phase labellings reject at the nominal rate (tests/test_nulls.py)
-    circular shift  each episode's sequence rolled to start at one of its own run starts (Chunks.circular_shifts
-                    with the labels: no run is cut): chance given the runs. Its mean is the run-corrected chance
-                    level (ami - mean: ami_excess_shift), 0 for sticky skill-free labels
+    circular shift  each episode's sequence rolled to start at one of its own run starts (circular_shifts
+                    with the labels: no run is cut): chance given the runs. Its mean is the run-corrected
+                    chance level (ami - mean: ami_excess_shift), 0 for sticky skill-free labels
     Both p one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)."""
     a = ami(contingency(labels, ch.skill, k, S))
-    shift = null_summary(a, [ami(contingency(labels[ch.circular_shifts(rng, labels)], ch.skill, k, S)) for _ in range(perms)])
+    shift = null_summary(a, [ami(contingency(labels[ch.circular_shifts(rng, labels)], ch.skill, k, S))
+                             for _ in range(perms)])
     swap = null_summary(a, [ami(contingency(labels, ch.skill_swaps(rng), k, S)) for _ in range(perms)])
     return {"null_circular_shift": shift, "null_task_swap": swap}
 
@@ -271,7 +275,8 @@ def score(labels, ch, k, S, boot, perms, rng, strata):
 
 def summarise(r):
     """The flat numbers of one assignment's report (the summary and the printed line). Every p is one-sided
-    (upper tail), p = (1 + #{null >= observed}) / (1 + N); *_excess = value - null mean (0 at chance for runs)."""
+    (upper tail), p = (1 + #{null >= observed}) / (1 + N); *_excess = value - null mean (0 at chance, runs
+    and all)."""
     shift, swap = r["null_circular_shift"], r["null_task_swap"]
     out = {m: r[m] for m in ("ami", "ami_ci", "nmi", "nmi_task")} | {
         "ami_excess_shift": shift["excess"], "ami_z_shift": shift["z"], "ami_excess_swap": swap["excess"],
@@ -327,9 +332,9 @@ def align(cfg):
     length = np.bincount(episode)[episode]  # (frames,) each frame's episode length
     frame_skill = ds.column("skill")
     skill, crosses = chunk_labels(frame_skill, episode, positions, cfg.n_action_steps)
-    trajectories = {int(e): frame_skill[episode == e] for e in np.unique(episode[positions])}  # the swap reads them
-    ch = Chunks(skill, episode[positions], ds.column("task_index")[positions], frame[positions], length[positions], k,
-                trajectories, cfg.n_action_steps)
+    trajectories = {int(e): frame_skill[episode == e] for e in np.unique(episode[positions])}  # skill_swaps
+    ch = Chunks(skill, episode[positions], ds.column("task_index")[positions], frame[positions],
+                length[positions], k, trajectories, cfg.n_action_steps)
     print(f"{len(val_ids)} {'training (in-sample)' if split.get('episodes') == 'train' else 'held-out'} episodes ({split['source']}), {len(ch)} chunks (every {cfg.n_action_steps} "
           f"frames), E={E}, {S} skills, device {device}")
     experts, feats = teacher_forced(policy, ds, positions, cfg.batch_size, cfg.seed, device, cfg.dtype)
@@ -372,10 +377,10 @@ def align(cfg):
     report = {"config": asdict(cfg), "split": split, "skill_names": names, "num_experts": E,
               "protocol": {"label": "majority skill over the chunk's executed frames", "time_bins": k,
                            "bootstrap": f"{cfg.bootstrap} resamples of whole held-out episodes, 95% intervals centred on the estimate",
-                           "nulls": f"{cfg.permutations} circular shifts of each episode's sequence to one of its run starts; as many task "
-                                    "swaps (each episode keeps its labels and is scored against the skill trajectory "
-                                    "of another episode of its task at equal normalised time, frame resolution), "
-                                    "the CMI's null too",
+                           "nulls": f"{cfg.permutations} circular shifts of each episode's sequence to "
+                                    "one of its run starts; as many task swaps (each episode keeps its "
+                                    "labels and is scored against the skill trajectory of another episode of "
+                                    "its task at equal normalised time, frame resolution); the CMI's too",
                            "p_values": "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)",
                            "kmeans": "fit on the z-scored features of each group (all, each suite) alone; lowest inertia of 10 k-means++ starts"},
               "groups": {}}
@@ -408,12 +413,14 @@ def align(cfg):
     for g, rg in report["groups"].items():
         print(f"[{g}] {rg['episodes']} episodes, {rg['chunks']} chunks, {rg['share_crossing_skill_boundary']:.0%} cross a skill boundary")
         for n, r in report["summary"][g].items():
-            print(f"  {n:<14} AMI {r['ami']:.3f} [{r['ami_ci'][0]:.3f}, {r['ami_ci'][1]:.3f}] (over shift null "
-                  f"{r['ami_excess_shift']:+.3f}, over swap null {r['ami_excess_swap']:+.3f})  NMI {r['nmi']:.3f}  "
-                  f"NMI(task) {r['nmi_task']:.3f}  p_shift {r['p_shift']:.3f}  p_swap {r['p_task_swap']:.3f}  "
-                  f"CMI {r['cmi']:.3f} [{r['cmi_ci'][0]:.3f}, {r['cmi_ci'][1]:.3f}] (swap null {r['cmi_null_mean']:.3f}, "
-                  f"p {r['p_cmi']:.3f})  CMI|state {r['cmi_state']:.3f} (null {r['cmi_state_null_mean']:.3f}, "
-                  f"p {r['p_cmi_state']:.3f})")
+            print(f"  {n:<14} AMI {r['ami']:.3f} [{r['ami_ci'][0]:.3f}, {r['ami_ci'][1]:.3f}] "
+                  f"(over shift null {r['ami_excess_shift']:+.3f}, "
+                  f"over swap null {r['ami_excess_swap']:+.3f})  NMI {r['nmi']:.3f}  "
+                  f"NMI(task) {r['nmi_task']:.3f}  "
+                  f"p_shift {r['p_shift']:.3f}  p_swap {r['p_task_swap']:.3f}  "
+                  f"CMI {r['cmi']:.3f} [{r['cmi_ci'][0]:.3f}, {r['cmi_ci'][1]:.3f}] "
+                  f"(swap null {r['cmi_null_mean']:.3f}, p {r['p_cmi']:.3f})  CMI|state {r['cmi_state']:.3f} "
+                  f"(null {r['cmi_state_null_mean']:.3f}, p {r['p_cmi_state']:.3f})")
         print("  p: one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)")
         r = rg["scores"][main_key]
         plot_contingency(r["contingency"], names, os.path.join(cfg.out, f"contingency_{g}.png"),

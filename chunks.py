@@ -47,7 +47,7 @@ class Chunks:
     """The held-out chunks, grouped by episode (chunks of an episode contiguous and in time order), with
     their skill, task, frame, episode length and time bin (`bins` bins of normalised episode time).
 
-    frame_skill: optional {episode id: (length,) skill of every frame} and steps (frames a chunk executes):
+    frame_skill: optional {episode id: (length,) skill of every frame}, with steps (frames a chunk executes):
     the skill trajectories skill_swaps reads at frame resolution. Without them a chunk stands for its frames
     and the swap reads the donor's chunk labels (chunk resolution: see skill_swaps)."""
 
@@ -62,18 +62,18 @@ class Chunks:
         self.ep_task = self.task[self.start]  # (n_ep,)
         self.frame_skill, self.steps = frame_skill, steps
         if frame_skill is not None:
-            traj = [np.asarray(frame_skill[e], dtype=np.int64) for e in self.episode[self.start]]  # in episode order
+            traj = [np.asarray(frame_skill[e], dtype=np.int64) for e in self.episode[self.start]]  # ep. order
             S = max(int(self.skill.max(initial=0)), max(int(t.max(initial=0)) for t in traj)) + 1
             self.ep_frames = np.array([len(t) for t in traj])  # (n_ep,)
-            self.ep_offset = np.r_[0, np.cumsum(self.ep_frames)[:-1]]  # (n_ep,) first row of each in _cum
-            onehot = np.eye(S, dtype=np.int64)[np.concatenate(traj)]  # (F, S)
-            self._cum = np.vstack([np.zeros((1, S), np.int64), np.cumsum(onehot, 0)])  # (F + 1, S) prefix counts
+            self.ep_offset = np.r_[0, np.cumsum(self.ep_frames)[:-1]]  # (n_ep,) first row of each in _flat
+            self._flat, self._S = np.concatenate(traj), S  # (F,) every frame's skill, episode after episode
             if not np.array_equal(self._read_skill(self.ep_of), self.skill):
-                raise ValueError("frame_skill does not give the chunks' skills (majority over [frame, frame + steps))")
+                raise ValueError("frame_skill does not give the chunks' skills "
+                                 "(the majority over frames [frame, frame + steps))")
 
     def subset(self, sel):
-        return Chunks(self.skill[sel], self.episode[sel], self.task[sel], self.frame[sel], self.length[sel], self.bins,
-                      self.frame_skill, self.steps)
+        return Chunks(self.skill[sel], self.episode[sel], self.task[sel], self.frame[sel], self.length[sel],
+                      self.bins, self.frame_skill, self.steps)
 
     def __len__(self):
         return len(self.skill)
@@ -81,11 +81,12 @@ class Chunks:
     def circular_shifts(self, rng, labels=None):
         """Index array that rolls each episode's sequence by its own random offset (episode structure kept).
 
-        labels (N,): the offset is a uniformly drawn start of one of the episode's runs (maximal stretches of one
-        label), so the rotation never cuts a run: the episode keeps its run lengths in their cyclic order and its
-        number of switches (one fewer where its first and last run share a label). A uniform offset cuts a run
-        in two and joins the last chunk to the first, a switch the router never made: sticky skill-free labels
-        rejected against it in 7-12% of replications at 5%, 4% with run starts (tests/test_nulls.py)."""
+        labels (N,): the offset is a uniformly drawn start of one of the episode's runs (maximal stretches of
+        one label), so the rotation never cuts a run: the episode keeps its run lengths in their cyclic order
+        and its number of switches (one fewer where its first and last run share a label). A uniform offset
+        cuts a run in two and joins the last chunk to the first, a switch the router never made: sticky
+        skill-free labels rejected against it in 10% of replications at 5%, 3-5% with run starts
+        (tests/test_nulls.py)."""
         local = np.arange(len(self)) - self.start[self.ep_of]
         if labels is None:
             off = rng.integers(0, self.count)[self.ep_of]
@@ -96,7 +97,7 @@ class Chunks:
             rank = np.cumsum(run_start) - 1  # (N,) global run number
             first = rank[self.start]  # (n_ep,) each episode's first run
             runs = np.bincount(self.ep_of, weights=run_start, minlength=len(self.start)).astype(np.int64)
-            pick = first + (rng.random(len(self.start)) * runs).astype(np.int64)  # (n_ep,) the run to start at
+            pick = first + (rng.random(len(self.start)) * runs).astype(np.int64)  # (n_ep,) run to start at
             at = np.flatnonzero(run_start)  # (R,) chunk index of each run's start
             off = (at[pick] - self.start)[self.ep_of]
         return self.start[self.ep_of] + (local + off) % self.count[self.ep_of]
@@ -109,47 +110,55 @@ class Chunks:
             donor[eps] = rng.permutation(eps)
         return donor[self.ep_of]
 
-    def task_swaps(self, rng):
-        """Index array giving each episode the chunk sequence of another episode of its task (a random permutation
-        within the task), read at the same normalised time by the centred map: own chunk i of n reads donor chunk
-        floor((2 i + 1) m / (2 n)) of m, the one whose centre (j + 1/2) / m is nearest (i + 1/2) / n. (The old
-        floor(i m / n) read the donor early: -0.013 of normalised time on average.)
-
-        Not the published null any more: a donor of another length is resampled (chunks repeated or dropped), so
-        its runs are not the ones the router had, and its switch times land on the own chunk grid with up to half
-        a chunk of rounding that the observed sequence never has (extra jitter in every draw: a clock beats it).
-        skill_swaps keeps the sequence and moves the skills instead."""
-        d = self.task_donors(rng)
+    def centred(self, d):
+        """(N,) the chunk of donor episode d (N,) at each chunk's normalised time, by the centred map: own
+        chunk i of n reads donor chunk floor((2 i + 1) m / (2 n)) of m, the one whose centre (j + 1/2) / m is
+        nearest (i + 1/2) / n. (The old floor(i m / n) read the donor early: by -0.013 of normalised time on
+        average.)"""
         local = np.arange(len(self)) - self.start[self.ep_of]
         return self.start[d] + ((2 * local + 1) * self.count[d]) // (2 * self.count[self.ep_of])
 
+    def task_swaps(self, rng):
+        """Index array giving each episode the chunk sequence of another episode of its task (a random
+        permutation within the task), read at the same normalised time (centred).
+
+        Not the published null any more: a donor of another length is resampled (chunks repeated or dropped),
+        so its runs are not the ones the router had, and its switch times land on the own chunk grid with up
+        to half a chunk of rounding that the observed sequence never has: extra jitter in every draw, so a
+        task + phase labelling beats it (48% of replications at 5%, tests/test_nulls.py). skill_swaps keeps
+        the sequence and moves the skills instead."""
+        return self.centred(self.task_donors(rng))
+
     def _read_skill(self, d):
-        """(N,) the majority skill of donor episode d (N,) over the frames that cover the normalised-time window
-        chunk c executes in its own episode, [f_c, e_c) / L_own with e_c = min(f_c + steps, L_own): donor frames
-        [round(f_c L_d / L_own), round(e_c L_d / L_own)), at least one. With d = own episode: the chunk's skill."""
+        """(N,) the majority skill of donor episode d (N,) over the chunk's own frames f in [f_c, e_c),
+        e_c = min(f_c + steps, L_own), each read at its normalised time in the donor: donor frame
+        floor((f + 1/2) L_d / L_own), the one holding frame f's centre. The donor is resampled onto the own
+        frame grid, so a swapped chunk has what the own one has (as many frames, ties to the lowest id, as
+        chunk_labels); d = own episode reads the chunk's own skill. (A majority over the donor's frames in
+        the window instead gave the simulated task + phase labelling 6-8% at 5%: the own 10-frame windows
+        tie where the donor's odd-length ones do not, and the lowest id is mostly the earlier skill.)"""
         own = self.ep_of
-        L_own, L_d = self.ep_frames[own], self.ep_frames[d]
-        end = np.minimum(self.frame + self.steps, L_own)
-        a = np.minimum(np.floor(self.frame * L_d / L_own + 0.5).astype(np.int64), L_d - 1)
-        b = np.clip(np.floor(end * L_d / L_own + 0.5).astype(np.int64), a + 1, L_d)
-        counts = self._cum[self.ep_offset[d] + b] - self._cum[self.ep_offset[d] + a]  # (N, S)
+        L_own, L_d = self.ep_frames[own][:, None], self.ep_frames[d][:, None]
+        f = self.frame[:, None] + np.arange(self.steps)  # (N, steps) the chunk's own frames
+        valid = f < np.minimum(self.frame + self.steps, self.ep_frames[own])[:, None]
+        j = np.minimum(((2 * f + 1) * L_d) // (2 * L_own), L_d - 1)  # (N, steps) donor frames
+        skill = self._flat[self.ep_offset[d][:, None] + j]  # (N, steps)
+        counts = (np.eye(self._S, dtype=np.int64)[skill] * valid[..., None]).sum(1)  # (N, S)
         return counts.argmax(1)  # ties: the lowest id, as chunk_labels
 
     def skill_swaps(self, rng):
-        """(N,) skills under the task-swap null: each episode keeps its own expert sequence (its runs, switch times,
-        length and task exactly) and is scored against the skill trajectory of another episode of its task (a
-        uniform permutation within the task), read at the same normalised time at frame resolution (_read_skill).
+        """(N,) skills under the task-swap null: each episode keeps its own expert sequence (its runs, switch
+        times, length and task exactly) and is scored against the skill trajectory of another episode of its
+        task (a uniform permutation within the task), read at the same normalised time at frame resolution
+        (_read_skill).
 
         H0: the labels say nothing of the skill beyond the task and the normalised time (phase). Under it the
-        episodes' skill trajectories are exchangeable within a task and independent of the labels, so the observed
-        pairing is one draw among the permuted ones (up to one frame of rounding): a clock, a task + phase
-        labelling or sticky skill-free experts all pass it at the nominal rate (tests/test_nulls.py). Without
-        frame_skill the donor's chunk skills are read by the centred map of task_swaps (chunk resolution)."""
+        episodes' skill trajectories are exchangeable within a task and independent of the labels, so the
+        observed pairing is one draw among the permuted ones (up to a frame of rounding): a clock, a task +
+        phase labelling or sticky skill-free experts all pass it at the nominal rate (tests/test_nulls.py).
+        Without frame_skill the donor's chunk skills are read by the centred map (chunk resolution)."""
         d = self.task_donors(rng)
-        if self.frame_skill is None:
-            local = np.arange(len(self)) - self.start[self.ep_of]
-            return self.skill[self.start[d] + ((2 * local + 1) * self.count[d]) // (2 * self.count[self.ep_of])]
-        return self._read_skill(d)
+        return self.skill[self.centred(d)] if self.frame_skill is None else self._read_skill(d)
 
     def resample(self, rng):
         """Chunk indices of a bootstrap resample of whole episodes (with replacement)."""

@@ -76,10 +76,11 @@ def ami(table):
     """Adjusted mutual information (I - E[I]) / (mean(H(E), H(S)) - E[I]): 0 at chance, 1 when perfect.
 
     0/0 cases, explicit (sklearn's conventions, so tests/test_crosscheck.py matches it): both labellings
-    constant (H(E) = H(S) = I = E[I] = 0) is perfect agreement, 1; so is every pairing scoring the observed I
-    (I = E[I] = mean(H): identical all-singleton labellings), where rounding gave (tiny) / (tiny), -2.2 for
-    three singletons. A constant router is not "aligned" for all that: alignment.py reads AMI beside its excess
-    over the nulls, which is 0 in both cases. Otherwise the denominator keeps its sign but is at least 1e-16.
+    constant (H(E) = H(S) = I = E[I] = 0) is perfect agreement, 1; so is every pairing scoring the observed
+    I (I = E[I] = mean(H): identical all-singleton labellings), where rounding gave (tiny) / (tiny), -2.2
+    for three singletons. A constant router is not "aligned" for all that: alignment.py reads AMI beside its
+    excess over the nulls, which is 0 in both cases. Otherwise the denominator keeps its sign but is at
+    least 1e-16 in size.
     """
     t = np.asarray(table)
     a, b = t.sum(1), t.sum(0)
@@ -142,8 +143,8 @@ def lloyd(x, k, rng, iters):
 
 # ---- nulls and intervals for these measures
 def null_summary(observed, null):
-    """Mean, standard deviation, 95th percentile of the null draws, and the observed value's one-sided (upper
-    tail) permutation p = (1 + #{null >= observed}) / (1 + N), ties counted against (1e-12 slack for rounding).
+    """Mean, standard deviation, 95th percentile of the null draws, and the observed value's one-sided
+    (upper tail) permutation p = (1 + #{null >= observed}) / (1 + N), ties counted against (1e-12 slack).
 
     excess = observed - mean is the chance-corrected value for the structure the null keeps (runs, task,
     phase): an i.i.d. adjustment such as AMI's E[I] leaves sticky labels above 0, this reads 0 there; z is

@@ -11,8 +11,8 @@ docs/offline_results.json and docs/ figures.
 Resume: run the same command again. Each stage skips what is complete: demos.py keeps its staged
 episodes, train.py resumes from its last checkpoint (or is skipped at its final step), eval_libero.py
 skips finished episodes, alignment and analysis rerun only when their outputs are older than their
-inputs. --stages=demos,train picks stages; --publish=false keeps docs/ untouched. Publishing refuses a tree with
-uncommitted changes to tracked files; --allow-dirty publishes to *_dirty names instead.
+inputs. --stages=demos,train picks stages; --publish=false keeps docs/ untouched. Publishing refuses a tree
+with uncommitted changes to tracked files; --allow-dirty publishes to *_dirty names instead.
 
 Two task sets: `demo_sets` trains both policies (competence tasks + tasks where skill and time come
 apart); `eval_sets` are evaluated closed loop (fixed init states 0..trials-1, eval_libero's protocol).

@@ -5,13 +5,15 @@ Every number carries the command, the commit and the package versions that produ
 uncommitted changes to tracked files is refused; --allow-dirty publishes anyway, to names with a _dirty suffix
 (docs/offline_results_dirty.json, docs/offline_<preset>_dirty_*), never over a clean record.
 
-Success rates come with Wilson 95% intervals (k successes of n episodes), z = Phi^-1(0.975) = 1.959963984540054:
+Success rates come with Wilson 95% intervals (k successes of n episodes), z = Phi^-1(0.975) =
+1.959963984540054 (Z95):
     centre = (k + z^2/2) / (n + z^2),  half = z / (n + z^2) * sqrt(k (n - k) / n + z^2 / 4)
 Competence claims are read off intervals, not point estimates (competence()):
     ">= 50%"                 the Wilson 95% lower bound >= 0.5 (beside it the exact one-sided binomial
                              p = P(X >= k | n, 1/2), upper tail)
-    "MoE within 10 points"   the lower bound of the paired 95% interval for MoE - dense (Newcombe's hybrid score
-                             interval for paired proportions, his method 10) above -0.10: non-inferiority
+    "MoE within 10 points"   the lower bound of the paired 95% interval for MoE - dense (Newcombe's hybrid
+                             score interval for paired proportions, his method 10) above -0.10:
+                             non-inferiority
 episodes_for_rate and episodes_for_paired_margin size an evaluation for those claims (docs/offline.md).
 """
 
@@ -61,12 +63,13 @@ def git_commit():
 
 
 def record_suffix(allow_dirty):
-    """"" on a clean tree; "_dirty" with allow_dirty; otherwise refused: a results file names the code it ran."""
+    """The results' name suffix: "" on a clean tree, "_dirty" with allow_dirty, otherwise refused (a results
+    file names the code that made it)."""
     if not git_state()[1]:
         return ""
     if not allow_dirty:
-        raise SystemExit("publish: the tree has uncommitted changes to tracked files; commit them (the record "
-                         "names its commit) or pass --allow-dirty to publish to *_dirty files")
+        raise SystemExit("publish: the tree has uncommitted changes to tracked files; commit them (the "
+                         "record names its commit) or pass --allow-dirty to publish to *_dirty files")
     return "_dirty"
 
 
@@ -183,12 +186,14 @@ def competence(moe, dense, pair, target=0.5, margin=0.10):
         out["moe_rate_test"] = {"rate": moe["rate"], "wilson95": moe["wilson95"], "target": target,
                                 "reached": bool(moe["wilson95"][0] >= target),
                                 "p_one_sided_binomial": binomial_upper_p(moe["k"], moe["n"], target),
-                                "rule": f"Wilson 95% lower bound >= {target}; p one-sided (upper tail), P(X >= k | n, {target})"}
+                                "rule": f"Wilson 95% lower bound >= {target}; p one-sided (upper tail), "
+                                        f"P(X >= k | n, {target})"}
     if pair:
         lo, hi = pair["difference_ci95_newcombe"]
         out["moe_minus_dense"] = {"difference": pair["difference"], "ci95": [lo, hi], "margin": -margin,
                                   "non_inferior": bool(lo > -margin), "episodes": pair["episodes"],
-                                  "rule": f"paired 95% interval (Newcombe method 10): lower bound > {-margin}"}
+                                  "rule": f"paired 95% interval (Newcombe, method 10): lower bound > "
+                                          f"{-margin}"}
     return out
 
 
@@ -217,9 +222,9 @@ def episodes_for_rate(rate, target=0.5, power=0.8, n_max=5000):
 
 def episodes_for_paired_margin(difference, discordant, margin=0.10, power=0.8, z=Z95):
     """Pairs n for the paired 95% lower bound of MoE - dense to clear -margin with probability `power`, if the
-    true difference is `difference` and a share `discordant` of the pairs differ (normal approximation: each pair
-    gives D in {+1, 0, -1}, var D = discordant - difference^2, so n = (z + z_power)^2 var D / (difference +
-    margin)^2). None when difference <= -margin: no n shows non-inferiority then."""
+    true difference is `difference` and a share `discordant` of the pairs differ (normal approximation: each
+    pair gives D in {+1, 0, -1}, var D = discordant - difference^2, so n = (z + z_power)^2 var D /
+    (difference + margin)^2). None when difference <= -margin: no n shows non-inferiority then."""
     from statistics import NormalDist
 
     if difference <= -margin:
@@ -327,7 +332,8 @@ def targets(res, align, test=None, pairs=None):
     t = {"competence": {"moe_libero_object": moe, "dense_libero_object": dense, **judged,
                         "reached_50pct_over_100_episodes": bool(moe and moe["n"] >= 100
                                                                 and judged["moe_rate_test"]["reached"]),
-                        "moe_within_10_points_of_dense": bool(judged.get("moe_minus_dense", {}).get("non_inferior"))}}
+                        "moe_within_10_points_of_dense": bool(judged.get("moe_minus_dense", {})
+                                                              .get("non_inferior"))}}
     for key, a in (("specialisation_libero_10", align), ("specialisation_libero_10_test_set", test)):
         g = (a or {}).get("groups", {}).get("libero_10")
         if g:
@@ -344,6 +350,9 @@ def specialisation(g):
     (alignment.ami_nulls, alignment.cmi_null; docs/offline.md, "How the nulls are chosen")."""
     m = g["scores"]["moe"]
     shift, swap, cmi = m["null_circular_shift"], m["null_task_swap"], m["cmi_given_time"]
+    if "null_task_swap" not in cmi or "excess" not in shift:
+        raise SystemExit("alignment.json predates issue 32's nulls (its CMI null was the within-bin shuffle): "
+                         "delete it and re-run the align and testset stages")
     cmi_null = cmi["null_task_swap"]
     return {"ami": m["ami"], "ami_ci": m["ami_ci"], "p_circular_shift": shift["p"], "p_task_swap": swap["p"],
             "ami_excess_over_shift_null": shift["excess"], "ami_excess_over_task_swap_null": swap["excess"],
@@ -351,7 +360,8 @@ def specialisation(g):
             "cmi": cmi["value"], "cmi_ci": cmi["ci"], "cmi_null_task_swap": cmi_null,
             # CMI counts as > 0 only above its null (the plug-in estimate is biased up), with p < 0.01
             "cmi_excess_over_null_ci": [x - cmi_null["mean"] for x in cmi["ci"]],
-            "reached": bool(shift["p"] < 0.01 and all(m["margin_over"].get(b, {}).get("beats") for b in TARGET_BASELINES)
+            "reached": bool(shift["p"] < 0.01
+                            and all(m["margin_over"].get(b, {}).get("beats") for b in TARGET_BASELINES)
                             and cmi["ci"][0] > cmi_null["mean"] and cmi_null["p"] < 0.01),
             "p_rule": "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)",
             # not a target: what the expert says of the skill that the state's k-means clusters do not
@@ -375,12 +385,15 @@ def table_md(doc):
         lines += ["", f"Competence: MoE {100 * r['rate']:.0f}%, Wilson 95% [{100 * r['wilson95'][0]:.1f}, "
                       f"{100 * r['wilson95'][1]:.1f}]: >= {100 * r['target']:.0f}% "
                       f"{'shown' if r['reached'] else 'not shown'} (lower bound); exact binomial p = "
-                      f"{r['p_one_sided_binomial']:.3f}, one-sided (upper tail), P(X >= k | n, {r['target']})"]
+                      f"{r['p_one_sided_binomial']:.3f}, one-sided (upper tail), "
+                      f"P(X >= k | n, {r['target']})"]
     if comp.get("moe_minus_dense"):
         r = comp["moe_minus_dense"]
-        lines += ["", f"MoE - dense on the same {r['episodes']} episodes: {100 * r['difference']:+.0f} points, paired 95% "
-                      f"[{100 * r['ci95'][0]:+.1f}, {100 * r['ci95'][1]:+.1f}] (Newcombe, method 10): within "
-                      f"{-100 * r['margin']:.0f} points {'shown' if r['non_inferior'] else 'not shown'} (lower bound)"]
+        lines += ["", f"MoE - dense on the same {r['episodes']} episodes: "
+                      f"{100 * r['difference']:+.0f} points, paired 95% [{100 * r['ci95'][0]:+.1f}, "
+                      f"{100 * r['ci95'][1]:+.1f}] (Newcombe, method 10): "
+                      f"within {-100 * r['margin']:.0f} points "
+                      f"{'shown' if r['non_inferior'] else 'not shown'} (lower bound)"]
     for name, rows_ in (("held-out", doc["alignment"]), ("test set (recorded apart)", doc.get("alignment_test_set")),
                         ("in-sample (training episodes)", doc.get("alignment_in_sample_training_episodes"))):
         if not rows_:
@@ -389,13 +402,15 @@ def table_md(doc):
             size = rows_.get("groups", {}).get(g)
             lines += ["", f"Alignment, {name}, group `{g}`" + (f" ({size['episodes']} episodes, {size['chunks']} chunks)"
                                                              if size else ""), "", P_RULE, "",
-                      "| labels | AMI [95%] | AMI - shift null | AMI - swap null | NMI | NMI(task) | p shift | p task swap "
-                      "| CMI given time [95%] | CMI swap-null mean, p | CMI given state cluster (null mean, p) |",
+                      "| labels | AMI [95%] | AMI - shift null | AMI - swap null | NMI | NMI(task) | p shift "
+                      "| p task swap | CMI given time [95%] | CMI swap-null mean, p "
+                      "| CMI given state cluster (null mean, p) |",
                       "|---|---|---|---|---|---|---|---|---|---|---|"]
-            num = lambda v, key, f="+.3f": format(v[key], f) if key in v else "-"  # older records lack the excess
-            lines += [f"| {n} | {v['ami']:.3f} [{v['ami_ci'][0]:.3f}, {v['ami_ci'][1]:.3f}] | {num(v, 'ami_excess_shift')} | "
-                      f"{num(v, 'ami_excess_swap')} | {v['nmi']:.3f} | {v['nmi_task']:.3f} | {v['p_shift']:.3f} | "
-                      f"{v['p_task_swap']:.3f} | {v['cmi']:.3f} [{v['cmi_ci'][0]:.3f}, {v['cmi_ci'][1]:.3f}] | "
+            num = lambda v, key: format(v[key], "+.3f") if key in v else "-"  # older records lack the excess
+            lines += [f"| {n} | {v['ami']:.3f} [{v['ami_ci'][0]:.3f}, {v['ami_ci'][1]:.3f}] | "
+                      f"{num(v, 'ami_excess_shift')} | {num(v, 'ami_excess_swap')} | {v['nmi']:.3f} | "
+                      f"{v['nmi_task']:.3f} | {v['p_shift']:.3f} | {v['p_task_swap']:.3f} | "
+                      f"{v['cmi']:.3f} [{v['cmi_ci'][0]:.3f}, {v['cmi_ci'][1]:.3f}] | "
                       f"{v['cmi_null_mean']:.3f}, {v['p_cmi']:.3f} | " + (
                           f"{v['cmi_state']:.3f} ({v['cmi_state_null_mean']:.3f}, {v['p_cmi_state']:.3f}) |"
                           if "cmi_state" in v else "- |")
@@ -423,8 +438,8 @@ def condensed(align):
                                     for n, s in r["scores"].items()}} for g, r in align["groups"].items()}}
 
 
-P_RULE = ("p: one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N); nulls that keep each episode's "
-          "expert runs, task and length (alignment.py)")
+P_RULE = ("p: one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N); nulls that keep each "
+          "episode's expert runs, task and length (alignment.py)")
 HEADLINE = ("cpu-long", 0)  # the preset and seed behind docs/offline_results.json and the README's results
 
 
@@ -487,7 +502,8 @@ def publish(c, out, argv, timing):
            "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
            "stage_wall_seconds": timing, "dataset": dataset,
            "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
-           "success": res, "moe_vs_dense_paired": pairs, "learning_curve": curve, "bf16_vs_fp32_success": bf16_effect(c, out),
+           "success": res, "moe_vs_dense_paired": pairs, "learning_curve": curve,
+           "bf16_vs_fp32_success": bf16_effect(c, out),
            "alignment": condensed(align), "alignment_test_set": condensed(test),
            "alignment_in_sample_training_episodes": in_sample and {"note": "training episodes: in-sample, not a held-out result",
                                                                    "summary": in_sample["summary"]},

@@ -339,8 +339,9 @@ def test_nulls_keep_each_episode_and_task():
         assert swapped[6:].tolist() == [6, 7, 8]  # task 1 has one episode: its own sequence
         assert set(swapped[:6]) <= set(range(6))  # task 0 reads only task 0's sequences ...
         # ... at the centred normalised time: own chunk i of n reads donor chunk floor((2i + 1) m / (2n))
-        assert swapped[:4].tolist() in ([0, 1, 2, 3], [4, 4, 5, 5]) and swapped[4:6].tolist() in ([4, 5], [1, 3])
-        runs = np.array([0, 0, 1, 1, 2, 2, 2, 3, 3])  # runs within episodes: 5 -> 0 0 1 1; 2 -> 2 2; 9 -> 2 3 3
+        assert swapped[:4].tolist() in ([0, 1, 2, 3], [4, 4, 5, 5])
+        assert swapped[4:6].tolist() in ([4, 5], [1, 3])
+        runs = np.array([0, 0, 1, 1, 2, 2, 2, 3, 3])  # episode 5: 0 0 1 1; episode 2: 2 2; episode 9: 2 3 3
         rolled = runs[ch.circular_shifts(rng, runs)]  # at a run start: runs stay whole
         assert rolled[:4].tolist() in ([0, 0, 1, 1], [1, 1, 0, 0]) and rolled[4:6].tolist() == [2, 2]
         assert rolled[6:].tolist() in ([2, 3, 3], [3, 3, 2])

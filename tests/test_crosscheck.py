@@ -36,7 +36,8 @@ def test_mi_nmi_ami_match_sklearn():
     # the 0/0 cases: both constant, or identical singletons (1, sklearn's convention); one constant (0)
     for same in ([0, 1], [0, 1, 2], [3, 1, 0, 2]):
         assert inf.ami(inf.contingency(same, same)) == metrics.adjusted_mutual_info_score(same, same) == 1.0
-    assert inf.ami(inf.contingency([0, 0, 0], [1, 1, 1])) == metrics.adjusted_mutual_info_score([0, 0, 0], [1, 1, 1]) == 1.0
+    assert inf.ami(inf.contingency([0, 0, 0], [1, 1, 1])) == 1.0
+    assert metrics.adjusted_mutual_info_score([0, 0, 0], [1, 1, 1]) == 1.0
     assert inf.ami(inf.contingency([0, 0, 0], [0, 1, 2])) == pytest.approx(
         metrics.adjusted_mutual_info_score([0, 0, 0], [0, 1, 2]), abs=1e-12)
 
@@ -59,4 +60,5 @@ def test_exact_mcnemar_and_the_one_sided_binomial_match_scipy():
         want = stats.binomtest(r["first_only"], d, 0.5).pvalue if d else 1.0
         assert r["mcnemar_exact_p"] == pytest.approx(want, abs=1e-12)
     for k, n in [(51, 100), (60, 100), (0, 5), (5, 5)]:
-        assert publish.binomial_upper_p(k, n) == pytest.approx(stats.binomtest(k, n, 0.5, "greater").pvalue, abs=1e-12)
+        want = stats.binomtest(k, n, 0.5, "greater").pvalue
+        assert publish.binomial_upper_p(k, n) == pytest.approx(want, abs=1e-12)

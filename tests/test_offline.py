@@ -123,7 +123,8 @@ def test_train_command_carries_the_recipes_backbone_and_what_is_trained(tmp_path
 def test_the_specialisation_target_counts_the_issues_baselines_only():
     margin = lambda lo: {"ami_diff": 0.1, "ci": [lo, 0.2], "beats": lo > 0}
     null = lambda p, mean: {"p": p, "mean": mean, "excess": 0.3 - mean}
-    m = {"ami": 0.3, "ami_ci": [0.2, 0.4], "null_circular_shift": null(0.001, 0.01), "null_task_swap": null(0.001, 0.1),
+    m = {"ami": 0.3, "ami_ci": [0.2, 0.4], "null_circular_shift": null(0.001, 0.01),
+         "null_task_swap": null(0.001, 0.1),
          "cmi_given_time": {"value": 0.3, "ci": [0.2, 0.4], "null_task_swap": null(0.001, 0.04)},
          "margin_over": {b: margin(0.01) for b in ("time_quantile", "state_kmeans", "dense_kmeans")}
          | {"init_router": margin(-0.1), "action_kmeans": margin(-0.1)}}  # reported, not targets
@@ -143,28 +144,34 @@ def test_wilson_uses_the_exact_normal_quantile():
     from statistics import NormalDist
 
     assert publish.Z95 == pytest.approx(NormalDist().inv_cdf(0.975), abs=1e-15)
-    assert publish.wilson(51, 100) == pytest.approx(publish.wilson(51, 100, z=NormalDist().inv_cdf(0.975)), abs=1e-15)
+    exact = publish.wilson(51, 100, z=NormalDist().inv_cdf(0.975))
+    assert publish.wilson(51, 100) == pytest.approx(exact, abs=1e-15)
     assert publish.wilson(51, 100) != publish.wilson(51, 100, z=1.96)
 
 
 def test_competence_is_judged_on_intervals():
     """Issue 32's numbers: 51/100 does not show >= 50% (lower bound 41.3%, one-sided p = 0.46); the re-run's
-    MoE 61 vs dense 64 (both 46, MoE only 15, dense only 18) has the paired interval [-14, +8]: not within 10."""
+    MoE 61 vs dense 64 (both 46, MoE only 15, dense only 18) has the paired interval [-14, +8]: not within
+    10 points."""
     cell = lambda k, n: publish.cell([True] * k + [False] * (n - k))
-    pair = {"episodes": 100, "difference": -0.03, "difference_ci95_newcombe": publish.paired_difference_ci(46, 15, 18, 21)}
+    pair = {"episodes": 100, "difference": -0.03,
+            "difference_ci95_newcombe": publish.paired_difference_ci(46, 15, 18, 21)}
     c = publish.competence(cell(51, 100), cell(47, 100), pair)
-    assert not c["moe_rate_test"]["reached"] and c["moe_rate_test"]["p_one_sided_binomial"] == pytest.approx(0.460, abs=1e-3)
+    assert not c["moe_rate_test"]["reached"]
+    assert c["moe_rate_test"]["p_one_sided_binomial"] == pytest.approx(0.460, abs=1e-3)
     assert c["moe_minus_dense"]["ci95"] == pytest.approx([-0.140, 0.081], abs=1e-3)
     assert not c["moe_minus_dense"]["non_inferior"]
     assert publish.competence(cell(61, 100), None, None)["moe_rate_test"]["reached"]  # lower bound 51.2%
     t = publish.targets({"moe": {"libero_object": {"pooled": cell(61, 100)}},
-                         "dense": {"libero_object": {"pooled": cell(64, 100)}}}, None, None, {"libero_object": pair})
-    assert t["competence"]["reached_50pct_over_100_episodes"] and not t["competence"]["moe_within_10_points_of_dense"]
-    a = {i: i < 61 for i in range(100)}  # paired() carries the interval: 46 both, 15 first only, 18 second only
+                         "dense": {"libero_object": {"pooled": cell(64, 100)}}}, None, None,
+                        {"libero_object": pair})["competence"]
+    assert t["reached_50pct_over_100_episodes"] and not t["moe_within_10_points_of_dense"]
+    a = {i: i < 61 for i in range(100)}  # paired() carries it: 46 both, 15 first only, 18 second only
     b = {i: i < 46 or 61 <= i < 79 for i in range(100)}
     r = publish.paired(a, b)
     assert (r["both"], r["first_only"], r["second_only"]) == (46, 15, 18)
-    assert r["difference"] == pytest.approx(-0.03) and r["difference_ci95_newcombe"] == pair["difference_ci95_newcombe"]
+    assert r["difference"] == pytest.approx(-0.03)
+    assert r["difference_ci95_newcombe"] == pair["difference_ci95_newcombe"]
 
 
 def test_the_paired_interval_covers_at_about_95_percent():
@@ -195,7 +202,8 @@ def test_episodes_a_claim_needs():
     pairs = publish.episodes_for_paired_margin(0.0, 0.33)
     assert 240 <= pairs <= 280  # (1.96 + 0.84)^2 0.33 / 0.1^2 = 259
     assert publish.episodes_for_paired_margin(-0.10, 0.33) is None
-    assert publish.episodes_for_paired_margin(-0.03, 0.33) > 500 > publish.episodes_for_paired_margin(-0.02, 0.33)
+    need = lambda difference: publish.episodes_for_paired_margin(difference, 0.33)
+    assert need(-0.03) > 500 > need(-0.02)  # 500 pairs show -10 at 80% power down to a true -2.8 points
 
 
 def test_publishing_refuses_a_dirty_tree_unless_allowed(tmp_path, monkeypatch):
@@ -213,7 +221,7 @@ def test_publishing_refuses_a_dirty_tree_unless_allowed(tmp_path, monkeypatch):
         publish.record_suffix(False)
     assert publish.record_suffix(True) == "_dirty" and publish.git_commit().endswith("+uncommitted changes")
     c = offline.RecipeConfig(preset="cpu-long", seed=0, allow_dirty=False)
-    with pytest.raises(SystemExit, match="uncommitted changes"):  # the stage itself stops before writing anything
+    with pytest.raises(SystemExit, match="uncommitted changes"):  # the stage stops before writing anything
         publish.publish(c, tmp_path / "run", [], {})
 
 
