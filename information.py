@@ -148,11 +148,11 @@ def null_summary(observed, null):
 
     excess = observed - mean is the chance-corrected value for the structure the null keeps (runs, task,
     phase): an i.i.d. adjustment such as AMI's E[I] leaves sticky labels above 0, this reads 0 there; z is
-    excess / sd (sd 0: z 0 if the excess is 0, else +-inf)."""
+    excess / sd (sd 0: z is 0 if the excess is 0, else None: no spread to scale by)."""
     null = np.asarray(null, dtype=np.float64)
     mean, sd = float(null.mean()), float(null.std(ddof=1)) if len(null) > 1 else 0.0
     excess = float(observed) - mean
-    z = excess / sd if sd > 0 else (0.0 if abs(excess) < 1e-12 else float(np.sign(excess) * np.inf))
+    z = excess / sd if sd > 0 else (0.0 if abs(excess) < 1e-12 else None)
     return {"observed": float(observed), "mean": mean, "sd": sd, "p95": float(np.percentile(null, 95)),
             "excess": excess, "z": z, "p": float((1 + (null >= observed - 1e-12).sum()) / (1 + len(null))),
             "n": int(len(null)), "p_rule": "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)"}

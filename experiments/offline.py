@@ -309,6 +309,10 @@ def main(argv):
     os.environ.setdefault("MUJOCO_GL", "egl")
     timing_path = out / "stage_seconds.json"
     timing = json.loads(timing_path.read_text()) if timing_path.exists() else {}
+    if c.publish and "publish" in c.stages.split(","):
+        from publish import record_suffix
+
+        record_suffix(c.allow_dirty)  # a dirty tree is refused now, not after hours of stages (and again there)
     for name in c.stages.split(","):
         if name == "publish":
             if c.publish:

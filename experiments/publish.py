@@ -156,9 +156,9 @@ def paired_difference_ci(both, first_only, second_only, neither, z=Z95):
     phi = (a d - b c) / sqrt((a + b)(c + d)(a + c)(b + d)) (0 when a margin is empty),
         low  = (p1 - p2) - sqrt((p1 - l1)^2 - 2 phi (p1 - l1)(u2 - p2) + (u2 - p2)^2)
         high = (p1 - p2) + sqrt((u1 - p1)^2 - 2 phi (u1 - p1)(p2 - l2) + (p2 - l2)^2)
-    Within [-1, 1]; 95% coverage at 100 pairs in simulation (tests/test_offline.py). Its known corner: no
-    discordant pair (b = c = 0) makes phi = 1 and the interval as narrow as |Wilson(p1) - Wilson(p2)| widths
-    differ (zero at p1 = 1/2): read it beside the discordant counts."""
+    Within [-1, 1]; 95% coverage at 100 pairs in simulation (tests/test_offline.py). Its known corner: with
+    no discordant pair (b = c = 0) phi = 1 and each half-width shrinks to the difference of the two Wilson
+    half-widths, [0, 0] at p1 = p2 = 1/2: read it beside the discordant counts."""
     a, b, c, d = both, first_only, second_only, neither
     n = a + b + c + d
     if n == 0:

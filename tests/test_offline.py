@@ -223,6 +223,13 @@ def test_publishing_refuses_a_dirty_tree_unless_allowed(tmp_path, monkeypatch):
     c = offline.RecipeConfig(preset="cpu-long", seed=0, allow_dirty=False)
     with pytest.raises(SystemExit, match="uncommitted changes"):  # the stage stops before writing anything
         publish.publish(c, tmp_path / "run", [], {})
+    ran = []
+    monkeypatch.setitem(offline.STAGES, "demos", lambda *a: ran.append("demos"))
+    with pytest.raises(SystemExit, match="uncommitted changes"):  # the recipe refuses before its first stage
+        offline.main([f"--out={tmp_path / 'run'}", "--stages=demos,publish"])
+    assert ran == []
+    offline.main([f"--out={tmp_path / 'run'}", "--stages=demos,publish", "--publish=false"])
+    assert ran == ["demos"]  # nothing to publish: no check
 
 
 def test_publish_reads_the_held_out_and_the_test_set_alignment(tmp_path):
