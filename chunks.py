@@ -143,7 +143,8 @@ class Chunks:
         valid = f < np.minimum(self.frame + self.steps, self.ep_frames[own])[:, None]
         j = np.minimum(((2 * f + 1) * L_d) // (2 * L_own), L_d - 1)  # (N, steps) donor frames
         skill = self._flat[self.ep_offset[d][:, None] + j]  # (N, steps)
-        counts = (np.eye(self._S, dtype=np.int64)[skill] * valid[..., None]).sum(1)  # (N, S)
+        cell = np.arange(len(self))[:, None] * self._S + skill  # (N, steps) (chunk, skill) pairs
+        counts = np.bincount(cell[valid], minlength=len(self) * self._S).reshape(len(self), self._S)  # (N, S)
         return counts.argmax(1)  # ties: the lowest id, as chunk_labels
 
     def skill_swaps(self, rng):

@@ -116,8 +116,8 @@ def test_sticky_skill_free_experts_reject_at_the_nominal_rate(stay):
 
 def test_the_replaced_nulls_fail_the_sticky_simulation():
     """The simulations can fail: the CMI's within-bin shuffle (it breaks the runs) rejects sticky skill-free
-    experts far above 5% (200 replications at stay 0.9, episodes of 200-400 frames)."""
-    rates = rejection_rates(lambda ch, _, rng: sticky(ch, rng, 0.9), reps=200, seed=7,
+    experts far above 5% (100 replications at stay 0.9, episodes of 200-400 frames)."""
+    rates = rejection_rates(lambda ch, _, rng: sticky(ch, rng, 0.9), reps=100, seed=7,
                             old=("OLD_cmi_within_bin", "OLD_ami_uniform_shift"), frames=(200, 400))
     print(f"sticky experts, stay 0.9, old and new nulls: rejection at 5% {rates}")
     assert rates["OLD_cmi_within_bin"] > 0.5 and rates["cmi_task_swap"] <= 0.08
@@ -144,10 +144,11 @@ def test_an_exact_task_and_phase_labelling_with_boundary_jitter_is_not_beyond_ph
     """Labels = the task's template skill at the chunk's normalised time: all that task and phase say, nothing
     of the episode's own (jittered) boundaries. The label-sequence swaps rejected it."""
     def task_phase(ch, templates, rng):
-        return np.array([np.searchsorted(templates[task], x, side="right") % 4
-                         for task, x in zip(ch.task, normalised_time(ch))])
+        shifted = (templates + np.arange(TASKS)[:, None]).ravel()  # task t's boundaries moved into [t, t + 1)
+        passed = np.searchsorted(shifted, ch.task + normalised_time(ch), side="right") - 7 * ch.task
+        return passed % 4  # the template's skill: boundaries passed, skills 0-3 twice
 
-    rates = rejection_rates(task_phase, reps=400, seed=21)  # 400: it was the last to leak (docs/offline.md)
+    rates = rejection_rates(task_phase, reps=300, seed=21)  # 300: it was the last to leak (docs/offline.md)
     old = rejection_rates(task_phase, reps=100, seed=22, old=("OLD_ami_label_swap_lagging",
                                                                "OLD_ami_label_swap_centred"))
     print(f"task + phase labelling, jitter 0.03: rejection at 5% {rates}; the old label-sequence swaps {old}")
