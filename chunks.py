@@ -85,7 +85,7 @@ class Chunks:
         one label), so the rotation never cuts a run: the episode keeps its run lengths in their cyclic order
         and its number of switches (one fewer where its first and last run share a label). A uniform offset
         cuts a run in two and joins the last chunk to the first, a switch the router never made: sticky
-        skill-free labels rejected against it in 10% of replications at 5%, 3-5% with run starts
+        skill-free labels rejected against it in 5-12% of replications at 5%, 1-5.5% with run starts
         (tests/test_nulls.py)."""
         local = np.arange(len(self)) - self.start[self.ep_of]
         if labels is None:
@@ -125,7 +125,7 @@ class Chunks:
         Not the published null any more: a donor of another length is resampled (chunks repeated or dropped),
         so its runs are not the ones the router had, and its switch times land on the own chunk grid with up
         to half a chunk of rounding that the observed sequence never has: extra jitter in every draw, so a
-        task + phase labelling beats it (48% of replications at 5%, tests/test_nulls.py). skill_swaps keeps
+        task + phase labelling beats it (55% of replications at 5%, tests/test_nulls.py). skill_swaps keeps
         the sequence and moves the skills instead."""
         return self.centred(self.task_donors(rng))
 
