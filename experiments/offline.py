@@ -11,7 +11,8 @@ experiments/results/<preset>[_seed<N>]/ (results.json, table.md, the figures).
 Resume: run the same command again. Each stage skips what is complete: sim/demos.py keeps its staged
 episodes, train.py resumes from its last checkpoint (or is skipped at its final step), eval_libero.py
 skips finished episodes, alignment and analysis rerun only when their outputs are older than their
-inputs. --stages=demos,train picks stages; --publish=false keeps experiments/results/ untouched.
+inputs. --stages=demos,train picks stages; --publish=false keeps experiments/results/ untouched. Publishing
+refuses a tree with uncommitted changes to tracked files; --allow-dirty publishes to *_dirty names instead.
 
 Two task sets: `demo_sets` trains both policies (competence tasks + tasks where skill and time come
 apart); `eval_sets` are evaluated closed loop (fixed init states 0..trials-1, eval_libero's protocol).
@@ -189,6 +190,10 @@ def main(argv):
     os.environ.setdefault("MUJOCO_GL", "egl")
     timing_path = out / "stage_seconds.json"
     timing = json.loads(timing_path.read_text()) if timing_path.exists() else {}
+    if c.publish and "publish" in c.stages.split(","):
+        from experiments.publish import record_suffix
+
+        record_suffix(c.allow_dirty)  # a dirty tree is refused now, not after hours of stages (and again there)
     for name in c.stages.split(","):
         if name == "publish":
             if c.publish:

@@ -37,6 +37,7 @@ class RecipeConfig:
     test_sets: str = ""  # demo sets recorded after training, other placements, every episode held out (alignment)
     stages: str = "demos,train,eval,curve,align,testset,analyze,publish"
     publish: bool = True  # write experiments/results/<preset>[_seed<N>]/ (results.json, table.md, figures)
+    allow_dirty: bool = False  # publish from a tree with uncommitted changes: to *_dirty files (else refused)
 
 
 TEST_SEED_OFFSET = 500  # sim/demos.py --seed of the test sets: placement seeds disjoint from the training demos
