@@ -360,4 +360,9 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    try:
+        main(sys.argv[1:])
+    except KeyboardInterrupt:  # the workers ignore Ctrl-C and are closed on the way out (sim/workers.py)
+        print("\ninterrupted: every finished episode is in the results file; run the same command with --resume "
+              "to continue", file=sys.stderr)
+        sys.exit(130)

@@ -28,7 +28,10 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set before mujoco is imported
 
+import contextlib
 import functools
+import io
+import logging
 import math
 
 import numpy as np
@@ -46,14 +49,22 @@ NUM_SETTLE_STEPS = 10
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])  # hold still, gripper open (-1 = open, +1 = close)
 
 
+def quiet_robosuite():
+    """robosuite warns at import (3 lines) that it has no private macro file; we need none (make_env refuses
+    one that flips the images), and every worker process would print it again."""
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)  # its handlers filter by level; the logger first
+
+
 @functools.lru_cache(maxsize=None)
 def get_suite(suite_name):
     """The LIBERO benchmark object (task list in the standard order 0)."""
+    quiet_robosuite()
     from libero.libero import benchmark
 
     if suite_name not in SUITE_MAX_STEPS:
         raise ValueError(f"unknown suite {suite_name!r}; choose one of {sorted(SUITE_MAX_STEPS)}")
-    return benchmark.get_benchmark(suite_name)(task_order_index=0)
+    with contextlib.redirect_stdout(io.StringIO()):  # "[info] Applying task order index 0 ...", per process
+        return benchmark.get_benchmark(suite_name)(task_order_index=0)
 
 
 def task_info(suite_name, task_id):
@@ -69,6 +80,7 @@ def make_env(suite_name, task_id, image_size=IMAGE_SIZE, seed=0):
     Slow (6-15 s here: model compilation and the EGL context); build once per task and reuse it for
     every episode (each reset still rebuilds the model from XML: ~3.4 s). `env.seed` sets the placement that the next `env.reset()` draws (see reset_to_init_state).
     """
+    quiet_robosuite()
     import robosuite.macros
     from libero.libero import get_libero_path
     from libero.libero.envs import OffScreenRenderEnv

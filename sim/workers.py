@@ -11,6 +11,7 @@ import contextlib
 import multiprocessing as mp
 import multiprocessing.connection
 import os
+import signal
 import time
 import traceback
 
@@ -32,15 +33,21 @@ def worker_loop(conn, runner_kwargs):
     """Body of one worker process (started with spawn by eval_libero.py): serve requests until "close".
 
     A hard crash (segfault in MuJoCo or EGL) kills the process; the parent notices and replaces it.
+    Ctrl-C reaches every process of the terminal's group: a worker ignores it and ends quietly when the
+    parent, which decides, closes it or goes away (no KeyboardInterrupt or BrokenPipeError tracebacks).
     """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     runner = libero_env.EpisodeRunner(**runner_kwargs)
-    while True:
-        cmd, args = conn.recv()
-        if cmd == "close":
-            runner.close()
-            conn.close()
-            return
-        conn.send(serve(runner, cmd, args))
+    try:
+        while True:
+            cmd, args = conn.recv()
+            if cmd == "close":
+                break
+            conn.send(serve(runner, cmd, args))
+    except (EOFError, BrokenPipeError, ConnectionResetError):  # the parent has gone: nobody wants the reply
+        pass
+    runner.close()
+    conn.close()
 
 
 class InlineWorker:

@@ -645,3 +645,52 @@ def test_bad_normalisation_stats_are_refused_and_the_old_ones_kept(name, bad, me
     with pytest.raises(ValueError, match=message):
         p.set_normalization(bad)
     assert torch.equal(p.state_std, torch.full((8,), 2.0))  # a refused call changes nothing
+
+
+# ---- 3. first run: quiet workers ----------------------------------------------------------------------------
+def test_a_worker_ends_quietly_when_its_parent_goes_away(monkeypatch):
+    """Stopping an evaluation (Ctrl-C) closes the parent's pipe ends: a worker then returns, its env closed,
+    without a BrokenPipeError or EOFError traceback, and it ignores the Ctrl-C itself."""
+    import multiprocessing as mp
+    import signal
+
+    from sim import libero_env, workers
+
+    closed = []
+
+    class Runner:
+        def __init__(self, **kw):
+            pass
+
+        def start(self, *args):
+            return {"frame": None, "done": False, "steps": 0}
+
+        def close(self):
+            closed.append(True)
+
+    monkeypatch.setattr(libero_env, "EpisodeRunner", Runner)
+    previous = signal.getsignal(signal.SIGINT)
+    try:
+        for parent_sends in (False, True):
+            parent, child = mp.Pipe()
+            if parent_sends:  # a request the worker answers after the parent has gone: BrokenPipeError
+                parent.send(("start", (0, 0, None)))
+            parent.close()
+            workers.worker_loop(child, {})
+            assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert closed == [True, True]
+
+
+def test_suite_lookups_print_no_robosuite_or_task_order_lines():
+    """Every worker process looks its suite up: robosuite's macro-file warning and LIBERO's task-order line
+    would print again per worker start."""
+    import subprocess
+    import sys
+    from conftest import ROOT
+    pytest.importorskip("libero.libero")
+    p = subprocess.run([sys.executable, "-c", "from sim import libero_env as le; le.get_suite('libero_object')"],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "macro file" not in p.stdout + p.stderr and "Applying task order" not in p.stdout + p.stderr
