@@ -251,14 +251,14 @@ def main(argv):
     check_config(cfg)
     cli.parse_map(cfg.rename_map, "rename-map")  # its format, before any work
     rank = int(os.environ.get("RANK", 0))
-    lock = None  # rank 0 owns the run folder (fileio.lock_folder) until this process ends
+    _lock = None  # rank 0 owns the run folder (fileio.lock_folder) until this process ends
     if cfg.resume:
         run = Path(cfg.resume)
         if run.name in CKPT_NAMES and not (run / "ckpt").exists() and (run / "train_state.pt").is_file():
             print(f"--resume {run} is a run's checkpoint: resuming its run, {run.parent}")
             run = run.parent
         if rank == 0 and run.is_dir():  # before find_checkpoint, which deletes stale temp folders
-            lock = fileio.lock_folder(run)
+            _lock = fileio.lock_folder(run)
         ckpt, state = find_checkpoint(run)
         given = cli.parse_overrides(TrainConfig, argv)[0]
         allowed = {k: v for k, v in given.items() if k in RESUME_OVERRIDES}
@@ -295,7 +295,7 @@ def main(argv):
         except OSError as e:
             raise SystemExit(f"cannot write the run folder {run} ({e.strerror or e}): choose a writable --out-dir")
         if rank == 0:
-            lock = fileio.lock_folder(run)
+            _lock = fileio.lock_folder(run)
             if fileio.newest_complete(run / "ckpt") is not None:  # a new run would overwrite its checkpoint
                 raise SystemExit(f"{run} already holds a run's checkpoint: continue it with python train.py "
                                  f"--resume {run}, or choose another --run-name (or --out-dir)")

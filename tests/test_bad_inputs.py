@@ -373,7 +373,6 @@ def lerobot_copy(fixture, tmp_path, first_camera):
 
 def lerobot_reference(backbone, folder):
     """-> (policy, the batch lerobot saw, lerobot's actions, the noise) for a fixture folder."""
-    from conftest import ROOT
     import test_parity_lerobot as tpl
     import test_pi0
     if backbone == "smolvla":
