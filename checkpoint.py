@@ -30,6 +30,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 import fileio
+import model_card
 from fileio import marker, newest_complete, remove_stale, swap_in
 from backbone import MOE_OPTIONS, VLAConfig, config_from_dict
 from smolvla import map_lerobot_key
@@ -295,8 +296,32 @@ def load_weights(policy, folder):
             allow_new=False)
 
 
-def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = None, extra=None, step=None):
-    """Write config.json, model.safetensors and tokenizer/ as one atomic swap (see `swap_in`).
+def version_stamp() -> dict:
+    """What wrote a checkpoint: this project's version and git commit (when a checkout), torch, transformers."""
+    import subprocess
+    import transformers
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        ours = version("vla-moe")
+    except PackageNotFoundError:
+        ours = "unknown"
+    stamp = {"vla-moe": ours}
+    try:
+        here = Path(__file__).resolve().parent
+        commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=here, capture_output=True, text=True,
+                                timeout=10).stdout.strip()
+        if commit:
+            stamp["commit"] = commit
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return stamp | {"torch": torch.__version__, "transformers": transformers.__version__}
+
+
+def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = None, extra=None, step=None,
+                training: dict | None = None):
+    """Write config.json, model.safetensors, tokenizer/ and the README.md model card (model_card.py) as one
+    atomic swap (see `swap_in`). config.json carries the version stamp (`written_by`); `training` is what
+    the card says about the run (train.py: run_summary).
 
     weights="trainable" keeps only parameters with requires_grad plus the stats, and records
     `init_from` (the checkpoint those frozen weights come from), for small training checkpoints.
@@ -309,12 +334,13 @@ def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = N
             raise ValueError("weights='trainable' needs init_from, the checkpoint holding the frozen weights")
         keep = {n for n, p in policy.named_parameters() if p.requires_grad} | {n for n, _ in policy.named_buffers()}
         sd = {k: v for k, v in sd.items() if k in keep}
-    meta = {"format": FORMAT, "config": asdict(policy.config), "init_from": init_from}
+    meta = {"format": FORMAT, "config": asdict(policy.config), "init_from": init_from, "written_by": version_stamp()}
 
     def write(tmp: Path):
         save_file({k: v.detach().contiguous().cpu() for k, v in sd.items()}, tmp / "model.safetensors")
         (tmp / "config.json").write_text(json.dumps(meta, indent=2))
         policy.tokenizer.save_pretrained(tmp / "tokenizer")
+        (tmp / "README.md").write_text(model_card.render(meta, training))
         if extra is not None:
             extra(tmp)
 
@@ -329,7 +355,8 @@ def save_checkpoint(run: Path, policy, opt, step: int, cfg, gen: torch.Generator
     def train_state(folder):
         torch.save({"step": step, "optimizer": opt.state_dict(), "config": asdict(cfg), "noise_rng": gen.get_state(),
                     "torch_rng": torch.get_rng_state()}, folder / "train_state.pt")
-    kind = dict(weights="trainable" if cfg.init_from else "all", init_from=cfg.init_from or None, step=step)
+    kind = dict(weights="trainable" if cfg.init_from else "all", init_from=cfg.init_from or None, step=step,
+                training=run_summary(run, step, cfg))
     try:
         if cfg.keep_every and step % cfg.keep_every == 0:  # a policy only, for eval_libero.py --policy; before
             save_policy(policy, run / "snapshots" / f"step_{step:06d}", **kind)  # ckpt: a resume redoes it
@@ -337,6 +364,23 @@ def save_checkpoint(run: Path, policy, opt, step: int, cfg, gen: torch.Generator
     except OSError as e:  # full disk, read-only, ...: the temp folder is gone, the previous checkpoint kept
         raise SystemExit(f"could not save the step-{step} checkpoint in {run} ({e}); the previous checkpoint is "
                          f"kept: free space or fix the folder, then: python train.py --resume {run}")
+
+
+def run_summary(run: Path, step: int, cfg) -> dict:
+    """What the model card says about a run at `step`: its dataset and fingerprint (run/split.json) and
+    the last logged losses up to that step (run/log.jsonl), both as train.py wrote them."""
+    split = fileio.read_json(run / "split.json") if (run / "split.json").is_file() else {}
+    losses = {}
+    if (run / "log.jsonl").is_file():
+        for line in (run / "log.jsonl").read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:  # a line torn by a kill
+                continue
+            if rec.get("step", step + 1) <= step:
+                losses.update({k: rec[k] for k in ("loss", "fm_loss", "lb_loss", "val_fm_loss") if k in rec})
+    return {"dataset": split.get("dataset", cfg.dataset), "fingerprint": split.get("fingerprint"), "step": step,
+            "steps": cfg.steps, "losses": losses, "train_config": json.dumps(asdict(cfg), indent=1)}
 
 
 def find_checkpoint(run: Path) -> tuple[Path, dict]:

@@ -42,6 +42,7 @@ from data.lerobot_dataset import CORRUPT, DatasetError, LeRobotDataset, resolve_
 from fileio import read_json
 from policy import VLAPolicy, random_shift, resize_with_pad
 from router import routing_stats
+from tracking import Tracker
 
 # The VLAConfig fields train.py sets (--num-experts 16, --lora-targets=gate,up, ...): TrainConfig's first block,
 # with VLAConfig's defaults except the paper's E = 16 (tests/test_train.py checks they stay in step).
@@ -95,10 +96,12 @@ class TrainConfig:
     device: str = "auto"  # auto = cuda > mps > cpu
     dtype: str = "auto"  # auto (bf16 autocast on CUDA, fp32 elsewhere) | fp32 | bf16 (autocast, any device)
     threads: int = 0  # CPU torch threads; 0 = torch's default (all cores)
+    wandb: bool = False  # also log to Weights & Biases (pip install wandb; WANDB_MODE=offline needs no network)
+    tensorboard: bool = False  # also log to TensorBoard event files in run/tensorboard (pip install tensorboard)
 
 
 RESUME_OVERRIDES = ("stop_at", "max_minutes", "num_workers", "cache_frames", "device", "log_every", "val_every",
-                    "save_every")
+                    "save_every", "wandb", "tensorboard")
 # training defaults for the CPU-sized presets (backbone.is_tiny: random init, no hub); others keep the above
 TINY_DEFAULTS = {"init_from": "", "batch_size": 8, "warmup_steps": 20, "lr": 3e-4, "num_workers": 0, "cache_frames": True,
                  "threads": 1, "log_every": 5, "val_every": 50, "save_every": 100}
@@ -155,8 +158,9 @@ def check_config(cfg: TrainConfig):
 
 
 @torch.no_grad()
-def validate(model, val_loader, cfg, device, amp):
-    """Mean flow-matching loss on held-out episodes, with fixed noise/time so runs are comparable."""
+def validate(model, val_loader, cfg, device, amp, picks: list | None = None):
+    """Mean flow-matching loss on held-out episodes, with fixed noise/time so runs are comparable.
+    picks: when a list, each batch's routed experts (B, k) are appended to it (the usage histogram)."""
     model.eval()
     g, losses = torch.Generator().manual_seed(1234), []
     for i, batch in zip(range(cfg.val_batches), val_loader):
@@ -164,9 +168,25 @@ def validate(model, val_loader, cfg, device, amp):
         noise = torch.randn(B, H, model.config.max_action_dim, generator=g)
         t = fm.sample_time(B, generator=g)  # (B,) the training distribution, Beta(1.5, 1) * 0.999 + 0.001
         with amp:
-            losses.append(model(batch, noise.to(device), t.to(device))["fm_loss"].item())
+            out = model(batch, noise.to(device), t.to(device))
+        losses.append(out["fm_loss"].item())
+        if picks is not None and out["routing"] is not None:
+            picks.append(out["routing"].indices.cpu())  # (B, k)
     model.train()
     return float(np.mean(losses))
+
+
+def open_tracker(cfg: TrainConfig, run: Path, rank: int) -> Tracker:
+    """The run's Tracker (tracking.py): wandb / TensorBoard on rank 0 when asked for, else one that does nothing."""
+    on = rank == 0
+    return Tracker(run, run.name, asdict(cfg), wandb=cfg.wandb and on, tensorboard=cfg.tensorboard and on)
+
+
+def track_validation(tracker: Tracker, step: int, val_loss: float, picks: list, num_experts: int):
+    """The validation loss, and with experts the histogram of the validation batches' routed experts."""
+    tracker.log(step, {"val_fm_loss": val_loss})
+    if num_experts and picks:
+        tracker.log_histogram(step, "val_expert_usage", torch.bincount(torch.cat(picks).flatten(), minlength=num_experts))
 
 
 def main(argv):
@@ -283,6 +303,7 @@ def main(argv):
     batches = iter(loader)
     bar = tqdm(total=cfg.steps, initial=start, disable=rank != 0 or not sys.stdout.isatty(), dynamic_ncols=True)
     log = open(run / "log.jsonl", "a") if rank == 0 else None
+    tracker = open_tracker(cfg, run, rank)
     window = []
     t_start = t0 = time.time()
     done = start
@@ -352,12 +373,16 @@ def main(argv):
             bar.write(line) if not bar.disable else print(line, flush=True)
             log.write(json.dumps(rec) + "\n")
             log.flush()
+            tracker.log(step, rec)
             window, t0 = [], time.time()
         done = step + 1
         if val_loader is not None and rank == 0 and (done % cfg.val_every == 0 or done == cfg.steps):
-            v = validate(policy, val_loader, cfg, device, amp)
+            picks = []
+            v = validate(policy, val_loader, cfg, device, amp, picks)
             print(f"step {done:05d} | val fm_loss {v:.4f}", flush=True)
             log.write(json.dumps({"step": done, "val_fm_loss": v}) + "\n")
+            log.flush()  # on disk before this step's checkpoint: its model card reads the last losses
+            track_validation(tracker, done, v, picks, cfg.num_experts)
         stop = done == cfg.stop_at or (cfg.max_minutes > 0 and time.time() - t_start > 60 * cfg.max_minutes)
         if ddp and cfg.max_minutes > 0:  # every rank must stop at the same step
             flag = torch.tensor(float(stop), device=device)
@@ -370,6 +395,7 @@ def main(argv):
             print(f"stopped at step {done} (--stop-at / --max-minutes); continue with: python train.py --resume {run}")
             break
     bar.close()
+    tracker.finish()
     if rank == 0 and done == cfg.steps:
         print(f"done: {run / 'ckpt'} (python eval_libero.py --policy={run / 'ckpt'})")
     if ddp:  # the DDP wrapper goes first: were its Reducer the process group's last owner, the group's destructor
