@@ -398,3 +398,10 @@ def find_checkpoint(run: Path) -> tuple[Path, dict]:
     except Exception as e:
         raise SystemExit(f"--resume {run}: cannot read {ckpt / 'train_state.pt'} ({e}); start a new run "
                          f"from its weights instead: --init-from={ckpt}")
+
+
+if __name__ == "__main__":  # python -m checkpoint export --to lerobot RUN_OR_CKPT OUT [--expert=E]
+    import sys
+
+    import export_lerobot
+    export_lerobot.main(sys.argv[1:])

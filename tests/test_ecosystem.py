@@ -166,3 +166,34 @@ def test_an_evaluation_adds_its_success_table_to_the_card(tracked_run, tmp_path)
     _, body = parse_card(ckpt / "README.md")
     assert "| a second table |" in body and "T0 | 50.0" not in body
     VLAPolicy.from_pretrained(str(ckpt))
+
+
+def test_eval_report_logs_success_per_task_the_frequency_figure_and_fills_the_card(tracked_run, tmp_path,
+                                                                                     monkeypatch):
+    """eval_libero.report on a results file written here (no simulator): what --wandb / --tensorboard /
+    --update-card do after an evaluation."""
+    require("wandb", "wandb")
+    import shutil
+    import eval_libero
+    run, _ = tracked_run
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(run / "ckpt", ckpt)
+    chunks = lambda e: [{"chunk": c, "t": 10 * c, "forced": False, "expert": e} for c in range(3)]
+    episodes = [{"type": "episode", "suite": "libero_10", "task_id": t, "trial": i, "variant": "free", "success": s,
+                 "error": None, "steps": 30, "chunks": chunks(e)} for t, i, s, e in
+                [(0, 0, True, 1), (0, 1, False, 1), (2, 0, True, 3)]]
+    header = {"type": "header", "protocol": {"policy": str(ckpt), "num_experts": 4, "top_k": 1}}
+    results = tmp_path / "eval" / "r.jsonl"
+    results.parent.mkdir()
+    results.write_text("\n".join(json.dumps(r) for r in [header, *episodes]) + "\n")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    cfg = eval_libero.EvalConfig(policy=str(ckpt), out_dir=str(results.parent), wandb=True, update_card=True)
+    eval_libero.report(cfg, str(results), "r")
+    rows = read_wandb_history(results.parent / "r_tracking")
+    got = {k: v for row in rows for k, v in row.items()}
+    assert got["success/libero_10/T0"] == 0.5 and got["success/libero_10/T2"] == 1.0
+    assert got["success/mean"] == pytest.approx(2 / 3) and got["expert_frequency/_type"] == "image-file"
+    assert (results.parent / "r_expert_frequency.png").stat().st_size > 1000
+    _, body = parse_card(ckpt / "README.md")
+    assert "| libero_10 | T0 | 50.0 (1/2) |" in body and str(results) in body

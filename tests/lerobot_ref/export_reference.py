@@ -1,0 +1,97 @@
+"""The lerobot export's stored reference (tests/fixtures/lerobot_export/), made with OUR python and lerobot's:
+
+    LEROBOT_PYTHON=/tmp/lerobot-venv/bin/python python tests/lerobot_ref/export_reference.py --out tests/fixtures/lerobot_export
+
+A tiny MoE policy of ours (build_ours: the smolvla-tiny preset, 4 experts, every weight re-drawn from a
+seeded generator so the LoRA experts and every other weight move the actions) is exported with expert 2
+forced (export_lerobot.export: merged into the base FFN); lerobot_export_actions.py then loads the export
+with lerobot's own from_pretrained and records its actions on fixed inputs. Stored: the inputs (uint8
+cameras, state, noise), lerobot's actions and a checksum of our weights, so that tests/test_export_lerobot.py
+rebuilds the same policy without lerobot and compares its forced-expert actions to lerobot's.
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))  # the repository root: our modules
+
+import torch  # noqa: E402
+from safetensors.torch import load_file, save_file  # noqa: E402
+
+EXPERT, SEED = 2, 0
+# shorter than tokenizer_max_length (48) in bytes: lerobot 0.3.2 does not truncate there, ours does
+TASKS = ["put the black bowl on the plate", "open the top drawer of the cabinet"]
+
+
+def build_ours():
+    """smolvla-tiny with 4 LoRA experts (rank 4), every float weight re-drawn (norms 1 + N(0, 0.1), the
+    rest N(0, 0.1), as build_tiny_smolvla.py does for lerobot's), random stats."""
+    from policy import VLAPolicy
+    policy = VLAPolicy.from_preset("smolvla-tiny", seed=SEED, num_experts=4, lora_rank=4)
+    g = torch.Generator().manual_seed(SEED)
+    with torch.no_grad():
+        for name, p in policy.named_parameters():  # named_parameters' order is the module's: deterministic
+            if p.ndim == 1 and "norm" in name:
+                p.copy_(1.0 + 0.1 * torch.randn(p.shape, generator=g))
+            else:
+                p.copy_(0.1 * torch.randn(p.shape, generator=g))
+    cfg = policy.config
+    policy.set_normalization({"observation.state": {"mean": torch.randn(cfg.state_dim, generator=g),
+                                                    "std": 0.5 + torch.rand(cfg.state_dim, generator=g)},
+                              "action": {"mean": torch.randn(cfg.action_dim, generator=g),
+                                         "std": 0.5 + torch.rand(cfg.action_dim, generator=g)}})
+    return policy.eval()
+
+
+def checksum(policy) -> float:
+    return float(sum(t.double().abs().sum() for t in policy.state_dict().values()))
+
+
+def make_inputs(cfg):
+    """uint8 cameras at 96x128 (resized with padding to the policy's 64), state, noise (2 samples)."""
+    g = torch.Generator().manual_seed(SEED + 1)
+    inputs = {f"in.{k}": torch.randint(0, 256, (2, 3, 96, 128), generator=g, dtype=torch.uint8) for k in cfg.image_keys}
+    inputs["in.observation.state"] = torch.randn(2, cfg.state_dim, generator=g)
+    inputs["in.noise"] = torch.randn(2, cfg.chunk_size, cfg.max_action_dim, generator=g)
+    return inputs
+
+
+def our_batch(inputs: dict) -> dict:
+    batch = {k[3:]: v for k, v in inputs.items() if k.startswith("in.") and k != "in.noise"}
+    return batch | {"task": list(TASKS)}
+
+
+def make(out: Path, lerobot_python: str):
+    import export_lerobot
+    policy = build_ours()
+    inputs = make_inputs(policy.config)
+    with tempfile.TemporaryDirectory() as tmp:
+        export_lerobot.export(policy, Path(tmp) / "export", expert=EXPERT, source="build_ours()")
+        save_file(inputs, Path(tmp) / "in.safetensors", metadata={"tasks": json.dumps(TASKS)})
+        p = subprocess.run([lerobot_python, str(HERE / "lerobot_export_actions.py"), "--ckpt", f"{tmp}/export",
+                            "--inputs", f"{tmp}/in.safetensors", "--out", f"{tmp}/actions.safetensors"],
+                           cwd=HERE, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+        if p.returncode != 0:
+            raise SystemExit(p.stdout[-2000:] + p.stderr[-4000:])
+        print(p.stdout.strip().splitlines()[-1])
+        actions = load_file(f"{tmp}/actions.safetensors")
+        from safetensors import safe_open
+        lerobot_meta = safe_open(f"{tmp}/actions.safetensors", "pt").metadata()
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"tasks": json.dumps(TASKS), "expert": str(EXPERT), "ours_checksum": repr(checksum(policy)),
+            "made_by": "python tests/lerobot_ref/export_reference.py --out tests/fixtures/lerobot_export", **lerobot_meta}
+    save_file({**inputs, **actions}, out / "ref.safetensors", metadata=meta)
+    return out / "ref.safetensors"
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--lerobot-python", default=os.environ.get("LEROBOT_PYTHON", "/tmp/lerobot-venv/bin/python"))
+    a = ap.parse_args()
+    print("wrote", make(a.out, a.lerobot_python))
