@@ -49,6 +49,19 @@ def test_lerobot_runs_our_export_as_we_do():
     assert (free - theirs).abs().max() > 0.1
 
 
+def test_todays_export_is_the_one_lerobot_ran(tmp_path):
+    """Export build_ours() now: the same tensors (to float rounding: the merge's matmul), config and vlm/ files
+    as the export lerobot loaded when the reference was made."""
+    stored = json.loads(safe_open(REF, "pt").metadata()["export"])
+    out = export_lerobot.export(ref_maker.build_ours(), tmp_path / "export", expert=int(safe_open(REF, "pt").metadata()["expert"]))
+    now = ref_maker.export_summary(out)
+    assert now["config"] == stored["config"] and now["vlm"] == stored["vlm"]
+    assert sorted(now["tensors"]) == sorted(stored["tensors"])
+    for k, (shape, total, size) in stored["tensors"].items():
+        assert now["tensors"][k][0] == shape, k
+        assert now["tensors"][k][1:] == pytest.approx([total, size], rel=1e-6, abs=1e-6), k
+
+
 def test_merging_a_forced_expert_is_exact(tmp_path):
     for preset in ("smolvla-tiny", "pi0-tiny"):
         policy = VLAPolicy.from_preset(preset, num_experts=3, lora_rank=4).eval()

@@ -6,8 +6,9 @@ A tiny MoE policy of ours (build_ours: the smolvla-tiny preset, 4 experts, every
 seeded generator so the LoRA experts and every other weight move the actions) is exported with expert 2
 forced (export_lerobot.export: merged into the base FFN); lerobot_export_actions.py then loads the export
 with lerobot's own from_pretrained and records its actions on fixed inputs. Stored: the inputs (uint8
-cameras, state, noise), lerobot's actions and a checksum of our weights, so that tests/test_export_lerobot.py
-rebuilds the same policy without lerobot and compares its forced-expert actions to lerobot's.
+cameras, state, noise), lerobot's actions, a checksum of our weights and a summary of the export lerobot
+loaded (export_summary), so that tests/test_export_lerobot.py rebuilds the same policy without lerobot,
+exports it again and finds the same files, and compares its forced-expert actions to lerobot's.
 """
 import argparse
 import json
@@ -52,6 +53,18 @@ def checksum(policy) -> float:
     return float(sum(t.double().abs().sum() for t in policy.state_dict().values()))
 
 
+def export_summary(folder: Path) -> dict:
+    """What lerobot was given, in a form that survives other CPUs' last-bit rounding: per tensor its shape,
+    sum and sum of |x|; config.json without the machine's vlm path; the vlm/ files' sha1."""
+    import hashlib
+    tensors = load_file(folder / "model.safetensors")
+    config = json.loads((folder / "config.json").read_text())
+    config.pop("vlm_model_name", None)
+    return {"tensors": {k: [list(t.shape), t.double().sum().item(), t.double().abs().sum().item()]
+                        for k, t in sorted(tensors.items())}, "config": config,
+            "vlm": {f.name: hashlib.sha1(f.read_bytes()).hexdigest() for f in sorted((folder / "vlm").iterdir())}}
+
+
 def make_inputs(cfg):
     """uint8 cameras at 96x128 (resized with padding to the policy's 64), state, noise (2 samples)."""
     g = torch.Generator().manual_seed(SEED + 1)
@@ -79,11 +92,13 @@ def make(out: Path, lerobot_python: str):
         if p.returncode != 0:
             raise SystemExit(p.stdout[-2000:] + p.stderr[-4000:])
         print(p.stdout.strip().splitlines()[-1])
+        summary = export_summary(Path(tmp) / "export")
         actions = load_file(f"{tmp}/actions.safetensors")
         from safetensors import safe_open
         lerobot_meta = safe_open(f"{tmp}/actions.safetensors", "pt").metadata()
     out.mkdir(parents=True, exist_ok=True)
     meta = {"tasks": json.dumps(TASKS), "expert": str(EXPERT), "ours_checksum": repr(checksum(policy)),
+            "export": json.dumps(summary),
             "made_by": "python tests/lerobot_ref/export_reference.py --out tests/fixtures/lerobot_export", **lerobot_meta}
     save_file({**inputs, **actions}, out / "ref.safetensors", metadata=meta)
     return out / "ref.safetensors"
