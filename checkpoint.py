@@ -297,7 +297,7 @@ def load_weights(policy, folder):
 
 
 def version_stamp() -> dict:
-    """What wrote a checkpoint: this project's version and git commit (when a checkout), torch, transformers."""
+    """What wrote a checkpoint: this project's version and git commit (when run from a checkout), torch, transformers."""
     import subprocess
     import transformers
     from importlib.metadata import PackageNotFoundError, version
@@ -308,8 +308,8 @@ def version_stamp() -> dict:
     stamp = {"vla-moe": ours}
     try:
         here = Path(__file__).resolve().parent
-        commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=here, capture_output=True, text=True,
-                                timeout=10).stdout.strip()
+        commit = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=here,
+                                capture_output=True, text=True, timeout=10).stdout.strip()  # "-dirty": uncommitted edits
         if commit:
             stamp["commit"] = commit
     except (OSError, subprocess.SubprocessError):

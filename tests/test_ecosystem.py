@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from conftest import require
@@ -197,3 +198,19 @@ def test_eval_report_logs_success_per_task_the_frequency_figure_and_fills_the_ca
     assert (results.parent / "r_expert_frequency.png").stat().st_size > 1000
     _, body = parse_card(ckpt / "README.md")
     assert "| libero_10 | T0 | 50.0 (1/2) |" in body and str(results) in body
+
+
+def test_a_trained_run_exports_to_lerobot_with_one_expert_merged(tracked_run, tmp_path, capsys):
+    """The run folder itself is the command's input (its newest complete ckpt); MoE needs --expert."""
+    import export_lerobot
+    from safetensors.torch import load_file
+    run, _ = tracked_run
+    with pytest.raises(SystemExit, match="pass --expert=E"):
+        export_lerobot.main(["export", "--to", "lerobot", str(run), str(tmp_path / "out")])
+    export_lerobot.main(["export", "--to", "lerobot", str(run), str(tmp_path / "out"), "--expert=1"])
+    assert "expert 1 merged into the base FFN" in capsys.readouterr().out
+    cfg = json.loads((tmp_path / "out" / "config.json").read_text())
+    assert cfg["type"] == "smolvla" and cfg["vlm_model_name"] == str((tmp_path / "out" / "vlm").resolve())
+    stats = load_file(tmp_path / "out" / "model.safetensors")["normalize_inputs.buffer_observation_state.mean"]
+    trained = load_file(run / "ckpt" / "model.safetensors")["state_mean"]  # the dataset's stats, as trained
+    assert torch.equal(stats, trained) and stats.abs().sum() > 0
