@@ -357,7 +357,7 @@ def report(cfg: EvalConfig, path: str, name: str):
         tasks, freq, decisions = selection_frequency(episodes, num_experts)
         if decisions.sum() > 0:
             figure = os.path.join(cfg.out_dir, f"{name}_expert_frequency.png")
-            plot_frequency(freq, tasks, decisions, figure, f"expert selection frequency ({name})")
+            plot_frequency(freq, tasks, decisions, figure, "expert selection frequency")  # a long title is cut
             tracker.log_image(0, "expert_frequency", figure)
     tracker.finish()
     if cfg.update_card:
