@@ -1,9 +1,10 @@
 """export_lerobot.py: our policies as lerobot 0.3.2 checkpoints that lerobot's own from_pretrained loads.
 
-The stored reference (tests/fixtures/lerobot_export/ref.safetensors, made by tests/lerobot_ref/export_reference.py)
-holds lerobot's actions for the export of a tiny MoE policy of ours with expert 2 merged in; every run rebuilds
-that policy (seeded, no stored weights) and compares its forced-expert actions. With LEROBOT_PYTHON naming a
-Python with lerobot 0.3.2 (tests/lerobot_ref/README.md) the reference is made afresh too. The round trips of
+The stored references (tests/fixtures/lerobot_export/ref.safetensors and ref_pi0.safetensors, made by
+tests/lerobot_ref/export_reference.py) hold lerobot's actions for the export of a tiny MoE policy of ours, SmolVLA
+(expert 2 merged in) and pi0 (expert 1); every run rebuilds those policies (seeded, no stored weights), exports
+them again and compares their forced-expert actions. With LEROBOT_PYTHON / LEROBOT_PI0_PYTHON naming the
+lerobot 0.3.2 venvs (tests/lerobot_ref/README.md) the references are made afresh too. The round trips of
 the lerobot-written fixtures (tests/fixtures/smolvla_lerobot, pi0_lerobot) check the key maps both ways.
 """
 
@@ -27,33 +28,39 @@ sys.path.insert(0, str(HERE / "lerobot_ref"))
 import export_reference as ref_maker  # noqa: E402
 
 LEROBOT_PYTHON = os.environ.get("LEROBOT_PYTHON")
+LEROBOT_PI0_PYTHON = os.environ.get("LEROBOT_PI0_PYTHON")  # lerobot 0.3.2 + transformers 4.53 (tests/lerobot_ref)
 REF = HERE / "fixtures" / "lerobot_export" / "ref.safetensors"
+REFS = {"smolvla": REF, "pi0": HERE / "fixtures" / "lerobot_export" / "ref_pi0.safetensors"}
+BUILD = {"smolvla": ref_maker.build_ours, "pi0": ref_maker.build_ours_pi0}
 SMOLVLA, PI0 = HERE / "fixtures" / "smolvla_lerobot", HERE / "fixtures" / "pi0_lerobot"
 
 
-def our_actions_against(path: Path):
+def our_actions_against(path: Path, family: str = "smolvla"):
     """-> (our forced-expert actions, lerobot's) on the reference's inputs."""
     ref, meta = load_file(path), safe_open(path, "pt").metadata()
-    policy = ref_maker.build_ours()
+    policy = BUILD[family]()
     assert repr(ref_maker.checksum(policy)) == meta["ours_checksum"], "build_ours() changed: remake the reference"
     batch = ref_maker.our_batch(ref) | {"task": json.loads(meta["tasks"])}
     actions, _ = policy.sample_actions(batch, noise=ref["in.noise"].clone(), force_expert=int(meta["expert"]))
     return actions, ref["lerobot.actions"], policy, batch, ref
 
 
-def test_lerobot_runs_our_export_as_we_do():
-    ours, theirs, policy, batch, ref = our_actions_against(REF)
+@pytest.mark.parametrize("family", ["smolvla", "pi0"])
+def test_lerobot_runs_our_export_as_we_do(family):
+    ours, theirs, policy, batch, ref = our_actions_against(REFS[family], family)
     assert theirs.abs().mean() > 0.5  # big enough that a wrong weight would show
     assert (ours - theirs).abs().max() <= 1e-5  # the parity tests' bound
     free, _ = policy.sample_actions(batch, noise=ref["in.noise"].clone())  # the merged expert matters
     assert (free - theirs).abs().max() > 0.1
 
 
-def test_todays_export_is_the_one_lerobot_ran(tmp_path):
+@pytest.mark.parametrize("family", ["smolvla", "pi0"])
+def test_todays_export_is_the_one_lerobot_ran(tmp_path, family):
     """Export build_ours() now: the same tensors (to float rounding: the merge's matmul), config and vlm/ files
     as the export lerobot loaded when the reference was made."""
-    stored = json.loads(safe_open(REF, "pt").metadata()["export"])
-    out = export_lerobot.export(ref_maker.build_ours(), tmp_path / "export", expert=int(safe_open(REF, "pt").metadata()["expert"]))
+    meta = safe_open(REFS[family], "pt").metadata()
+    stored = json.loads(meta["export"])
+    out = export_lerobot.export(BUILD[family](), tmp_path / "export", expert=int(meta["expert"]))
     now = ref_maker.export_summary(out)
     assert now["config"] == stored["config"] and now["vlm"] == stored["vlm"]
     assert sorted(now["tensors"]) == sorted(stored["tensors"])
@@ -155,4 +162,15 @@ def test_fresh_lerobot_run_of_the_export_equals_the_stored_one(tmp_path):
     for k in stored:
         torch.testing.assert_close(new[k], stored[k], atol=1e-5, rtol=1e-5, msg=f"{k} moved: remake the fixture")
     ours, theirs, *_ = our_actions_against(fresh)
+    assert (ours - theirs).abs().max() <= 1e-5
+
+
+@pytest.mark.skipif(not LEROBOT_PI0_PYTHON, reason="set LEROBOT_PI0_PYTHON (lerobot 0.3.2 + transformers 4.53) to re-check live")
+def test_fresh_lerobot_pi0_run_of_the_export_equals_the_stored_one(tmp_path):
+    fresh = ref_maker.make(tmp_path, LEROBOT_PI0_PYTHON, pi0=True)
+    stored, new = load_file(REFS["pi0"]), load_file(fresh)
+    assert sorted(stored) == sorted(new)
+    for k in stored:
+        torch.testing.assert_close(new[k], stored[k], atol=1e-5, rtol=1e-5, msg=f"{k} moved: remake the fixture")
+    ours, theirs, *_ = our_actions_against(fresh, "pi0")
     assert (ours - theirs).abs().max() <= 1e-5

@@ -1,6 +1,11 @@
 """The lerobot export's stored reference (tests/fixtures/lerobot_export/), made with OUR python and lerobot's:
 
     LEROBOT_PYTHON=/tmp/lerobot-venv/bin/python python tests/lerobot_ref/export_reference.py --out tests/fixtures/lerobot_export
+    LEROBOT_PI0_PYTHON=/tmp/lerobot-pi0-venv/bin/python python tests/lerobot_ref/export_reference.py --pi0 --out tests/fixtures/lerobot_export
+
+pi0 (ref_pi0.safetensors): build_ours_pi0 starts from tests/fixtures/pi0_lerobot (lerobot 0.3.2 hard-codes
+pi0's sizes, so lerobot runs only those tiny sizes, patched in as for that fixture), adds 3 experts and re-draws
+every weight; expert 1 is merged and lerobot's PI0Policy runs the export in the pi0 venv (README.md).
 
 A tiny MoE policy of ours (build_ours: the smolvla-tiny preset, 4 experts, every weight re-drawn from a
 seeded generator so the LoRA experts and every other weight move the actions) is exported with expert 2
@@ -35,17 +40,39 @@ def build_ours():
     from policy import VLAPolicy
     policy = VLAPolicy.from_preset("smolvla-tiny", seed=SEED, num_experts=4, lora_rank=4)
     g = torch.Generator().manual_seed(SEED)
+    redraw(policy, g)
+    cfg = policy.config
+    policy.set_normalization({"observation.state": {"mean": torch.randn(cfg.state_dim, generator=g),
+                                                    "std": 0.5 + torch.rand(cfg.state_dim, generator=g)},
+                              "action": {"mean": torch.randn(cfg.action_dim, generator=g),
+                                         "std": 0.5 + torch.rand(cfg.action_dim, generator=g)}})
+    return policy.eval()
+
+
+def redraw(policy, g):
     with torch.no_grad():
         for name, p in policy.named_parameters():  # named_parameters' order is the module's: deterministic
             if p.ndim == 1 and "norm" in name:
                 p.copy_(1.0 + 0.1 * torch.randn(p.shape, generator=g))
             else:
                 p.copy_(0.1 * torch.randn(p.shape, generator=g))
-    cfg = policy.config
-    policy.set_normalization({"observation.state": {"mean": torch.randn(cfg.state_dim, generator=g),
-                                                    "std": 0.5 + torch.rand(cfg.state_dim, generator=g)},
-                              "action": {"mean": torch.randn(cfg.action_dim, generator=g),
-                                         "std": 0.5 + torch.rand(cfg.action_dim, generator=g)}})
+
+
+PI0_FIXTURE = HERE.parent / "fixtures" / "pi0_lerobot"
+PI0_EXPERT = 1
+
+
+def build_ours_pi0():
+    """The pi0 fixture's sizes and tokenizer, 3 LoRA experts (rank 4), every weight re-drawn, its stats."""
+    from policy import VLAPolicy
+    sizes = json.loads((PI0_FIXTURE / "sizes.json").read_text())
+    policy = VLAPolicy.from_pretrained(str(PI0_FIXTURE / "ckpt"), vlm_model_name=str(PI0_FIXTURE / "tokenizer"),
+                                       vlm_config=sizes, num_experts=3, lora_rank=4)
+    stats = {k: getattr(policy, k).clone() for k in ("state_mean", "state_std", "action_mean", "action_std")}
+    redraw(policy, torch.Generator().manual_seed(SEED))
+    with torch.no_grad():
+        for k, v in stats.items():
+            getattr(policy, k).copy_(v)
     return policy.eval()
 
 
@@ -60,9 +87,10 @@ def export_summary(folder: Path) -> dict:
     tensors = load_file(folder / "model.safetensors")
     config = json.loads((folder / "config.json").read_text())
     config.pop("vlm_model_name", None)
+    vlm = sorted((folder / "vlm").iterdir()) if (folder / "vlm").is_dir() else []  # SmolVLA only
     return {"tensors": {k: [list(t.shape), t.double().sum().item(), t.double().abs().sum().item()]
                         for k, t in sorted(tensors.items())}, "config": config,
-            "vlm": {f.name: hashlib.sha1(f.read_bytes()).hexdigest() for f in sorted((folder / "vlm").iterdir())}}
+            "vlm": {f.name: hashlib.sha1(f.read_bytes()).hexdigest() for f in vlm}}
 
 
 def make_inputs(cfg):
@@ -79,15 +107,16 @@ def our_batch(inputs: dict) -> dict:
     return batch | {"task": list(TASKS)}
 
 
-def make(out: Path, lerobot_python: str):
+def make(out: Path, lerobot_python: str, pi0: bool = False):
     import export_lerobot
-    policy = build_ours()
+    policy, expert = (build_ours_pi0(), PI0_EXPERT) if pi0 else (build_ours(), EXPERT)
     inputs = make_inputs(policy.config)
     with tempfile.TemporaryDirectory() as tmp:
-        export_lerobot.export(policy, Path(tmp) / "export", expert=EXPERT, source="build_ours()")
+        export_lerobot.export(policy, Path(tmp) / "export", expert=expert, source="build_ours()")
         save_file(inputs, Path(tmp) / "in.safetensors", metadata={"tasks": json.dumps(TASKS)})
         p = subprocess.run([lerobot_python, str(HERE / "lerobot_export_actions.py"), "--ckpt", f"{tmp}/export",
-                            "--inputs", f"{tmp}/in.safetensors", "--out", f"{tmp}/actions.safetensors"],
+                            "--inputs", f"{tmp}/in.safetensors", "--out", f"{tmp}/actions.safetensors"]
+                           + (["--pi0-fixture", str(PI0_FIXTURE)] if pi0 else []),
                            cwd=HERE, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
         if p.returncode != 0:
             raise SystemExit(p.stdout[-2000:] + p.stderr[-4000:])
@@ -97,16 +126,20 @@ def make(out: Path, lerobot_python: str):
         from safetensors import safe_open
         lerobot_meta = safe_open(f"{tmp}/actions.safetensors", "pt").metadata()
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"tasks": json.dumps(TASKS), "expert": str(EXPERT), "ours_checksum": repr(checksum(policy)),
+    meta = {"tasks": json.dumps(TASKS), "expert": str(expert), "ours_checksum": repr(checksum(policy)),
             "export": json.dumps(summary),
-            "made_by": "python tests/lerobot_ref/export_reference.py --out tests/fixtures/lerobot_export", **lerobot_meta}
-    save_file({**inputs, **actions}, out / "ref.safetensors", metadata=meta)
-    return out / "ref.safetensors"
+            "made_by": "python tests/lerobot_ref/export_reference.py " + ("--pi0 " if pi0 else "") + "--out tests/fixtures/lerobot_export", **lerobot_meta}
+    name = "ref_pi0.safetensors" if pi0 else "ref.safetensors"
+    save_file({**inputs, **actions}, out / name, metadata=meta)
+    return out / name
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--lerobot-python", default=os.environ.get("LEROBOT_PYTHON", "/tmp/lerobot-venv/bin/python"))
+    ap.add_argument("--pi0", action="store_true", help="the pi0 reference (run lerobot with LEROBOT_PI0_PYTHON)")
+    ap.add_argument("--lerobot-python", default="")
     a = ap.parse_args()
-    print("wrote", make(a.out, a.lerobot_python))
+    default = os.environ.get("LEROBOT_PI0_PYTHON", "/tmp/lerobot-pi0-venv/bin/python") if a.pi0 else \
+        os.environ.get("LEROBOT_PYTHON", "/tmp/lerobot-venv/bin/python")
+    print("wrote", make(a.out, a.lerobot_python or default, a.pi0))
