@@ -30,7 +30,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 import fileio
-import model_card
+from hub import model_card
 from fileio import marker, newest_complete, remove_stale, swap_in
 from backbone import MOE_OPTIONS, VLAConfig, config_from_dict
 from smolvla import map_lerobot_key
@@ -319,7 +319,7 @@ def version_stamp() -> dict:
 
 def save_policy(policy, out_dir, weights: str = "all", init_from: str | None = None, extra=None, step=None,
                 training: dict | None = None):
-    """Write config.json, model.safetensors, tokenizer/ and the README.md model card (model_card.py) as one
+    """Write config.json, model.safetensors, tokenizer/ and the README.md model card (hub/model_card.py) as one
     atomic swap (see `swap_in`). config.json carries the version stamp (`written_by`); `training` is what
     the card says about the run (train.py: run_summary).
 
@@ -403,5 +403,5 @@ def find_checkpoint(run: Path) -> tuple[Path, dict]:
 if __name__ == "__main__":  # python -m checkpoint export --to lerobot RUN_OR_CKPT OUT [--expert=E]
     import sys
 
-    import export_lerobot
-    export_lerobot.main(sys.argv[1:])
+    from hub import lerobot_export
+    lerobot_export.main(sys.argv[1:])

@@ -359,7 +359,7 @@ def report(cfg: EvalConfig, path: str, name: str):
             tracker.log_image(0, "expert_frequency", figure)
     tracker.finish()
     if cfg.update_card:
-        import model_card
+        from hub import model_card
         model_card.add_evaluation(cfg.policy, success_table([(header, episodes)]), path)
         print(f"model card: {Path(cfg.policy) / 'README.md'} holds this evaluation's success table")
 

@@ -1,6 +1,6 @@
 """The tools researchers already use: a short training logs to wandb (offline) and TensorBoard under the
-log line's names, and every checkpoint carries a hub model card (model_card.py) whose fields are read back.
-The lerobot export is tests/test_export_lerobot.py."""
+log line's names, and every checkpoint carries a hub model card (hub/model_card.py) whose fields are read back.
+The lerobot export is tests/test_lerobot_export.py."""
 
 import glob
 import json
@@ -133,7 +133,7 @@ def test_each_checkpoint_carries_a_model_card_from_what_training_knows(tracked_r
 
 
 def test_front_matter_names_a_hub_dataset_base_and_its_licence():
-    import model_card
+    from hub import model_card
     meta = {"config": {"backbone": "smolvla", "num_experts": 0, "top_k": 1}, "init_from": "lerobot/smolvla_base"}
     front, body = parse_card_text(model_card.render(meta, {"dataset": "HuggingFaceVLA/libero", "fingerprint": "ab",
                                                            "step": 10, "steps": 10, "losses": {"fm_loss": 0.5}}))
@@ -149,7 +149,7 @@ def parse_card_text(text: str):
 
 def test_an_evaluation_adds_its_success_table_to_the_card(tracked_run, tmp_path):
     import shutil
-    import model_card
+    from hub import model_card
     from analysis.analyze import success_table
     from policy import VLAPolicy
     run, _ = tracked_run
@@ -202,12 +202,12 @@ def test_eval_report_logs_success_per_task_the_frequency_figure_and_fills_the_ca
 
 def test_a_trained_run_exports_to_lerobot_with_one_expert_merged(tracked_run, tmp_path, capsys):
     """The run folder itself is the command's input (its newest complete ckpt); MoE needs --expert."""
-    import export_lerobot
+    from hub import lerobot_export
     from safetensors.torch import load_file
     run, _ = tracked_run
     with pytest.raises(SystemExit, match="pass --expert=E"):
-        export_lerobot.main(["export", "--to", "lerobot", str(run), str(tmp_path / "out")])
-    export_lerobot.main(["export", "--to", "lerobot", str(run), str(tmp_path / "out"), "--expert=1"])
+        lerobot_export.main(["export", "--to", "lerobot", str(run), str(tmp_path / "out")])
+    lerobot_export.main(["export", "--to", "lerobot", str(run), str(tmp_path / "out"), "--expert=1"])
     assert "expert 1 merged into the base FFN" in capsys.readouterr().out
     cfg = json.loads((tmp_path / "out" / "config.json").read_text())
     assert cfg["type"] == "smolvla" and cfg["vlm_model_name"] == str((tmp_path / "out" / "vlm").resolve())

@@ -1,4 +1,4 @@
-"""export_lerobot.py: our policies as lerobot 0.3.2 checkpoints that lerobot's own from_pretrained loads.
+"""lerobot_export.py: our policies as lerobot 0.3.2 checkpoints that lerobot's own from_pretrained loads.
 
 The stored references (tests/fixtures/lerobot_export/ref.safetensors and ref_pi0.safetensors, made by
 tests/lerobot_ref/export_reference.py) hold lerobot's actions for the export of a tiny MoE policy of ours, SmolVLA
@@ -19,7 +19,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file
 
-import export_lerobot
+from hub import lerobot_export
 from policy import VLAPolicy
 
 HERE = Path(__file__).parent
@@ -60,7 +60,7 @@ def test_todays_export_is_the_one_lerobot_ran(tmp_path, family):
     as the export lerobot loaded when the reference was made."""
     meta = safe_open(REFS[family], "pt").metadata()
     stored = json.loads(meta["export"])
-    out = export_lerobot.export(BUILD[family](), tmp_path / "export", expert=int(meta["expert"]))
+    out = lerobot_export.export(BUILD[family](), tmp_path / "export", expert=int(meta["expert"]))
     now = ref_maker.export_summary(out)
     assert now["config"] == stored["config"] and now["vlm"] == stored["vlm"]
     assert sorted(now["tensors"]) == sorted(stored["tensors"])
@@ -78,19 +78,19 @@ def test_merging_a_forced_expert_is_exact(tmp_path):
                 if ".lora_B_" in name:  # B = 0 at init would make every merge trivial
                     p.copy_(0.3 * torch.randn(p.shape, generator=g))
         for e in range(3):
-            dense = export_lerobot.merge_expert(policy, e)
+            dense = lerobot_export.merge_expert(policy, e)
             assert dense.config.num_experts == 0 and dense.router is None
-            assert export_lerobot.check_merge(policy, dense, e) <= 1e-5
-        batch = export_lerobot.probe_batch(policy.config)
+            assert lerobot_export.check_merge(policy, dense, e) <= 1e-5
+        batch = lerobot_export.probe_batch(policy.config)
         noise = torch.randn(2, policy.config.chunk_size, policy.config.max_action_dim)
-        a0, _ = export_lerobot.merge_expert(policy, 0).sample_actions(batch, noise=noise)
+        a0, _ = lerobot_export.merge_expert(policy, 0).sample_actions(batch, noise=noise)
         a1, _ = policy.sample_actions(batch, noise=noise, force_expert=1)
         assert (a0 - a1).abs().max() > 1e-2, preset  # another expert's actions differ: the check can fail
 
 
 def exported_round_trip(fixture: Path, tmp_path, **load):
     policy = VLAPolicy.from_pretrained(str(fixture / "ckpt"), **load)
-    out = export_lerobot.export(policy, tmp_path / "export", source=str(fixture))
+    out = lerobot_export.export(policy, tmp_path / "export", source=str(fixture))
     return load_file(fixture / "ckpt" / "model.safetensors"), load_file(out / "model.safetensors"), out
 
 
@@ -98,7 +98,7 @@ def test_smolvla_fixture_round_trip_gives_back_lerobots_file(tmp_path):
     theirs, ours, out = exported_round_trip(SMOLVLA, tmp_path, vlm_model_name=str(SMOLVLA / "vlm"))
     assert sorted(ours) == sorted(theirs)
     for k in theirs:
-        want = torch.zeros_like(theirs[k]) if k == export_lerobot.SMOLVLA_LM_HEAD else theirs[k]  # unused: zeros
+        want = torch.zeros_like(theirs[k]) if k == lerobot_export.SMOLVLA_LM_HEAD else theirs[k]  # unused: zeros
         assert torch.equal(ours[k], want), k
     cfg_theirs = json.loads((SMOLVLA / "ckpt" / "config.json").read_text())
     cfg_ours = json.loads((out / "config.json").read_text())
@@ -125,17 +125,17 @@ def test_pi0_fixture_round_trip_gives_back_lerobots_file(tmp_path):
 def test_moe_without_a_forced_expert_and_lerobot_less_options_are_refused(tmp_path):
     policy = ref_maker.build_ours()
     with pytest.raises(SystemExit, match="lerobot has no mixture of experts: pass --expert=E"):
-        export_lerobot.export(policy, tmp_path / "a")
+        lerobot_export.export(policy, tmp_path / "a")
     with pytest.raises(SystemExit, match=r"--expert=7: .* has 4 experts \(ids 0..3\)"):
-        export_lerobot.export(policy, tmp_path / "a", expert=7)
+        lerobot_export.export(policy, tmp_path / "a", expert=7)
     policy.config.delta_action_dims = 6
     with pytest.raises(SystemExit, match="delta_action_dims"):
-        export_lerobot.export(policy, tmp_path / "a", expert=0)
+        lerobot_export.export(policy, tmp_path / "a", expert=0)
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     policy.config.delta_action_dims = 0
     with pytest.raises(SystemExit, match="exists and is not a lerobot checkpoint"):
-        export_lerobot.export(policy, tmp_path / "mine", expert=0)
+        lerobot_export.export(policy, tmp_path / "mine", expert=0)
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
     assert not (tmp_path / "a").exists()
 
@@ -148,7 +148,7 @@ def test_command_line_export_of_a_checkpoint_of_ours(tmp_path):
     assert p.returncode != 0 and "pass --expert=E" in p.stderr and not (tmp_path / "out").exists()
     p = subprocess.run(cmd + ["--expert=2"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
-    export_lerobot.export(policy, tmp_path / "direct", expert=2)
+    lerobot_export.export(policy, tmp_path / "direct", expert=2)
     a, b = load_file(tmp_path / "out" / "model.safetensors"), load_file(tmp_path / "direct" / "model.safetensors")
     assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
     assert json.loads((tmp_path / "out" / "config.json").read_text())["type"] == "smolvla"

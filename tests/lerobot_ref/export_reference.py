@@ -9,10 +9,10 @@ every weight; expert 1 is merged and lerobot's PI0Policy runs the export in the 
 
 A tiny MoE policy of ours (build_ours: the smolvla-tiny preset, 4 experts, every weight re-drawn from a
 seeded generator so the LoRA experts and every other weight move the actions) is exported with expert 2
-forced (export_lerobot.export: merged into the base FFN); lerobot_export_actions.py then loads the export
+forced (lerobot_export.export: merged into the base FFN); lerobot_export_actions.py then loads the export
 with lerobot's own from_pretrained and records its actions on fixed inputs. Stored: the inputs (uint8
 cameras, state, noise), lerobot's actions, a checksum of our weights and a summary of the export lerobot
-loaded (export_summary), so that tests/test_export_lerobot.py rebuilds the same policy without lerobot,
+loaded (export_summary), so that tests/test_lerobot_export.py rebuilds the same policy without lerobot,
 exports it again and finds the same files, and compares its forced-expert actions to lerobot's.
 """
 import argparse
@@ -108,11 +108,11 @@ def our_batch(inputs: dict) -> dict:
 
 
 def make(out: Path, lerobot_python: str, pi0: bool = False):
-    import export_lerobot
+    from hub import lerobot_export
     policy, expert = (build_ours_pi0(), PI0_EXPERT) if pi0 else (build_ours(), EXPERT)
     inputs = make_inputs(policy.config)
     with tempfile.TemporaryDirectory() as tmp:
-        export_lerobot.export(policy, Path(tmp) / "export", expert=expert, source="build_ours()")
+        lerobot_export.export(policy, Path(tmp) / "export", expert=expert, source="build_ours()")
         save_file(inputs, Path(tmp) / "in.safetensors", metadata={"tasks": json.dumps(TASKS)})
         p = subprocess.run([lerobot_python, str(HERE / "lerobot_export_actions.py"), "--ckpt", f"{tmp}/export",
                             "--inputs", f"{tmp}/in.safetensors", "--out", f"{tmp}/actions.safetensors"]

@@ -2,7 +2,7 @@
 `from_pretrained` (and so `lerobot-eval`) loads: the inverse of checkpoint.py's lerobot loaders.
 
     python -m checkpoint export --to lerobot RUN_OR_CKPT OUT [--expert=E]
-    python export_lerobot.py RUN_OR_CKPT OUT [--expert=E]          # the same
+    python -m hub.lerobot_export RUN_OR_CKPT OUT [--expert=E]     # the same
 
 RUN_OR_CKPT: a train.py run folder (its newest complete ckpt), a checkpoint folder or hub id of ours, or a
 lerobot one. OUT gets what lerobot 0.3.2's save_pretrained writes: config.json (lerobot's fields: ours where
