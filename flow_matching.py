@@ -52,7 +52,9 @@ def euler_sample(velocity_fn, noise: torch.Tensor, num_steps: int) -> torch.Tens
     so each step costs only the action-expert (suffix) pass.
     """
     if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
-        raise ValueError(f"num_steps={num_steps!r}: the Euler sampler needs an integer >= 1 (None = the policy's)")
+        raise ValueError(
+            f"num_steps={num_steps!r}: the Euler sampler needs an integer >= 1 (None = the policy's)"
+        )
     dt = -1.0 / num_steps
     x = noise
     t = torch.ones((x.shape[0],), device=x.device, dtype=torch.float32)  # (B,)

@@ -5,8 +5,8 @@ Conventions (SmolVLA's and pi0's, which their published weights were trained wit
 - Attention mask, big_vision's cumsum rule: each token carries a flag a_j (a new block starts where
   a_j = 1); token i may attend to j iff cumsum(a)_j <= cumsum(a)_i and both are real tokens.
 - RoPE on halves, angle = p / base^(2i/d); attention logits scaled by 1/sqrt(head_dim), softmax in fp32.
-- Time embedding: [sin | cos](2 pi t / period), period = min_period * (max_period / min_period)^linspace(0, 1, D/2),
-  in fp64.
+- Time embedding: [sin | cos](2 pi t / period), period = min_period * (max_period / min_period)^linspace(0, 1,
+  D/2), in fp64.
 """
 
 import math
@@ -48,9 +48,14 @@ def attend(q, k, v, mask) -> torch.Tensor:
     q = q.masked_fill(empty[..., None], 0.0)  # equal logits -> uniform weights, as the masked_fill reference
     # SDPA's CPU and CUDA kernels accumulate q k^T and the softmax in fp32 for bf16 inputs; GQA is done
     # by the kernel, without materialising K/V repeated Hq/Hkv times.
-    out = F.scaled_dot_product_attention(q.transpose(1, 2), k.to(q.dtype).transpose(1, 2),
-                                         v.to(q.dtype).transpose(1, 2), attn_mask=(mask | empty)[:, None],
-                                         enable_gqa=True, scale=head_dim**-0.5)  # (B, Hq, Lq, d)
+    out = F.scaled_dot_product_attention(
+        q.transpose(1, 2),
+        k.to(q.dtype).transpose(1, 2),
+        v.to(q.dtype).transpose(1, 2),
+        attn_mask=(mask | empty)[:, None],
+        enable_gqa=True,
+        scale=head_dim**-0.5,
+    )  # (B, Hq, Lq, d)
     return out.transpose(1, 2).reshape(batch, len_q, heads * head_dim)
 
 
@@ -103,7 +108,10 @@ def prefix_layer(layer: nn.Module, x, positions, mask, rope_base: float, head_di
     if past is not None:
         k, v = torch.cat([past[0], k], dim=1), torch.cat([past[1], v], dim=1)  # (B, Lpast + L, Hkv, d)
     x = x + attn.o_proj(attend(q, k, v, mask).to(x.dtype))
-    return x + layer.mlp(layer.post_attention_layernorm(x)), (k, v)  # keys after RoPE, as the suffix uses them
+    return x + layer.mlp(layer.post_attention_layernorm(x)), (
+        k,
+        v,
+    )  # keys after RoPE, as the suffix uses them
 
 
 def prefix_pass(layers, final_norm, prefix, rope_base: float, head_dim: int, last_alone: bool = False):
@@ -122,7 +130,9 @@ def prefix_pass(layers, final_norm, prefix, rope_base: float, head_dim: int, las
         with torch.no_grad():
             context, past = prefix.tokens[:, :-1], []
             for layer in layers:
-                context, kv = prefix_layer(layer, context, positions[:, :-1], mask[:, :-1, :-1], rope_base, head_dim)
+                context, kv = prefix_layer(
+                    layer, context, positions[:, :-1], mask[:, :-1, :-1], rope_base, head_dim
+                )
                 past.append(kv)
         x, cache = prefix.tokens[:, -1:], []
         for layer, kv in zip(layers, past):
@@ -162,13 +172,26 @@ class ExpertLayer(nn.Module):
     mode "cross": keys/values are the expert's k/v projections of the cached (K_l, V_l) only.
     """
 
-    def __init__(self, hidden: int, heads: int, kv_heads: int, head_dim: int, mode: str, prefix_kv_width: int,
-                 ffn_args: dict, norm: type, eps: float, rope_base: float):
+    def __init__(
+        self,
+        hidden: int,
+        heads: int,
+        kv_heads: int,
+        head_dim: int,
+        mode: str,
+        prefix_kv_width: int,
+        ffn_args: dict,
+        norm: type,
+        eps: float,
+        rope_base: float,
+    ):
         super().__init__()
         if mode not in ("joint", "cross"):
             raise ValueError(f"mode must be 'joint' or 'cross', not {mode!r}")
         self.mode, self.rope_base = mode, rope_base
-        self.self_attn = Attention(hidden, heads, kv_heads, head_dim, prefix_kv_width if mode == "cross" else hidden)
+        self.self_attn = Attention(
+            hidden, heads, kv_heads, head_dim, prefix_kv_width if mode == "cross" else hidden
+        )
         self.mlp = LoRAMoEFFN(hidden, **ffn_args)  # intermediate, the MoE settings, the activation
         self.input_layernorm = norm(hidden, eps=eps)
         self.post_attention_layernorm = norm(hidden, eps=eps)
@@ -176,7 +199,8 @@ class ExpertLayer(nn.Module):
     def forward(self, x, prefix_kv, positions, mask, routing=None):
         """x (B, H, D) against this layer's cached prefix (K, V) (B, Lp, Hkv, d) -> (B, H, D).
 
-        positions (B, H) of the queries; mask (B, H, Lp + H) joint or (B, H, Lp) cross; routing: router.Routing.
+        positions (B, H) of the queries; mask (B, H, Lp + H) joint or (B, H, Lp) cross; routing:
+        router.Routing.
         """
         attn, head_dim = self.self_attn, self.self_attn.head_dim
         k_prefix, v_prefix = prefix_kv
@@ -184,7 +208,9 @@ class ExpertLayer(nn.Module):
         if self.mode == "cross":  # queries see only the prefix, through the expert's own k/v projections
             batch, length, _ = h.shape
             q = rope(attn.q_proj(h).view(batch, length, -1, head_dim), positions, self.rope_base)
-            k = attn.k_proj(k_prefix.flatten(2).to(h.dtype)).view(batch, -1, attn.kv_heads, head_dim)  # (B, Lp, Hkv, d)
+            k = attn.k_proj(k_prefix.flatten(2).to(h.dtype)).view(
+                batch, -1, attn.kv_heads, head_dim
+            )  # (B, Lp, Hkv, d)
             v = attn.v_proj(v_prefix.flatten(2).to(h.dtype)).view(batch, -1, attn.kv_heads, head_dim)
         else:  # joint self-attention over [prefix ; suffix]
             q, k, v = project_qkv(attn, h, positions, self.rope_base, head_dim)

@@ -1,4 +1,5 @@
-"""The paper's LoRA mixture-of-experts FFN, eq. (1), for a gated FFN (SiLU: Llama/SmolVLA, tanh-GELU: Gemma/pi0).
+"""The paper's LoRA mixture-of-experts FFN, eq. (1), for a gated FFN (SiLU: Llama/SmolVLA, tanh-GELU:
+Gemma/pi0).
 
     FFN_base(x) = down( act(gate x) * (up x) )
     expert e    : W_e = W + (alpha / r) B_e A_e   on each targeted projection (gate, up, down)
@@ -29,8 +30,16 @@ PROJECTIONS = ("gate", "up", "down")
 
 
 class LoRAMoEFFN(nn.Module):
-    def __init__(self, hidden: int, intermediate: int, num_experts: int = 0, rank: int = 16,
-                 alpha: float = 16.0, targets: tuple = PROJECTIONS, activation=F.silu):
+    def __init__(
+        self,
+        hidden: int,
+        intermediate: int,
+        num_experts: int = 0,
+        rank: int = 16,
+        alpha: float = 16.0,
+        targets: tuple = PROJECTIONS,
+        activation=F.silu,
+    ):
         super().__init__()
         self.activation = activation  # F.silu (SmolVLA), or GELU-tanh for pi0's GeGLU
         self.gate_proj = nn.Linear(hidden, intermediate, bias=False)
@@ -65,12 +74,15 @@ class LoRAMoEFFN(nn.Module):
         return wx + self.scale * (x @ A.transpose(-1, -2)) @ B.transpose(-1, -2)  # (B, k, T, out)
 
     def forward(self, x: torch.Tensor, routing=None) -> torch.Tensor:
-        """x (B, T, hidden); routing: a router.Routing (indices, weights (B, k)), None = dense -> (B, T, hidden)."""
+        """x (B, T, hidden); routing: a router.Routing (indices, weights (B, k)), None = dense -> (B, T,
+        hidden)."""
         g, u = self.gate_proj(x), self.up_proj(x)  # (B, T, F) each
         base = self.down_proj(self.activation(g) * u)  # (B, T, hidden): FFN_base(x)
         if self.num_experts == 0 or routing is None:
             return base
         indices, w = routing.indices, routing.weights.to(base.dtype)  # (B, k) each
-        h_e = self.activation(self.adapted("gate", x, g, indices)) * self.adapted("up", x, u, indices)  # (B, k, T, F)
+        h_e = self.activation(self.adapted("gate", x, g, indices)) * self.adapted(
+            "up", x, u, indices
+        )  # (B, k, T, F)
         ffn_e = self.adapted("down", h_e, self.down_proj(h_e), indices)  # (B, k, T, hidden): FFN_e(x)
         return base + (w[:, :, None, None] * (ffn_e - base[:, None])).sum(dim=1)  # eq. (1)

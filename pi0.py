@@ -46,36 +46,90 @@ GELU_TANH = "gelu_pytorch_tanh"
 
 def gemma(**kw) -> dict:
     """A Gemma config dict with the activation set explicitly (transformers' default moved over time)."""
-    return dict(model_type="gemma", rms_norm_eps=1e-6, hidden_act=GELU_TANH, hidden_activation=GELU_TANH, **kw)
+    return dict(
+        model_type="gemma", rms_norm_eps=1e-6, hidden_act=GELU_TANH, hidden_activation=GELU_TANH, **kw
+    )
 
 
 def vlm_config(text: dict, vision: dict, expert: dict) -> dict:
     """{"paligemma": PaliGemmaConfig dict, "expert": GemmaConfig dict}: what VLAConfig.vlm_config holds."""
-    pg = PaliGemmaConfig(text_config=text, vision_config=vision, projection_dim=text["hidden_size"],
-                         hidden_size=text["hidden_size"], vocab_size=text["vocab_size"])
+    pg = PaliGemmaConfig(
+        text_config=text,
+        vision_config=vision,
+        projection_dim=text["hidden_size"],
+        hidden_size=text["hidden_size"],
+        vocab_size=text["vocab_size"],
+    )
     return {"paligemma": pg.to_dict(), "expert": GemmaConfig(**expert).to_dict()}
 
 
 def published_vlm_config() -> dict:
     """The sizes lerobot 0.3.x hard-codes for pi0 (they are not in its config.json)."""
     return vlm_config(
-        text=gemma(hidden_size=2048, intermediate_size=16384, num_hidden_layers=18, num_attention_heads=8,
-                   num_key_value_heads=1, head_dim=256, vocab_size=257152),  # Gemma-2B
-        vision=dict(model_type="siglip_vision_model", hidden_size=1152, intermediate_size=4304, num_hidden_layers=27,
-                    num_attention_heads=16, image_size=224, patch_size=14, vision_use_head=False),  # So400m/14
-        expert=gemma(hidden_size=1024, intermediate_size=4096, num_hidden_layers=18, num_attention_heads=8,
-                     num_key_value_heads=1, head_dim=256, vocab_size=257152))  # Gemma-300M
+        text=gemma(
+            hidden_size=2048,
+            intermediate_size=16384,
+            num_hidden_layers=18,
+            num_attention_heads=8,
+            num_key_value_heads=1,
+            head_dim=256,
+            vocab_size=257152,
+        ),  # Gemma-2B
+        vision=dict(
+            model_type="siglip_vision_model",
+            hidden_size=1152,
+            intermediate_size=4304,
+            num_hidden_layers=27,
+            num_attention_heads=16,
+            image_size=224,
+            patch_size=14,
+            vision_use_head=False,
+        ),  # So400m/14
+        expert=gemma(
+            hidden_size=1024,
+            intermediate_size=4096,
+            num_hidden_layers=18,
+            num_attention_heads=8,
+            num_key_value_heads=1,
+            head_dim=256,
+            vocab_size=257152,
+        ),
+    )  # Gemma-300M
 
 
 def tiny_vlm_config(vocab_size: int) -> dict:
-    """pi0 at CPU size, the same structure: 2 layers, 4 query heads / 1 KV head of 16, 16 patches per image."""
+    """pi0 at CPU size, the same structure: 2 layers, 4 query heads / 1 KV head of 16, 16 patches per
+    image."""
     return vlm_config(
-        text=gemma(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
-                   num_key_value_heads=1, head_dim=16, vocab_size=vocab_size),
-        vision=dict(model_type="siglip_vision_model", hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-                    num_attention_heads=2, image_size=32, patch_size=8, vision_use_head=False),
-        expert=gemma(hidden_size=48, intermediate_size=96, num_hidden_layers=2, num_attention_heads=4,
-                     num_key_value_heads=1, head_dim=16, vocab_size=vocab_size))
+        text=gemma(
+            hidden_size=64,
+            intermediate_size=128,
+            num_hidden_layers=2,
+            num_attention_heads=4,
+            num_key_value_heads=1,
+            head_dim=16,
+            vocab_size=vocab_size,
+        ),
+        vision=dict(
+            model_type="siglip_vision_model",
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=2,
+            num_attention_heads=2,
+            image_size=32,
+            patch_size=8,
+            vision_use_head=False,
+        ),
+        expert=gemma(
+            hidden_size=48,
+            intermediate_size=96,
+            num_hidden_layers=2,
+            num_attention_heads=4,
+            num_key_value_heads=1,
+            head_dim=16,
+            vocab_size=vocab_size,
+        ),
+    )
 
 
 def byte_tokenizer_with_bos():
@@ -90,7 +144,9 @@ def byte_tokenizer_with_bos():
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tok.decoder = decoders.ByteLevel()
     tok.post_processor = processors.TemplateProcessing(single="<bos> $A", special_tokens=[("<bos>", 2)])
-    return PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="<eos>", bos_token="<bos>")
+    return PreTrainedTokenizerFast(
+        tokenizer_object=tok, pad_token="<pad>", eos_token="<eos>", bos_token="<bos>"
+    )
 
 
 def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
@@ -110,28 +166,55 @@ class Pi0Backbone(nn.Module):
         text = pg.text_config.to_dict()
         shared = ("num_hidden_layers", "num_attention_heads", "num_key_value_heads", "head_dim")
         if any(text[k] != ex[k] for k in shared):
-            raise ValueError(f"pi0's expert must match the VLM in {shared} (joint attention concatenates their "
-                             f"queries, keys and values); got {[text[k] for k in shared]} vs {[ex[k] for k in shared]}")
+            raise ValueError(
+                f"pi0's expert must match the VLM in {shared} (joint attention concatenates their "
+                f"queries, keys and values); got {[text[k] for k in shared]} vs {[ex[k] for k in shared]}"
+            )
         if cfg.num_vlm_layers != text["num_hidden_layers"]:
-            raise ValueError(f"num_vlm_layers={cfg.num_vlm_layers}, but pi0 runs all {text['num_hidden_layers']} "
-                             f"layers of its vlm_config (joint attention pairs each with an expert layer)")
+            raise ValueError(
+                f"num_vlm_layers={cfg.num_vlm_layers}, but pi0 runs all {text['num_hidden_layers']} "
+                f"layers of its vlm_config (joint attention pairs each with an expert layer)"
+            )
         if pg.vision_config.image_size != cfg.image_size:
-            raise ValueError(f"image_size={cfg.image_size} but the vision tower expects {pg.vision_config.image_size}")
+            raise ValueError(
+                f"image_size={cfg.image_size} but the vision tower expects {pg.vision_config.image_size}"
+            )
         self.head_dim = text["head_dim"]
         self.vlm = nn.Module()  # the three PaliGemma parts pi0 uses (its lm_head is tied to embed_tokens)
         self.vlm.vision_tower = SiglipVisionModel(pg.vision_config)
         self.vlm.multi_modal_projector = PaliGemmaMultiModalProjector(pg)
-        self.vlm.language_model = GemmaModel(pg.text_config)  # embed_tokens, layers, norm; its forward is unused
+        self.vlm.language_model = GemmaModel(
+            pg.text_config
+        )  # embed_tokens, layers, norm; its forward is unused
         vlm_width, expert_width = text["hidden_size"], ex["hidden_size"]
-        ffn = dict(intermediate=ex["intermediate_size"], num_experts=cfg.num_experts, rank=cfg.lora_rank,
-                   alpha=cfg.lora_alpha, targets=cfg.lora_targets, activation=gelu_tanh)
+        ffn = dict(
+            intermediate=ex["intermediate_size"],
+            num_experts=cfg.num_experts,
+            rank=cfg.lora_rank,
+            alpha=cfg.lora_alpha,
+            targets=cfg.lora_targets,
+            activation=gelu_tanh,
+        )
         self.expert = nn.Module()  # names as lerobot's gemma_expert.model
         self.expert.layers = nn.ModuleList(  # joint in every layer (prefix_kv_width only matters for cross)
-            ExpertLayer(expert_width, ex["num_attention_heads"], ex["num_key_value_heads"], self.head_dim, "joint",
-                        0, ffn, GemmaRMSNorm, ex["rms_norm_eps"], cfg.rope_base)
-            for _ in range(ex["num_hidden_layers"]))
+            ExpertLayer(
+                expert_width,
+                ex["num_attention_heads"],
+                ex["num_key_value_heads"],
+                self.head_dim,
+                "joint",
+                0,
+                ffn,
+                GemmaRMSNorm,
+                ex["rms_norm_eps"],
+                cfg.rope_base,
+            )
+            for _ in range(ex["num_hidden_layers"])
+        )
         self.expert.norm = GemmaRMSNorm(expert_width, eps=ex["rms_norm_eps"])
-        self.state_proj = nn.Linear(cfg.max_state_dim, expert_width)  # W_s: the first suffix token, and the router's
+        self.state_proj = nn.Linear(
+            cfg.max_state_dim, expert_width
+        )  # W_s: the first suffix token, and the router's
         self.action_in_proj = nn.Linear(cfg.max_action_dim, expert_width)
         self.action_time_mlp_in = nn.Linear(2 * expert_width, expert_width)
         self.action_time_mlp_out = nn.Linear(expert_width, expert_width)
@@ -142,11 +225,16 @@ class Pi0Backbone(nn.Module):
 
     # ---- prefix: images, language -> per-layer K/V ----------------------------------------------
     def embed_prefix(self, images, lang_tokens, lang_mask, state) -> Prefix:
-        """images: list of (B, 3, S, S) in [-1, 1]; lang (B, Lt); state (B, 32) -> Prefix (state not in it)."""
+        """images: list of (B, 3, S, S) in [-1, 1]; lang (B, Lt); state (B, 32) -> Prefix (state not in
+        it)."""
         embs, pads = [], []
         for img in images:
-            feats = self.vlm.vision_tower(pixel_values=img.to(self.vlm.multi_modal_projector.linear.weight.dtype))
-            embs.append(self.vlm.multi_modal_projector(feats.last_hidden_state))  # (B, n_img, D_vlm), unscaled
+            feats = self.vlm.vision_tower(
+                pixel_values=img.to(self.vlm.multi_modal_projector.linear.weight.dtype)
+            )
+            embs.append(
+                self.vlm.multi_modal_projector(feats.last_hidden_state)
+            )  # (B, n_img, D_vlm), unscaled
             pads.append(torch.ones(embs[-1].shape[:2], dtype=torch.bool, device=img.device))
         lang = self.vlm.language_model.embed_tokens(lang_tokens)  # (B, Lt, D_vlm)
         embs.append(lang * math.sqrt(lang.shape[-1]))
@@ -159,13 +247,17 @@ class Pi0Backbone(nn.Module):
     def prefix_forward(self, prefix: Prefix):
         """The Gemma-2B layers over the prefix -> per-layer (K, V) cache, pad (B, Lp), router context."""
         lm = self.vlm.language_model
-        return prefix_pass(lm.layers, lm.norm, prefix, self.cfg.rope_base, self.head_dim)  # (B, D_vlm + D_exp)
+        return prefix_pass(
+            lm.layers, lm.norm, prefix, self.cfg.rope_base, self.head_dim
+        )  # (B, D_vlm + D_exp)
 
     # ---- suffix: state + noised chunk + time -> velocity -----------------------------------------
     def embed_suffix(self, x_t, t, state):
         """x_t (B, H, 32), t (B,), state (B, 32) -> suffix tokens (B, 1 + H, D_exp): [W_s s ; actions]."""
         actions = self.action_in_proj(x_t)  # (B, H, D_exp)
-        time_emb = time_embedding(t, self.expert_width, self.cfg.min_period, self.cfg.max_period).to(actions.dtype)
+        time_emb = time_embedding(t, self.expert_width, self.cfg.min_period, self.cfg.max_period).to(
+            actions.dtype
+        )
         action_time = torch.cat([actions, time_emb[:, None].expand_as(actions)], dim=-1)  # (B, H, 2 D_exp)
         actions = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(action_time)))  # (B, H, D_exp)
         return torch.cat([self.state_proj(state)[:, None].to(actions.dtype), actions], dim=1)
@@ -182,7 +274,9 @@ class Pi0Backbone(nn.Module):
         block_starts[:, :2] = True  # state 1, first action 1, other actions 0 -> cumsum 1, 2, 2, ...
         own = attention_mask(torch.ones_like(block_starts), block_starts)  # (B, Ls, Ls)
         mask = torch.cat([prefix_pad[:, None, :].expand(batch, length, -1), own], dim=2)  # (B, Ls, Lp + Ls)
-        positions = prefix_pad.sum(dim=1, keepdim=True) + torch.arange(length, device=prefix_pad.device)  # (B, Ls)
+        positions = prefix_pad.sum(dim=1, keepdim=True) + torch.arange(
+            length, device=prefix_pad.device
+        )  # (B, Ls)
         return mask, positions
 
     def suffix_forward(self, suffix, cache, prefix_pad, routing=None):
@@ -194,7 +288,9 @@ class Pi0Backbone(nn.Module):
         x = suffix
         for layer, prefix_kv in zip(self.expert.layers, cache):
             x = layer(x, prefix_kv, positions, mask, routing)  # joint attention over [prefix ; suffix]
-        return self.action_out_proj(self.expert.norm(x[:, 1:]))  # (B, H, max_action_dim): drop the state token
+        return self.action_out_proj(
+            self.expert.norm(x[:, 1:])
+        )  # (B, H, max_action_dim): drop the state token
 
 
 # lerobot pi0 checkpoint keys -> ours (first matching prefix wins), after dropping a leading "model."
@@ -223,23 +319,29 @@ PI05_MARKERS = ("time_mlp_in.", "time_mlp_out.", ".dense.")  # pi0.5: adaRMS tim
 
 
 def map_lerobot_key(key: str) -> str | None:
-    """A lerobot pi0 key -> our parameter name; None for an ignored key; an error for pi0.5 or unknown keys."""
+    """A lerobot pi0 key -> our parameter name; None for an ignored key; an error for pi0.5 or unknown
+    keys."""
     key = key.replace("._orig_mod.", ".").removeprefix("_orig_mod.").removeprefix("model.")
     if key.startswith(LEROBOT_IGNORED):
         return None
     for theirs, ours in LEROBOT_KEY_MAP:
         if key.startswith(theirs):
-            return ours + key[len(theirs):]
+            return ours + key[len(theirs) :]
     if any(m in key for m in PI05_MARKERS):
-        raise NotImplementedError(f"checkpoint key {key!r} is pi0.5's (adaRMSNorm time conditioning): only pi0 "
-                                  f"checkpoints (lerobot/pi0, lerobot/pi0_base) are supported")
+        raise NotImplementedError(
+            f"checkpoint key {key!r} is pi0.5's (adaRMSNorm time conditioning): only pi0 "
+            f"checkpoints (lerobot/pi0, lerobot/pi0_base) are supported"
+        )
     raise KeyError(f"checkpoint key {key!r} is not in pi0.LEROBOT_KEY_MAP: is this a pi0 checkpoint?")
 
 
 def parameter_groups(backbone: Pi0Backbone) -> dict:
     """Parameter counts in the groups the README quotes (LoRA/router parameters are counted apart)."""
-    groups = {"siglip+projector": ("vlm.vision_tower.", "vlm.multi_modal_projector."),
-              "gemma": ("vlm.language_model.",), "expert+projections": ("expert.", "state_proj.", "action_")}
+    groups = {
+        "siglip+projector": ("vlm.vision_tower.", "vlm.multi_modal_projector."),
+        "gemma": ("vlm.language_model.",),
+        "expert+projections": ("expert.", "state_proj.", "action_"),
+    }
     out = {g: 0 for g in groups} | {"lora": 0}
     for name, p in backbone.named_parameters():
         group = "lora" if ".lora_" in name else next(g for g, pre in groups.items() if name.startswith(pre))
@@ -250,10 +352,16 @@ def parameter_groups(backbone: Pi0Backbone) -> dict:
 def published_on_meta(**overrides) -> Pi0Backbone:
     """pi0 at the published sizes on the meta device: shapes and counts without allocating 13 GB."""
     from backbone import PRESETS, VLAConfig
+
     with torch.device("meta"):
-        return Pi0Backbone(VLAConfig(**{**PRESETS["pi0"], "backbone": "pi0", "vlm_config": published_vlm_config(),
-                                        **overrides}))
+        return Pi0Backbone(
+            VLAConfig(
+                **{**PRESETS["pi0"], "backbone": "pi0", "vlm_config": published_vlm_config(), **overrides}
+            )
+        )
 
 
-if __name__ == "__main__":  # python pi0.py: the published sizes' parameter counts (CPU time: python -m bench.pi0_chunk)
+if (
+    __name__ == "__main__"
+):  # python pi0.py: the published sizes' parameter counts (CPU time: python -m bench.pi0_chunk)
     print({k: f"{v:,}" for k, v in parameter_groups(published_on_meta()).items()})

@@ -42,7 +42,9 @@ class Routing(NamedTuple):
     weights: torch.Tensor  # (B, k): mixing weights, sum to 1 per sample
     probs: torch.Tensor | None = None  # (B, E): full softmax, for the balancing loss and for logging
     logits: torch.Tensor | None = None  # (B, E): pre-softmax, for the z-loss
-    steps: torch.Tensor | None = None  # (B, K) long: top-1 expert at each Euler step (a router that sees a_t fires at each)
+    steps: torch.Tensor | None = (
+        None  # (B, K) long: top-1 expert at each Euler step (a router that sees a_t fires at each)
+    )
 
 
 def chunk_expert(routing: Routing) -> torch.Tensor:
@@ -64,7 +66,9 @@ class Router(nn.Module):
         if not 1 <= top_k <= num_experts:
             raise ValueError(f"top_k={top_k} must be in [1, num_experts={num_experts}]")
         self.num_experts, self.top_k = num_experts, top_k
-        self.mlp = nn.Sequential(nn.Linear(context_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, num_experts))
+        self.mlp = nn.Sequential(
+            nn.Linear(context_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, num_experts)
+        )
         # Small output weights start the router near uniform, so no expert wins by initialisation.
         nn.init.normal_(self.mlp[2].weight, std=1e-3)
         nn.init.zeros_(self.mlp[2].bias)

@@ -43,11 +43,25 @@ def tiny_vlm_config(vocab_size: int, scale_factor: int = 4) -> dict:
     """A CPU-sized SmolVLM with the real one's structure (GQA, head_dim 16). Tokens per image:
     (64 / 8)^2 patches / scale_factor^2: 4 at the real model's scale factor 4, 16 at 2."""
     return SmolVLMConfig(
-        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-                           image_size=64, patch_size=8),  # 8x8 patches -> pixel shuffle -> 64 / scale_factor^2
-        text_config=dict(model_type="llama", hidden_size=64, intermediate_size=128, num_hidden_layers=2,
-                         num_attention_heads=4, num_key_value_heads=2, head_dim=16, vocab_size=vocab_size,
-                         rms_norm_eps=1e-5),
+        vision_config=dict(
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=2,
+            num_attention_heads=2,
+            image_size=64,
+            patch_size=8,
+        ),  # 8x8 patches -> pixel shuffle -> 64 / scale_factor^2
+        text_config=dict(
+            model_type="llama",
+            hidden_size=64,
+            intermediate_size=128,
+            num_hidden_layers=2,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+            head_dim=16,
+            vocab_size=vocab_size,
+            rms_norm_eps=1e-5,
+        ),
         scale_factor=scale_factor,
     ).to_dict()
 
@@ -67,24 +81,44 @@ class SmolVLABackbone(nn.Module):
         text = vlm_cfg.text_config.to_dict()
         text.setdefault("head_dim", text["hidden_size"] // text["num_attention_heads"])
         if cfg.num_vlm_layers > text["num_hidden_layers"]:
-            raise ValueError(f"num_vlm_layers={cfg.num_vlm_layers} > the VLM's {text['num_hidden_layers']} layers")
+            raise ValueError(
+                f"num_vlm_layers={cfg.num_vlm_layers} > the VLM's {text['num_hidden_layers']} layers"
+            )
         vlm_cfg.text_config.num_hidden_layers = cfg.num_vlm_layers  # build only the layers we use
         self.head_dim = text["head_dim"]
         self.vlm = nn.Module()  # holds exactly the three parts SmolVLA uses (no lm_head)
         self.vlm.vision_model = SmolVLMVisionTransformer._from_config(vlm_cfg.vision_config)
         self.vlm.connector = SmolVLMConnector(vlm_cfg)
-        self.vlm.text_model = AutoModel.from_config(vlm_cfg.text_config)  # LlamaModel: embeddings, layers, norm
+        self.vlm.text_model = AutoModel.from_config(
+            vlm_cfg.text_config
+        )  # LlamaModel: embeddings, layers, norm
         vlm_width = text["hidden_size"]
         expert_width = int(vlm_width * cfg.expert_width_multiplier)
         every = cfg.self_attn_every_n_layers
         heads, kv_heads, eps = text["num_attention_heads"], text["num_key_value_heads"], text["rms_norm_eps"]
 
         def expert_layer(index):
-            ffn = dict(intermediate=expert_intermediate_size(expert_width), num_experts=cfg.num_experts,
-                       rank=cfg.lora_rank, alpha=cfg.lora_alpha, targets=cfg.lora_targets, activation=F.silu)
+            ffn = dict(
+                intermediate=expert_intermediate_size(expert_width),
+                num_experts=cfg.num_experts,
+                rank=cfg.lora_rank,
+                alpha=cfg.lora_alpha,
+                targets=cfg.lora_targets,
+                activation=F.silu,
+            )
             mode = "cross" if every > 0 and index % every != 0 else "joint"
-            return ExpertLayer(expert_width, heads, kv_heads, self.head_dim, mode, kv_heads * self.head_dim, ffn,
-                               LlamaRMSNorm, eps, cfg.rope_base)
+            return ExpertLayer(
+                expert_width,
+                heads,
+                kv_heads,
+                self.head_dim,
+                mode,
+                kv_heads * self.head_dim,
+                ffn,
+                LlamaRMSNorm,
+                eps,
+                cfg.rope_base,
+            )
 
         self.expert = nn.Module()
         self.expert.layers = nn.ModuleList(expert_layer(i) for i in range(cfg.num_vlm_layers))
@@ -107,7 +141,9 @@ class SmolVLABackbone(nn.Module):
         0, which is not what the published SmolVLA weights were trained with (transformers 4.51).
         """
         vision = self.vlm.vision_model
-        x = vision.embeddings.patch_embedding(image.to(vision.embeddings.patch_embedding.weight.dtype))  # (B, D, n, n)
+        x = vision.embeddings.patch_embedding(
+            image.to(vision.embeddings.patch_embedding.weight.dtype)
+        )  # (B, D, n, n)
         # contiguous: else the residual stream keeps the conv's channel-first strides and every LayerNorm
         # copies it (the same numbers; SigLIP 0.94x the time, median of 10 pairs at 512 px, batch 2)
         x = x.flatten(2).transpose(1, 2).contiguous()  # (B, n*n, D_vis)
@@ -115,7 +151,8 @@ class SmolVLABackbone(nn.Module):
         return vision.post_layernorm(vision.encoder(inputs_embeds=x).last_hidden_state)
 
     def embed_prefix(self, images, lang_tokens, lang_mask, state) -> Prefix:
-        """images: list of (B, 3, S, S) in [-1, 1]; lang (B, Lt); state (B, 32) -> Prefix, state token last."""
+        """images: list of (B, 3, S, S) in [-1, 1]; lang (B, Lt); state (B, 32) -> Prefix, state token
+        last."""
         embs, pads = [], []
         for image in images:
             image_tokens = self.vlm.connector(self.vision_features(image))  # (B, n_img, D_vlm)
@@ -134,17 +171,23 @@ class SmolVLABackbone(nn.Module):
         return Prefix(tokens, pad, block_starts, tokens[:, -1])
 
     def prefix_forward(self, prefix: Prefix):
-        """Run the VLM layers over the prefix -> per-layer (K, V) cache, pad (B, Lp), router context (B, 2 D_vlm)."""
+        """Run the VLM layers over the prefix -> per-layer (K, V) cache, pad (B, Lp), router context (B, 2
+        D_vlm)."""
         text = self.vlm.text_model
         frozen = not any(p.requires_grad for p in self.vlm.parameters())  # vision, embeddings and layers
-        # frozen: only the state token (last, block 1) carries a gradient, so prefix_pass runs the rest without one
-        return prefix_pass(text.layers, text.norm, prefix, self.cfg.rope_base, self.head_dim, last_alone=frozen)
+        # frozen: only the state token (last, block 1) carries a gradient, so prefix_pass runs the rest
+        # without one
+        return prefix_pass(
+            text.layers, text.norm, prefix, self.cfg.rope_base, self.head_dim, last_alone=frozen
+        )
 
     # ---- suffix: noised chunk + time -> velocity --------------------------------------------------
     def embed_suffix(self, x_t, t, state=None):
         """x_t (B, H, 32), t (B,) -> action tokens (B, H, D_exp). SmolVLA's state is in the prefix."""
         actions = self.action_in_proj(x_t)  # (B, H, D_exp)
-        time_emb = time_embedding(t, self.expert_width, self.cfg.min_period, self.cfg.max_period).to(actions.dtype)
+        time_emb = time_embedding(t, self.expert_width, self.cfg.min_period, self.cfg.max_period).to(
+            actions.dtype
+        )
         action_time = torch.cat([actions, time_emb[:, None].expand_as(actions)], dim=-1)  # (B, H, 2 D_exp)
         return self.action_time_mlp_out(F.silu(self.action_time_mlp_in(action_time)))
 
@@ -160,12 +203,20 @@ class SmolVLABackbone(nn.Module):
         batch, horizon, _ = suffix.shape
         steps = torch.arange(horizon, device=suffix.device)[None]  # (1, H)
         n_prefix = prefix_pad.sum(dim=1, keepdim=True)  # (B, 1) real prefix tokens
-        positions = {"joint": n_prefix + steps,  # (B, H): continues the prefix
-                     "cross": steps.expand(batch, horizon)}  # (B, H): re-based to 0
-        causal = torch.ones(horizon, horizon, dtype=torch.bool, device=suffix.device).tril()  # action flags all 1
+        positions = {
+            "joint": n_prefix + steps,  # (B, H): continues the prefix
+            "cross": steps.expand(batch, horizon),
+        }  # (B, H): re-based to 0
+        causal = torch.ones(
+            horizon, horizon, dtype=torch.bool, device=suffix.device
+        ).tril()  # action flags all 1
         to_prefix = prefix_pad[:, None, :].expand(batch, horizon, -1)  # (B, H, Lp)
-        masks = {"joint": torch.cat([to_prefix, causal[None].expand(batch, horizon, horizon)], dim=2),  # (B, H, Lp + H)
-                 "cross": to_prefix}
+        masks = {
+            "joint": torch.cat(
+                [to_prefix, causal[None].expand(batch, horizon, horizon)], dim=2
+            ),  # (B, H, Lp + H)
+            "cross": to_prefix,
+        }
         x = suffix
         for layer, prefix_kv in zip(self.expert.layers, cache):
             x = layer(x, prefix_kv, positions[layer.mode], masks[layer.mode], routing)
@@ -193,5 +244,5 @@ def map_lerobot_key(key: str) -> str | None:
         return None
     for theirs, ours in LEROBOT_KEY_MAP:
         if key.startswith(theirs):
-            return ours + key[len(theirs):]
+            return ours + key[len(theirs) :]
     raise KeyError(f"checkpoint key {key!r} is not in smolvla.LEROBOT_KEY_MAP: is this a SmolVLA checkpoint?")

@@ -1,14 +1,15 @@
 """Do the experts specialise by skill? Router choices vs the scripted expert's ground-truth skill labels.
 
-On the held-out demonstrations of the training run (its run/split.json; another dataset is refused), or
-on every episode of a test set recorded apart from training (--episodes=test: one sharing an episode with it is refused),
-teacher-forced: every n_action_steps frames of an episode (where closed-loop inference replans) the
-policy encodes the dataset frame and its router picks an expert. A chunk's skill is the majority skill
-over the frames it executes, [t, t + n_action_steps); the share of chunks whose frames cross a skill
-boundary is reported.
+On the held-out demonstrations of the training run (its run/split.json; another dataset is refused), or on
+every episode of a test set recorded apart from training (--episodes=test: one sharing an episode with it is
+refused), teacher-forced: every n_action_steps frames of an episode (where closed-loop inference replans) the
+policy encodes the dataset frame and its router picks an expert. A chunk's skill is the majority skill over
+the frames it executes, [t, t + n_action_steps); the share of chunks whose frames cross a skill boundary is
+reported.
 
     python -m analysis.alignment --policy=runs/moe/ckpt --dataset=runs/demos --dense=runs/dense/ckpt
-    python -m analysis.alignment --policy=smolvla-tiny --num-experts=4 --dataset=runs/demos_smoke --val-fraction=1  # smoke
+    python -m analysis.alignment --policy=smolvla-tiny --num-experts=4 --dataset=runs/demos_smoke \\
+        --val-fraction=1  # smoke
 
 Metrics over chunks c with expert e_c and skill s_c (C[e, s] = #{c : e_c = e, s_c = s}, N chunks):
     AMI   = (I - E[I]) / (mean(H(E), H(S)) - E[I])   the headline: 0 at chance whatever E, S and N;
@@ -42,14 +43,15 @@ on both suites at once, its clusters go to telling the suites apart (libero_10 g
     time_quantile   E bins of normalised episode time (a pure clock)
     state_kmeans    k-means of the z-scored 8-d state
     dense_kmeans    (--dense) k-means of a dense policy's z-scored router-input features
-    action_kmeans   k-means of the z-scored actions the chunk executes (the demonstration's, n_action_steps x 7):
-                    what a router that sees the noised chunk could read off it
-    init_router     the policy's router-input features through a freshly initialised router (not when it sees a_t)
+    action_kmeans   k-means of the z-scored actions the chunk executes (the demonstration's,
+                    n_action_steps x 7): what a router that sees the noised chunk could read off it
+    init_router     the policy's router-input features through a freshly initialised router (not when it
+                    sees a_t)
     random          uniform labels
-95% intervals: bootstrap over resamples of whole held-out episodes, centred on the estimate (information.interval). Every number is
-reported for all held-out chunks and per suite (libero_10's two-object tasks are where skill is not
-time). Writes <out>/alignment.json, <out>/contingency_<group>.png (P(expert | skill)) and
-<out>/usage_per_task.png (expert selection frequency per task on the held-out chunks).
+95% intervals: bootstrap over resamples of whole held-out episodes, centred on the estimate
+(information.interval). Every number is reported for all held-out chunks and per suite (libero_10's two-object
+tasks are where skill is not time). Writes <out>/alignment.json, <out>/contingency_<group>.png (P(expert |
+skill)) and <out>/usage_per_task.png (expert selection frequency per task on the held-out chunks).
 With top-k > 1 the top-1 expert is used. Rollouts are not scored: they have no script, so no skill labels.
 """
 
@@ -61,8 +63,17 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 import cli
-from analysis.mutual_information import (ami, conditional_mi, contingency, interval, inverse_purity, kmeans, nmi,
-                                         null_summary, purity)
+from analysis.mutual_information import (
+    ami,
+    conditional_mi,
+    contingency,
+    interval,
+    inverse_purity,
+    kmeans,
+    nmi,
+    null_summary,
+    purity,
+)
 from analysis.skill_chunks import Chunks, chunk_actions, chunk_labels, chunk_rows
 
 
@@ -75,9 +86,20 @@ def plot_contingency(table, skill_names, path, title):
     keep = table.sum(0) > 0  # skills that occur
     t, names = table[:, keep], [n for n, k in zip(skill_names, keep) if k]
     frac = t / np.maximum(t.sum(0, keepdims=True), 1)  # (E, S) P(expert | skill)
-    heatmap(frac, [[str(n) for n in row] for row in t], names, [f"E{e}" for e in range(len(t))],
-            "skill (ground truth: majority over the chunk's frames)", "expert", "P(expert | skill)", path, title,
-            (1.0 + 0.8 * len(names), 1.0 + 0.45 * len(t)), 120, rotate_x=True)
+    heatmap(
+        frac,
+        [[str(n) for n in row] for row in t],
+        names,
+        [f"E{e}" for e in range(len(t))],
+        "skill (ground truth: majority over the chunk's frames)",
+        "expert",
+        "P(expert | skill)",
+        path,
+        title,
+        (1.0 + 0.8 * len(names), 1.0 + 0.45 * len(t)),
+        120,
+        rotate_x=True,
+    )
 
 
 # ------------------------------------------------------------------------------ running the model
@@ -87,10 +109,15 @@ class AlignConfig:
     num_experts: int = 4  # presets only: E
     top_k: int = 1  # presets only: experts per chunk
     dataset: str = "runs/demos"  # a sim/demos.py dataset (needs the "skill" column and info.json skill_names)
-    val_fraction: float = 0.0  # presets only: held-out share (1 = every episode); a checkpoint uses its run's split
+    val_fraction: float = (
+        0.0  # presets only: held-out share (1 = every episode); a checkpoint uses its run's split
+    )
     split_seed: int = 0  # presets only: the seed that picks the held-out episodes
-    episodes: str = "val"  # val: held out (the result); train: in-sample (a diagnostic); test: every episode of a
-    # --dataset recorded apart from training (sim/demos.py --seed=<other>; refused if it shares an episode with it)
+    episodes: str = (
+        "val"  # val: held out (the result); train: in-sample (a diagnostic); test: every episode of a
+    )
+    # --dataset recorded apart from training (sim/demos.py --seed=<other>; refused if it shares an episode
+    # with it)
     n_action_steps: int = 10  # one routing decision per this many frames (eval_libero's replanning period)
     batch_size: int = 16  # frames per forward pass
     max_chunks: int = 0  # score at most this many chunks (0 = all): quick looks
@@ -123,15 +150,19 @@ def teacher_forced(policy, ds, positions, batch_size, seed, device, dtype="auto"
     cfg = policy.config
     with torch.no_grad(), cli.autocast(device, dtype):
         for i in range(0, len(positions), batch_size):
-            batch = frames(ds, positions[i:i + batch_size], (*cfg.image_keys, "observation.state"))
+            batch = frames(ds, positions[i : i + batch_size], (*cfg.image_keys, "observation.state"))
             inp = policy.prepare(batch)
             _, _, context = policy.encode(inp)  # (B, 2 D_vlm): the router's input, eq. (2)
             feats.append(context.float().cpu().numpy())
             if policy.router is not None and cfg.router_sees_action:
                 # a router that sees the noised chunk fires at every Euler step: the chunk is sampled, and its
                 # expert is the one most steps used (router.chunk_expert), as eval_libero records it
-                noise = torch.randn(context.shape[0], cfg.chunk_size, cfg.max_action_dim, generator=g).to(device)
-                experts.append(chunk_expert(policy.sample_actions(batch, noise=noise)[1]).cpu().numpy())  # (B,)
+                noise = torch.randn(context.shape[0], cfg.chunk_size, cfg.max_action_dim, generator=g).to(
+                    device
+                )
+                experts.append(
+                    chunk_expert(policy.sample_actions(batch, noise=noise)[1]).cpu().numpy()
+                )  # (B,)
             elif policy.router is not None:
                 experts.append(policy.route(context, None).indices[:, 0].cpu().numpy())  # (B,) top-1
     return (np.concatenate(experts) if experts else None), np.concatenate(feats)
@@ -152,11 +183,18 @@ def forced_losses(policy, ds, positions, batch_size, draws, seed, device, dtype=
     out = []
     with torch.no_grad(), cli.autocast(device, dtype):
         for i in range(0, len(positions), batch_size):
-            batch = frames(ds, positions[i:i + batch_size], (*cfg.image_keys, "observation.state", "action", "action_is_pad"))
+            batch = frames(
+                ds,
+                positions[i : i + batch_size],
+                (*cfg.image_keys, "observation.state", "action", "action_is_pad"),
+            )
             inp = policy.prepare(batch, train=True)
             actions, B = inp["actions"], len(batch["task"])  # (B, H, D)
             cache, pad, context = policy.encode(inp)
-            valid = (~inp["is_pad"][:, :, None] & (torch.arange(cfg.max_action_dim, device=device) < cfg.action_dim)).float()
+            valid = (
+                ~inp["is_pad"][:, :, None]
+                & (torch.arange(cfg.max_action_dim, device=device) < cfg.action_dim)
+            ).float()
             loss = torch.zeros(B, cfg.num_experts + 1)
             for _ in range(draws):
                 noise = torch.randn(actions.shape, generator=g).to(actions)  # (B, H, D)
@@ -178,30 +216,55 @@ def held_out_episodes(cfg, ds):
 
     if not os.path.isdir(cfg.policy):
         if cfg.val_fraction <= 0:
-            raise SystemExit(f"--policy={cfg.policy} is not a training run's checkpoint: give --val-fraction (1 = all)")
-        val = ds.episode_ids if cfg.val_fraction >= 1 else split_episodes(ds.episode_ids, cfg.val_fraction, cfg.split_seed)[1]
+            raise SystemExit(
+                f"--policy={cfg.policy} is not a training run's checkpoint: give --val-fraction (1 = all)"
+            )
+        val = (
+            ds.episode_ids
+            if cfg.val_fraction >= 1
+            else split_episodes(ds.episode_ids, cfg.val_fraction, cfg.split_seed)[1]
+        )
         return val, {"source": f"--val-fraction={cfg.val_fraction} --split-seed={cfg.split_seed}"}
-    parent = os.path.dirname(os.path.abspath(cfg.policy.rstrip("/")))  # run/ckpt -> run; run/snapshots/step_N -> run
-    path = os.path.join(os.path.dirname(parent) if os.path.basename(parent) == "snapshots" else parent, "split.json")
+    parent = os.path.dirname(
+        os.path.abspath(cfg.policy.rstrip("/"))
+    )  # run/ckpt -> run; run/snapshots/step_N -> run
+    path = os.path.join(
+        os.path.dirname(parent) if os.path.basename(parent) == "snapshots" else parent, "split.json"
+    )
     if not os.path.isfile(path):
-        raise SystemExit(f"{path} not found: alignment reads the held-out episodes from the training run's saved "
-                         "split (train.py writes run/split.json); retrain with this train.py")
+        raise SystemExit(
+            f"{path} not found: alignment reads the held-out episodes from the training run's saved "
+            "split (train.py writes run/split.json); retrain with this train.py"
+        )
     split = json.load(open(path))
     if cfg.episodes == "test":
-        return ds.episode_ids, {"source": cfg.dataset, "episodes": "test", **disjoint_from_training(split, ds)}
+        return ds.episode_ids, {
+            "source": cfg.dataset,
+            "episodes": "test",
+            **disjoint_from_training(split, ds),
+        }
     if split["fingerprint"] != ds.fingerprint():
-        raise SystemExit(f"{cfg.dataset} is not the dataset {cfg.policy} was trained on ({split['dataset']}: "
-                         f"{split['episodes']} episodes, fingerprint {split['fingerprint']}); its held-out "
-                         "episodes would be wrong. Pass the training dataset as --dataset")
+        raise SystemExit(
+            f"{cfg.dataset} is not the dataset {cfg.policy} was trained on ({split['dataset']}: "
+            f"{split['episodes']} episodes, fingerprint {split['fingerprint']}); its held-out "
+            "episodes would be wrong. Pass the training dataset as --dataset"
+        )
     if cfg.val_fraction and cfg.val_fraction != split["val_fraction"]:
-        raise SystemExit(f"--val-fraction={cfg.val_fraction} differs from the run's {split['val_fraction']}; "
-                         "leave it out (0 = the run's split)")
+        raise SystemExit(
+            f"--val-fraction={cfg.val_fraction} differs from the run's {split['val_fraction']}; "
+            "leave it out (0 = the run's split)"
+        )
     if not split["val_episodes"]:
         raise SystemExit(f"{path} holds out no episode: train with --val-fraction > 0 to score alignment")
     if cfg.episodes not in ("val", "train"):
-        raise SystemExit(f"--episodes must be val (held out), train (in-sample) or test, not {cfg.episodes!r}")
-    return split[f"{cfg.episodes}_episodes"], {"source": path, "episodes": cfg.episodes, **{
-        k: split[k] for k in ("dataset", "val_fraction", "seed", "fingerprint")}}
+        raise SystemExit(
+            f"--episodes must be val (held out), train (in-sample) or test, not {cfg.episodes!r}"
+        )
+    return split[f"{cfg.episodes}_episodes"], {
+        "source": path,
+        "episodes": cfg.episodes,
+        **{k: split[k] for k in ("dataset", "val_fraction", "seed", "fingerprint")},
+    }
 
 
 def disjoint_from_training(split, ds):
@@ -212,13 +275,21 @@ def disjoint_from_training(split, ds):
     train = json.load(open(info)).get("episode_sources") if os.path.isfile(info) else None
     test = ds.info.get("episode_sources")
     if not train or not test:
-        raise SystemExit(f"--episodes=test needs sim/demos.py datasets that name their episodes' sources: "
-                         f"{'the training dataset ' + info if not train else 'this --dataset'} does not")
+        raise SystemExit(
+            f"--episodes=test needs sim/demos.py datasets that name their episodes' sources: "
+            f"{'the training dataset ' + info if not train else 'this --dataset'} does not"
+        )
     shared = sorted(set(train) & set(test))
     if shared:
-        raise SystemExit(f"--episodes=test: {len(shared)} episodes of this dataset are in the training dataset "
-                         f"({shared[:3]}...); record the test set with another sim/demos.py --seed")
-    return {"training_dataset": split["dataset"], "training_fingerprint": split["fingerprint"], "shared_episodes": 0}
+        raise SystemExit(
+            f"--episodes=test: {len(shared)} episodes of this dataset are in the training dataset "
+            f"({shared[:3]}...); record the test set with another sim/demos.py --seed"
+        )
+    return {
+        "training_dataset": split["dataset"],
+        "training_fingerprint": split["fingerprint"],
+        "shared_episodes": 0,
+    }
 
 
 # ------------------------------------------------------------------------------ scoring an assignment
@@ -229,8 +300,12 @@ def conditional(labels, ch, strata, boot, perms, rng):
     tests/test_nulls.py)."""
     value = conditional_mi(labels, ch.skill, strata)
     iv = interval(value, [conditional_mi(labels[i], ch.skill[i], strata[i]) for i in boot])
-    return {"value": value, "ci": iv["ci"], "resample_mean": iv["resample_mean"],
-            "null_task_swap": cmi_null(labels, ch, strata, perms, rng)}
+    return {
+        "value": value,
+        "ci": iv["ci"],
+        "resample_mean": iv["resample_mean"],
+        "null_task_swap": cmi_null(labels, ch, strata, perms, rng),
+    }
 
 
 def cmi_null(labels, ch, strata, perms, rng):
@@ -249,8 +324,9 @@ def ami_nulls(labels, ch, k, S, perms, rng):
                     chance level (ami - mean: ami_excess_shift), 0 for sticky skill-free labels
     Both p one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)."""
     a = ami(contingency(labels, ch.skill, k, S))
-    shift = null_summary(a, [ami(contingency(labels[ch.circular_shifts(rng, labels)], ch.skill, k, S))
-                             for _ in range(perms)])
+    shift = null_summary(
+        a, [ami(contingency(labels[ch.circular_shifts(rng, labels)], ch.skill, k, S)) for _ in range(perms)]
+    )
     swap = null_summary(a, [ami(contingency(labels, ch.skill_swaps(rng), k, S)) for _ in range(perms)])
     return {"null_circular_shift": shift, "null_task_swap": swap}
 
@@ -265,10 +341,23 @@ def score(labels, ch, k, S, boot, perms, rng, strata):
     t = contingency(labels, ch.skill, k, S)
     boot_ami = np.array([ami(contingency(labels[i], ch.skill[i], k, S)) for i in boot])
     a, n = ami(t), nmi(t)
-    ami_iv, nmi_iv = interval(a, boot_ami), interval(n, [nmi(contingency(labels[i], ch.skill[i], k, S)) for i in boot])
-    rep = {"ami": a, "ami_ci": ami_iv["ci"], "ami_resample_mean": ami_iv["resample_mean"], "nmi": n, "nmi_ci": nmi_iv["ci"],
-           "nmi_task": nmi(contingency(labels, ch.task)), "purity": purity(t), "inverse_purity": inverse_purity(t),
-           **ami_nulls(labels, ch, k, S, perms, rng), "chunks": len(ch), "contingency": t.tolist()}
+    ami_iv, nmi_iv = (
+        interval(a, boot_ami),
+        interval(n, [nmi(contingency(labels[i], ch.skill[i], k, S)) for i in boot]),
+    )
+    rep = {
+        "ami": a,
+        "ami_ci": ami_iv["ci"],
+        "ami_resample_mean": ami_iv["resample_mean"],
+        "nmi": n,
+        "nmi_ci": nmi_iv["ci"],
+        "nmi_task": nmi(contingency(labels, ch.task)),
+        "purity": purity(t),
+        "inverse_purity": inverse_purity(t),
+        **ami_nulls(labels, ch, k, S, perms, rng),
+        "chunks": len(ch),
+        "contingency": t.tolist(),
+    }
     rep |= {f"cmi_given_{name}": conditional(labels, ch, st, boot, perms, rng) for name, st in strata.items()}
     return rep, boot_ami
 
@@ -279,13 +368,23 @@ def summarise(r):
     and all)."""
     shift, swap = r["null_circular_shift"], r["null_task_swap"]
     out = {m: r[m] for m in ("ami", "ami_ci", "nmi", "nmi_task")} | {
-        "ami_excess_shift": shift["excess"], "ami_z_shift": shift["z"], "ami_excess_swap": swap["excess"],
-        "ami_z_swap": swap["z"], "p_shift": shift["p"], "p_task_swap": swap["p"]}
+        "ami_excess_shift": shift["excess"],
+        "ami_z_shift": shift["z"],
+        "ami_excess_swap": swap["excess"],
+        "ami_z_swap": swap["z"],
+        "p_shift": shift["p"],
+        "p_task_swap": swap["p"],
+    }
     for name, key in (("time", "cmi"), ("state", "cmi_state")):
         if f"cmi_given_{name}" in r:
             c = r[f"cmi_given_{name}"]
-            out |= {key: c["value"], f"{key}_ci": c["ci"], f"{key}_null_mean": c["null_task_swap"]["mean"],
-                    f"{key}_excess": c["null_task_swap"]["excess"], f"p_{key}": c["null_task_swap"]["p"]}
+            out |= {
+                key: c["value"],
+                f"{key}_ci": c["ci"],
+                f"{key}_null_mean": c["null_task_swap"]["mean"],
+                f"{key}_excess": c["null_task_swap"]["excess"],
+                f"p_{key}": c["null_task_swap"]["p"],
+            }
     return out
 
 
@@ -294,18 +393,25 @@ def score_group(ch, assignments, k, S, cfg):
     rng = np.random.default_rng(cfg.seed)
     boot = [ch.resample(rng) for _ in range(cfg.bootstrap)]
     out, boots = {}, {}
-    strata = {"time": ch.tbin} | ({"state": assignments["state_kmeans"]} if "state_kmeans" in assignments else {})
+    strata = {"time": ch.tbin} | (
+        {"state": assignments["state_kmeans"]} if "state_kmeans" in assignments else {}
+    )
     for name, labels in assignments.items():
         out[name], boots[name] = score(labels, ch, k, S, boot, cfg.permutations, rng, strata)
     if "moe" in out:
-        margins = {b: interval(out["moe"]["ami"] - out[b]["ami"], boots["moe"] - boots[b]) for b in out if b != "moe"}
-        out["moe"]["margin_over"] = {b: {"ami_diff": out["moe"]["ami"] - out[b]["ami"], "ci": m["ci"], "beats": m["ci"][0] > 1e-9}
-                                     for b, m in margins.items()}
+        margins = {
+            b: interval(out["moe"]["ami"] - out[b]["ami"], boots["moe"] - boots[b]) for b in out if b != "moe"
+        }
+        out["moe"]["margin_over"] = {
+            b: {"ami_diff": out["moe"]["ami"] - out[b]["ami"], "ci": m["ci"], "beats": m["ci"][0] > 1e-9}
+            for b, m in margins.items()
+        }
     return out
 
 
 def cluster_within(features, sel, k, seed):
-    """k-means of each z-scored (N, D) feature matrix on the rows `sel` (N,) alone -> name -> labels (sel.sum(),)."""
+    """k-means of each z-scored (N, D) feature matrix on the rows `sel` (N,) alone -> name -> labels
+    (sel.sum(),)."""
     zscore = lambda x: (x - x.mean(0)) / (x.std(0) + 1e-8)  # comparable scales
     return {name: kmeans(zscore(x[sel]), k, seed) for name, x in features.items()}
 
@@ -320,8 +426,10 @@ def align(cfg):
     ds_all = LeRobotDataset(cfg.dataset)
     names = ds_all.info.get("skill_names")
     if names is None or "skill" not in ds_all.columns:
-        raise SystemExit(f"{cfg.dataset} has no skill labels (a 'skill' column and info.json 'skill_names'); "
-                         "make one with sim/demos.py")
+        raise SystemExit(
+            f"{cfg.dataset} has no skill labels (a 'skill' column and info.json 'skill_names'); "
+            "make one with sim/demos.py"
+        )
     val_ids, split = held_out_episodes(cfg, ds_all)
     os.makedirs(cfg.out, exist_ok=True)
     policy = fast.enable(VLAPolicy.load(cfg.policy, device, cfg.num_experts, cfg.top_k, ds_all.stats))
@@ -335,10 +443,22 @@ def align(cfg):
     frame_skill = ds.column("skill")
     skill, crosses = chunk_labels(frame_skill, episode, positions, cfg.n_action_steps)
     trajectories = {int(e): frame_skill[episode == e] for e in np.unique(episode[positions])}  # skill_swaps
-    ch = Chunks(skill, episode[positions], ds.column("task_index")[positions], frame[positions],
-                length[positions], k, trajectories, cfg.n_action_steps)
-    print(f"{len(val_ids)} {'training (in-sample)' if split.get('episodes') == 'train' else 'held-out'} episodes ({split['source']}), {len(ch)} chunks (every {cfg.n_action_steps} "
-          f"frames), E={E}, {S} skills, device {device}")
+    ch = Chunks(
+        skill,
+        episode[positions],
+        ds.column("task_index")[positions],
+        frame[positions],
+        length[positions],
+        k,
+        trajectories,
+        cfg.n_action_steps,
+    )
+    print(
+        f"{len(val_ids)} "
+        f"{'training (in-sample)' if split.get('episodes') == 'train' else 'held-out'} episodes "
+        f"({split['source']}), {len(ch)} chunks (every {cfg.n_action_steps} "
+        f"frames), E={E}, {S} skills, device {device}"
+    )
     experts, feats = teacher_forced(policy, ds, positions, cfg.batch_size, cfg.seed, device, cfg.dtype)
     state = ds.column("observation.state")[positions].astype(np.float64)  # (N, 8)
     rng = np.random.default_rng(cfg.seed)
@@ -362,72 +482,130 @@ def align(cfg):
         dense = fast.enable(VLAPolicy.load(cfg.dense, device, 0, 1, ds_all.stats))
         _, dfeats = teacher_forced(dense, ds, positions, cfg.batch_size, cfg.seed, device, cfg.dtype)
         clustered["dense_kmeans"] = dfeats.astype(np.float64)
-    clustered["action_kmeans"] = chunk_actions(ds.column("action"), episode, positions, cfg.n_action_steps).astype(np.float64)
+    clustered["action_kmeans"] = chunk_actions(
+        ds.column("action"), episode, positions, cfg.n_action_steps
+    ).astype(np.float64)
     losses = None
     if experts is not None and cfg.oracle_draws > 0:  # (N, E + 1): every expert forced, and the base FFN
-        losses = forced_losses(policy, ds, positions, cfg.batch_size, cfg.oracle_draws, cfg.seed, device, cfg.dtype)
+        losses = forced_losses(
+            policy, ds, positions, cfg.batch_size, cfg.oracle_draws, cfg.seed, device, cfg.dtype
+        )
         assignments["oracle"] = losses[:, :E].argmin(1)  # the best-fitting expert per chunk
-    # groups: all chunks, and each suite alone (sim/demos.py names every episode's source "<suite>_taskNN_...")
+    # groups: all chunks, and each suite alone (sim/demos.py names every episode's source
+    # "<suite>_taskNN_...")
     sources = ds_all.info.get("episode_sources")
     suite = np.array([sources[e].split("_task")[0] if sources else "all" for e in ch.episode])
-    task_key = [(sources[e].split("_task")[0], int(sources[e].split("_task")[1][:2])) if sources else ("dataset", int(t))
-                for e, t in zip(ch.episode, ch.task)]  # (suite, task id in the suite) per chunk
+    task_key = [
+        (sources[e].split("_task")[0], int(sources[e].split("_task")[1][:2]))
+        if sources
+        else ("dataset", int(t))
+        for e, t in zip(ch.episode, ch.task)
+    ]  # (suite, task id in the suite) per chunk
     suites = list(np.unique(suite)) if sources else []
-    groups = {s: suite == s for s in suites}  # one suite: its name is the group ("all" would be the same chunks)
+    groups = {
+        s: suite == s for s in suites
+    }  # one suite: its name is the group ("all" would be the same chunks)
     if len(suites) != 1:
         groups = {"all": np.ones(len(ch), bool), **groups}
-    report = {"config": asdict(cfg), "split": split, "skill_names": names, "num_experts": E,
-              "protocol": {"label": "majority skill over the chunk's executed frames", "time_bins": k,
-                           "bootstrap": f"{cfg.bootstrap} resamples of whole held-out episodes, 95% intervals centred on the estimate",
-                           "nulls": f"{cfg.permutations} circular shifts of each episode's sequence to "
-                                    "one of its run starts; as many task swaps (each episode keeps its "
-                                    "labels and is scored against the skill trajectory of another episode of "
-                                    "its task at equal normalised time, frame resolution); the CMI's too",
-                           "p_values": "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)",
-                           "kmeans": "fit on the z-scored features of each group (all, each suite) alone; lowest inertia of 10 k-means++ starts"},
-              "groups": {}}
+    report = {
+        "config": asdict(cfg),
+        "split": split,
+        "skill_names": names,
+        "num_experts": E,
+        "protocol": {
+            "label": "majority skill over the chunk's executed frames",
+            "time_bins": k,
+            "bootstrap": f"{cfg.bootstrap} resamples of whole held-out episodes, 95% intervals centred on "
+            "the estimate",
+            "nulls": f"{cfg.permutations} circular shifts of each episode's sequence to "
+            "one of its run starts; as many task swaps (each episode keeps its "
+            "labels and is scored against the skill trajectory of another episode of "
+            "its task at equal normalised time, frame resolution); the CMI's too",
+            "p_values": "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)",
+            "kmeans": "fit on the z-scored features of each group (all, each suite) alone; lowest inertia of "
+            "10 k-means++ starts",
+        },
+        "groups": {},
+    }
     for g, sel in groups.items():
         sub = ch.subset(sel)
-        scored = score_group(sub, {n: a[sel] for n, a in assignments.items()} | cluster_within(clustered, sel, k, cfg.seed),
-                             k, S, cfg)
+        scored = score_group(
+            sub,
+            {n: a[sel] for n, a in assignments.items()} | cluster_within(clustered, sel, k, cfg.seed),
+            k,
+            S,
+            cfg,
+        )
         n_ep = len(np.unique(sub.episode))
-        report["groups"][g] = {"episodes": n_ep, "chunks": int(sel.sum()), "share_crossing_skill_boundary": float(crosses[sel].mean()),
-                               "meets_size_target": bool(sel.sum() >= 300 and n_ep >= 30),
-                               "skill_counts": np.bincount(sub.skill, minlength=S).tolist(), "scores": scored}
+        report["groups"][g] = {
+            "episodes": n_ep,
+            "chunks": int(sel.sum()),
+            "share_crossing_skill_boundary": float(crosses[sel].mean()),
+            "meets_size_target": bool(sel.sum() >= 300 and n_ep >= 30),
+            "skill_counts": np.bincount(sub.skill, minlength=S).tolist(),
+            "scores": scored,
+        }
         if losses is not None:  # how much of the oracle's gain over the base FFN the router's picks get
             L = losses[sel]
             report["groups"][g]["forced_loss"] = {
-                "base": float(L[:, E].mean()), "router": float(L[np.arange(len(L)), experts[sel]].mean()),
-                "oracle": float(L[:, :E].min(1).mean()), "per_expert": L[:, :E].mean(0).tolist(),
-                "router_picks_oracle": float((experts[sel] == L[:, :E].argmin(1)).mean()), "draws": cfg.oracle_draws}
-    if experts is not None:  # per-task expert usage on the held-out demonstrations (analysis/analyze.py's figure)
+                "base": float(L[:, E].mean()),
+                "router": float(L[np.arange(len(L)), experts[sel]].mean()),
+                "oracle": float(L[:, :E].min(1).mean()),
+                "per_expert": L[:, :E].mean(0).tolist(),
+                "router_picks_oracle": float((experts[sel] == L[:, :E].argmin(1)).mean()),
+                "draws": cfg.oracle_draws,
+            }
+    if (
+        experts is not None
+    ):  # per-task expert usage on the held-out demonstrations (analysis/analyze.py's figure)
         from analysis.analyze import plot_frequency
 
         tasks = sorted(set(task_key))
         row = np.array([tasks.index(t) for t in task_key])
         picks = contingency(row, experts, len(tasks), E)  # (T, E) chunks
         freq = picks / picks.sum(1, keepdims=True)
-        report["usage_per_task"] = {"tasks": [list(t) for t in tasks], "frequency": freq.round(4).tolist(), "chunks": picks.sum(1).tolist()}
-        plot_frequency(freq, tasks, picks.sum(1), os.path.join(cfg.out, "usage_per_task.png"),
-                       "held-out demos: expert use")
+        report["usage_per_task"] = {
+            "tasks": [list(t) for t in tasks],
+            "frequency": freq.round(4).tolist(),
+            "chunks": picks.sum(1).tolist(),
+        }
+        plot_frequency(
+            freq,
+            tasks,
+            picks.sum(1),
+            os.path.join(cfg.out, "usage_per_task.png"),
+            "held-out demos: expert use",
+        )
     main_key = "moe" if experts is not None else "features_kmeans"
-    report["summary"] = {g: {n: summarise(r) for n, r in rg["scores"].items()} for g, rg in report["groups"].items()}
+    report["summary"] = {
+        g: {n: summarise(r) for n, r in rg["scores"].items()} for g, rg in report["groups"].items()
+    }
     for g, rg in report["groups"].items():
-        print(f"[{g}] {rg['episodes']} episodes, {rg['chunks']} chunks, {rg['share_crossing_skill_boundary']:.0%} cross a skill boundary")
+        print(
+            f"[{g}] {rg['episodes']} episodes, {rg['chunks']} chunks, "
+            f"{rg['share_crossing_skill_boundary']:.0%} cross a skill boundary"
+        )
         for n, r in report["summary"][g].items():
-            print(f"  {n:<14} AMI {r['ami']:.3f} [{r['ami_ci'][0]:.3f}, {r['ami_ci'][1]:.3f}] "
-                  f"(over shift null {r['ami_excess_shift']:+.3f}, "
-                  f"over swap null {r['ami_excess_swap']:+.3f})  NMI {r['nmi']:.3f}  "
-                  f"NMI(task) {r['nmi_task']:.3f}  "
-                  f"p_shift {r['p_shift']:.3f}  p_swap {r['p_task_swap']:.3f}  "
-                  f"CMI {r['cmi']:.3f} [{r['cmi_ci'][0]:.3f}, {r['cmi_ci'][1]:.3f}] "
-                  f"(swap null {r['cmi_null_mean']:.3f}, p {r['p_cmi']:.3f})  CMI|state {r['cmi_state']:.3f} "
-                  f"(null {r['cmi_state_null_mean']:.3f}, p {r['p_cmi_state']:.3f})")
+            print(
+                f"  {n:<14} AMI {r['ami']:.3f} [{r['ami_ci'][0]:.3f}, {r['ami_ci'][1]:.3f}] "
+                f"(over shift null {r['ami_excess_shift']:+.3f}, "
+                f"over swap null {r['ami_excess_swap']:+.3f})  NMI {r['nmi']:.3f}  "
+                f"NMI(task) {r['nmi_task']:.3f}  "
+                f"p_shift {r['p_shift']:.3f}  p_swap {r['p_task_swap']:.3f}  "
+                f"CMI {r['cmi']:.3f} [{r['cmi_ci'][0]:.3f}, {r['cmi_ci'][1]:.3f}] "
+                f"(swap null {r['cmi_null_mean']:.3f}, p {r['p_cmi']:.3f})  CMI|state {r['cmi_state']:.3f} "
+                f"(null {r['cmi_state_null_mean']:.3f}, p {r['p_cmi_state']:.3f})"
+            )
         print("  p: one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)")
         r = rg["scores"][main_key]
-        plot_contingency(r["contingency"], names, os.path.join(cfg.out, f"contingency_{g}.png"),
-                         f"{os.path.basename(cfg.policy.rstrip('/'))} [{g}]: {main_key} AMI {r['ami']:.2f} "
-                         f"(time bins {rg['scores']['time_quantile']['ami']:.2f}), p_shift {r['null_circular_shift']['p']:.3f}")
+        plot_contingency(
+            r["contingency"],
+            names,
+            os.path.join(cfg.out, f"contingency_{g}.png"),
+            f"{os.path.basename(cfg.policy.rstrip('/'))} [{g}]: {main_key} AMI {r['ami']:.2f} "
+            f"(time bins {rg['scores']['time_quantile']['ami']:.2f}), "
+            f"p_shift {r['null_circular_shift']['p']:.3f}",
+        )
     tmp = os.path.join(cfg.out, "alignment.json.tmp")
     with open(tmp, "w") as f:
         json.dump(report, f, indent=1)

@@ -41,7 +41,9 @@ class AnalyzeConfig:
     results: str = ""  # comma-separated eval_libero.py results files (MoE and dense runs alike)
     out_dir: str = ""  # where figures and summary go; default: <first results file's folder>/analysis
     unused_threshold: float = 0.05  # largely unused: selection frequency below this on every task
-    fire_threshold: float = 0.15  # an expert fires on a task when it takes at least this share of its decisions
+    fire_threshold: float = (
+        0.15  # an expert fires on a task when it takes at least this share of its decisions
+    )
     reusable_min_tasks: int = 3  # firing on at least this many tasks = reusable; 1 to this-1 = task-specific
     timelines: int = 1  # episodes per task drawn as timelines (forced/free pairs are all drawn)
 
@@ -70,8 +72,11 @@ EPISODE_FIELDS = ("suite", "task_id", "trial", "variant", "success", "error", "s
 def load(path: str):
     """-> (header, [episode records]) of one results file: a header and at least one whole episode."""
     if not os.path.isfile(path):
-        raise SystemExit(f"--results: {path} " + ("is a folder" if os.path.isdir(path) else "does not exist")
-                         + "; pass eval_libero.py results files (outputs/eval/<name>.jsonl)")
+        raise SystemExit(
+            f"--results: {path} "
+            + ("is a folder" if os.path.isdir(path) else "does not exist")
+            + "; pass eval_libero.py results files (outputs/eval/<name>.jsonl)"
+        )
     try:
         header, episodes = read_results(path)
     except UnicodeDecodeError:
@@ -83,7 +88,8 @@ def load(path: str):
         raise SystemExit(f"{path}: its header's protocol lacks {lacking}; rewrite it with eval_libero.py")
     for i, e in enumerate(episodes):
         lacking = [k for k in EPISODE_FIELDS if k not in e] or [
-            f"chunks[{j}].{k}" for j, c in enumerate(e.get("chunks", [])) for k in CHUNK_FIELDS if k not in c][:3]
+            f"chunks[{j}].{k}" for j, c in enumerate(e.get("chunks", [])) for k in CHUNK_FIELDS if k not in c
+        ][:3]
         if lacking:
             raise SystemExit(f"{path}: episode record {i} lacks {lacking}; rewrite it with eval_libero.py")
     if not episodes:
@@ -128,8 +134,15 @@ def expert_roles(freq: np.ndarray, tasks: list, cfg: AnalyzeConfig) -> list:
             role = "task-specific"
         else:
             role = "diffuse"
-        roles.append({"expert": e, "role": role, "fires_on_tasks": fires,
-                      "mean_freq": round(float(freq[:, e].mean()), 3), "max_freq": round(float(freq[:, e].max(initial=0)), 3)})
+        roles.append(
+            {
+                "expert": e,
+                "role": role,
+                "fires_on_tasks": fires,
+                "mean_freq": round(float(freq[:, e].mean()), 3),
+                "max_freq": round(float(freq[:, e].max(initial=0)), 3),
+            }
+        )
     return roles
 
 
@@ -138,15 +151,30 @@ def task_name(task, single_suite: bool) -> str:
     return f"T{t}" if single_suite else f"{suite.replace('libero_', '')}:T{t}"
 
 
-def heatmap(values, cells, xticks, yticks, xlabel, ylabel, bar_label, path, title, size, dpi, vmax=1.0,
-            rotate_x=False):
+def heatmap(
+    values, cells, xticks, yticks, xlabel, ylabel, bar_label, path, title, size, dpi, vmax=1.0, rotate_x=False
+):
     """values (rows, cols) coloured on [0, vmax], cells[r][c] written in each cell ("" for none)."""
     fig, ax = plt.subplots(figsize=size)
     im = ax.imshow(values, cmap="viridis", vmin=0, vmax=vmax, aspect="auto")
     for r, row in enumerate(cells):
         for c, text in enumerate(row):  # white on dark cells, black on light ones
-            ax.text(c, r, text, ha="center", va="center", fontsize=7, color="white" if values[r, c] < 0.6 * vmax else "black")
-    ax.set_xticks(range(len(xticks)), xticks, fontsize=8, rotation=45 if rotate_x else 0, ha="right" if rotate_x else "center")
+            ax.text(
+                c,
+                r,
+                text,
+                ha="center",
+                va="center",
+                fontsize=7,
+                color="white" if values[r, c] < 0.6 * vmax else "black",
+            )
+    ax.set_xticks(
+        range(len(xticks)),
+        xticks,
+        fontsize=8,
+        rotation=45 if rotate_x else 0,
+        ha="right" if rotate_x else "center",
+    )
     ax.set_yticks(range(len(yticks)), yticks, fontsize=8)
     ax.set_xlabel(xlabel)
     if ylabel:
@@ -163,9 +191,20 @@ def plot_frequency(freq, tasks, decisions, path, title):
     single = len({s for s, _ in tasks}) == 1
     T, E = freq.shape
     cells = [[f"{f:.2f}" if f >= 0.01 else "" for f in row] for row in freq]  # visible cells only
-    heatmap(freq, cells, [f"E{e}" for e in range(E)],
-            [f"{task_name(k, single)} (n={int(n)})" for k, n in zip(tasks, decisions)], "expert", None,
-            "selection frequency", path, title, (1.0 + 0.45 * E, 1.0 + 0.4 * T), 130, max(freq.max(initial=0), 1e-9))
+    heatmap(
+        freq,
+        cells,
+        [f"E{e}" for e in range(E)],
+        [f"{task_name(k, single)} (n={int(n)})" for k, n in zip(tasks, decisions)],
+        "expert",
+        None,
+        "selection frequency",
+        path,
+        title,
+        (1.0 + 0.45 * E, 1.0 + 0.4 * T),
+        130,
+        max(freq.max(initial=0), 1e-9),
+    )
 
 
 def expert_color(e):
@@ -207,19 +246,37 @@ def plot_timelines(rows: list, path: str, title: str):
         chunks = ep["chunks"]
         for i, c in enumerate(chunks):
             end = chunks[i + 1]["t"] if i + 1 < len(chunks) else ep["steps"]
-            ax.broken_barh([(c["t"], max(end - c["t"], 0.5))], (y - 0.4, 0.8), facecolors=expert_color(c["expert"]),
-                           edgecolor="black" if c["forced"] else "none", hatch="///" if c["forced"] else None,
-                           linewidth=0.6)
+            ax.broken_barh(
+                [(c["t"], max(end - c["t"], 0.5))],
+                (y - 0.4, 0.8),
+                facecolors=expert_color(c["expert"]),
+                edgecolor="black" if c["forced"] else "none",
+                hatch="///" if c["forced"] else None,
+                linewidth=0.6,
+            )
             used.add(c["expert"])
-        ax.text(ep["steps"] + 0.01 * longest, y, "success" if ep["success"] else "fail", va="center", fontsize=7)
-    ax.set_yticks(range(len(rows)), [f"T{e['task_id']} trial {e['trial']} {e['variant']}" for e in rows], fontsize=7)
+        ax.text(
+            ep["steps"] + 0.01 * longest, y, "success" if ep["success"] else "fail", va="center", fontsize=7
+        )
+    ax.set_yticks(
+        range(len(rows)), [f"T{e['task_id']} trial {e['trial']} {e['variant']}" for e in rows], fontsize=7
+    )
     ax.invert_yaxis()
     ax.set_xlim(0, 1.1 * longest)  # room for the success / fail labels
     ax.set_xlabel("env step (after the settle steps)")
-    handles = [plt.Rectangle((0, 0), 1, 1, color=expert_color(e)) for e in sorted(used, key=lambda x: (x is None, x))]
+    handles = [
+        plt.Rectangle((0, 0), 1, 1, color=expert_color(e)) for e in sorted(used, key=lambda x: (x is None, x))
+    ]
     names = ["dense" if e is None else f"E{e}" for e in sorted(used, key=lambda x: (x is None, x))]
-    ax.legend(handles, names, loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=7, title="expert (hatched: forced)",
-              title_fontsize=7)
+    ax.legend(
+        handles,
+        names,
+        loc="upper left",
+        bbox_to_anchor=(1.01, 1),
+        fontsize=7,
+        title="expert (hatched: forced)",
+        title_fontsize=7,
+    )
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
@@ -245,7 +302,11 @@ def success_table(runs: list) -> str:
 
     for suite in sorted(suites):
         for t in sorted(suites[suite]):
-            lines.append(f"| {suite} | T{t} | " + " | ".join(cell(cells.get((suite, t, i), [])) for i in range(len(runs))) + " |")
+            lines.append(
+                f"| {suite} | T{t} | "
+                + " | ".join(cell(cells.get((suite, t, i), [])) for i in range(len(runs)))
+                + " |"
+            )
         pooled = [sum((cells.get((suite, t, i), []) for t in suites[suite]), []) for i in range(len(runs))]
         lines.append(f"| **{suite}** | all | " + " | ".join(f"**{cell(v)}**" for v in pooled) + " |")
     return "\n".join(lines)
@@ -253,18 +314,28 @@ def success_table(runs: list) -> str:
 
 def manual_routing_pairs(episodes: list) -> list:
     """Forced rollouts beside their free twins (same task, init state and noise)."""
-    free = {(e["suite"], e["task_id"], e["trial"]): e for e in episodes if e["variant"] == "free" and e["error"] is None}
+    free = {
+        (e["suite"], e["task_id"], e["trial"]): e
+        for e in episodes
+        if e["variant"] == "free" and e["error"] is None
+    }
     pairs = []
     for f in episodes:
         twin = free.get((f["suite"], f["task_id"], f["trial"]))
         if f["variant"] != "forced" or f["error"] is not None or twin is None:
             continue
         forced_ids = [c["chunk"] for c in f["chunks"] if c["forced"]]
-        pairs.append({"task_id": f["task_id"], "trial": f["trial"], "forced_chunks": forced_ids,
-                      "forced_expert": sorted({c["expert"] for c in f["chunks"] if c["forced"]}),
-                      "router_chose": [c["expert"] for c in twin["chunks"] if c["chunk"] in forced_ids],
-                      "free": {"success": twin["success"], "steps": twin["steps"]},
-                      "forced": {"success": f["success"], "steps": f["steps"]}})
+        pairs.append(
+            {
+                "task_id": f["task_id"],
+                "trial": f["trial"],
+                "forced_chunks": forced_ids,
+                "forced_expert": sorted({c["expert"] for c in f["chunks"] if c["forced"]}),
+                "router_chose": [c["expert"] for c in twin["chunks"] if c["chunk"] in forced_ids],
+                "free": {"success": twin["success"], "steps": twin["steps"]},
+                "forced": {"success": f["success"], "steps": f["steps"]},
+            }
+        )
     return pairs
 
 
@@ -277,12 +348,18 @@ def analyze(cfg: AnalyzeConfig) -> dict:
     try:
         os.makedirs(out_dir, exist_ok=True)
     except OSError as e:
-        raise SystemExit(f"--out-dir={out_dir}: cannot create it ({e.strerror or e}); choose a writable folder")
+        raise SystemExit(
+            f"--out-dir={out_dir}: cannot create it ({e.strerror or e}); choose a writable folder"
+        )
     md, summary = [], {"runs": [], "success_table": success_table(runs)}
     for path, (header, episodes) in zip(paths, runs):
         stem, p = os.path.splitext(os.path.basename(path))[0], header["protocol"]
-        run = {"file": path, "label": label(header), "episodes": len(episodes),
-               "errors": sum(e["error"] is not None for e in episodes)}
+        run = {
+            "file": path,
+            "label": label(header),
+            "episodes": len(episodes),
+            "errors": sum(e["error"] is not None for e in episodes),
+        }
         rows = pick_timelines(episodes, cfg.timelines)
         if rows:
             run["timelines_png"] = os.path.join(out_dir, f"{stem}_timelines.png")
@@ -291,25 +368,49 @@ def analyze(cfg: AnalyzeConfig) -> dict:
             tasks, freq, decisions = selection_frequency(episodes, p["num_experts"])
             roles = expert_roles(freq, tasks, cfg)
             run["frequency_png"] = os.path.join(out_dir, f"{stem}_frequency.png")
-            plot_frequency(freq, tasks, decisions, run["frequency_png"], f"{label(header)}: selection frequency")
+            plot_frequency(
+                freq, tasks, decisions, run["frequency_png"], f"{label(header)}: selection frequency"
+            )
             run.update(roles=roles, frequency=freq.round(4).tolist(), tasks=[list(t) for t in tasks])
-            count = {r: sum(x["role"] == r for x in roles) for r in ("reusable", "task-specific", "diffuse", "largely unused")}
-            md += [f"## {stem}: {label(header)}", "",
-                   f"{count['largely unused']}/{p['num_experts']} experts largely unused (below "
-                   f"{cfg.unused_threshold:.0%} of the decisions on every task); {count['reusable']} reusable (fire, "
-                   f">= {cfg.fire_threshold:.0%}, on >= {cfg.reusable_min_tasks} tasks), {count['task-specific']} "
-                   f"task-specific (fire on 1-{cfg.reusable_min_tasks - 1}), {count['diffuse']} diffuse.", "",
-                   "| expert | role | fires on tasks | mean freq | max freq |", "|---|---|---|---|---|"]
-            md += [f"| E{r['expert']} | {r['role']} | {', '.join(f'T{t}' for t in r['fires_on_tasks']) or '-'} | "
-                   f"{r['mean_freq']:.3f} | {r['max_freq']:.3f} |" for r in roles]
+            count = {
+                r: sum(x["role"] == r for x in roles)
+                for r in ("reusable", "task-specific", "diffuse", "largely unused")
+            }
+            md += [
+                f"## {stem}: {label(header)}",
+                "",
+                f"{count['largely unused']}/{p['num_experts']} experts largely unused (below "
+                f"{cfg.unused_threshold:.0%} of the decisions on every task); {count['reusable']} reusable "
+                f"(fire, >= {cfg.fire_threshold:.0%}, on >= {cfg.reusable_min_tasks} tasks), "
+                f"{count['task-specific']} "
+                f"task-specific (fire on 1-{cfg.reusable_min_tasks - 1}), {count['diffuse']} diffuse.",
+                "",
+                "| expert | role | fires on tasks | mean freq | max freq |",
+                "|---|---|---|---|---|",
+            ]
+            md += [
+                f"| E{r['expert']} | {r['role']} | "
+                f"{', '.join(f'T{t}' for t in r['fires_on_tasks']) or '-'} | "
+                f"{r['mean_freq']:.3f} | {r['max_freq']:.3f} |"
+                for r in roles
+            ]
             md.append("")
         run["manual_routing"] = manual_routing_pairs(episodes)
         if run["manual_routing"]:
-            md += [f"### manual routing ({stem})", "", "| task | trial | chunks | router chose | forced | free: success, steps | forced: success, steps |",
-                   "|---|---|---|---|---|---|---|"]
-            md += [f"| T{q['task_id']} | {q['trial']} | {ranges(q['forced_chunks'])} | {q['router_chose']} | {q['forced_expert']} | "
-                   f"{q['free']['success']}, {q['free']['steps']} | {q['forced']['success']}, {q['forced']['steps']} |"
-                   for q in run["manual_routing"]]
+            md += [
+                f"### manual routing ({stem})",
+                "",
+                "| task | trial | chunks | router chose | forced | free: success, steps | "
+                "forced: success, steps |",
+                "|---|---|---|---|---|---|---|",
+            ]
+            md += [
+                f"| T{q['task_id']} | {q['trial']} | {ranges(q['forced_chunks'])} | {q['router_chose']} | "
+                f"{q['forced_expert']} | "
+                f"{q['free']['success']}, {q['free']['steps']} | "
+                f"{q['forced']['success']}, {q['forced']['steps']} |"
+                for q in run["manual_routing"]
+            ]
             md.append("")
         summary["runs"].append(run)
     md += ["## Success rate (%, free episodes)", "", summary["success_table"], ""]

@@ -66,8 +66,17 @@ def expected_mutual_info(table):
     n = np.arange(1, int(min(a.max(), b.max())) + 1)[None]  # (1, K)
     ok = (n >= np.maximum(1, A + B - N)) & (n <= np.minimum(A, B))  # (P, K) the support of P(n)
     m = np.where(ok, n, 1)  # keeps every log-factorial index in range; masked out below
-    logp = (lf[A] + lf[B] + lf[N - A] + lf[N - B] - lf[N] - lf[m] - lf[np.maximum(A - m, 0)]
-            - lf[np.maximum(B - m, 0)] - lf[np.clip(N - A - B + m, 0, N)])
+    logp = (
+        lf[A]
+        + lf[B]
+        + lf[N - A]
+        + lf[N - B]
+        - lf[N]
+        - lf[m]
+        - lf[np.maximum(A - m, 0)]
+        - lf[np.maximum(B - m, 0)]
+        - lf[np.clip(N - A - B + m, 0, N)]
+    )
     term = m / N * (np.log(N) + np.log(m) - np.log(A) - np.log(B)) * np.exp(logp)
     return float(np.where(ok, term, 0.0).sum())
 
@@ -99,8 +108,12 @@ def conditional_mi(experts, skills, strata):
     (here the time bin: the part of the alignment that is not phase). Plug-in, nats."""
     experts, skills, strata = (np.asarray(x, dtype=np.int64) for x in (experts, skills, strata))
     E, S = experts.max() + 1, skills.max() + 1
-    return float(sum((strata == b).mean() * mutual_info(contingency(experts[strata == b], skills[strata == b], E, S))
-                     for b in np.unique(strata)))
+    return float(
+        sum(
+            (strata == b).mean() * mutual_info(contingency(experts[strata == b], skills[strata == b], E, S))
+            for b in np.unique(strata)
+        )
+    )
 
 
 def purity(table):
@@ -153,9 +166,17 @@ def null_summary(observed, null):
     mean, sd = float(null.mean()), float(null.std(ddof=1)) if len(null) > 1 else 0.0
     excess = float(observed) - mean
     z = excess / sd if sd > 0 else (0.0 if abs(excess) < 1e-12 else None)
-    return {"observed": float(observed), "mean": mean, "sd": sd, "p95": float(np.percentile(null, 95)),
-            "excess": excess, "z": z, "p": float((1 + (null >= observed - 1e-12).sum()) / (1 + len(null))),
-            "n": int(len(null)), "p_rule": "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)"}
+    return {
+        "observed": float(observed),
+        "mean": mean,
+        "sd": sd,
+        "p95": float(np.percentile(null, 95)),
+        "excess": excess,
+        "z": z,
+        "p": float((1 + (null >= observed - 1e-12).sum()) / (1 + len(null))),
+        "n": int(len(null)),
+        "p_rule": "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)",
+    }
 
 
 def interval(observed, resamples):

@@ -22,7 +22,7 @@ def chunk_labels(skill, episode, starts, n_action_steps):
     skill, episode = np.asarray(skill), np.asarray(episode)
     labels, crosses = [], []
     for p in starts:
-        window = skill[p:p + n_action_steps][episode[p:p + n_action_steps] == episode[p]]
+        window = skill[p : p + n_action_steps][episode[p : p + n_action_steps] == episode[p]]
         labels.append(int(np.bincount(window).argmax()))
         crosses.append(bool((window != window[0]).any()))
     return np.asarray(labels, dtype=np.int64), np.asarray(crosses)
@@ -33,7 +33,9 @@ def chunk_actions(action, episode, starts, n_action_steps):
     the episode's last action repeated past its end."""
     action, episode = np.asarray(action), np.asarray(episode)
     new = np.diff(episode) != 0  # episodes are contiguous runs of rows
-    last = np.r_[np.flatnonzero(new), len(episode) - 1][np.r_[0, np.cumsum(new)]]  # (rows,) its episode's last row
+    last = np.r_[np.flatnonzero(new), len(episode) - 1][
+        np.r_[0, np.cumsum(new)]
+    ]  # (rows,) its episode's last row
     idx = np.minimum(np.asarray(starts)[:, None] + np.arange(n_action_steps), last[starts][:, None])  # (N, n)
     return action[idx].reshape(len(starts), -1)
 
@@ -55,8 +57,9 @@ class Chunks:
         self.skill, self.episode, self.task = (np.asarray(x, dtype=np.int64) for x in (skill, episode, task))
         self.frame, self.length, self.bins = np.asarray(frame), np.asarray(length), bins
         self.tbin = time_bins(self.frame, self.length, bins)
-        ids, self.start, self.ep_of, self.count = np.unique(self.episode, return_index=True, return_inverse=True,
-                                                            return_counts=True)  # ep_of: (N,) episode number
+        ids, self.start, self.ep_of, self.count = np.unique(
+            self.episode, return_index=True, return_inverse=True, return_counts=True
+        )  # ep_of: (N,) episode number
         if (np.diff(self.episode) != 0).sum() != len(ids) - 1:  # as many changes as episode boundaries
             raise ValueError("chunks of one episode must be contiguous")
         self.ep_task = self.task[self.start]  # (n_ep,)
@@ -68,12 +71,22 @@ class Chunks:
             self.ep_offset = np.r_[0, np.cumsum(self.ep_frames)[:-1]]  # (n_ep,) first row of each in _flat
             self._flat, self._S = np.concatenate(traj), S  # (F,) every frame's skill, episode after episode
             if not np.array_equal(self._read_skill(self.ep_of), self.skill):
-                raise ValueError("frame_skill does not give the chunks' skills "
-                                 "(the majority over frames [frame, frame + steps))")
+                raise ValueError(
+                    "frame_skill does not give the chunks' skills "
+                    "(the majority over frames [frame, frame + steps))"
+                )
 
     def subset(self, sel):
-        return Chunks(self.skill[sel], self.episode[sel], self.task[sel], self.frame[sel], self.length[sel],
-                      self.bins, self.frame_skill, self.steps)
+        return Chunks(
+            self.skill[sel],
+            self.episode[sel],
+            self.task[sel],
+            self.frame[sel],
+            self.length[sel],
+            self.bins,
+            self.frame_skill,
+            self.steps,
+        )
 
     def __len__(self):
         return len(self.skill)

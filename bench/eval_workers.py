@@ -18,7 +18,9 @@ from sim import libero_env as le
 
 @dataclass
 class WorkersConfig:
-    policy: str = "smolvla-tiny"  # as eval_libero.py --policy (a preset: random weights, never succeeds early)
+    policy: str = (
+        "smolvla-tiny"  # as eval_libero.py --policy (a preset: random weights, never succeeds early)
+    )
     suite: str = "libero_10"  # the suite whose task 0 is stepped
     workers: str = "1,2"  # worker counts to time, in this order, e.g. 1,2,2,1
     steps: int = 60  # policy steps per episode (two episodes per worker, the second timed)
@@ -46,23 +48,49 @@ def bench_workers(cfg: EvalConfig, counts: list[int], steps: int) -> list[dict]:
         jobs = [{"task_id": 0, "trial": i, "variant": "free", "task": task} for i in range(2 * max(n, 1))]
         ends = []
         lockstep = dataclasses.replace(cfg, force_expert=-1, batch_wait=600.0)
-        stats = run_episodes(lockstep, policy, jobs, n, steps,
-                             lambda rec: ends.append((time.time(), rec)), device, progress=False)
+        stats = run_episodes(
+            lockstep,
+            policy,
+            jobs,
+            n,
+            steps,
+            lambda rec: ends.append((time.time(), rec)),
+            device,
+            progress=False,
+        )
         if any(rec["error"] for _, rec in ends):
             raise SystemExit(f"bench: an episode failed: {[rec['error'] for _, rec in ends if rec['error']]}")
         measured = [(end, rec) for end, rec in ends if rec["trial"] >= max(n, 1)]
         seconds = max(end for end, _ in measured) - min(end - rec["wall_s"] for end, rec in measured)
         steps = sum(rec["steps"] + le.NUM_SETTLE_STEPS for _, rec in measured)
         t0 = min(end - rec["wall_s"] for end, rec in ends)
-        rows.append({"workers": n, "env_steps": steps, "seconds": round(seconds, 2), "timed_episodes_s": [
-                     (round(end - rec["wall_s"] - t0, 1), round(end - t0, 1)) for end, rec in measured],
-                     "env_steps_per_s": round(steps / seconds, 2), "policy_calls": stats["policy_calls"],
-                     "policy_s_per_call": round(stats["policy_s"] / max(stats["policy_calls"], 1), 3)})
+        rows.append(
+            {
+                "workers": n,
+                "env_steps": steps,
+                "seconds": round(seconds, 2),
+                "timed_episodes_s": [
+                    (round(end - rec["wall_s"] - t0, 1), round(end - t0, 1)) for end, rec in measured
+                ],
+                "env_steps_per_s": round(steps / seconds, 2),
+                "policy_calls": stats["policy_calls"],
+                "policy_s_per_call": round(stats["policy_s"] / max(stats["policy_calls"], 1), 3),
+            }
+        )
         print(f"workers {n}: {steps} env steps in {seconds:.1f} s = {steps / seconds:.2f} env steps/s")
     for r in rows:
         r["speedup"] = round(r["env_steps_per_s"] / rows[0]["env_steps_per_s"], 2)
-    print(json.dumps({"bench": rows, "versions": package_versions(), "n_action_steps": cfg.n_action_steps,
-                      "cpu_count": os.cpu_count(), "loadavg_1min": os.getloadavg()[0]}))
+    print(
+        json.dumps(
+            {
+                "bench": rows,
+                "versions": package_versions(),
+                "n_action_steps": cfg.n_action_steps,
+                "cpu_count": os.cpu_count(),
+                "loadavg_1min": os.getloadavg()[0],
+            }
+        )
+    )
     return rows
 
 
@@ -74,8 +102,13 @@ def main(argv):
         raise SystemExit(f"--workers={cfg.workers}: worker counts like 1,2") from None
     if cfg.steps < 1 or any(n < 0 for n in counts):
         raise SystemExit(f"--steps={cfg.steps} must be >= 1 and --workers={cfg.workers} counts >= 0")
-    eval_cfg = EvalConfig(policy=cfg.policy, suite=cfg.suite, n_action_steps=cfg.n_action_steps, device=cfg.device,
-                          dtype=cfg.dtype)
+    eval_cfg = EvalConfig(
+        policy=cfg.policy,
+        suite=cfg.suite,
+        n_action_steps=cfg.n_action_steps,
+        device=cfg.device,
+        dtype=cfg.dtype,
+    )
     bench_workers(eval_cfg, counts, cfg.steps)
 
 

@@ -23,27 +23,34 @@ class Pi0ChunkConfig:
 
 @torch.inference_mode()
 def time_published_size(threads: int = 2, batch: int = 1):
-    """Seconds per action chunk (prefix + 10 Euler steps) at the published size on CPU, bf16, random weights."""
+    """Seconds per action chunk (prefix + 10 Euler steps) at the published size on CPU, bf16, random
+    weights."""
     torch.set_num_threads(threads)
     bb = published_on_meta().to(torch.bfloat16).to_empty(device="cpu").eval()  # 6.5 GB
     for name, p in bb.named_parameters():  # norms at (1 + 0), the rest std 0.02
         p.zero_() if "norm" in name else p.normal_(0.0, 0.02)
-    pos = bb.vlm.vision_tower.vision_model.embeddings.position_ids  # a non-persistent buffer to_empty left blank
+    pos = (
+        bb.vlm.vision_tower.vision_model.embeddings.position_ids
+    )  # a non-persistent buffer to_empty left blank
     pos.copy_(torch.arange(pos.shape[1])[None])
     cfg = bb.cfg
     images = [torch.rand(batch, 3, 224, 224) * 2 - 1 for _ in range(2)]
     tokens = torch.randint(0, 257152, (batch, cfg.tokenizer_max_length))
     state = torch.zeros(batch, cfg.max_state_dim, dtype=torch.bfloat16)
     t0, c0 = time.perf_counter(), time.process_time()
-    cache, pad, _ = bb.prefix_forward(bb.embed_prefix(images, tokens, torch.ones_like(tokens, dtype=torch.bool), state))
+    cache, pad, _ = bb.prefix_forward(
+        bb.embed_prefix(images, tokens, torch.ones_like(tokens, dtype=torch.bool), state)
+    )
     t1 = time.perf_counter()
     x = torch.randn(batch, cfg.chunk_size, cfg.max_action_dim, dtype=torch.bfloat16)
     for step in range(cfg.num_steps):
         t = torch.full((batch,), 1.0 - step / cfg.num_steps)
         x = x - bb.suffix_forward(bb.embed_suffix(x, t, state), cache, pad) / cfg.num_steps
     t2, c2 = time.perf_counter(), time.process_time()
-    print(f"batch {batch}, {threads} threads, bf16: prefix {t1 - t0:.1f} s, 10 Euler steps {t2 - t1:.1f} s, "
-          f"chunk {t2 - t0:.1f} s wall / {c2 - c0:.1f} s CPU (torch {torch.__version__})")
+    print(
+        f"batch {batch}, {threads} threads, bf16: prefix {t1 - t0:.1f} s, 10 Euler steps {t2 - t1:.1f} s, "
+        f"chunk {t2 - t0:.1f} s wall / {c2 - c0:.1f} s CPU (torch {torch.__version__})"
+    )
 
 
 if __name__ == "__main__":

@@ -85,11 +85,20 @@ def peak_gpu_mb() -> float:
 
 
 def machine(device: str) -> str:
-    """The CPU (model, cores, the ISA torch's kernels use, native bf16: it decides every bf16 ratio) or the card."""
+    """The CPU (model, cores, the ISA torch's kernels use, native bf16: it decides every bf16 ratio) or the
+    card."""
     if device == "cuda":
-        return f"{torch.cuda.get_device_name()}, {torch.cuda.get_device_properties(0).total_memory / 2**30:.0f} GiB"
+        return (
+            f"{torch.cuda.get_device_name()}, "
+            f"{torch.cuda.get_device_properties(0).total_memory / 2**30:.0f} GiB"
+        )
     info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")),
-                 platform.processor() or platform.machine())
+    model = next(
+        (line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")),
+        platform.processor() or platform.machine(),
+    )
     bf16 = "+".join(f for f in ("avx512_bf16", "amx_bf16") if f" {f}" in info) or "none"
-    return f"{model}, {os.cpu_count()} cores, torch CPU kernels {torch.backends.cpu.get_cpu_capability()}, native bf16: {bf16}"
+    return (
+        f"{model}, {os.cpu_count()} cores, torch CPU kernels {torch.backends.cpu.get_cpu_capability()}, "
+        f"native bf16: {bf16}"
+    )

@@ -1,10 +1,10 @@
 """What train.py draws from a dataset: the resumable batch order and the frames decoded once.
 
-    BatchStream          batch b = stream positions [b B, (b+1) B) of epochs shuffled by seed + epoch: a pure
-                         function of (seed, b), so a resumed run sees the batches the uninterrupted one would;
-                         under DDP, rank r of W takes positions r, r + W, ... of the global batch of W B
-    suite_balanced_pool  the sample ids of one epoch in which every suite of a sim/demos.py mix weighs the same
-    ResizedFrames        each camera frame decoded once and kept at the policy's input size (exact)
+BatchStream          batch b = stream positions [b B, (b+1) B) of epochs shuffled by seed + epoch: a pure
+                     function of (seed, b), so a resumed run sees the batches the uninterrupted one would;
+                     under DDP, rank r of W takes positions r, r + W, ... of the global batch of W B
+suite_balanced_pool  the sample ids of one epoch in which every suite of a sim/demos.py mix weighs the same
+ResizedFrames        each camera frame decoded once and kept at the policy's input size (exact)
 """
 
 import numpy as np
@@ -46,7 +46,9 @@ def suite_balanced_pool(ds) -> np.ndarray:
     ("<suite>_taskNN_..."), so a mix of, say, 120 libero_object and 30 libero_10 demos trains half on each."""
     sources = ds.info.get("episode_sources")
     if not sources:
-        raise SystemExit(f"{ds.root}: --balance-suites needs a sim/demos.py dataset (meta/info.json episode_sources)")
+        raise SystemExit(
+            f"{ds.root}: --balance-suites needs a sim/demos.py dataset (meta/info.json episode_sources)"
+        )
     suite = np.array([sources[e].split("_task")[0] for e in ds.column("episode_index")])  # (frames,)
     _, of, counts = np.unique(suite, return_inverse=True, return_counts=True)  # of: (frames,) suite number
     repeats = np.rint(counts.max() / counts).astype(np.int64)[of]  # (frames,)
@@ -60,19 +62,39 @@ class BatchStream(torch.utils.data.Sampler):
     sees exactly the batches the uninterrupted run would have. Under DDP each rank takes its slice.
     """
 
-    def __init__(self, n: int, batch_size: int, seed: int, start: int = 0, rank: int = 0, world: int = 1,
-                 fixed: bool = False, pool=None):
-        # pool: the sample ids one epoch visits (suite_balanced_pool repeats a smaller suite's); default each once
+    def __init__(
+        self,
+        n: int,
+        batch_size: int,
+        seed: int,
+        start: int = 0,
+        rank: int = 0,
+        world: int = 1,
+        fixed: bool = False,
+        pool=None,
+    ):
+        # pool: the sample ids one epoch visits (suite_balanced_pool repeats a smaller suite's); default each
+        # once
         self.pool = np.arange(n) if pool is None else np.asarray(pool)
-        self.n, self.B, self.seed, self.start, self.rank, self.world, self.fixed = len(self.pool), batch_size, seed, start, rank, world, fixed
+        self.n, self.B, self.seed, self.start, self.rank, self.world, self.fixed = (
+            len(self.pool),
+            batch_size,
+            seed,
+            start,
+            rank,
+            world,
+            fixed,
+        )
 
     def indices(self, b: int) -> list:
         b = 0 if self.fixed else b
         pos = np.arange(b * self.B * self.world, (b + 1) * self.B * self.world)
-        epochs = {e: torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed + int(e))).numpy()
-                  for e in np.unique(pos // self.n)}
+        epochs = {
+            e: torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed + int(e))).numpy()
+            for e in np.unique(pos // self.n)
+        }
         out = [int(self.pool[epochs[p // self.n][p % self.n]]) for p in pos]
-        return out[self.rank::self.world]
+        return out[self.rank :: self.world]
 
     def __iter__(self):
         b = self.start

@@ -4,7 +4,8 @@ expert/skill alignment on the held-out demonstrations and on a test set recorded
 experiments/results/<preset>[_seed<N>]/ (results.json, table.md, the figures).
 
     MUJOCO_GL=egl python -m experiments.offline --preset=cpu-long  # the CPU recipe (see docs/offline.md)
-    MUJOCO_GL=egl python -m experiments.offline --preset=mini      # the reduced scale measured on a shared CPU
+    MUJOCO_GL=egl python -m experiments.offline --preset=mini      # the reduced scale measured on a
+                                                                   #   shared CPU
     MUJOCO_GL=egl python -m experiments.offline --preset=gpu       # a larger preset where a GPU is free
     nohup nice -n 19 python -m experiments.offline --preset=mini > runs/offline-mini.log 2>&1 &  # background
 
@@ -24,14 +25,20 @@ import os
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
 import cli
-from experiments.recipe import PRESETS, TEST_SEED_OFFSET, RecipeConfig, curve_jobs, eval_jobs, parse_sets  # noqa: F401
+from experiments.recipe import (  # noqa: F401 (PRESETS, RecipeConfig: the recipe's names, read from here too)
+    PRESETS,
+    TEST_SEED_OFFSET,
+    RecipeConfig,
+    curve_jobs,
+    eval_jobs,
+    parse_sets,
+)
 
+ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 
 
@@ -66,21 +73,36 @@ def record(c, sets, path, seed):
     from sim import demos
     from sim import libero_env as le
 
-    dc = demos.DemoConfig(suites=tuple(s for s, _, _ in sets), episodes=max(n for _, _, n in sets), out=str(path),
-                          workers=c.workers, seed=seed)
+    dc = demos.DemoConfig(
+        suites=tuple(s for s, _, _ in sets),
+        episodes=max(n for _, _, n in sets),
+        out=str(path),
+        workers=c.workers,
+        seed=seed,
+    )
     staging = str(path) + "_staging"
     os.makedirs(staging, exist_ok=True)
     keys, per_task, t0 = [], {}, time.time()
     for suite, tasks, n in sets:
         ks = [(suite, t) for t in cli.parse_ids(tasks, le.get_suite(suite).get_num_tasks())]
         keys += ks
-        per_task.update({k: n for k in ks})  # a set's count, also where more are staged (an earlier, larger run)
-        demos.generate(demos.DemoConfig(**{**asdict(dc), "episodes": n}), {k: range(n * dc.max_attempts) for k in ks}, staging)
+        per_task.update(
+            {k: n for k in ks}
+        )  # a set's count, also where more are staged (an earlier, larger run)
+        demos.generate(
+            demos.DemoConfig(**{**asdict(dc), "episodes": n}),
+            {k: range(n * dc.max_attempts) for k in ks},
+            staging,
+        )
     summary = demos.report(dc, keys, staging, time.time() - t0)
     picked = []  # what assemble writes: the first per_task staged successes of each task
     for suite, t in keys:
-        ok = sorted(f.stem for f in Path(staging).glob(f"{suite}_task{t:02d}_seed*.npz") if not f.name.endswith(".tmp.npz"))
-        picked += ok[:per_task[(suite, t)]]
+        ok = sorted(
+            f.stem
+            for f in Path(staging).glob(f"{suite}_task{t:02d}_seed*.npz")
+            if not f.name.endswith(".tmp.npz")
+        )
+        picked += ok[: per_task[(suite, t)]]
     info = path / "meta" / "info.json"
     if not info.exists() or json.loads(info.read_text()).get("episode_sources") != picked:
         demos.assemble(dc, keys, staging, summary, per_task)
@@ -97,12 +119,34 @@ def train_cmd(c, out, name, num_experts):
         if torch.load(state, weights_only=False)["step"] >= c.steps:
             return None  # finished
         return [PY, "train.py", f"--resume={run_dir}"]
-    return [PY, "train.py", f"--backbone={c.backbone}", f"--train={c.train}", f"--dataset={out / 'demos'}",
-            f"--num-experts={num_experts}", "--top-k=1", f"--steps={c.steps}", f"--batch-size={c.batch_size}",
-            f"--lr={c.lr}", f"--warmup-steps={c.warmup_steps}", f"--random-shift={c.random_shift}",
-            f"--val-fraction={c.val_fraction}", "--val-every=250", "--save-every=250", f"--keep-every={c.keep_every}",
-            "--log-every=50", f"--seed={c.seed}", f"--threads={c.threads}", f"--device={c.device}", f"--out-dir={out}",
-            f"--run-name={name}"] + ["--balance-suites"] * c.balance_suites + (moe_flags if num_experts else [])
+    return (
+        [
+            PY,
+            "train.py",
+            f"--backbone={c.backbone}",
+            f"--train={c.train}",
+            f"--dataset={out / 'demos'}",
+            f"--num-experts={num_experts}",
+            "--top-k=1",
+            f"--steps={c.steps}",
+            f"--batch-size={c.batch_size}",
+            f"--lr={c.lr}",
+            f"--warmup-steps={c.warmup_steps}",
+            f"--random-shift={c.random_shift}",
+            f"--val-fraction={c.val_fraction}",
+            "--val-every=250",
+            "--save-every=250",
+            f"--keep-every={c.keep_every}",
+            "--log-every=50",
+            f"--seed={c.seed}",
+            f"--threads={c.threads}",
+            f"--device={c.device}",
+            f"--out-dir={out}",
+            f"--run-name={name}",
+        ]
+        + ["--balance-suites"] * c.balance_suites
+        + (moe_flags if num_experts else [])
+    )
 
 
 def stage_train(c, out, log):
@@ -112,10 +156,14 @@ def stage_train(c, out, log):
     for name, cmd in cmds.items():
         if cmd:
             print("$ " + " ".join(cmd), flush=True)
-            procs[name] = subprocess.Popen(cmd, cwd=ROOT, stdout=open(out / f"train_{name}.log", "a"), stderr=subprocess.STDOUT)
+            procs[name] = subprocess.Popen(
+                cmd, cwd=ROOT, stdout=open(out / f"train_{name}.log", "a"), stderr=subprocess.STDOUT
+            )
     bad = [n for n, p in procs.items() if p.wait()]
     if bad:
-        raise SystemExit(f"training {bad} failed; see {[str(out / f'train_{n}.log') for n in bad]}; rerun to resume")
+        raise SystemExit(
+            f"training {bad} failed; see {[str(out / f'train_{n}.log') for n in bad]}; rerun to resume"
+        )
 
 
 def stage_eval(c, out, log):
@@ -136,13 +184,28 @@ def evaluate(c, out, jobs):
             done = {(e["task_id"], e["trial"]) for e in read_results(str(res))[1] if e["error"] is None}
             if len(done) >= len(cli.parse_ids(tasks, le.get_suite(suite).get_num_tasks())) * trials:
                 continue
-        cmd = [PY, "eval_libero.py", f"--policy={policy}", f"--suite={suite}", f"--tasks={tasks}",
-               f"--trials={trials}", f"--n-action-steps={c.n_action_steps}", f"--workers={max(1, c.workers // 2)}",
-               f"--device={c.device}", f"--out-dir={out / 'eval'}", f"--name={res.stem}", "--video=none"]
+        cmd = [
+            PY,
+            "eval_libero.py",
+            f"--policy={policy}",
+            f"--suite={suite}",
+            f"--tasks={tasks}",
+            f"--trials={trials}",
+            f"--n-action-steps={c.n_action_steps}",
+            f"--workers={max(1, c.workers // 2)}",
+            f"--device={c.device}",
+            f"--out-dir={out / 'eval'}",
+            f"--name={res.stem}",
+            "--video=none",
+        ]
         cmd += extra + (["--resume"] if res.exists() else [])
         cmd += [f"--max-steps={c.eval_max_steps}"] if c.eval_max_steps else []
         print("$ " + " ".join(cmd), flush=True)  # MoE and dense of a set side by side
-        procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=open(out / f"eval_{res.stem}.log", "a"), stderr=subprocess.STDOUT))
+        procs.append(
+            subprocess.Popen(
+                cmd, cwd=ROOT, stdout=open(out / f"eval_{res.stem}.log", "a"), stderr=subprocess.STDOUT
+            )
+        )
         if len(procs) == 2:
             failed += sum(p.wait() != 0 for p in procs)
             procs = []
@@ -165,22 +228,47 @@ def stage_testset(c, out, log):
 
 
 def align(c, out, log, dataset, episodes, folder):
-    """analysis/alignment.py on the MoE run, dense features as a baseline; reruns only when older than its inputs."""
-    inputs = [out / n / "ckpt" / "model.safetensors" for n in ("moe", "dense")] + [dataset / "meta" / "info.json"]
+    """analysis/alignment.py on the MoE run, dense features as a baseline; reruns only when older than its
+    inputs."""
+    inputs = [out / n / "ckpt" / "model.safetensors" for n in ("moe", "dense")] + [
+        dataset / "meta" / "info.json"
+    ]
     if not newer([out / folder / "alignment.json"], inputs):
-        run([PY, "-m", "analysis.alignment", f"--policy={out / 'moe' / 'ckpt'}", f"--dataset={dataset}", f"--episodes={episodes}",
-             f"--dense={out / 'dense' / 'ckpt'}", f"--n-action-steps={c.n_action_steps}", f"--device={c.device}",
-             f"--out={out / folder}"], log)
+        run(
+            [
+                PY,
+                "-m",
+                "analysis.alignment",
+                f"--policy={out / 'moe' / 'ckpt'}",
+                f"--dataset={dataset}",
+                f"--episodes={episodes}",
+                f"--dense={out / 'dense' / 'ckpt'}",
+                f"--n-action-steps={c.n_action_steps}",
+                f"--device={c.device}",
+                f"--out={out / folder}",
+            ],
+            log,
+        )
 
 
 def stage_analyze(c, out, log):
     files = [str(r) for *_, r in eval_jobs(c, out)]
     if not newer([out / "analysis" / "summary.json"], files):
-        run([PY, "-m", "analysis.analyze", f"--results={','.join(files)}", f"--out-dir={out / 'analysis'}"], log)
+        run(
+            [PY, "-m", "analysis.analyze", f"--results={','.join(files)}", f"--out-dir={out / 'analysis'}"],
+            log,
+        )
 
 
-STAGES = {"demos": stage_demos, "train": stage_train, "eval": stage_eval, "curve": stage_curve, "align": stage_align,
-          "testset": stage_testset, "analyze": stage_analyze}
+STAGES = {
+    "demos": stage_demos,
+    "train": stage_train,
+    "eval": stage_eval,
+    "curve": stage_curve,
+    "align": stage_align,
+    "testset": stage_testset,
+    "analyze": stage_analyze,
+}
 
 
 def main(argv):
@@ -193,7 +281,9 @@ def main(argv):
     if c.publish and "publish" in c.stages.split(","):
         from experiments.publish import record_suffix
 
-        record_suffix(c.allow_dirty)  # a dirty tree is refused now, not after hours of stages (and again there)
+        record_suffix(
+            c.allow_dirty
+        )  # a dirty tree is refused now, not after hours of stages (and again there)
     for name in c.stages.split(","):
         if name == "publish":
             if c.publish:

@@ -46,14 +46,22 @@ def wilson(k, n, z=Z95):
 def cell(outcomes):
     """Success outcomes (bools) -> {k, n, rate, wilson95}."""
     v = [bool(x) for x in outcomes]
-    return {"k": int(sum(v)), "n": len(v), "rate": float(np.mean(v)) if v else 0.0, "wilson95": wilson(sum(v), len(v))}
+    return {
+        "k": int(sum(v)),
+        "n": len(v),
+        "rate": float(np.mean(v)) if v else 0.0,
+        "wilson95": wilson(sum(v), len(v)),
+    }
 
 
 def git_state():
     """-> (HEAD commit, whether tracked files differ from it): the record names its code."""
-    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
-                           text=True).stdout.strip()
+    head = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.strip()
     return head, bool(dirty)
 
 
@@ -68,13 +76,16 @@ def record_suffix(allow_dirty):
     if not git_state()[1]:
         return ""
     if not allow_dirty:
-        raise SystemExit("publish: the tree has uncommitted changes to tracked files; commit them (the "
-                         "record names its commit) or pass --allow-dirty to publish to *_dirty files")
+        raise SystemExit(
+            "publish: the tree has uncommitted changes to tracked files; commit them (the "
+            "record names its commit) or pass --allow-dirty to publish to *_dirty files"
+        )
     return "_dirty"
 
 
 def success(results_files):
-    """{run: {suite: {"tasks": {task: {k, n, rate, wilson95}}, "pooled": {...}}}} of free, error-free episodes."""
+    """{run: {suite: {"tasks": {task: {k, n, rate, wilson95}}, "pooled": {...}}}} of free, error-free
+    episodes."""
     from analysis.analyze import read_results
 
     out = {}
@@ -87,9 +98,11 @@ def success(results_files):
             if e["error"] is None and e["variant"] == "free":
                 per.setdefault(e["task_id"], []).append(bool(e["success"]))
         suite = header["protocol"]["suite"]
-        out.setdefault(name, {})[suite] = {"tasks": {str(t): cell(v) for t, v in sorted(per.items())},
-                                           "pooled": cell(sum(per.values(), [])),  # tasks/trials: the first invocation's
-                                           "protocol": {k: v for k, v in header["protocol"].items() if k not in ("tasks", "trials")}}
+        out.setdefault(name, {})[suite] = {
+            "tasks": {str(t): cell(v) for t, v in sorted(per.items())},
+            "pooled": cell(sum(per.values(), [])),  # tasks/trials: the first invocation's
+            "protocol": {k: v for k, v in header["protocol"].items() if k not in ("tasks", "trials")},
+        }
     return out
 
 
@@ -102,30 +115,43 @@ def training(out):
         recs = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
         train = [r for r in recs if "fm_loss" in r]
         val = [(r["step"], r["val_fm_loss"]) for r in recs if "val_fm_loss" in r]
-        runs[name] = {"steps": train[-1]["step"] + 1 if train else 0, "val_fm_loss": val,
-                      "train_fm_loss_last": train[-1]["fm_loss"] if train else None,
-                      "ms_per_step_median": float(np.median([r["dt_ms"] for r in train[1:]])) if len(train) > 1 else None,
-                      "train": [(r["step"], r["fm_loss"]) for r in train]}
+        runs[name] = {
+            "steps": train[-1]["step"] + 1 if train else 0,
+            "val_fm_loss": val,
+            "train_fm_loss_last": train[-1]["fm_loss"] if train else None,
+            "ms_per_step_median": float(np.median([r["dt_ms"] for r in train[1:]]))
+            if len(train) > 1
+            else None,
+            "train": [(r["step"], r["fm_loss"]) for r in train],
+        }
     return runs
 
 
 def first_trials(path, trials=None):
-    """{(task, trial): success} of a results file's free, error-free episodes on init states 0..trials-1 (None: all)."""
+    """{(task, trial): success} of a results file's free, error-free episodes on init states 0..trials-1
+    (None: all)."""
     from analysis.analyze import read_results
 
-    return {(e["task_id"], e["trial"]): bool(e["success"]) for e in read_results(str(path))[1]
-            if e["error"] is None and e["variant"] == "free" and (trials is None or e["trial"] < trials)}
+    return {
+        (e["task_id"], e["trial"]): bool(e["success"])
+        for e in read_results(str(path))[1]
+        if e["error"] is None and e["variant"] == "free" and (trials is None or e["trial"] < trials)
+    }
 
 
 def learning_curve(c, out):
-    """{run: [{step, k, n, rate, wilson95}]}: success on init states 0..curve_trials-1 of the first eval set, for
-    each kept policy and (the last point) the final one, whose full evaluation holds those same episodes."""
+    """{run: [{step, k, n, rate, wilson95}]}: success on init states 0..curve_trials-1 of the first eval set,
+    for each kept policy and (the last point) the final one, whose full evaluation holds those same
+    episodes."""
     from experiments import recipe
 
     suite = recipe.parse_sets(c.eval_sets)[0][0]
     curve = {}
-    points = [(name, int(path.stem.split("_step_")[1][:6]), path) for name, *_, path, _, extra in recipe.curve_jobs(c, out)
-              if not extra]
+    points = [
+        (name, int(path.stem.split("_step_")[1][:6]), path)
+        for name, *_, path, _, extra in recipe.curve_jobs(c, out)
+        if not extra
+    ]
     points += [(name, c.steps, path) for name, s, _, _, path in recipe.eval_jobs(c, out) if s == suite]
     for name, step, path in points:
         if not path.exists():
@@ -142,11 +168,17 @@ def paired(a, b):
     a_only, b_only = sum(a[x] and not b[x] for x in keys), sum(b[x] and not a[x] for x in keys)
     both = sum(a[x] and b[x] for x in keys)
     n = a_only + b_only
-    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(min(a_only, b_only) + 1)) / 2 ** n)
-    return {"episodes": len(keys), "both": int(both), "first_only": int(a_only),
-            "second_only": int(b_only), "same_outcome": len(keys) - n, "mcnemar_exact_p": p,
-            "difference": (a_only - b_only) / len(keys) if keys else 0.0,
-            "difference_ci95_newcombe": paired_difference_ci(both, a_only, b_only, len(keys) - n - both)}
+    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(min(a_only, b_only) + 1)) / 2**n)
+    return {
+        "episodes": len(keys),
+        "both": int(both),
+        "first_only": int(a_only),
+        "second_only": int(b_only),
+        "same_outcome": len(keys) - n,
+        "mcnemar_exact_p": p,
+        "difference": (a_only - b_only) / len(keys) if keys else 0.0,
+        "difference_ci95_newcombe": paired_difference_ci(both, a_only, b_only, len(keys) - n - both),
+    }
 
 
 def paired_difference_ci(both, first_only, second_only, neither, z=Z95):
@@ -174,7 +206,7 @@ def paired_difference_ci(both, first_only, second_only, neither, z=Z95):
 
 def binomial_upper_p(k, n, p0=0.5):
     """Exact one-sided (upper tail) binomial p = P(X >= k), X ~ Bin(n, p0): is the rate above p0?"""
-    return float(sum(math.comb(n, i) * p0 ** i * (1 - p0) ** (n - i) for i in range(k, n + 1)))
+    return float(sum(math.comb(n, i) * p0**i * (1 - p0) ** (n - i) for i in range(k, n + 1)))
 
 
 def competence(moe, dense, pair, target=0.5, margin=0.10):
@@ -183,17 +215,24 @@ def competence(moe, dense, pair, target=0.5, margin=0.10):
     for MoE - dense is above -margin (non-inferiority). moe, dense: cell()s; pair: paired(MoE, dense)."""
     out = {}
     if moe:
-        out["moe_rate_test"] = {"rate": moe["rate"], "wilson95": moe["wilson95"], "target": target,
-                                "reached": bool(moe["wilson95"][0] >= target),
-                                "p_one_sided_binomial": binomial_upper_p(moe["k"], moe["n"], target),
-                                "rule": f"Wilson 95% lower bound >= {target}; p one-sided (upper tail), "
-                                        f"P(X >= k | n, {target})"}
+        out["moe_rate_test"] = {
+            "rate": moe["rate"],
+            "wilson95": moe["wilson95"],
+            "target": target,
+            "reached": bool(moe["wilson95"][0] >= target),
+            "p_one_sided_binomial": binomial_upper_p(moe["k"], moe["n"], target),
+            "rule": f"Wilson 95% lower bound >= {target}; p one-sided (upper tail), P(X >= k | n, {target})",
+        }
     if pair:
         lo, hi = pair["difference_ci95_newcombe"]
-        out["moe_minus_dense"] = {"difference": pair["difference"], "ci95": [lo, hi], "margin": -margin,
-                                  "non_inferior": bool(lo > -margin), "episodes": pair["episodes"],
-                                  "rule": f"paired 95% interval (Newcombe, method 10): lower bound > "
-                                          f"{-margin}"}
+        out["moe_minus_dense"] = {
+            "difference": pair["difference"],
+            "ci95": [lo, hi],
+            "margin": -margin,
+            "non_inferior": bool(lo > -margin),
+            "episodes": pair["episodes"],
+            "rule": f"paired 95% interval (Newcombe, method 10): lower bound > {-margin}",
+        }
     return out
 
 
@@ -207,8 +246,16 @@ def rate_power(n, rate, target=0.5, z=Z95):
         return 0.0
     if rate >= 1.0:
         return 1.0
-    log_pmf = (math.lgamma(n + 1) - np.array([math.lgamma(i + 1) + math.lgamma(n - i + 1) for i in k])
-               + k * math.log(rate) + (n - k) * math.log1p(-rate)) if rate > 0 else np.full(len(k), -np.inf)
+    log_pmf = (
+        (
+            math.lgamma(n + 1)
+            - np.array([math.lgamma(i + 1) + math.lgamma(n - i + 1) for i in k])
+            + k * math.log(rate)
+            + (n - k) * math.log1p(-rate)
+        )
+        if rate > 0
+        else np.full(len(k), -np.inf)
+    )
     return float(np.exp(log_pmf).sum())
 
 
@@ -229,7 +276,7 @@ def episodes_for_paired_margin(difference, discordant, margin=0.10, power=0.8, z
 
     if difference <= -margin:
         return None
-    var = discordant - difference ** 2
+    var = discordant - difference**2
     return math.ceil((z + NormalDist().inv_cdf(power)) ** 2 * var / (difference + margin) ** 2)
 
 
@@ -238,13 +285,17 @@ def moe_vs_dense(c, out):
     from experiments import recipe
 
     files = {(n, s): path for n, s, _, _, path in recipe.eval_jobs(c, out) if path.exists()}
-    return {s: paired(first_trials(files["moe", s]), first_trials(files["dense", s]))
-            for n, s in files if n == "moe" and ("dense", s) in files}
+    return {
+        s: paired(first_trials(files["moe", s]), first_trials(files["dense", s]))
+        for n, s in files
+        if n == "moe" and ("dense", s) in files
+    }
 
 
 def bf16_effect(c, out):
-    """{run: {fp32, bf16: {k, n, rate, wilson95}, paired_fp32_first}}: the final policy in bf16 autocast against its own
-    fp32 evaluation, on the same episodes (init states 0..bf16_trials-1 of the first eval set; same noise seeds)."""
+    """{run: {fp32, bf16: {k, n, rate, wilson95}, paired_fp32_first}}: the final policy in bf16 autocast
+    against its own fp32 evaluation, on the same episodes (init states 0..bf16_trials-1 of the first eval set;
+    same noise seeds)."""
     from experiments import recipe
 
     suite, effect = recipe.parse_sets(c.eval_sets)[0][0], {}
@@ -254,8 +305,11 @@ def bf16_effect(c, out):
             continue
         fp32, bf16 = (first_trials(p, c.bf16_trials or c.curve_trials) for p in paths)
         keys = sorted(set(fp32) & set(bf16))
-        effect[name] = {"fp32": cell(fp32[x] for x in keys), "bf16": cell(bf16[x] for x in keys),
-                        "paired_fp32_first": paired(fp32, bf16)}
+        effect[name] = {
+            "fp32": cell(fp32[x] for x in keys),
+            "bf16": cell(bf16[x] for x in keys),
+            "paired_fp32_first": paired(fp32, bf16),
+        }
     return effect
 
 
@@ -269,7 +323,9 @@ def plot_learning_curve(curve, png, title):
     for name, pts in sorted(curve.items()):
         s, r = np.array([p["step"] for p in pts]), np.array([p["rate"] for p in pts])
         lo, hi = np.array([p["wilson95"] for p in pts]).T
-        ax.errorbar(s, r, yerr=[r - lo, hi - r], fmt="o-", capsize=3, label=f"{name} (n = {pts[-1]['n']} per point)")
+        ax.errorbar(
+            s, r, yerr=[r - lo, hi - r], fmt="o-", capsize=3, label=f"{name} (n = {pts[-1]['n']} per point)"
+        )
     ax.set_xlabel("optimiser step")
     save_success_axes(fig, ax, png, title)
 
@@ -329,11 +385,17 @@ def targets(res, align, test=None, pairs=None):
     dense = res.get("dense", {}).get("libero_object", {}).get("pooled")
     pair = (pairs or {}).get("libero_object")
     judged = competence(moe, dense, pair)
-    t = {"competence": {"moe_libero_object": moe, "dense_libero_object": dense, **judged,
-                        "reached_50pct_over_100_episodes": bool(moe and moe["n"] >= 100
-                                                                and judged["moe_rate_test"]["reached"]),
-                        "moe_within_10_points_of_dense": bool(judged.get("moe_minus_dense", {})
-                                                              .get("non_inferior"))}}
+    t = {
+        "competence": {
+            "moe_libero_object": moe,
+            "dense_libero_object": dense,
+            **judged,
+            "reached_50pct_over_100_episodes": bool(
+                moe and moe["n"] >= 100 and judged["moe_rate_test"]["reached"]
+            ),
+            "moe_within_10_points_of_dense": bool(judged.get("moe_minus_dense", {}).get("non_inferior")),
+        }
+    }
     for key, a in (("specialisation_libero_10", align), ("specialisation_libero_10_test_set", test)):
         g = (a or {}).get("groups", {}).get("libero_10")
         if g:
@@ -341,7 +403,11 @@ def targets(res, align, test=None, pairs=None):
     return t
 
 
-TARGET_BASELINES = ("time_quantile", "state_kmeans", "dense_kmeans")  # issue 13's; the others are reported beside
+TARGET_BASELINES = (
+    "time_quantile",
+    "state_kmeans",
+    "dense_kmeans",
+)  # issue 13's; the others are reported beside
 
 
 def specialisation(g):
@@ -351,95 +417,180 @@ def specialisation(g):
     m = g["scores"]["moe"]
     shift, swap, cmi = m["null_circular_shift"], m["null_task_swap"], m["cmi_given_time"]
     if "null_task_swap" not in cmi or "excess" not in shift:
-        raise SystemExit("alignment.json predates issue 32's nulls (its CMI null was the within-bin shuffle): "
-                         "delete it and re-run the align and testset stages")
+        raise SystemExit(
+            "alignment.json predates issue 32's nulls (its CMI null was the within-bin shuffle): "
+            "delete it and re-run the align and testset stages"
+        )
     cmi_null = cmi["null_task_swap"]
-    return {"ami": m["ami"], "ami_ci": m["ami_ci"], "p_circular_shift": shift["p"], "p_task_swap": swap["p"],
-            "ami_excess_over_shift_null": shift["excess"], "ami_excess_over_task_swap_null": swap["excess"],
-            "beats": {b: v["beats"] for b, v in m["margin_over"].items()},
-            "cmi": cmi["value"], "cmi_ci": cmi["ci"], "cmi_null_task_swap": cmi_null,
-            # CMI counts as > 0 only above its null (the plug-in estimate is biased up), with p < 0.01
-            "cmi_excess_over_null_ci": [x - cmi_null["mean"] for x in cmi["ci"]],
-            "reached": bool(shift["p"] < 0.01
-                            and all(m["margin_over"].get(b, {}).get("beats") for b in TARGET_BASELINES)
-                            and cmi["ci"][0] > cmi_null["mean"] and cmi_null["p"] < 0.01),
-            "p_rule": "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)",
-            # not a target: what the expert says of the skill that the state's k-means clusters do not
-            "cmi_given_state_cluster": m.get("cmi_given_state"),
-            "size": {"episodes": g["episodes"], "chunks": g["chunks"], "meets_300_chunks_30_episodes": g["meets_size_target"]}}
+    return {
+        "ami": m["ami"],
+        "ami_ci": m["ami_ci"],
+        "p_circular_shift": shift["p"],
+        "p_task_swap": swap["p"],
+        "ami_excess_over_shift_null": shift["excess"],
+        "ami_excess_over_task_swap_null": swap["excess"],
+        "beats": {b: v["beats"] for b, v in m["margin_over"].items()},
+        "cmi": cmi["value"],
+        "cmi_ci": cmi["ci"],
+        "cmi_null_task_swap": cmi_null,
+        # CMI counts as > 0 only above its null (the plug-in estimate is biased up), with p < 0.01
+        "cmi_excess_over_null_ci": [x - cmi_null["mean"] for x in cmi["ci"]],
+        "reached": bool(
+            shift["p"] < 0.01
+            and all(m["margin_over"].get(b, {}).get("beats") for b in TARGET_BASELINES)
+            and cmi["ci"][0] > cmi_null["mean"]
+            and cmi_null["p"] < 0.01
+        ),
+        "p_rule": "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)",
+        # not a target: what the expert says of the skill that the state's k-means clusters do not
+        "cmi_given_state_cluster": m.get("cmi_given_state"),
+        "size": {
+            "episodes": g["episodes"],
+            "chunks": g["chunks"],
+            "meets_300_chunks_30_episodes": g["meets_size_target"],
+        },
+    }
 
 
 def table_md(doc):
     """The results as markdown tables (pasted into docs/offline.md; regenerated by every publish)."""
-    pct = lambda c: f"{100 * c['rate']:.0f}% ({c['k']}/{c['n']}; {100 * c['wilson95'][0]:.0f}-{100 * c['wilson95'][1]:.0f})"
-    lines = [f"Preset `{doc['preset']}`, `{doc['command']}`, commit {doc['commit']}.", "",
-             "| success (Wilson 95%) | " + " | ".join(doc["success"]) + " |", "|---|" + "---|" * len(doc["success"])]
-    rows = sorted({(s, t) for r in doc["success"].values() for s, v in r.items() for t in list(v["tasks"]) + ["all"]})
+    pct = lambda c: (
+        f"{100 * c['rate']:.0f}% ({c['k']}/{c['n']}; "
+        f"{100 * c['wilson95'][0]:.0f}-{100 * c['wilson95'][1]:.0f})"
+    )
+    lines = [
+        f"Preset `{doc['preset']}`, `{doc['command']}`, commit {doc['commit']}.",
+        "",
+        "| success (Wilson 95%) | " + " | ".join(doc["success"]) + " |",
+        "|---|" + "---|" * len(doc["success"]),
+    ]
+    rows = sorted(
+        {(s, t) for r in doc["success"].values() for s, v in r.items() for t in list(v["tasks"]) + ["all"]}
+    )
     comp = doc.get("targets", {}).get("competence", {})
     for s, t in rows:
         cells = [doc["success"][n].get(s, {}) for n in doc["success"]]
-        lines.append(f"| {s} {'T' + t if t != 'all' else '**all**'} | " + " | ".join(
-            pct(c["pooled"] if t == "all" else c["tasks"][t]) if c and (t == "all" or t in c["tasks"]) else "-" for c in cells) + " |")
+        lines.append(
+            f"| {s} {'T' + t if t != 'all' else '**all**'} | "
+            + " | ".join(
+                pct(c["pooled"] if t == "all" else c["tasks"][t])
+                if c and (t == "all" or t in c["tasks"])
+                else "-"
+                for c in cells
+            )
+            + " |"
+        )
     if comp.get("moe_rate_test"):
         r = comp["moe_rate_test"]
-        lines += ["", f"Competence: MoE {100 * r['rate']:.0f}%, Wilson 95% [{100 * r['wilson95'][0]:.1f}, "
-                      f"{100 * r['wilson95'][1]:.1f}]: >= {100 * r['target']:.0f}% "
-                      f"{'shown' if r['reached'] else 'not shown'} (lower bound); exact binomial p = "
-                      f"{r['p_one_sided_binomial']:.3f}, one-sided (upper tail), "
-                      f"P(X >= k | n, {r['target']})"]
+        lines += [
+            "",
+            f"Competence: MoE {100 * r['rate']:.0f}%, Wilson 95% [{100 * r['wilson95'][0]:.1f}, "
+            f"{100 * r['wilson95'][1]:.1f}]: >= {100 * r['target']:.0f}% "
+            f"{'shown' if r['reached'] else 'not shown'} (lower bound); exact binomial p = "
+            f"{r['p_one_sided_binomial']:.3f}, one-sided (upper tail), "
+            f"P(X >= k | n, {r['target']})",
+        ]
     if comp.get("moe_minus_dense"):
         r = comp["moe_minus_dense"]
-        lines += ["", f"MoE - dense on the same {r['episodes']} episodes: "
-                      f"{100 * r['difference']:+.0f} points, paired 95% [{100 * r['ci95'][0]:+.1f}, "
-                      f"{100 * r['ci95'][1]:+.1f}] (Newcombe, method 10): "
-                      f"within {-100 * r['margin']:.0f} points "
-                      f"{'shown' if r['non_inferior'] else 'not shown'} (lower bound)"]
-    for name, rows_ in (("held-out", doc["alignment"]), ("test set (recorded apart)", doc.get("alignment_test_set")),
-                        ("in-sample (training episodes)", doc.get("alignment_in_sample_training_episodes"))):
+        lines += [
+            "",
+            f"MoE - dense on the same {r['episodes']} episodes: "
+            f"{100 * r['difference']:+.0f} points, paired 95% [{100 * r['ci95'][0]:+.1f}, "
+            f"{100 * r['ci95'][1]:+.1f}] (Newcombe, method 10): "
+            f"within {-100 * r['margin']:.0f} points "
+            f"{'shown' if r['non_inferior'] else 'not shown'} (lower bound)",
+        ]
+    for name, rows_ in (
+        ("held-out", doc["alignment"]),
+        ("test set (recorded apart)", doc.get("alignment_test_set")),
+        ("in-sample (training episodes)", doc.get("alignment_in_sample_training_episodes")),
+    ):
         if not rows_:
             continue
         for g, r in rows_["summary"].items():
             size = rows_.get("groups", {}).get(g)
-            lines += ["", f"Alignment, {name}, group `{g}`" + (f" ({size['episodes']} episodes, {size['chunks']} chunks)"
-                                                             if size else ""), "", P_RULE, "",
-                      "| labels | AMI [95%] | AMI - shift null | AMI - swap null | NMI | NMI(task) | p shift "
-                      "| p task swap | CMI given time [95%] | CMI swap-null mean, p "
-                      "| CMI given state cluster (null mean, p) |",
-                      "|---|---|---|---|---|---|---|---|---|---|---|"]
+            lines += [
+                "",
+                f"Alignment, {name}, group `{g}`"
+                + (f" ({size['episodes']} episodes, {size['chunks']} chunks)" if size else ""),
+                "",
+                P_RULE,
+                "",
+                "| labels | AMI [95%] | AMI - shift null | AMI - swap null | NMI | NMI(task) | p shift "
+                "| p task swap | CMI given time [95%] | CMI swap-null mean, p "
+                "| CMI given state cluster (null mean, p) |",
+                "|---|---|---|---|---|---|---|---|---|---|---|",
+            ]
             num = lambda v, key: format(v[key], "+.3f") if key in v else "-"  # older records lack the excess
-            lines += [f"| {n} | {v['ami']:.3f} [{v['ami_ci'][0]:.3f}, {v['ami_ci'][1]:.3f}] | "
-                      f"{num(v, 'ami_excess_shift')} | {num(v, 'ami_excess_swap')} | {v['nmi']:.3f} | "
-                      f"{v['nmi_task']:.3f} | {v['p_shift']:.3f} | {v['p_task_swap']:.3f} | "
-                      f"{v['cmi']:.3f} [{v['cmi_ci'][0]:.3f}, {v['cmi_ci'][1]:.3f}] | "
-                      f"{v['cmi_null_mean']:.3f}, {v['p_cmi']:.3f} | " + (
-                          f"{v['cmi_state']:.3f} ({v['cmi_state_null_mean']:.3f}, {v['p_cmi_state']:.3f}) |"
-                          if "cmi_state" in v else "- |")
-                      for n, v in r.items()]
+            lines += [
+                f"| {n} | {v['ami']:.3f} [{v['ami_ci'][0]:.3f}, {v['ami_ci'][1]:.3f}] | "
+                f"{num(v, 'ami_excess_shift')} | {num(v, 'ami_excess_swap')} | {v['nmi']:.3f} | "
+                f"{v['nmi_task']:.3f} | {v['p_shift']:.3f} | {v['p_task_swap']:.3f} | "
+                f"{v['cmi']:.3f} [{v['cmi_ci'][0]:.3f}, {v['cmi_ci'][1]:.3f}] | "
+                f"{v['cmi_null_mean']:.3f}, {v['p_cmi']:.3f} | "
+                + (
+                    f"{v['cmi_state']:.3f} ({v['cmi_state_null_mean']:.3f}, {v['p_cmi_state']:.3f}) |"
+                    if "cmi_state" in v
+                    else "- |"
+                )
+                for n, v in r.items()
+            ]
             forced = size and size.get("forced_loss")
             if forced:  # alignment.forced_losses: is the limit the router's picks or what the experts learnt?
-                lines += ["", f"Flow-matching loss with each chunk's expert forced ({forced['draws']} draws): base FFN "
-                              f"{forced['base']:.3f}, the router's picks {forced['router']:.3f}, the best-fitting expert "
-                              f"(oracle) {forced['oracle']:.3f}; the router picks the oracle's expert for "
-                              f"{100 * forced['router_picks_oracle']:.0f}% of chunks"]
+                lines += [
+                    "",
+                    f"Flow-matching loss with each chunk's expert forced ({forced['draws']} draws): base FFN "
+                    f"{forced['base']:.3f}, the router's picks {forced['router']:.3f}, the best-fitting "
+                    f"expert (oracle) {forced['oracle']:.3f}; the router picks the oracle's expert for "
+                    f"{100 * forced['router_picks_oracle']:.0f}% of chunks",
+                ]
             margins = size and size.get("margins_over_baselines")
             if margins:
-                lines += ["", "MoE's AMI margin [95%, paired]: " + "; ".join(
-                    f"over {b} {m['ami_diff']:+.3f} [{m['ci'][0]:+.3f}, {m['ci'][1]:+.3f}]" for b, m in margins.items())]
+                lines += [
+                    "",
+                    "MoE's AMI margin [95%, paired]: "
+                    + "; ".join(
+                        f"over {b} {m['ami_diff']:+.3f} [{m['ci'][0]:+.3f}, {m['ci'][1]:+.3f}]"
+                        for b, m in margins.items()
+                    ),
+                ]
     return "\n".join(lines) + "\n"
 
 
 def condensed(align):
     """alignment.json without the per-chunk scores: summary, sizes, the MoE's margins and every null."""
-    return align and {k: align[k] for k in ("split", "protocol", "skill_names", "num_experts", "summary", "usage_per_task")
-                      if k in align} | {"groups": {g: {k: v for k, v in r.items() if k != "scores"} | {
-                          "margins_over_baselines": r["scores"].get("moe", {}).get("margin_over"),
-                          "nulls": {n: {k: s[k] for k in ("null_circular_shift", "null_task_swap", "cmi_given_time",
-                                                          "cmi_given_state") if k in s}
-                                    for n, s in r["scores"].items()}} for g, r in align["groups"].items()}}
+    return align and {
+        k: align[k]
+        for k in ("split", "protocol", "skill_names", "num_experts", "summary", "usage_per_task")
+        if k in align
+    } | {
+        "groups": {
+            g: {k: v for k, v in r.items() if k != "scores"}
+            | {
+                "margins_over_baselines": r["scores"].get("moe", {}).get("margin_over"),
+                "nulls": {
+                    n: {
+                        k: s[k]
+                        for k in (
+                            "null_circular_shift",
+                            "null_task_swap",
+                            "cmi_given_time",
+                            "cmi_given_state",
+                        )
+                        if k in s
+                    }
+                    for n, s in r["scores"].items()
+                },
+            }
+            for g, r in align["groups"].items()
+        }
+    }
 
 
-P_RULE = ("p: one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N); nulls that keep each "
-          "episode's expert runs, task and length (analysis/alignment.py)")
+P_RULE = (
+    "p: one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N); nulls that keep each "
+    "episode's expert runs, task and length (analysis/alignment.py)"
+)
 HEADLINE = ("cpu-long", 0)  # the preset and seed behind the README's results: experiments/results/cpu-long/
 
 
@@ -467,46 +618,78 @@ def publish(c, out, argv, timing):
     dataset = None
     if info.exists():
         i = json.loads(info.read_text())
-        dataset = {"episodes": i["total_episodes"], "frames": i["total_frames"],
-                   "image_size": i["features"]["observation.images.image"]["shape"][:2],
-                   "expert_success_rate": i.get("expert_success_rate")}
+        dataset = {
+            "episodes": i["total_episodes"],
+            "frames": i["total_frames"],
+            "image_size": i["features"]["observation.images.image"]["shape"][:2],
+            "expert_success_rate": i.get("expert_success_rate"),
+        }
         if demos_report.exists():
             r = json.loads(demos_report.read_text())
-            dataset.update(cpu_seconds_per_demo=r["cpu_seconds_per_demo"], worker_wall_seconds_per_demo=r["worker_wall_seconds_per_demo"])
+            dataset.update(
+                cpu_seconds_per_demo=r["cpu_seconds_per_demo"],
+                worker_wall_seconds_per_demo=r["worker_wall_seconds_per_demo"],
+            )
     run_dir.mkdir(parents=True, exist_ok=True)
     figures = {}
     if res or train_runs:
         figures["success"], figures["curves"] = f"{prefix}/success.png", f"{prefix}/curves.png"
-        plot(res, train_runs, ROOT / figures["success"], ROOT / figures["curves"], f"offline recipe, preset {c.preset}")
+        plot(
+            res,
+            train_runs,
+            ROOT / figures["success"],
+            ROOT / figures["curves"],
+            f"offline recipe, preset {c.preset}",
+        )
     curve = learning_curve(c, out)
     if any(len(v) > 1 for v in curve.values()):
         figures["learning_curve"] = f"{prefix}/learning_curve.png"
-        plot_learning_curve(curve, ROOT / figures["learning_curve"], f"success vs steps, preset {c.preset}, "
-                            f"init states 0..{c.curve_trials - 1} of every task")
+        plot_learning_curve(
+            curve,
+            ROOT / figures["learning_curve"],
+            f"success vs steps, preset {c.preset}, init states 0..{c.curve_trials - 1} of every task",
+        )
     for folder, tag in (("alignment", ""), ("alignment_test", "test_")):
         for png in sorted((out / folder).glob("contingency_*.png")):
             figures[tag + png.stem] = f"{prefix}/{tag}{png.name}"
             shutil.copy(png, ROOT / figures[tag + png.stem])
     if (out / "alignment" / "usage_per_task.png").exists():
         figures["moe_expert_usage_per_task_heldout_demos"] = f"{prefix}/usage_heldout.png"
-        shutil.copy(out / "alignment" / "usage_per_task.png", ROOT / figures["moe_expert_usage_per_task_heldout_demos"])
+        shutil.copy(
+            out / "alignment" / "usage_per_task.png",
+            ROOT / figures["moe_expert_usage_per_task_heldout_demos"],
+        )
     freq = out / "analysis" / "moe_libero_object_frequency.png"
     if freq.exists():
         figures["moe_expert_usage_per_task_rollouts"] = f"{prefix}/frequency.png"
         shutil.copy(freq, ROOT / figures["moe_expert_usage_per_task_rollouts"])
-    doc = {"what": "docs/offline.md", "preset": c.preset, "config": asdict(c),
-           "command": "python -m experiments.offline " + " ".join(a for a in argv if not a.startswith("--stages")),
-           "published_by": "python -m experiments.offline " + " ".join(argv), "commit": commit,
-           "eval_commands_first_invocation": {n: read_results(str(r))[0]["command"] for n, _, _, _, r in recipe.eval_jobs(c, out) if r.exists()},
-           "versions": package_versions(), "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
-           "stage_wall_seconds": timing, "dataset": dataset,
-           "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
-           "success": res, "moe_vs_dense_paired": pairs, "learning_curve": curve,
-           "bf16_vs_fp32_success": bf16_effect(c, out),
-           "alignment": condensed(align), "alignment_test_set": condensed(test),
-           "alignment_in_sample_training_episodes": in_sample and {"note": "training episodes: in-sample, not a held-out result",
-                                                                   "summary": in_sample["summary"]},
-           "targets": targets(res, align, test, pairs), "figures": figures}
+    doc = {
+        "what": "docs/offline.md",
+        "preset": c.preset,
+        "config": asdict(c),
+        "command": "python -m experiments.offline "
+        + " ".join(a for a in argv if not a.startswith("--stages")),
+        "published_by": "python -m experiments.offline " + " ".join(argv),
+        "commit": commit,
+        "eval_commands_first_invocation": {
+            n: read_results(str(r))[0]["command"] for n, _, _, _, r in recipe.eval_jobs(c, out) if r.exists()
+        },
+        "versions": package_versions(),
+        "machine": {"cpus": os.cpu_count(), "loadavg_at_publish": os.getloadavg()},
+        "stage_wall_seconds": timing,
+        "dataset": dataset,
+        "training": {n: {k: v for k, v in r.items() if k != "train"} for n, r in train_runs.items()},
+        "success": res,
+        "moe_vs_dense_paired": pairs,
+        "learning_curve": curve,
+        "bf16_vs_fp32_success": bf16_effect(c, out),
+        "alignment": condensed(align),
+        "alignment_test_set": condensed(test),
+        "alignment_in_sample_training_episodes": in_sample
+        and {"note": "training episodes: in-sample, not a held-out result", "summary": in_sample["summary"]},
+        "targets": targets(res, align, test, pairs),
+        "figures": figures,
+    }
     (run_dir / "table.md").write_text(table_md(doc))
     tmp = run_dir / "results.json.tmp"
     tmp.write_text(json.dumps(doc, indent=1))

@@ -1,7 +1,8 @@
 """CPU kernels for the frozen VLM, drop-ins for transformers' modules (fast.enable switches them on).
 
 Why they exist, measured on a 2-core AMD Zen 4 (docs/speed.md):
-- OneDNNLinear: torch's CPU F.linear calls MKL's sgemm, ~0.7-0.8x oneDNN's speed at SigLIP's and the VLM's sizes.
+- OneDNNLinear: torch's CPU F.linear calls MKL's sgemm, ~0.7-0.8x oneDNN's speed at SigLIP's and the VLM's
+  sizes.
 - OneDNNGeluMLP: SigLIP's fc1 and its tanh GELU as one oneDNN call (the GELU was a separate pass).
 - bf16_product_attention: SigLIP's attention under CPU bf16 autocast as oneDNN bf16 products (SDPA's flash
   kernel runs bf16 at fp32's speed there): 0.6x its time.
@@ -20,8 +21,11 @@ ONEDNN_MIN_MACS = 1 << 24
 # its bf16 products need AVX512 (BW, VL, DQ) or AVX-NE-CONVERT; elsewhere _linear_pointwise refuses bf16
 ONEDNN_BF16 = ONEDNN and getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)()
 # native bf16 dot products (AVX512-BF16) without AMX: SDPA's CPU kernel then runs bf16 at fp32's speed
-BF16_PRODUCTS = ONEDNN_BF16 and getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)() and not getattr(
-    torch.cpu, "_is_amx_tile_supported", lambda: False)()
+BF16_PRODUCTS = (
+    ONEDNN_BF16
+    and getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)()
+    and not getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()
+)
 LOGITS_BLOCK = 1 << 20  # bf16_product_attention's logits per block of heads: 2 MB, within a core's L2
 
 
@@ -43,8 +47,8 @@ class OneDNNLinear(nn.Linear):
     """nn.Linear that runs a large fp32 product on oneDNN on a CPU when no gradient flows through it (the
     frozen VLM: SigLIP, the prefix pass). Why: torch's CPU F.linear calls MKL's sgemm, which on an AMD Zen 4
     runs at ~0.7-0.8x oneDNN's speed at SigLIP's and the VLM's sizes (~1e-6 relative difference, rounding);
-    bench/speed.py times SigLIP both ways. Small products stay on F.linear (oneDNN's ~20 us per call costs more),
-    and so does anything with autograd, autocast (its bf16 matmuls are oneDNN's already) or a GPU."""
+    bench/speed.py times SigLIP both ways. Small products stay on F.linear (oneDNN's ~20 us per call costs
+    more), and so does anything with autograd, autocast (its bf16 matmuls are oneDNN's already) or a GPU."""
 
     def forward(self, x):
         if onednn_dtype(self, x) is not None:
@@ -81,11 +85,22 @@ def bf16_product_attention(module, query, key, value, attention_mask, dropout=0.
     1.3-2x the flash kernel's (logit std 1 to 8; most of either is q, k and v's own bf16 rounding:
     tests/test_speed_paths.py)."""
     graph = torch.is_grad_enabled() and any(t.requires_grad for t in (query, key, value))
-    causal = getattr(module, "is_causal", True) if kwargs.get("is_causal") is None else kwargs["is_causal"]  # as SDPA
-    if (not (ONEDNN and BF16_PRODUCTS) or query.device.type != "cpu" or query.dtype != torch.bfloat16 or graph
-            or key.shape != query.shape or attention_mask is not None or dropout or causal):
-        return sdpa_attention_forward(module, query, key, value, attention_mask, dropout=dropout, scaling=scaling,
-                                      **kwargs)
+    causal = (
+        getattr(module, "is_causal", True) if kwargs.get("is_causal") is None else kwargs["is_causal"]
+    )  # as SDPA
+    if (
+        not (ONEDNN and BF16_PRODUCTS)
+        or query.device.type != "cpu"
+        or query.dtype != torch.bfloat16
+        or graph
+        or key.shape != query.shape
+        or attention_mask is not None
+        or dropout
+        or causal
+    ):
+        return sdpa_attention_forward(
+            module, query, key, value, attention_mask, dropout=dropout, scaling=scaling, **kwargs
+        )
     batch, heads, length, head_dim = query.shape
     scaling = head_dim**-0.5 if scaling is None else scaling
     q, k, v = (t.reshape(batch * heads, length, head_dim) for t in (query, key, value))  # (B H, L, d) copies
@@ -93,8 +108,10 @@ def bf16_product_attention(module, query, key, value, attention_mask, dropout=0.
     step = max(1, LOGITS_BLOCK // length**2)  # heads per block
     for i in range(0, batch * heads, step):
         # s q k^T: the scale applied to the fp32 accumulator, then one rounding to bf16 (beta = 0: no input)
-        logits = torch.baddbmm(q.new_zeros(()), q[i:i + step], k[i:i + step].transpose(1, 2), beta=0, alpha=scaling)
-        torch.bmm(logits.softmax(dim=-1), v[i:i + step], out=out[i:i + step])  # logits (step, L, L)
+        logits = torch.baddbmm(
+            q.new_zeros(()), q[i : i + step], k[i : i + step].transpose(1, 2), beta=0, alpha=scaling
+        )
+        torch.bmm(logits.softmax(dim=-1), v[i : i + step], out=out[i : i + step])  # logits (step, L, L)
     return out.view(batch, heads, length, head_dim).transpose(1, 2), None
 
 
@@ -102,7 +119,9 @@ def cpu_fast_paths(module: nn.Module) -> nn.Module:
     """Every plain nn.Linear in `module` becomes a OneDNNLinear, every transformers MLP with fc1, a tanh GELU
     and fc2 (SigLIP's) a OneDNNGeluMLP (the same weights, names and state dict), and every vision model on
     transformers' SDPA attention (SigLIP's: a config with a patch size) uses bf16_product_attention."""
-    AttentionInterface.register("bf16_products", bf16_product_attention)  # a name transformers' configs can pick
+    AttentionInterface.register(
+        "bf16_products", bf16_product_attention
+    )  # a name transformers' configs can pick
     for m in module.modules():
         config = getattr(m, "config", None)
         if type(m) is nn.Linear:

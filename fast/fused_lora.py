@@ -33,12 +33,14 @@ def delta(x, base, A, B, w, scale, inplace=False):
         return torch.bmm(zw, B.transpose(1, 2)) * scale, z  # (N, T, out)
     if inplace:
         return base.baddbmm_(zw, B.transpose(1, 2), alpha=scale), z
-    return torch.baddbmm(base, zw, B.transpose(1, 2), alpha=scale), z  # (N, T, out): the add rides in the matmul
+    return torch.baddbmm(
+        base, zw, B.transpose(1, 2), alpha=scale
+    ), z  # (N, T, out): the add rides in the matmul
 
 
 def delta_grads(grad, x, A, B, z, w, scale):
     """The backward of delta() by hand, grad (N, T, out) -> (dx, dA, dB, dw); dbase = grad:
-        dB = s G^T (w z),   d(wz) = s G B,   dw = sum_{T, r} d(wz) z,   dA = (w d(wz))^T x,   dx = (w d(wz)) A"""
+    dB = s G^T (w z),   d(wz) = s G B,   dw = sum_{T, r} d(wz) z,   dA = (w d(wz))^T x,   dx = (w d(wz)) A"""
     dzw = torch.bmm(grad, B) * scale  # (N, T, r)
     dB = torch.bmm(grad.transpose(1, 2), z if w is None else z * w) * scale  # (N, out, r)
     dw = None if w is None else (dzw * z).sum(dim=(1, 2), keepdim=True)  # (N, 1, 1)
@@ -73,7 +75,14 @@ class LoRADelta(torch.autograd.Function):
     def backward(ctx, grad):  # grad (N, T, out) -> grads of (x, base, A, B, w, scale)
         x, A, B, z, w = ctx.saved_tensors
         dx, dA, dB, dw = delta_grads(grad, x, A, B, z, w, ctx.scale)
-        return dx if ctx.needs_input_grad[0] else None, grad if ctx.needs_input_grad[1] else None, dA, dB, dw, None
+        return (
+            dx if ctx.needs_input_grad[0] else None,
+            grad if ctx.needs_input_grad[1] else None,
+            dA,
+            dB,
+            dw,
+            None,
+        )
 
 
 def top_one_hidden(x, g, u, A_g, B_g, A_u, B_u, scale, activation, inplace=False):
@@ -99,7 +108,9 @@ class TopOneHidden(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x, g, u, A_g, B_g, A_u, B_u, w, scale, activation):  # x (B, T, in); g, u (B, T, F); w (B, 1)
+    def forward(
+        ctx, x, g, u, A_g, B_g, A_u, B_u, w, scale, activation
+    ):  # x (B, T, in); g, u (B, T, F); w (B, 1)
         p_g, p_u, z_g, z_u, a, h_e = top_one_hidden(x, g, u, A_g, B_g, A_u, B_u, scale, activation)
         ctx.save_for_backward(x, g, u, A_g, B_g, A_u, B_u, z_g, z_u, p_g, p_u, a, h_e)
         ctx.scale, ctx.activation = scale, activation
@@ -112,7 +123,9 @@ class TopOneHidden(torch.autograd.Function):
         grad = grad_mix + grad_own  # dL/dh_e (B, T, F); only the mix's part carries w
         grad_u = grad * a  # (B, T, F)
         grad_g = activation_grad(act, p_g, grad * p_u)  # (B, T, F)
-        h_diff = h_e - act(g) * u  # (B, T, F): h_e - h_0, exactly 0 at init (B = 0; an FMA would leave its rounding)
+        h_diff = (
+            h_e - act(g) * u
+        )  # (B, T, F): h_e - h_0, exactly 0 at init (B = 0; an FMA would leave its rounding)
         grad_w = (grad_mix * h_diff).sum(dim=(1, 2))[:, None]  # (B, 1)
         dx_g, dA_g, dB_g, _ = delta_grads(grad_g, x, A_g, B_g, z_g, None, s)
         dx_u, dA_u, dB_u, _ = delta_grads(grad_u, x, A_u, B_u, z_u, None, s)
@@ -126,9 +139,11 @@ class FusedLoRAMoEFFN(LoRAMoEFFN):
         """Each pick's (A (N, r, in), B (N, out, r)), gathered (index_select: no loop) and cast to `dtype`."""
         return tuple(getattr(self, f"lora_{ab}_{name}").index_select(0, picks).to(dtype) for ab in "AB")
 
-    def lora(self, name: str, x: torch.Tensor, base, indices: torch.Tensor, w=None, inplace=False) -> torch.Tensor:
-        """base + w (alpha/r) B_e A_e x, pick by pick: x (B k, T, in), base (B k, T, out) or None, indices (B, k),
-        w (B k,) or None -> (B k, T, out). Picks are sample-major: row b k + j is sample b's j-th pick.
+    def lora(
+        self, name: str, x: torch.Tensor, base, indices: torch.Tensor, w=None, inplace=False
+    ) -> torch.Tensor:
+        """base + w (alpha/r) B_e A_e x, pick by pick: x (B k, T, in), base (B k, T, out) or None, indices (B,
+        k), w (B k,) or None -> (B k, T, out). Picks are sample-major: row b k + j is sample b's j-th pick.
         inplace: without a graph, the result overwrites base (which must be no other tensor's view)."""
         dtype = x.dtype if base is None else base.dtype  # bf16 under autocast: the projection's output
         w = None if w is None else w.to(dtype)[:, None, None]  # (B k, 1, 1)
@@ -142,25 +157,35 @@ class FusedLoRAMoEFFN(LoRAMoEFFN):
         batch, k = indices.shape
         if name not in self.targets:
             return base[:, None].expand(batch, k, *base.shape[1:])  # a view: no copy at any k
-        picks = lambda t: t[:, None].expand(batch, k, *t.shape[1:]).flatten(0, 1)  # (B k, T, .): views at k = 1
+        picks = lambda t: (
+            t[:, None].expand(batch, k, *t.shape[1:]).flatten(0, 1)
+        )  # (B k, T, .): views at k = 1
         return self.lora(name, picks(x), picks(base), indices).view(batch, k, *base.shape[1:])
 
     def forward(self, x: torch.Tensor, routing=None) -> torch.Tensor:
-        """x (B, T, hidden); routing: a router.Routing (indices, weights (B, k)), None = dense -> (B, T, hidden)."""
+        """x (B, T, hidden); routing: a router.Routing (indices, weights (B, k)), None = dense -> (B, T,
+        hidden)."""
         g, u = self.gate_proj(x), self.up_proj(x)  # (B, T, F) each, computed once
         if self.num_experts == 0 or routing is None:
             return self.down_proj(self.activation(g) * u)  # the base FFN
         indices, w = routing.indices, routing.weights.to(x.dtype)  # (B, k) each
         batch, k = indices.shape
         if k == 1 and {"gate", "up"} <= set(self.targets):  # h = h_e in value, and one node (TopOneHidden)
-            args = (x.to(g.dtype), g, u, *self.experts("gate", indices[:, 0], g.dtype),
-                    *self.experts("up", indices[:, 0], g.dtype))
+            args = (
+                x.to(g.dtype),
+                g,
+                u,
+                *self.experts("gate", indices[:, 0], g.dtype),
+                *self.experts("up", indices[:, 0], g.dtype),
+            )
             if torch.is_grad_enabled():
                 h_mix, h_e = TopOneHidden.apply(*args, w, self.scale, self.activation)
             else:  # sampling: no graph, no node, and the deltas land in g and u in place
                 h_mix = h_e = top_one_hidden(*args, self.scale, self.activation, inplace=True)[-1]
         else:  # eq. (1) as written: h = h_0 + sum_e w_e (h_e - h_0)
-            h_e = self.activation(self.adapted("gate", x, g, indices)) * self.adapted("up", x, u, indices)  # (B, k, T, F)
+            h_e = self.activation(self.adapted("gate", x, g, indices)) * self.adapted(
+                "up", x, u, indices
+            )  # (B, k, T, F)
             h0 = self.activation(g) * u  # (B, T, F): the base FFN's hidden
             h_mix = h0 + (w[:, :, None, None] * (h_e - h0[:, None])).sum(dim=1)  # (B, T, F)
             h_e = h_e[:, 0] if k == 1 else h_e  # at k = 1 the down delta reads FFN_e's own hidden

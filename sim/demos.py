@@ -1,19 +1,22 @@
 """Scripted LIBERO demonstrations with a skill label on every frame -> a LeRobot v3.0 dataset.
 
 The LIBERO datasets live on the hub; this records our own, in the real simulator, with the scripted
-expert of sim/scripted_expert.py, exactly as the datasets were recorded (sim/libero_env.py holds the conventions):
+expert of sim/scripted_expert.py, exactly as the datasets were recorded (sim/libero_env.py holds the
+conventions):
 two 256x256 cameras rotated 180 degrees, the 8-d state, 7-d delta-EEF actions at 20 Hz, the instruction,
 plus a per-frame integer column "skill" whose names are in meta/info.json ("skill_names").
 
 Quick look (one task, 2 demos, one worker; ~2 min here):
-    MUJOCO_GL=egl python -m sim.demos --suites=libero_object --tasks=0 --episodes=2 --workers=1 --out=runs/demos_smoke
+    MUJOCO_GL=egl python -m sim.demos --suites=libero_object --tasks=0 --episodes=2 --workers=1 \\
+        --out=runs/demos_smoke
 The two suites the expert covers fully, 20 demos per task, 2 workers:
     MUJOCO_GL=egl python -m sim.demos --suites=libero_object,libero_spatial --episodes=20 --out=runs/demos
 Interrupted? Run the same command again: finished episodes are kept in <out>_staging/ (one .npz each,
 failures as .json) and skipped; the dataset is assembled from the staging area at the end. Only assemble:
     python -m sim.demos --suites=libero_object,libero_spatial --episodes=20 --out=runs/demos --assemble-only
 The expert's success rate alone (physics only, ~10 s an attempt; nothing rendered or saved):
-    MUJOCO_GL=egl python -m sim.demos --suites=libero_goal,libero_10 --episodes=10 --max-attempts=1 --render=false --out=runs/rates
+    MUJOCO_GL=egl python -m sim.demos --suites=libero_goal,libero_10 --episodes=10 --max-attempts=1 \\
+        --render=false --out=runs/rates
 Read it back:
     from data.lerobot_dataset import LeRobotDataset; ds = LeRobotDataset("runs/demos"); ds[0]["skill"]
 
@@ -36,8 +39,8 @@ staging, the cores otherwise free; the offline recipe's cpu run): libero_object 
 (~125 steps; 2.9 demos/min), libero_10 T0/T7 (two objects, ~235 steps) 62-77 s, T2/T3/T6 (~290 steps)
 68-115 s (1.2 demos/min for the five). A py-spy profile of a libero_object worker: rendering the accepted
 episode ~45%, env resets (robosuite rebuilds the sim and its EGL context) ~18%, physics ~17%.
-Disk: ~11 MB per episode in the dataset (PNG), ~50 MB per staged .npz (uncompressed) (delete <out>_staging once the
-dataset is final, if space is short).
+Disk: ~11 MB per episode in the dataset (PNG), ~50 MB per staged .npz (uncompressed) (delete <out>_staging
+once the dataset is final, if space is short).
 Expert success per task (10 fresh placements each, --render=false; docs/expert_success.json): libero_object
 10/10 tasks at 100%; libero_spatial 100% but task 4 (bowl in the drawer) 60% and task 6 90%; libero_goal
 and libero_10: see sim/scripted_expert.py's docstring.
@@ -117,14 +120,25 @@ def record_episode(env, seed, max_steps, noise, render=True):
     except StopIteration:  # the plan is finished
         pass
     except Unsupported as e:
-        return None, {"success": False, "reason": str(e), "steps": 0, "seconds": time.time() - t0, "cpu_seconds": 0.0}
+        return None, {
+            "success": False,
+            "reason": str(e),
+            "steps": 0,
+            "seconds": time.time() - t0,
+            "cpu_seconds": 0.0,
+        }
     # Success as evaluation counts it: the env's check passed at some step (an episode ends there). The
     # plan still runs to its end (release, retract); final_success says whether the goal still holds.
     final = bool(env.check_success())
     success = final or first_success is not None
-    info = {"success": success, "final_success": final, "first_success_step": first_success,
-            "steps": len(actions), "seconds_physics": time.time() - t0,
-            "reason": "" if success else ("step budget" if len(actions) >= max_steps else "env check failed")}
+    info = {
+        "success": success,
+        "final_success": final,
+        "first_success_step": first_success,
+        "steps": len(actions),
+        "seconds_physics": time.time() - t0,
+        "reason": "" if success else ("step budget" if len(actions) >= max_steps else "env check failed"),
+    }
     if not success or not render:
         info.update(seconds=info["seconds_physics"], cpu_seconds=time.process_time() - c0)
         return None, info
@@ -138,8 +152,13 @@ def record_episode(env, seed, max_steps, noise, render=True):
             images[key].append(frame[key])
     le.set_cameras_enabled(env, False)
     episode = {key: np.stack(v) for key, v in images.items()}  # (T, H, W, 3) uint8
-    episode.update({"observation.state": np.stack(states), "action": np.stack(actions),  # (T, 8), (T, 7)
-                    "skill": np.asarray(skills, dtype=np.int64)})  # (T,)
+    episode.update(
+        {
+            "observation.state": np.stack(states),
+            "action": np.stack(actions),  # (T, 8), (T, 7)
+            "skill": np.asarray(skills, dtype=np.int64),
+        }
+    )  # (T,)
     info.update(seconds=time.time() - t0, cpu_seconds=time.process_time() - c0)
     return episode, info
 
@@ -165,7 +184,10 @@ def _attempt(job):
         info.update(result, instruction=_ENV["instruction"])
     except Exception:  # a crashed env: drop it (the next job rebuilds it), keep the traceback
         _ENV.clear()
-        episode, info = None, {**info, "success": False, "reason": traceback.format_exc(limit=4), "seconds": 0}
+        episode, info = (
+            None,
+            {**info, "success": False, "reason": traceback.format_exc(limit=4), "seconds": 0},
+        )
     path = Path(staging) / stage_name(suite, task_id, seed)
     if episode is not None:
         # uncompressed: zlib took 17% of a worker's time (py-spy, libero_object); assemble() writes the PNGs
@@ -201,13 +223,19 @@ def generate(cfg, jobs_by_task, staging):
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
-    from sim import libero_env as le
     from sim.workers import worker_threads
 
     want = cfg.episodes * len(jobs_by_task)
     have = {k: sum(i["success"] for i in staged(staging, *k).values()) for k in jobs_by_task}
-    bar = tqdm(total=want, initial=sum(min(v, cfg.episodes) for v in have.values()), desc="demos", unit="demo")
-    conf = {"image_size": cfg.image_size, "max_steps": cfg.max_steps, "noise": cfg.noise, "render": cfg.render}
+    bar = tqdm(
+        total=want, initial=sum(min(v, cfg.episodes) for v in have.values()), desc="demos", unit="demo"
+    )
+    conf = {
+        "image_size": cfg.image_size,
+        "max_steps": cfg.max_steps,
+        "noise": cfg.noise,
+        "render": cfg.render,
+    }
     pool, crashes = None, 0
     try:
         while True:
@@ -216,15 +244,25 @@ def generate(cfg, jobs_by_task, staging):
                 done = staged(staging, suite, task_id)
                 short = cfg.episodes - have[(suite, task_id)]
                 unused = [a for a in attempts if placement_seed(cfg, suite, task_id, a) not in done]
-                if short > 0 and unused and not any("no primitive" in i.get("reason", "") for i in done.values()):
-                    jobs += [(suite, task_id, placement_seed(cfg, suite, task_id, a), staging, conf) for a in unused[:short]]
+                if (
+                    short > 0
+                    and unused
+                    and not any("no primitive" in i.get("reason", "") for i in done.values())
+                ):
+                    jobs += [
+                        (suite, task_id, placement_seed(cfg, suite, task_id, a), staging, conf)
+                        for a in unused[:short]
+                    ]
             if not jobs:
                 break
             if cfg.workers > 0 and pool is None:
                 pool = ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"))
-            # workers spawn at submit, each with one llvmpipe/BLAS thread (n workers, n cores: no preemption mid-frame)
+            # workers spawn at submit, each with one llvmpipe/BLAS thread (n workers, n cores: no preemption
+            # mid-frame)
             with worker_threads() if pool else contextlib.nullcontext():
-                results = as_completed([pool.submit(_attempt, j) for j in jobs]) if pool else map(_attempt, jobs)
+                results = (
+                    as_completed([pool.submit(_attempt, j) for j in jobs]) if pool else map(_attempt, jobs)
+                )
             try:
                 for info in results:
                     info = info if isinstance(info, dict) else info.result()
@@ -232,13 +270,17 @@ def generate(cfg, jobs_by_task, staging):
                     if info["success"]:
                         have[key] += 1
                         bar.update(1 if have[key] <= cfg.episodes else 0)
-                    bar.set_postfix_str(f"{info['suite']}[{info['task']}] {'ok' if info['success'] else 'fail'} "
-                                        f"{info.get('steps', 0)} steps {info.get('seconds', 0):.0f}s")
+                    bar.set_postfix_str(
+                        f"{info['suite']}[{info['task']}] {'ok' if info['success'] else 'fail'} "
+                        f"{info.get('steps', 0)} steps {info.get('seconds', 0):.0f}s"
+                    )
             except BrokenProcessPool:
                 crashes, pool = crashes + 1, None
                 if crashes > 3:
-                    raise SystemExit("simulator workers crashed 4 times; rerun the same command to resume "
-                                     "(finished episodes are kept), or try --workers=1")
+                    raise SystemExit(
+                        "simulator workers crashed 4 times; rerun the same command to resume "
+                        "(finished episodes are kept), or try --workers=1"
+                    )
                 print(f"a worker crashed; restarting the pool ({crashes}/3), its attempts will be retried")
     finally:
         bar.close()
@@ -257,42 +299,69 @@ def report(cfg, keys, staging, wall_run):
         infos = list(staged(staging, suite, task_id).values())
         ok = [i for i in infos if i["success"]]
         reasons = sorted({i["reason"].splitlines()[-1][:80] for i in infos if not i["success"]})
-        rows.append({"suite": suite, "task": task_id, "instruction": next((i["instruction"] for i in infos if "instruction" in i), ""),
-                     "attempts": len(infos), "successes": len(ok), "success_rate": len(ok) / max(len(infos), 1),
-                     "mean_steps": float(np.mean([i["steps"] for i in ok])) if ok else 0.0,
-                     "successes_not_holding_at_end": sum(not i.get("final_success", True) for i in ok),
-                     "seconds_per_demo": float(sum(i.get("seconds", 0) for i in infos) / max(len(ok), 1)),
-                     "failure_reasons": reasons})
-    print(f"{'suite':<15}{'task':>5}{'ok/tried':>10}{'rate':>7}{'steps':>7}{'s/demo':>8}  instruction / failures")
+        rows.append(
+            {
+                "suite": suite,
+                "task": task_id,
+                "instruction": next((i["instruction"] for i in infos if "instruction" in i), ""),
+                "attempts": len(infos),
+                "successes": len(ok),
+                "success_rate": len(ok) / max(len(infos), 1),
+                "mean_steps": float(np.mean([i["steps"] for i in ok])) if ok else 0.0,
+                "successes_not_holding_at_end": sum(not i.get("final_success", True) for i in ok),
+                "seconds_per_demo": float(sum(i.get("seconds", 0) for i in infos) / max(len(ok), 1)),
+                "failure_reasons": reasons,
+            }
+        )
+    print(
+        f"{'suite':<15}{'task':>5}{'ok/tried':>10}{'rate':>7}{'steps':>7}{'s/demo':>8}  "
+        "instruction / failures"
+    )
     for r in rows:
-        print(f"{r['suite']:<15}{r['task']:>5}{r['successes']:>5}/{r['attempts']:<4}{r['success_rate']:>7.2f}"
-              f"{r['mean_steps']:>7.0f}{r['seconds_per_demo']:>8.0f}  {r['instruction']}"
-              + (f"  [{'; '.join(r['failure_reasons'])}]" if r["failure_reasons"] else ""))
+        print(
+            f"{r['suite']:<15}{r['task']:>5}{r['successes']:>5}/{r['attempts']:<4}{r['success_rate']:>7.2f}"
+            f"{r['mean_steps']:>7.0f}{r['seconds_per_demo']:>8.0f}  {r['instruction']}"
+            + (f"  [{'; '.join(r['failure_reasons'])}]" if r["failure_reasons"] else "")
+        )
     total_ok = sum(r["successes"] for r in rows)
     infos = [i for k in keys for i in staged(staging, *k).values()]
     wall, cpu = sum(i.get("seconds", 0) for i in infos), sum(i.get("cpu_seconds", 0) for i in infos)
     # Two rates: per worker as measured (wall clock, shared machine), and from CPU time, what 2 free
     # cores would give (failed attempts included in both: they are part of the cost of a demo).
-    summary = {"config": dataclasses.asdict(cfg), "tasks": rows, "wall_seconds_this_run": wall_run,
-               "worker_wall_seconds_per_demo": wall / max(total_ok, 1), "cpu_seconds_per_demo": cpu / max(total_ok, 1),
-               "demos_per_minute_on_2_free_cores": 2 * 60 * total_ok / max(cpu, 1e-9)}
+    summary = {
+        "config": dataclasses.asdict(cfg),
+        "tasks": rows,
+        "wall_seconds_this_run": wall_run,
+        "worker_wall_seconds_per_demo": wall / max(total_ok, 1),
+        "cpu_seconds_per_demo": cpu / max(total_ok, 1),
+        "demos_per_minute_on_2_free_cores": 2 * 60 * total_ok / max(cpu, 1e-9),
+    }
     what = "demos" if cfg.render else "successful expert runs (not rendered)"
-    print(f"{total_ok} {what} from {len(infos)} attempts; per success {summary['worker_wall_seconds_per_demo']:.0f} s of a "
-          f"worker (wall), {summary['cpu_seconds_per_demo']:.0f} CPU s -> {summary['demos_per_minute_on_2_free_cores']:.2f}"
-          f"/min on 2 free cores; this run took {wall_run:.0f} s")
-    Path(cfg.out + ("_report.json" if cfg.render else "_rates.json")).write_text(json.dumps(summary, indent=2))
+    print(
+        f"{total_ok} {what} from {len(infos)} attempts; per success "
+        f"{summary['worker_wall_seconds_per_demo']:.0f} s of a "
+        f"worker (wall), {summary['cpu_seconds_per_demo']:.0f} CPU s -> "
+        f"{summary['demos_per_minute_on_2_free_cores']:.2f}"
+        f"/min on 2 free cores; this run took {wall_run:.0f} s"
+    )
+    Path(cfg.out + ("_report.json" if cfg.render else "_rates.json")).write_text(
+        json.dumps(summary, indent=2)
+    )
     return summary
 
 
 def assemble(cfg, keys, staging, summary, per_task=None):
-    """Write the dataset from the staged successes: up to cfg.episodes (or per_task[key]) per task, in task order."""
+    """Write the dataset from the staged successes: up to cfg.episodes (or per_task[key]) per task, in task
+    order."""
     from data.writer import write_dataset
     from sim.scripted_expert import SKILLS
 
     files = []
     for suite, task_id in keys:
         ok = sorted(Path(staging).glob(f"{suite}_task{task_id:02d}_seed*.npz"))
-        files += [f for f in ok if not f.name.endswith(".tmp.npz")][: (per_task or {}).get((suite, task_id), cfg.episodes)]
+        files += [f for f in ok if not f.name.endswith(".tmp.npz")][
+            : (per_task or {}).get((suite, task_id), cfg.episodes)
+        ]
     if not files:
         raise SystemExit(f"no successful episodes staged in {staging}; nothing to assemble")
 
@@ -302,9 +371,19 @@ def assemble(cfg, keys, staging, summary, per_task=None):
                 yield {"task": str(z["task"]), **{k: z[k] for k in z.files if k not in ("task", "info")}}
 
     sources = [f.stem for f in files]  # episode i of the dataset came from sources[i]
-    write_dataset(cfg.out, episodes(), fps=20, robot_type="panda", overwrite=True, extra_info={
-        "skill_names": list(SKILLS), "source": "scripted expert (sim/scripted_expert.py, sim/demos.py), fresh placements",
-        "episode_sources": sources, "expert_success_rate": {f"{r['suite']}/{r['task']}": r["success_rate"] for r in summary["tasks"]}})
+    write_dataset(
+        cfg.out,
+        episodes(),
+        fps=20,
+        robot_type="panda",
+        overwrite=True,
+        extra_info={
+            "skill_names": list(SKILLS),
+            "source": "scripted expert (sim/scripted_expert.py, sim/demos.py), fresh placements",
+            "episode_sources": sources,
+            "expert_success_rate": {f"{r['suite']}/{r['task']}": r["success_rate"] for r in summary["tasks"]},
+        },
+    )
     print(f"wrote {len(files)} episodes to {cfg.out}")
 
 
@@ -317,7 +396,13 @@ def main(argv):
     unknown = [s for s in cfg.suites if s not in SUITES]
     if unknown:
         raise SystemExit(f"unknown suites {unknown}; choose from {SUITES}")
-    for key, low in (("episodes", 1), ("max_attempts", 1), ("workers", 0), ("image_size", 16), ("max_steps", 0)):
+    for key, low in (
+        ("episodes", 1),
+        ("max_attempts", 1),
+        ("workers", 0),
+        ("image_size", 16),
+        ("max_steps", 0),
+    ):
         if getattr(cfg, key) < low:
             raise SystemExit(f"--{key.replace('_', '-')}={getattr(cfg, key)} must be >= {low}")
     if cfg.noise < 0:

@@ -43,7 +43,19 @@ import robosuite.utils.transform_utils as T
 
 from sim.task_scene import Scene, hand_cost, wrap_yaw
 
-SKILLS = ("approach", "grasp", "lift", "transport", "place", "release", "retract", "open", "close", "turn", "push")
+SKILLS = (
+    "approach",
+    "grasp",
+    "lift",
+    "transport",
+    "place",
+    "release",
+    "retract",
+    "open",
+    "close",
+    "turn",
+    "push",
+)
 SKILL_ID = {name: i for i, name in enumerate(SKILLS)}
 POS_SCALE, ROT_SCALE = 0.05, 0.5  # OSC_POSE output_max: metres and radians per step at |action| = 1
 RIM_OBJECTS = ("bowl", "mug", "ramekin")  # grasped by the rim: one finger inside, one outside
@@ -90,7 +102,11 @@ class ScriptedExpert:
             trail.append((p, angle))
             if np.linalg.norm(target - p) < tol and angle < 0.05:
                 return
-            if len(trail) > 8 and np.linalg.norm(p - trail[-8][0]) < 0.002 and abs(angle - trail[-8][1]) < 0.02:
+            if (
+                len(trail) > 8
+                and np.linalg.norm(p - trail[-8][0]) < 0.002
+                and abs(angle - trail[-8][1]) < 0.02
+            ):
                 return
             a = self._action(target, grip)
             a[:3] *= speed
@@ -140,8 +156,14 @@ class ScriptedExpert:
                 shifts = np.linspace(-1, 1, 5) * max(0.0, wide / 2 - 0.015)
             else:
                 yaws, shifts = list(np.linspace(-np.pi / 2, np.pi / 2, 6, endpoint=False)), [0.0]
-            cands = [(centre[:2] + s * long_axis, y, z, None) for y in yaws for s in shifts] if narrow < 0.075 else []
-            if not cands:  # wider than the open gripper (a moka pot): grasp a thin part near the top, a handle
+            cands = (
+                [(centre[:2] + s * long_axis, y, z, None) for y in yaws for s in shifts]
+                if narrow < 0.075
+                else []
+            )
+            if (
+                not cands
+            ):  # wider than the open gripper (a moka pot): grasp a thin part near the top, a handle
                 for i, b in enumerate(boxes):
                     y, n, _ = self.scene.footprint(b[None])
                     if n < 0.03 and b[1, 2] > hi[2] - 0.04:
@@ -150,11 +172,19 @@ class ScriptedExpert:
         costs = []
         for xy, y, zc, part in cands:
             obstacles = others
-            if part is not None:  # the object's own other parts are obstacles too, except those touching the part
+            if (
+                part is not None
+            ):  # the object's own other parts are obstacles too, except those touching the part
                 b = boxes[part]
-                apart = np.any((boxes[:, 0, :2] > b[1, :2] + 0.003) | (boxes[:, 1, :2] < b[0, :2] - 0.003), axis=1)
+                apart = np.any(
+                    (boxes[:, 0, :2] > b[1, :2] + 0.003) | (boxes[:, 1, :2] < b[0, :2] - 0.003), axis=1
+                )
                 obstacles = np.concatenate([others, boxes[apart]])
-            costs.append(hand_cost(xy, y, zc, obstacles) + 0.01 * abs(wrap_yaw(y)) + 0.1 * np.linalg.norm(xy - centre[:2]))
+            costs.append(
+                hand_cost(xy, y, zc, obstacles)
+                + 0.01 * abs(wrap_yaw(y))
+                + 0.1 * np.linalg.norm(xy - centre[:2])
+            )
         if not cands:
             raise Unsupported(f"no top-down grasp of {obj}: wider than the gripper and no thin part on top")
         xy, yaw, z, _ = cands[int(np.argmin(costs))]
@@ -178,8 +208,12 @@ class ScriptedExpert:
         eef = self.obs["robot0_eef_pos"].copy()
         self.hang = eef[2] - self.scene.box(obj)[0][2]  # how far the object hangs below the eef
         self.offset = eef - self.scene.pos(obj)  # eef relative to the object's body
-        self.carry_speed = 0.6 if any(k in obj for k in RIM_OBJECTS) or tall else 1.0  # these grips slip if jerked
-        yield from self.move("lift", eef + [0, 0, self.rng.uniform(0.10, 0.14)], 1, tol=0.015, speed=self.carry_speed)
+        self.carry_speed = (
+            0.6 if any(k in obj for k in RIM_OBJECTS) or tall else 1.0
+        )  # these grips slip if jerked
+        yield from self.move(
+            "lift", eef + [0, 0, self.rng.uniform(0.10, 0.14)], 1, tol=0.015, speed=self.carry_speed
+        )
 
     def place_xy(self, obj, target, rest_z, inside):
         """Where the held object's body goes: over an object's body (On tests 3 cm), or the least
@@ -197,20 +231,30 @@ class ScriptedExpert:
         lo_o, hi_o = self.scene.box(obj)
         half, body = (hi_o[:2] - lo_o[:2]) / 2, self.scene.pos(obj)[:2] - (lo_o[:2] + hi_o[:2]) / 2
         # into a container the whole object must fit (a drawer's walls); onto a region, only its body
-        margin = np.minimum(half + 0.005, (hi[:2] - lo[:2]) / 2) if inside else np.minimum(0.03, (hi[:2] - lo[:2]) / 4)
+        margin = (
+            np.minimum(half + 0.005, (hi[:2] - lo[:2]) / 2)
+            if inside
+            else np.minimum(0.03, (hi[:2] - lo[:2]) / 4)
+        )
         gx, gy = [np.linspace(lo[i] + margin[i], hi[i] - margin[i], 5) + body[i] for i in (0, 1)]
         cands = np.array([(x, y) for x in gx for y in gy])  # (25, 2) positions of the object's body
         obstacles, z = self.scene.obstacles({obj}), rest_z + self.hang
         # the held object must not land on what is already there (the first of two moka pots)
-        others = [self.scene.box(n) for n in self.scene.e.objects_dict if n not in (obj, self.scene.parent(target))]
+        others = [
+            self.scene.box(n) for n in self.scene.e.objects_dict if n not in (obj, self.scene.parent(target))
+        ]
         others = [(l[:2], h[:2]) for l, h in others if h[2] > rest_z + 0.01]
 
         def overlap(c):  # area shared by the object's footprint at c and the others'
             a, b = c - body - half, c - body + half
             return sum(np.prod(np.clip(np.minimum(b, h) - np.maximum(a, l), 0, None)) for l, h in others)
 
-        costs = [hand_cost(c + self.offset[:2], self.yaw, z, obstacles) + np.linalg.norm(c - centre) + 100 * overlap(c)
-                 for c in cands]
+        costs = [
+            hand_cost(c + self.offset[:2], self.yaw, z, obstacles)
+            + np.linalg.norm(c - centre)
+            + 100 * overlap(c)
+            for c in cands
+        ]
         return cands[int(np.argmin(costs))]
 
     def place(self, obj, target, inside):
@@ -218,7 +262,9 @@ class ScriptedExpert:
         lo, hi = self.scene.box(target)
         rest = lo[2] + 0.01 if inside else hi[2]  # into a region: near its floor; onto: its top
         site = self.scene.e.object_sites_dict.get(target)
-        slot = site is not None and max(site.size[:2]) > 1.5 * min(site.size[:2])  # a caddy compartment, a rack
+        slot = site is not None and max(site.size[:2]) > 1.5 * min(
+            site.size[:2]
+        )  # a caddy compartment, a rack
         if slot:
             axes = self.scene.e.sim.data.get_site_xmat(target)[:, :2]  # turn the object's long side along it
             slot_axis = axes[:, int(np.argmax(site.size[:2]))]
@@ -226,23 +272,35 @@ class ScriptedExpert:
             if wide > 1.3 * narrow:
                 turn = wrap_yaw(np.arctan2(slot_axis[1], slot_axis[0]) - obj_yaw)
                 c, s = np.cos(turn), np.sin(turn)
-                self.offset[:2] = np.array([[c, -s], [s, c]]) @ self.offset[:2]  # the grip turns with the wrist
+                self.offset[:2] = (
+                    np.array([[c, -s], [s, c]]) @ self.offset[:2]
+                )  # the grip turns with the wrist
                 self.set_yaw(self.yaw + turn)
         xy = self.place_xy(obj, target, rest, inside) + self.offset[:2]  # eef over the object's destination
         eef = self.obs["robot0_eef_pos"]
         path_top = max(hi[2], eef[2] - self.hang, self._tallest_between(eef[:2], xy, {obj}))
         travel = np.r_[xy, max(path_top + 0.03 + self.hang, eef[2])]
-        yield from self.move("transport", travel if slot else self.jitter(travel, 0.5), 1, tol=0.015, max_steps=100,
-                             speed=self.carry_speed)
+        yield from self.move(
+            "transport",
+            travel if slot else self.jitter(travel, 0.5),
+            1,
+            tol=0.015,
+            max_steps=100,
+            speed=self.carry_speed,
+        )
         if slot:  # the object's box into the slot
             yield from self.insert(obj, self.scene.pos(target)[:2], rest + self.hang + 0.005, box=True)
-        elif site is not None and not inside:  # onto a region (the cabinet top): its body, wherever it hangs now
+        elif (
+            site is not None and not inside
+        ):  # onto a region (the cabinet top): its body, wherever it hangs now
             yield from self.insert(obj, xy - self.offset[:2], rest + self.hang + 0.005, box=False)
         else:
             yield from self.move("place", np.r_[xy, rest + self.hang + 0.015], 1, max_steps=50)
         yield from self.hold("release", -1)
         up = max(self.obs["robot0_eef_pos"][2] + 0.1, self.scene.box(self.scene.parent(target))[1][2] + 0.05)
-        yield from self.move("retract", np.r_[self.obs["robot0_eef_pos"][:2], up], -1, tol=0.015, max_steps=40)
+        yield from self.move(
+            "retract", np.r_[self.obs["robot0_eef_pos"][:2], up], -1, tol=0.015, max_steps=40
+        )
 
     def insert(self, obj, goal, final_z, box, max_steps=80):
         """place closed-loop: steer the held object itself (its box centre, or its body) over `goal`, and
@@ -288,8 +346,11 @@ class ScriptedExpert:
         direction; the drawer slides 0.16 m (open below qpos -0.14, closed above -0.005)."""
         j, axis, q = self._joint(region)
         open_dir = -axis  # the cabinets open towards negative qpos
-        geoms = [g for g in self.scene.geoms(self.scene.e.object_sites_dict[region].parent_name)
-                 if self.scene.m.geom_bodyid[g] == self.scene.m.jnt_bodyid[j]]
+        geoms = [
+            g
+            for g in self.scene.geoms(self.scene.e.object_sites_dict[region].parent_name)
+            if self.scene.m.geom_bodyid[g] == self.scene.m.jnt_bodyid[j]
+        ]
         boxes = self.scene.boxes(geoms)
         centres = boxes.mean(1)  # (n, 3)
         handle = centres[int(np.argmax(centres @ open_dir))]
@@ -299,13 +360,29 @@ class ScriptedExpert:
             # tilt the fingertips 35 degrees towards the push: the hand trails back and up, clear of the
             # drawer above and its handle
             tilt = np.cross([0.0, 0.0, -1.0], -open_dir)
-            self.q_target = T.quat_multiply(T.axisangle2quat(tilt / np.linalg.norm(tilt) * np.radians(35)), self.q_target)
+            self.q_target = T.quat_multiply(
+                T.axisangle2quat(tilt / np.linalg.norm(tilt) * np.radians(35)), self.q_target
+            )
             front = handle + open_dir * 0.035
-            yield from self.move("approach", self.jitter(np.r_[front[:2], handle[2] + 0.12], 0.5), 1, tol=0.015)
+            yield from self.move(
+                "approach", self.jitter(np.r_[front[:2], handle[2] + 0.12], 0.5), 1, tol=0.015
+            )
             yield from self.move("approach", np.r_[front[:2], handle[2]], 1, tol=0.008)
-            yield from self.move("close", np.r_[front[:2] + open_dir[:2] * (q - 0.03), handle[2]], 1, tol=0.01,
-                                 max_steps=60, speed=0.5)  # q < 0 while open: push in by |q| + 3 cm
-            yield from self.move("retract", self.obs["robot0_eef_pos"] + np.r_[open_dir[:2] * 0.05, 0.1], 1, tol=0.02, max_steps=40)
+            yield from self.move(
+                "close",
+                np.r_[front[:2] + open_dir[:2] * (q - 0.03), handle[2]],
+                1,
+                tol=0.01,
+                max_steps=60,
+                speed=0.5,
+            )  # q < 0 while open: push in by |q| + 3 cm
+            yield from self.move(
+                "retract",
+                self.obs["robot0_eef_pos"] + np.r_[open_dir[:2] * 0.05, 0.1],
+                1,
+                tol=0.02,
+                max_steps=40,
+            )
             return
         # open: gripper pointing into the drawer (z_g = -open_dir), fingers vertical (y_g = world z)
         z_g, y_g = -open_dir, np.array([0.0, 0.0, 1.0])
@@ -315,9 +392,13 @@ class ScriptedExpert:
         yield from self.move("approach", front, -1, tol=0.01)
         yield from self.move("grasp", handle + open_dir * 0.005, -1, tol=0.006, max_steps=40)
         yield from self.hold("grasp", 1)
-        yield from self.move("open", self.obs["robot0_eef_pos"] + open_dir * (q + 0.17), 1, tol=0.01, max_steps=60, speed=0.5)
+        yield from self.move(
+            "open", self.obs["robot0_eef_pos"] + open_dir * (q + 0.17), 1, tol=0.01, max_steps=60, speed=0.5
+        )
         yield from self.hold("release", -1)
-        yield from self.move("retract", self.obs["robot0_eef_pos"] + open_dir * 0.08, -1, tol=0.015, max_steps=30)
+        yield from self.move(
+            "retract", self.obs["robot0_eef_pos"] + open_dir * 0.08, -1, tol=0.015, max_steps=30
+        )
         self.set_yaw(0.0)
         yield from self.move("retract", self.obs["robot0_eef_pos"] + [0, 0, 0.12], -1, tol=0.02, max_steps=40)
 
@@ -328,7 +409,9 @@ class ScriptedExpert:
         hinge = self.scene.d.xpos[body].copy()
         boxes = self.scene.boxes(self.scene.body_geoms(body))
         hi = boxes[:, 1].max(0)
-        long_yaw, _, _ = self.scene.footprint(boxes[boxes[:, 1, 2] > hi[2] - 0.02])  # the bar on top of the knob
+        long_yaw, _, _ = self.scene.footprint(
+            boxes[boxes[:, 1, 2] > hi[2] - 0.02]
+        )  # the bar on top of the knob
         grip_at = np.r_[hinge[:2], hi[2] - 0.02]
         yield from self.move("approach", self.jitter(grip_at + [0, 0, 0.08], 0.5), -1, yaw=wrap_yaw(long_yaw))
         yield from self.move("grasp", grip_at, -1, tol=0.006, max_steps=40)
@@ -355,8 +438,12 @@ class ScriptedExpert:
         high = max(z + 0.08, self._tallest_between(eef[:2], behind, {obj}) + 0.06)
         yield from self.move("approach", self.jitter(np.r_[behind, high], 0.5), 1, tol=0.015)
         yield from self.move("approach", np.r_[behind, z], 1, tol=0.008)
-        yield from self.move("push", np.r_[goal - u * (radius + 0.015), z], 1, tol=0.01, max_steps=80, speed=0.5)
-        yield from self.move("retract", self.obs["robot0_eef_pos"] + np.r_[-0.05 * u, 0.1], 1, tol=0.02, max_steps=40)
+        yield from self.move(
+            "push", np.r_[goal - u * (radius + 0.015), z], 1, tol=0.01, max_steps=80, speed=0.5
+        )
+        yield from self.move(
+            "retract", self.obs["robot0_eef_pos"] + np.r_[-0.05 * u, 0.1], 1, tol=0.02, max_steps=40
+        )
 
     # ------------------------------------------------------------------ the plan
     def steps(self):
@@ -367,8 +454,15 @@ class ScriptedExpert:
             if pred in ("in", "on"):
                 obj, target = args
                 site = e.object_sites_dict.get(target)
-                if pred == "in" and site is not None and getattr(site, "joints", None) and not e.object_states_dict[target].is_open():
-                    plan.append((0, "drawer", (target, True)))  # "open the top drawer and put the bowl inside"
+                if (
+                    pred == "in"
+                    and site is not None
+                    and getattr(site, "joints", None)
+                    and not e.object_states_dict[target].is_open()
+                ):
+                    plan.append(
+                        (0, "drawer", (target, True))
+                    )  # "open the top drawer and put the bowl inside"
                 if "push" in self.instruction:
                     plan.append((2, "push", (obj, target)))
                 else:
@@ -382,8 +476,10 @@ class ScriptedExpert:
             if pred in ("in", "on") and np.linalg.norm(self.scene.pos(args[0])[:2]) > 0.5:
                 raise Unsupported(f"{args[0]} was placed out of reach at {self.scene.pos(args[0]).round(2)}")
         targets = [g[2] for g in self.goal if g[0] in ("in", "on")]
-        self.slots = {(g[1], g[2]): (targets[:i].count(g[2]), targets.count(g[2]))
-                      for i, g in enumerate(g for g in self.goal if g[0] in ("in", "on"))}
+        self.slots = {
+            (g[1], g[2]): (targets[:i].count(g[2]), targets.count(g[2]))
+            for i, g in enumerate(g for g in self.goal if g[0] in ("in", "on"))
+        }
         return [step for _, *step in sorted(plan, key=lambda s: s[0])]
 
     def plan(self, obs):

@@ -1,4 +1,5 @@
-"""Privileged scene geometry for the scripted expert (sim/scripted_expert.py): boxes and a model of the Panda hand.
+"""Privileged scene geometry for the scripted expert (sim/scripted_expert.py): boxes and a model of the Panda
+hand.
 
 The simulator knows where everything is; the expert reads it here instead of perceiving it:
 
@@ -29,8 +30,11 @@ class Scene:
         inside[root] = True
         for b in range(root + 1, m.nbody):  # mujoco stores parents before children
             inside[b] = inside[m.body_parentid[b]]
-        return [g for g in range(m.ngeom) if inside[m.geom_bodyid[g]]
-                and (m.geom_contype[g] or m.geom_conaffinity[g])]  # visual geoms collide with nothing
+        return [
+            g
+            for g in range(m.ngeom)
+            if inside[m.geom_bodyid[g]] and (m.geom_contype[g] or m.geom_conaffinity[g])
+        ]  # visual geoms collide with nothing
 
     def geoms(self, name):
         """Collision geoms of an object or fixture."""
@@ -52,10 +56,13 @@ class Scene:
         return self.boxes(self.geoms(name))
 
     def box(self, name):
-        """(lo, hi) world box of an object/fixture, or of a BDDL site region (e.g. basket_1_contain_region)."""
+        """(lo, hi) world box of an object/fixture, or of a BDDL site region (e.g.
+        basket_1_contain_region)."""
         if name in self.e.object_sites_dict:
             pos = self.e.sim.data.get_site_xpos(name)
-            half = np.abs(self.e.sim.data.get_site_xmat(name)) @ np.asarray(self.e.object_sites_dict[name].size)
+            half = np.abs(self.e.sim.data.get_site_xmat(name)) @ np.asarray(
+                self.e.object_sites_dict[name].size
+            )
             return pos - half, pos + half
         b = self.geom_boxes(name)
         return b[:, 0].min(0), b[:, 1].max(0)
@@ -73,9 +80,12 @@ class Scene:
 
     @staticmethod
     def footprint(boxes):
-        """(yaw of the long horizontal axis, narrow width, long width) of boxes (n, 2, 3): PCA of their corners."""
+        """(yaw of the long horizontal axis, narrow width, long width) of boxes (n, 2, 3): PCA of their
+        corners."""
         b = boxes
-        xy = np.concatenate([b[:, 0, :2], b[:, 1, :2], np.c_[b[:, 0, 0], b[:, 1, 1]], np.c_[b[:, 1, 0], b[:, 0, 1]]])
+        xy = np.concatenate(
+            [b[:, 0, :2], b[:, 1, :2], np.c_[b[:, 0, 0], b[:, 1, 1]], np.c_[b[:, 1, 0], b[:, 0, 1]]]
+        )
         xy = xy - xy.mean(0)
         _, vecs = np.linalg.eigh(xy.T @ xy)  # ascending: vecs[:, 1] is the long axis
         return np.arctan2(vecs[1, 1], vecs[0, 1]), np.ptp(xy @ vecs[:, 0]), np.ptp(xy @ vecs[:, 1])
@@ -101,11 +111,17 @@ def hand_cost(xy, yaw, z, obstacles):
     along = np.array([-np.sin(yaw), np.cos(yaw)])  # finger axis: the eef y axis, world y at yaw 0
     across = np.array([np.cos(yaw), np.sin(yaw)])
     lo, hi = obstacles[:, 0], obstacles[:, 1]  # (n, 3)
-    box = np.stack([lo[:, :2], np.c_[hi[:, 0], lo[:, 1]], np.c_[lo[:, 0], hi[:, 1]], hi[:, :2]], 1)  # (n, 4, 2)
-    parts = [(xy, 0.11, 0.038, z + 0.028)] + [(xy + k * 0.045 * along, 0.015, 0.015, z - 0.012) for k in (-1, 1)]
+    box = np.stack(
+        [lo[:, :2], np.c_[hi[:, 0], lo[:, 1]], np.c_[lo[:, 0], hi[:, 1]], hi[:, :2]], 1
+    )  # (n, 4, 2)
+    parts = [(xy, 0.11, 0.038, z + 0.028)] + [
+        (xy + k * 0.045 * along, 0.015, 0.015, z - 0.012) for k in (-1, 1)
+    ]
     cost = 0.0
     for centre, half_along, half_across, bottom in parts:
-        rect = np.array([centre + i * half_along * along + j * half_across * across for i in (-1, 1) for j in (-1, 1)])
+        rect = np.array(
+            [centre + i * half_along * along + j * half_across * across for i in (-1, 1) for j in (-1, 1)]
+        )
         hit = hi[:, 2] > bottom
         for axis in (np.array([1.0, 0.0]), np.array([0.0, 1.0]), along, across):
             pb, pr = box @ axis, rect @ axis  # (n, 4), (4,)

@@ -27,23 +27,45 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 
 def train_cmd(run: Path, dataset: Path, steps: int) -> list:
-    return [sys.executable, "train.py", "--backbone", "smolvla-tiny", f"--dataset={dataset}", "--num-experts=4",
-            "--top-k=1", "--batch-size=2", f"--steps={steps}", "--save-every=1", "--log-every=1", "--val-every=0",
-            "--lr=1e-3", "--warmup-steps=1", "--seed=5", f"--out-dir={run.parent}", f"--run-name={run.name}"]
+    return [
+        sys.executable,
+        "train.py",
+        "--backbone",
+        "smolvla-tiny",
+        f"--dataset={dataset}",
+        "--num-experts=4",
+        "--top-k=1",
+        "--batch-size=2",
+        f"--steps={steps}",
+        "--save-every=1",
+        "--log-every=1",
+        "--val-every=0",
+        "--lr=1e-3",
+        "--warmup-steps=1",
+        "--seed=5",
+        f"--out-dir={run.parent}",
+        f"--run-name={run.name}",
+    ]
 
 
 def has_checkpoint(run: Path) -> bool:
     from fileio import marker
+
     return any(marker(run / name) for name in ("ckpt", "ckpt.incoming", "ckpt.old"))
 
 
 def saved_step(run: Path):
     from fileio import marker
+
     return (marker(run / "ckpt") or {}).get("step")
 
 
 def launch(run: Path, dataset: Path, steps: int) -> subprocess.Popen:
-    cmd = ["python", "train.py", "--resume", str(run)] if has_checkpoint(run) else train_cmd(run, dataset, steps)
+    cmd = (
+        ["python", "train.py", "--resume", str(run)]
+        if has_checkpoint(run)
+        else train_cmd(run, dataset, steps)
+    )
     cmd[0] = sys.executable
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -80,8 +102,9 @@ def kill_at(kind: str, run: Path, dataset: Path, steps: int, rng: random.Random,
         if reached or missed:
             p.send_signal(signal.SIGKILL)
             p.wait()
-            return (f"killed {time.time() - t0:5.2f} s in, checkpoint step {step0} -> {saved_step(run)}"
-                    + (" (moment missed: killed 2 saves on)" if missed else ""))
+            return f"killed {time.time() - t0:5.2f} s in, checkpoint step {step0} -> {saved_step(run)}" + (
+                " (moment missed: killed 2 saves on)" if missed else ""
+            )
         time.sleep(0.001)
     out = p.stdout.read()
     if p.returncode != 0:
@@ -98,6 +121,7 @@ def finish(run: Path, dataset: Path, steps: int) -> str:
 
 def max_weight_diff(a: Path, b: Path) -> float:
     from safetensors.torch import load_file
+
     wa, wb = load_file(a / "ckpt" / "model.safetensors"), load_file(b / "ckpt" / "model.safetensors")
     assert wa.keys() == wb.keys()
     return max((wa[k] - wb[k]).abs().max().item() for k in wa)
@@ -106,11 +130,15 @@ def max_weight_diff(a: Path, b: Path) -> float:
 def make_dataset(root: Path) -> Path:
     from data.writer import write_dataset
     from test_data import make_episodes
-    return write_dataset(root / "demos", make_episodes(lengths=(14, 10), tasks=("pick up the bowl", "open the drawer")))
+
+    return write_dataset(
+        root / "demos", make_episodes(lengths=(14, 10), tasks=("pick up the bowl", "open the drawer"))
+    )
 
 
 def kill_and_resume(root: Path, kinds: list, steps: int, rng: random.Random, log=print) -> dict:
-    """An uninterrupted run, then the same run killed at each moment in kinds and resumed; -> the comparison."""
+    """An uninterrupted run, then the same run killed at each moment in kinds and resumed; -> the
+    comparison."""
     dataset = make_dataset(root)
     t0 = time.time()
     finish(root / "straight", dataset, steps)
@@ -119,10 +147,17 @@ def kill_and_resume(root: Path, kinds: list, steps: int, rng: random.Random, log
     for i, kind in enumerate(kinds):
         log(f"kill {i + 1:2d} {kind:10s} {kill_at(kind, run, dataset, steps, rng, horizon)}")
     finish(run, dataset, steps)
-    again = subprocess.run([sys.executable, "train.py", "--resume", str(run)], cwd=ROOT, capture_output=True, text=True)
-    return {"kills": len(kinds), "steps": steps, "max_abs_weight_diff": max_weight_diff(root / "straight", run),
-            "final_step": saved_step(run), "resume_of_finished_run": (again.returncode, again.stdout[-1000:]),
-            "leftover_folders": sorted(p.name for p in run.iterdir() if p.name.startswith((".ckpt", "ckpt.")))}
+    again = subprocess.run(
+        [sys.executable, "train.py", "--resume", str(run)], cwd=ROOT, capture_output=True, text=True
+    )
+    return {
+        "kills": len(kinds),
+        "steps": steps,
+        "max_abs_weight_diff": max_weight_diff(root / "straight", run),
+        "final_step": saved_step(run),
+        "resume_of_finished_run": (again.returncode, again.stdout[-1000:]),
+        "leftover_folders": sorted(p.name for p in run.iterdir() if p.name.startswith((".ckpt", "ckpt."))),
+    }
 
 
 def main(argv):
@@ -132,12 +167,31 @@ def main(argv):
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
-    kinds = ["startup", "mid-step", "mid-save", "after-swap", "mid-swap", "mid-save"]  # the last two: in a row
-    kinds += [rng.choice(["random", "mid-save", "mid-swap", "after-swap", "mid-step"]) for _ in range(args.kills - len(kinds))]
-    res = kill_and_resume(Path(tempfile.mkdtemp(prefix="kill_resume.")), kinds, args.steps, rng,
-                          log=lambda line: print(line, flush=True))
-    ok = (res["max_abs_weight_diff"] == 0.0 and res["final_step"] == args.steps and not res["leftover_folders"]
-          and res["resume_of_finished_run"][0] == 0)
+    kinds = [
+        "startup",
+        "mid-step",
+        "mid-save",
+        "after-swap",
+        "mid-swap",
+        "mid-save",
+    ]  # the last two: in a row
+    kinds += [
+        rng.choice(["random", "mid-save", "mid-swap", "after-swap", "mid-step"])
+        for _ in range(args.kills - len(kinds))
+    ]
+    res = kill_and_resume(
+        Path(tempfile.mkdtemp(prefix="kill_resume.")),
+        kinds,
+        args.steps,
+        rng,
+        log=lambda line: print(line, flush=True),
+    )
+    ok = (
+        res["max_abs_weight_diff"] == 0.0
+        and res["final_step"] == args.steps
+        and not res["leftover_folders"]
+        and res["resume_of_finished_run"][0] == 0
+    )
     print(json.dumps({**res, "verdict": "same final weights" if ok else "MISMATCH"}))
     return 0 if ok else 1
 

@@ -18,9 +18,13 @@ import flow_matching as fm  # noqa: E402
 from conftest import make_batch  # noqa: E402
 from policy import VLAPolicy  # noqa: E402
 
-CASES = {"dense": dict(num_experts=0), "moe_k1": dict(num_experts=4, top_k=1),
-         "moe_k2": dict(num_experts=4, top_k=2), "moe_k2_sees_action": dict(num_experts=4, top_k=2, router_sees_action=True),
-         "moe_k1_sees_action": dict(num_experts=4, top_k=1, router_sees_action=True)}
+CASES = {
+    "dense": dict(num_experts=0),
+    "moe_k1": dict(num_experts=4, top_k=1),
+    "moe_k2": dict(num_experts=4, top_k=2),
+    "moe_k2_sees_action": dict(num_experts=4, top_k=2, router_sees_action=True),
+    "moe_k1_sees_action": dict(num_experts=4, top_k=1, router_sees_action=True),
+}
 
 
 def record() -> dict:
@@ -40,7 +44,9 @@ def record() -> dict:
         euler = fm.euler_sample
 
         def recording(velocity_fn, x, num_steps):
-            return euler(lambda x_t, t: velocities.append(velocity_fn(x_t, t)) or velocities[-1], x, num_steps)
+            return euler(
+                lambda x_t, t: velocities.append(velocity_fn(x_t, t)) or velocities[-1], x, num_steps
+            )
 
         fm.euler_sample = recording
         try:
@@ -51,8 +57,11 @@ def record() -> dict:
         rec = {"actions": actions, "velocities": torch.stack(velocities)}
         rec.update({k: losses[k].detach() for k in ("fm_loss", "lb_loss", "z_loss", "loss", "per_element")})
         if routing is not None:
-            rec.update(route_indices=routing.indices.float(), route_weights=routing.weights,
-                       train_probs=losses["routing"].probs.detach())
+            rec.update(
+                route_indices=routing.indices.float(),
+                route_weights=routing.weights,
+                train_probs=losses["routing"].probs.detach(),
+            )
         out[name] = rec
     return out
 

@@ -1,4 +1,5 @@
-"""analysis/alignment.py, analysis/skill_chunks.py and analysis/mutual_information.py: the metrics on hand-made assignments, and the router run on a tiny synthetic dataset."""
+"""analysis/alignment.py, analysis/skill_chunks.py and analysis/mutual_information.py: the metrics on
+hand-made assignments, and the router run on a tiny synthetic dataset."""
 
 import itertools
 import json
@@ -81,8 +82,12 @@ def test_kmeans_keeps_the_lowest_inertia_of_its_restarts():
     """Six overlapping blobs: one k-means++ start often stops in a poor local minimum (inertia up to 2x);
     the best of 10 lands within 1% of the best single start seen over 20 seeds, at every seed."""
     rng = np.random.default_rng(0)
-    x = np.concatenate([c + rng.normal(0, 0.6, (n, 2)) for c, n in zip(rng.uniform(-3, 3, (6, 2)), [60, 10, 40, 15, 30, 50])])
-    inertia = lambda labels: sum(((x[labels == j] - x[labels == j].mean(0)) ** 2).sum() for j in np.unique(labels))
+    x = np.concatenate(
+        [c + rng.normal(0, 0.6, (n, 2)) for c, n in zip(rng.uniform(-3, 3, (6, 2)), [60, 10, 40, 15, 30, 50])]
+    )
+    inertia = lambda labels: sum(
+        ((x[labels == j] - x[labels == j].mean(0)) ** 2).sum() for j in np.unique(labels)
+    )
     single = [inertia(inf.kmeans(x, 6, s, restarts=1)) for s in range(20)]
     assert max(single) > 1.3 * min(single)  # the trap is real
     assert all(inertia(inf.kmeans(x, 6, s)) <= 1.01 * min(single) for s in range(5))
@@ -90,7 +95,11 @@ def test_kmeans_keeps_the_lowest_inertia_of_its_restarts():
 
 def test_nmi_and_ami_of_a_hand_built_table():
     t = np.array([[2, 0], [1, 1]])  # N = 4: P = [[1/2, 0], [1/4, 1/4]], P(e) = (1/2, 1/2), P(s) = (3/4, 1/4)
-    mi = 0.5 * np.log(0.5 / (0.5 * 0.75)) + 0.25 * np.log(0.25 / (0.5 * 0.75)) + 0.25 * np.log(0.25 / (0.5 * 0.25))
+    mi = (
+        0.5 * np.log(0.5 / (0.5 * 0.75))
+        + 0.25 * np.log(0.25 / (0.5 * 0.75))
+        + 0.25 * np.log(0.25 / (0.5 * 0.25))
+    )
     he, hs = np.log(2), -(0.75 * np.log(0.75) + 0.25 * np.log(0.25))
     assert inf.mutual_info(t) == pytest.approx(mi)
     assert inf.nmi(t) == pytest.approx(mi / ((he + hs) / 2))
@@ -186,13 +195,21 @@ def test_skill_aligned_router_passes_nulls_and_a_clock_has_no_conditional_mi():
 
 
 def test_conditioning_on_the_state_clusters_keeps_only_what_they_miss():
-    """I(labels; skill | state cluster): 0 for labels the clusters determine, > 0 (beyond its null) for finer ones."""
+    """I(labels; skill | state cluster): 0 for labels the clusters determine, > 0 (beyond its null) for finer
+    ones."""
     ch = two_object_episodes(np.random.default_rng(1))
     coarse = ch.skill // 2  # "state clusters" that see skill pairs only
-    out = al.score_group(ch, {"moe": ch.skill, "state_kmeans": coarse, "coarser": coarse % 2}, 4, 4,
-                         al.AlignConfig(permutations=200, bootstrap=100, seed=0))
+    out = al.score_group(
+        ch,
+        {"moe": ch.skill, "state_kmeans": coarse, "coarser": coarse % 2},
+        4,
+        4,
+        al.AlignConfig(permutations=200, bootstrap=100, seed=0),
+    )
     assert out["state_kmeans"]["cmi_given_state"]["value"] == pytest.approx(0.0, abs=1e-12)
-    assert out["coarser"]["cmi_given_state"]["value"] == pytest.approx(0.0, abs=1e-12)  # a function of the cluster
+    assert out["coarser"]["cmi_given_state"]["value"] == pytest.approx(
+        0.0, abs=1e-12
+    )  # a function of the cluster
     fine = out["moe"]["cmi_given_state"]
     assert fine["value"] == pytest.approx(np.log(2), abs=0.05) and fine["null_task_swap"]["p"] < 0.01
     assert al.summarise(out["moe"])["cmi_state"] == fine["value"]
@@ -205,12 +222,21 @@ def test_held_out_episodes_come_from_the_run_and_a_mismatch_is_refused(tmp_path)
     ds = LeRobotDataset(ds_path)
     ckpt = tmp_path / "run" / "ckpt"
     ckpt.mkdir(parents=True)
-    split = {"dataset": str(ds_path), "val_fraction": 0.3, "seed": 0, "episodes": 3,
-             "fingerprint": ds.fingerprint(), "train_episodes": [0, 2], "val_episodes": [1]}
+    split = {
+        "dataset": str(ds_path),
+        "val_fraction": 0.3,
+        "seed": 0,
+        "episodes": 3,
+        "fingerprint": ds.fingerprint(),
+        "train_episodes": [0, 2],
+        "val_episodes": [1],
+    }
     (tmp_path / "run" / "split.json").write_text(json.dumps(split))
     cfg = al.AlignConfig(policy=str(ckpt), dataset=str(ds_path))
     assert al.held_out_episodes(cfg, ds)[0] == [1]
-    assert al.held_out_episodes(al.AlignConfig(policy=str(ckpt), dataset=str(ds_path), episodes="train"), ds)[0] == [0, 2]
+    assert al.held_out_episodes(al.AlignConfig(policy=str(ckpt), dataset=str(ds_path), episodes="train"), ds)[
+        0
+    ] == [0, 2]
     snapshot = tmp_path / "run" / "snapshots" / "step_000100"  # train.py --keep-every: the run's split too
     snapshot.mkdir(parents=True)
     assert al.held_out_episodes(al.AlignConfig(policy=str(snapshot), dataset=str(ds_path)), ds)[0] == [1]
@@ -230,14 +256,29 @@ def test_a_test_set_is_scored_whole_only_when_it_shares_no_episode_with_training
     train = write_tiny_demos(tmp_path / "train", episodes=3, sources=["t00_seed0", "t00_seed1", "t01_seed0"])
     ckpt = tmp_path / "run" / "ckpt"
     ckpt.mkdir(parents=True)
-    split = {"dataset": str(train), "val_fraction": 0.3, "seed": 0, "episodes": 3,
-             "fingerprint": LeRobotDataset(train).fingerprint(), "train_episodes": [0, 2], "val_episodes": [1]}
+    split = {
+        "dataset": str(train),
+        "val_fraction": 0.3,
+        "seed": 0,
+        "episodes": 3,
+        "fingerprint": LeRobotDataset(train).fingerprint(),
+        "train_episodes": [0, 2],
+        "val_episodes": [1],
+    }
     (tmp_path / "run" / "split.json").write_text(json.dumps(split))
     cfg = lambda path: al.AlignConfig(policy=str(ckpt), dataset=str(path), episodes="test")
-    test = LeRobotDataset(write_tiny_demos(tmp_path / "test", episodes=2, sources=["t00_seed500", "t01_seed500"]))
+    test = LeRobotDataset(
+        write_tiny_demos(tmp_path / "test", episodes=2, sources=["t00_seed500", "t01_seed500"])
+    )
     ids, info = al.held_out_episodes(cfg(test.root), test)
-    assert ids == [0, 1] and info["shared_episodes"] == 0 and info["training_fingerprint"] == split["fingerprint"]
-    overlap = LeRobotDataset(write_tiny_demos(tmp_path / "overlap", episodes=2, sources=["t00_seed500", "t00_seed1"]))
+    assert (
+        ids == [0, 1]
+        and info["shared_episodes"] == 0
+        and info["training_fingerprint"] == split["fingerprint"]
+    )
+    overlap = LeRobotDataset(
+        write_tiny_demos(tmp_path / "overlap", episodes=2, sources=["t00_seed500", "t00_seed1"])
+    )
     with pytest.raises(SystemExit, match="1 episodes of this dataset are in the training dataset"):
         al.held_out_episodes(cfg(overlap.root), overlap)
     unnamed = LeRobotDataset(write_tiny_demos(tmp_path / "unnamed", episodes=2))
@@ -249,30 +290,55 @@ def write_tiny_demos(path, episodes=2, T=12, sources=None):
     from data.writer import write_dataset
 
     rng = np.random.default_rng(0)
-    eps = [{"task": f"task {i}", "observation.images.image": rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
+    eps = [
+        {
+            "task": f"task {i}",
+            "observation.images.image": rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
             "observation.images.image2": rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
             "observation.state": rng.normal(size=(T, 8)).astype(np.float32),
             "action": rng.uniform(-1, 1, (T, 7)).astype(np.float32),
-            "skill": np.repeat([0, 1, 2], T // 3)} for i in range(episodes)]
-    write_dataset(path, eps, extra_info={"skill_names": ["approach", "grasp", "lift"]} | (
-        {"episode_sources": sources} if sources else {}))
+            "skill": np.repeat([0, 1, 2], T // 3),
+        }
+        for i in range(episodes)
+    ]
+    write_dataset(
+        path,
+        eps,
+        extra_info={"skill_names": ["approach", "grasp", "lift"]}
+        | ({"episode_sources": sources} if sources else {}),
+    )
     return path
 
 
 def test_align_runs_the_router_on_a_demo_dataset(tmp_path):
     """Teacher-forced routing of smolvla-tiny (random init) on 2 synthetic episodes: the plumbing."""
     ds = write_tiny_demos(tmp_path / "ds")
-    cfg = al.AlignConfig(policy="smolvla-tiny", num_experts=4, dataset=str(ds), val_fraction=1.0,
-                         n_action_steps=4, batch_size=4, out=str(tmp_path / "out"), device="cpu",
-                         permutations=20, bootstrap=20)
+    cfg = al.AlignConfig(
+        policy="smolvla-tiny",
+        num_experts=4,
+        dataset=str(ds),
+        val_fraction=1.0,
+        n_action_steps=4,
+        batch_size=4,
+        out=str(tmp_path / "out"),
+        device="cpu",
+        permutations=20,
+        bootstrap=20,
+    )
     report = al.align(cfg)
     scores = report["groups"]["all"]["scores"]
     assert scores["moe"]["chunks"] == 6  # frames 0, 4, 8 of each episode
-    assert np.array(scores["moe"]["contingency"]).sum(0).tolist() == [2, 2, 2]  # one chunk per skill per episode
+    assert np.array(scores["moe"]["contingency"]).sum(0).tolist() == [
+        2,
+        2,
+        2,
+    ]  # one chunk per skill per episode
     assert report["groups"]["all"]["share_crossing_skill_boundary"] == 0.0  # 4-frame chunks on 4-frame skills
     for key in ("moe", "random", "time_quantile", "state_kmeans", "action_kmeans", "init_router"):
         assert -1.0 <= scores[key]["ami"] <= 1.0 and 0.0 <= scores[key]["nmi"] <= 1.0
-    assert scores["time_quantile"]["ami"] == pytest.approx(1.0)  # 3 skills in equal thirds: the clock is exact
+    assert scores["time_quantile"]["ami"] == pytest.approx(
+        1.0
+    )  # 3 skills in equal thirds: the clock is exact
     saved = json.loads((tmp_path / "out" / "alignment.json").read_text())
     assert saved["skill_names"] == ["approach", "grasp", "lift"]
     assert (tmp_path / "out" / "contingency_all.png").stat().st_size > 0
@@ -289,13 +355,27 @@ def test_a_router_that_sees_the_chunk_is_scored_by_the_expert_most_steps_used(tm
     seen = []
     real = router.chunk_expert
     monkeypatch.setattr(router, "chunk_expert", lambda r: seen.append(r.steps) or real(r))
-    cfg = al.AlignConfig(policy="smolvla-tiny", num_experts=4, dataset=str(ds), val_fraction=1.0, n_action_steps=4,
-                         batch_size=4, out=str(tmp_path / "out"), device="cpu", permutations=20, bootstrap=20)
+    cfg = al.AlignConfig(
+        policy="smolvla-tiny",
+        num_experts=4,
+        dataset=str(ds),
+        val_fraction=1.0,
+        n_action_steps=4,
+        batch_size=4,
+        out=str(tmp_path / "out"),
+        device="cpu",
+        permutations=20,
+        bootstrap=20,
+    )
     import torch
     from policy import VLAPolicy
 
-    def load(spec, device, num_experts, top_k, stats=None):  # VLAPolicy.load: the preset, its router seeing a_t
-        p = VLAPolicy.from_preset(spec, num_experts=num_experts, top_k=top_k, router_sees_action=num_experts > 0)
+    def load(
+        spec, device, num_experts, top_k, stats=None
+    ):  # VLAPolicy.load: the preset, its router seeing a_t
+        p = VLAPolicy.from_preset(
+            spec, num_experts=num_experts, top_k=top_k, router_sees_action=num_experts > 0
+        )
         p.set_normalization(stats)
         if num_experts:  # large router logits: the Euler steps pick different experts
             torch.nn.init.normal_(p.router.mlp[2].weight, std=5.0)
@@ -303,11 +383,16 @@ def test_a_router_that_sees_the_chunk_is_scored_by_the_expert_most_steps_used(tm
 
     monkeypatch.setattr(VLAPolicy, "load", staticmethod(load))
     report = al.align(cfg)
-    assert [tuple(s.shape) for s in seen] == [(4, 10), (2, 10)]  # 6 chunks in batches of 4, 10 Euler steps each
+    assert [tuple(s.shape) for s in seen] == [
+        (4, 10),
+        (2, 10),
+    ]  # 6 chunks in batches of 4, 10 Euler steps each
     want = np.concatenate([real(router.Routing(s[:, :1], None, steps=s)).numpy() for s in seen])
     got = np.array(report["groups"]["all"]["scores"]["moe"]["contingency"]).sum(1)  # chunks per expert
     assert got.tolist() == np.bincount(want, minlength=4).tolist()
-    assert any((s != s[:, :1]).any() for s in seen)  # the steps disagree somewhere: the mode is not the first pick
+    assert any(
+        (s != s[:, :1]).any() for s in seen
+    )  # the steps disagree somewhere: the mode is not the first pick
     assert "init_router" not in report["groups"]["all"]["scores"]  # its input would lack a_t
 
 
@@ -327,7 +412,14 @@ def test_interval_of_a_random_assignment_covers_zero():
 def test_nulls_keep_each_episode_and_task():
     # episodes out of id order, of unequal length; episodes 5 and 2 share task 0, episode 9 is task 1
     episode = np.array([5, 5, 5, 5, 2, 2, 9, 9, 9])
-    ch = chunks.Chunks(np.zeros(9), episode, [0, 0, 0, 0, 0, 0, 1, 1, 1], [0, 1, 2, 3, 0, 1, 0, 1, 2], [4] * 4 + [2] * 2 + [3] * 3, 2)
+    ch = chunks.Chunks(
+        np.zeros(9),
+        episode,
+        [0, 0, 0, 0, 0, 0, 1, 1, 1],
+        [0, 1, 2, 3, 0, 1, 0, 1, 2],
+        [4] * 4 + [2] * 2 + [3] * 3,
+        2,
+    )
     labels = np.arange(9)
     rng = np.random.default_rng(0)
     for _ in range(20):
@@ -369,15 +461,21 @@ def test_forced_losses_are_each_forced_experts_flow_matching_loss(tmp_path, monk
     L = al.forced_losses(policy.eval(), ds, pos, batch_size=4, draws=1, seed=3, device="cpu")
     assert L.shape == (6, 4)
     samples = [ds[int(p)] for p in pos]
-    batch = {k: torch.stack([s[k] for s in samples]) for k in (*policy.config.image_keys, "observation.state", "action",
-                                                                 "action_is_pad")} | {"task": [s["task"] for s in samples]}
+    batch = {
+        k: torch.stack([s[k] for s in samples])
+        for k in (*policy.config.image_keys, "observation.state", "action", "action_is_pad")
+    } | {"task": [s["task"] for s in samples]}
     g = torch.Generator().manual_seed(3)  # forced_losses' draws: batches of 4, then 2
     draws = [(torch.randn(n, 50, 32, generator=g), fm.sample_time(n, generator=g)) for n in (4, 2)]
     noise, time = torch.cat([d[0] for d in draws]), torch.cat([d[1] for d in draws])
     valid = (~batch["action_is_pad"])[:, :, None].expand(-1, -1, 7)  # (6, 50, 7)
     for e in range(4):
         force = None if e == 3 else e
-        monkeypatch.setattr(policy, "route", lambda c, s, f=None: None if force is None else VLAPolicy.route(policy, c, s, force))
+        monkeypatch.setattr(
+            policy,
+            "route",
+            lambda c, s, f=None: None if force is None else VLAPolicy.route(policy, c, s, force),
+        )
         per = policy(batch, noise=noise, time=time)["per_element"][..., :7]  # (6, 50, 7)
         assert np.allclose(L[:, e], ((per * valid).sum((1, 2)) / valid.sum((1, 2))).numpy(), rtol=1e-4)
     assert np.ptp(L[:, :3], axis=1).min() > 0  # the experts fit differently

@@ -14,31 +14,63 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # chunks per task (libero_10, E = 4): E0 reusable (0.5 on T0-T2), E1 task-specific (0.8 on T3),
 # E2 everywhere, E3 largely unused (1 of 40 decisions on T0)
-ROUTES = {0: [0] * 20 + [2] * 19 + [3], 1: [0] * 20 + [2] * 20, 2: [0] * 20 + [2] * 20, 3: [1] * 32 + [2] * 8, 4: [2] * 40}
+ROUTES = {
+    0: [0] * 20 + [2] * 19 + [3],
+    1: [0] * 20 + [2] * 20,
+    2: [0] * 20 + [2] * 20,
+    3: [1] * 32 + [2] * 8,
+    4: [2] * 40,
+}
 
 
 def header(num_experts, policy):
-    return {"type": "header", "versions": {}, "protocol": {"suite": "libero_10", "num_experts": num_experts,
-                                                          "top_k": 1, "policy": policy, "n_action_steps": 10}}
+    return {
+        "type": "header",
+        "versions": {},
+        "protocol": {
+            "suite": "libero_10",
+            "num_experts": num_experts,
+            "top_k": 1,
+            "policy": policy,
+            "n_action_steps": 10,
+        },
+    }
 
 
 def episode(task, trial, experts, success, variant="free", forced=(), error=None):
-    chunks = [{"chunk": i, "t": 10 * i, "forced": i in forced, "expert": e,
-               "experts": None if e is None else [e]} for i, e in enumerate(experts)]
-    return {"type": "episode", "suite": "libero_10", "task_id": task, "trial": trial, "variant": variant,
-            "chunks": chunks, "steps": 10 * len(experts), "success": success, "error": error}
+    chunks = [
+        {"chunk": i, "t": 10 * i, "forced": i in forced, "expert": e, "experts": None if e is None else [e]}
+        for i, e in enumerate(experts)
+    ]
+    return {
+        "type": "episode",
+        "suite": "libero_10",
+        "task_id": task,
+        "trial": trial,
+        "variant": variant,
+        "chunks": chunks,
+        "steps": 10 * len(experts),
+        "success": success,
+        "error": error,
+    }
 
 
 def write(path, lines):
-    path.write_text("".join(json.dumps(x) + "\n" for x in lines) + '{"type": "episode", "torn')  # a killed run
+    path.write_text(
+        "".join(json.dumps(x) + "\n" for x in lines) + '{"type": "episode", "torn'
+    )  # a killed run
     return str(path)
 
 
 def make_runs(tmp_path):
     moe = [header(4, "runs/moe/ckpt")] + [episode(t, 0, r, success=t % 2 == 0) for t, r in ROUTES.items()]
-    moe += [episode(0, 0, [3] * 40, success=False, variant="forced", forced=range(40)),  # excluded: forced
-            episode(1, 1, [3] * 40, success=True, error="Traceback: boom")]  # excluded: error
-    dense = [header(0, "runs/dense/ckpt")] + [episode(t, i, [None] * 5, success=i == 0) for t in ROUTES for i in (0, 1)]
+    moe += [
+        episode(0, 0, [3] * 40, success=False, variant="forced", forced=range(40)),  # excluded: forced
+        episode(1, 1, [3] * 40, success=True, error="Traceback: boom"),
+    ]  # excluded: error
+    dense = [header(0, "runs/dense/ckpt")] + [
+        episode(t, i, [None] * 5, success=i == 0) for t in ROUTES for i in (0, 1)
+    ]
     return write(tmp_path / "moe.jsonl", moe), write(tmp_path / "dense.jsonl", dense)
 
 
@@ -48,7 +80,9 @@ def test_frequency_roles_and_success_table(tmp_path):
     summary = analyze.analyze(cfg)
     run = summary["runs"][0]
     freq = np.array(run["frequency"])
-    expected = np.array([[0.5, 0, 0.475, 0.025], [0.5, 0, 0.5, 0], [0.5, 0, 0.5, 0], [0, 0.8, 0.2, 0], [0, 0, 1, 0]])
+    expected = np.array(
+        [[0.5, 0, 0.475, 0.025], [0.5, 0, 0.5, 0], [0.5, 0, 0.5, 0], [0, 0.8, 0.2, 0], [0, 0, 1, 0]]
+    )
     np.testing.assert_allclose(freq, expected)  # forced chunks and errored episodes left out
     roles = {r["expert"]: r for r in run["roles"]}
     assert [roles[e]["role"] for e in range(4)] == ["reusable", "task-specific", "reusable", "largely unused"]
@@ -82,5 +116,8 @@ def test_timelines_pair_forced_rollouts_with_their_free_twin(tmp_path):
 
 
 def test_imports_nothing_of_the_model():
-    code = "import sys, analysis.analyze; bad = {'torch', 'policy', 'transformers'} & set(sys.modules); assert not bad, bad"
+    code = (
+        "import sys, analysis.analyze; bad = {'torch', 'policy', 'transformers'} & set(sys.modules); "
+        "assert not bad, bad"
+    )
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)

@@ -34,7 +34,8 @@ def test_mi_nmi_ami_match_sklearn():
     assert inf.ami(inf.contingency([0, 0, 0], [1, 1, 1])) == 1.0
     assert metrics.adjusted_mutual_info_score([0, 0, 0], [1, 1, 1]) == 1.0
     assert inf.ami(inf.contingency([0, 0, 0], [0, 1, 2])) == pytest.approx(
-        metrics.adjusted_mutual_info_score([0, 0, 0], [0, 1, 2]), abs=1e-12)
+        metrics.adjusted_mutual_info_score([0, 0, 0], [0, 1, 2]), abs=1e-12
+    )
 
 
 def test_wilson_matches_scipy():

@@ -1,5 +1,5 @@
-"""data/lerobot_dataset.py: both LeRobot layouts read back the same frames, chunks pad at episode ends, errors say what
-to change. Every dataset here is a few tiny episodes the test writes itself (16x16 images)."""
+"""data/lerobot_dataset.py: both LeRobot layouts read back the same frames, chunks pad at episode ends, errors
+say what to change. Every dataset here is a few tiny episodes the test writes itself (16x16 images)."""
 
 import json
 import pickle
@@ -23,14 +23,21 @@ from conftest import require  # noqa: E402
 CAMS = ("observation.images.image", "observation.images.image2")
 
 
-def make_episodes(lengths=(12, 5, 9), tasks=("pick up the bowl", "open the drawer", "pick up the bowl"), seed=0):
+def make_episodes(
+    lengths=(12, 5, 9), tasks=("pick up the bowl", "open the drawer", "pick up the bowl"), seed=0
+):
     rng = np.random.default_rng(seed)
-    return [{"task": task,
-             CAMS[0]: rng.integers(0, 256, (T, 16, 16, 3), dtype=np.uint8),
-             CAMS[1]: rng.integers(0, 256, (T, 16, 16, 3), dtype=np.uint8),
-             "observation.state": rng.normal(size=(T, 8)).astype(np.float32),
-             "action": rng.uniform(-1, 1, size=(T, 7)).astype(np.float32),
-             "skill": rng.integers(0, 4, T)} for T, task in zip(lengths, tasks)]
+    return [
+        {
+            "task": task,
+            CAMS[0]: rng.integers(0, 256, (T, 16, 16, 3), dtype=np.uint8),
+            CAMS[1]: rng.integers(0, 256, (T, 16, 16, 3), dtype=np.uint8),
+            "observation.state": rng.normal(size=(T, 8)).astype(np.float32),
+            "action": rng.uniform(-1, 1, size=(T, 7)).astype(np.float32),
+            "skill": rng.integers(0, 4, T),
+        }
+        for T, task in zip(lengths, tasks)
+    ]
 
 
 def write_v21(root: Path, episodes, fps=20) -> Path:
@@ -47,35 +54,63 @@ def write_v21(root: Path, episodes, fps=20) -> Path:
             if k == "task":
                 continue
             if v.ndim == 4:
-                cols[k] = pa.array([{"bytes": dataset_writer._png_bytes(f), "path": f"frame_{i:06d}.png"} for i, f in enumerate(v)],
-                                   type=data.IMAGE_TYPE)
-                feats[k] = {"dtype": "image", "shape": list(v.shape[1:]), "names": ["height", "width", "channel"]}
+                cols[k] = pa.array(
+                    [
+                        {"bytes": dataset_writer._png_bytes(f), "path": f"frame_{i:06d}.png"}
+                        for i, f in enumerate(v)
+                    ],
+                    type=data.IMAGE_TYPE,
+                )
+                feats[k] = {
+                    "dtype": "image",
+                    "shape": list(v.shape[1:]),
+                    "names": ["height", "width", "channel"],
+                }
             elif v.ndim == 2:
                 cols[k] = pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), v.shape[1])
                 feats[k] = {"dtype": "float32", "shape": [v.shape[1]], "names": None}
             else:
                 cols[k] = pa.array(v.astype(np.int64))
                 feats[k] = {"dtype": "int64", "shape": [1], "names": None}
-        cols.update(timestamp=pa.array((np.arange(T) / fps).astype(np.float32)), frame_index=pa.array(np.arange(T)),
-                    episode_index=pa.array(np.full(T, e)), index=pa.array(np.arange(total, total + T)),
-                    task_index=pa.array(np.full(T, tasks[ep["task"]])))
+        cols.update(
+            timestamp=pa.array((np.arange(T) / fps).astype(np.float32)),
+            frame_index=pa.array(np.arange(T)),
+            episode_index=pa.array(np.full(T, e)),
+            index=pa.array(np.arange(total, total + T)),
+            task_index=pa.array(np.full(T, tasks[ep["task"]])),
+        )
         (root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.table(cols), root / f"data/chunk-000/episode_{e:06d}.parquet")
         ep_lines.append({"episode_index": e, "tasks": [ep["task"]], "length": T})
         stat_lines.append({"episode_index": e, "stats": {"action": data.compute_stats(ep["action"])}})
         total += T
-    feats.update({k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
-                  for k in data.INDEX_COLUMNS})
-    info = {"codebase_version": "v2.1", "robot_type": None, "total_episodes": len(episodes), "total_frames": total,
-            "total_tasks": len(tasks), "total_videos": 0, "total_chunks": 1, "chunks_size": 1000, "fps": fps,
-            "splits": {"train": f"0:{len(episodes)}"},
-            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-            "video_path": None, "features": feats}
+    feats.update(
+        {
+            k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+            for k in data.INDEX_COLUMNS
+        }
+    )
+    info = {
+        "codebase_version": "v2.1",
+        "robot_type": None,
+        "total_episodes": len(episodes),
+        "total_frames": total,
+        "total_tasks": len(tasks),
+        "total_videos": 0,
+        "total_chunks": 1,
+        "chunks_size": 1000,
+        "fps": fps,
+        "splits": {"train": f"0:{len(episodes)}"},
+        "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "video_path": None,
+        "features": feats,
+    }
     (root / "meta" / "info.json").write_text(json.dumps(info))
     (root / "meta" / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in ep_lines))
     (root / "meta" / "episodes_stats.jsonl").write_text("".join(json.dumps(r) + "\n" for r in stat_lines))
-    (root / "meta" / "tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n"
-                                                       for t, i in tasks.items()))
+    (root / "meta" / "tasks.jsonl").write_text(
+        "".join(json.dumps({"task_index": i, "task": t}) + "\n" for t, i in tasks.items())
+    )
     return root
 
 
@@ -86,8 +121,12 @@ def episodes():
 
 @pytest.fixture(scope="module")
 def v30(tmp_path_factory, episodes):
-    return write_dataset(tmp_path_factory.mktemp("v30") / "ds", episodes, fps=20,
-                         extra_info={"skill_names": ["reach", "grasp", "lift", "place"]})
+    return write_dataset(
+        tmp_path_factory.mktemp("v30") / "ds",
+        episodes,
+        fps=20,
+        extra_info={"skill_names": ["reach", "grasp", "lift", "place"]},
+    )
 
 
 def test_writer_layout_matches_lerobot_v30(v30):
@@ -95,18 +134,28 @@ def test_writer_layout_matches_lerobot_v30(v30):
     assert info["codebase_version"] == "v3.0" and info["fps"] == 20
     assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (3, 26, 2)
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-    assert info["features"][CAMS[0]] == {"dtype": "image", "shape": [16, 16, 3], "names": ["height", "width", "channel"]}
+    assert info["features"][CAMS[0]] == {
+        "dtype": "image",
+        "shape": [16, 16, 3],
+        "names": ["height", "width", "channel"],
+    }
     assert info["features"]["observation.state"]["shape"] == [8] and info["skill_names"][1] == "grasp"
     frames = pq.read_table(v30 / "data/chunk-000/file-000.parquet")
     assert frames.schema.field(CAMS[0]).type == data.IMAGE_TYPE
     assert frames.column(CAMS[0])[0]["bytes"].as_py()[:8] == b"\x89PNG\r\n\x1a\n"
     assert set(data.INDEX_COLUMNS) <= set(frames.column_names)
     eps = pq.read_table(v30 / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
-    assert [(r["dataset_from_index"], r["dataset_to_index"], r["length"]) for r in eps] == [(0, 12, 12), (12, 17, 5), (17, 26, 9)]
+    assert [(r["dataset_from_index"], r["dataset_to_index"], r["length"]) for r in eps] == [
+        (0, 12, 12),
+        (12, 17, 5),
+        (17, 26, 9),
+    ]
     assert eps[1]["tasks"] == ["open the drawer"] and eps[2]["data/file_index"] == 0
     tasks = pq.read_table(v30 / "meta/tasks.parquet")
     assert tasks.column("task").to_pylist() == ["pick up the bowl", "open the drawer"]
-    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]  # pandas: text is the index
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == [
+        "task"
+    ]  # pandas: text is the index
 
 
 def test_sample_shapes_and_values(v30, episodes):
@@ -114,7 +163,9 @@ def test_sample_shapes_and_values(v30, episodes):
     assert len(ds) == 26 and ds.episode_ids == [0, 1, 2]
     s = ds[12 + 2]  # episode 1, frame 2
     assert s[CAMS[0]].shape == (3, 16, 16) and s[CAMS[0]].dtype == torch.float32
-    np.testing.assert_array_equal((s[CAMS[1]].permute(1, 2, 0) * 255).round().byte().numpy(), episodes[1][CAMS[1]][2])
+    np.testing.assert_array_equal(
+        (s[CAMS[1]].permute(1, 2, 0) * 255).round().byte().numpy(), episodes[1][CAMS[1]][2]
+    )
     np.testing.assert_array_equal(s["observation.state"].numpy(), episodes[1]["observation.state"][2])
     assert s["task"] == "open the drawer" and int(s["episode_index"]) == 1 and int(s["frame_index"]) == 2
     assert int(s["skill"]) == episodes[1]["skill"][2] and s["skill"].dtype == torch.int64
@@ -135,9 +186,13 @@ def test_resized_frames_give_the_policy_exactly_the_same_images(v30, monkeypatch
         assert decodes == [] and len(again) == len(ds) and first[0][CAMS[0]].shape == (3, size, size)
         for i in (0, 13, 25):
             raw = ds[i]
-            for k in CAMS:  # the policy's resize of a cached frame == its resize of the decoded one, bit for bit
+            for (
+                k
+            ) in CAMS:  # the policy's resize of a cached frame == its resize of the decoded one, bit for bit
                 want = resize_with_pad(raw[k][None], size)
-                assert resize_with_pad(first[i][k][None], size).equal(want) and resize_with_pad(again[i][k][None], size).equal(want)
+                assert resize_with_pad(first[i][k][None], size).equal(want) and resize_with_pad(
+                    again[i][k][None], size
+                ).equal(want)
             assert again[i]["action"].equal(raw["action"]) and again[i]["task"] == raw["task"]
 
 
@@ -195,8 +250,9 @@ def test_dataloader_with_workers(v30):
     ds = LeRobotDataset(v30, chunk_size=10)
     again = pickle.loads(pickle.dumps(ds))  # spawn-started workers receive the dataset pickled
     assert torch.equal(again[5]["action"], ds[5]["action"])
-    loader = torch.utils.data.DataLoader(ds, batch_size=8, shuffle=True, num_workers=2,
-                                         generator=torch.Generator().manual_seed(0))
+    loader = torch.utils.data.DataLoader(
+        ds, batch_size=8, shuffle=True, num_workers=2, generator=torch.Generator().manual_seed(0)
+    )
     batches = list(loader)
     assert sum(len(b["task"]) for b in batches) == 26
     b = batches[0]
@@ -245,7 +301,10 @@ def test_offline_hub_id_is_a_clear_error(tmp_path, monkeypatch):
 
     monkeypatch.setattr(hf, "HF_HUB_OFFLINE", True)  # as HF_HUB_OFFLINE=1 does
     monkeypatch.setattr(hf, "HF_HUB_CACHE", str(tmp_path / "hub"))  # and nothing cached
-    with pytest.raises(DatasetError, match="dataset 'someone/libero-missing' from the Hugging Face hub.*huggingface-cli download"):
+    with pytest.raises(
+        DatasetError,
+        match="dataset 'someone/libero-missing' from the Hugging Face hub.*huggingface-cli download",
+    ):
         LeRobotDataset("someone/libero-missing")
 
 
@@ -266,22 +325,35 @@ def to_video(root: Path, episodes, fps=20) -> Path:
     one MP4 with each episode's start time in the episodes table; v2.1 has one MP4 per episode."""
     info = json.loads((root / "meta/info.json").read_text())
     v3 = info["codebase_version"] == "v3.0"
-    info["video_path"] = ("videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4" if v3 else
-                          "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4")
+    info["video_path"] = (
+        "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+        if v3
+        else "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    )
     for key in CAMS:
         info["features"][key]["dtype"] = "video"
         if v3:
-            encode_mp4(root / info["video_path"].format(video_key=key, chunk_index=0, file_index=0),
-                       np.concatenate([e[key] for e in episodes]), fps)
+            encode_mp4(
+                root / info["video_path"].format(video_key=key, chunk_index=0, file_index=0),
+                np.concatenate([e[key] for e in episodes]),
+                fps,
+            )
             eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
             starts = np.cumsum([0] + [len(e["action"]) for e in episodes[:-1]]) / fps
-            for col, values in (("chunk_index", [0] * len(episodes)), ("file_index", [0] * len(episodes)),
-                                ("from_timestamp", starts.tolist())):
+            for col, values in (
+                ("chunk_index", [0] * len(episodes)),
+                ("file_index", [0] * len(episodes)),
+                ("from_timestamp", starts.tolist()),
+            ):
                 eps = eps.append_column(f"videos/{key}/{col}", pa.array(values))
             pq.write_table(eps, root / "meta/episodes/chunk-000/file-000.parquet")
         else:
             for e, ep in enumerate(episodes):
-                encode_mp4(root / info["video_path"].format(episode_chunk=0, video_key=key, episode_index=e), ep[key], fps)
+                encode_mp4(
+                    root / info["video_path"].format(episode_chunk=0, video_key=key, episode_index=e),
+                    ep[key],
+                    fps,
+                )
     for path in (root / "data").glob("*/*.parquet"):
         pq.write_table(pq.read_table(path).drop_columns(list(CAMS)), path)
     (root / "meta/info.json").write_text(json.dumps(info))
@@ -295,8 +367,10 @@ def test_mp4_cameras(tmp_path, monkeypatch, layout):
     episodes = make_episodes(lengths=(7, 5))
     for e, ep in enumerate(episodes):
         for k in CAMS:
-            ep[k] = np.repeat(((np.arange(len(ep["action"])) + 7 * e) * 16 + (k == CAMS[1]) * 8).astype(np.uint8),
-                              16 * 16 * 3).reshape(-1, 16, 16, 3)
+            ep[k] = np.repeat(
+                ((np.arange(len(ep["action"])) + 7 * e) * 16 + (k == CAMS[1]) * 8).astype(np.uint8),
+                16 * 16 * 3,
+            ).reshape(-1, 16, 16, 3)
     write = write_dataset if layout == "v3.0" else write_v21
     ds = LeRobotDataset(to_video(write(tmp_path / "ds", episodes), episodes))
     for i in (0, 6, 7, 11, 3):  # both episodes, out of order (forces seeks)
@@ -323,6 +397,8 @@ def test_suite_balanced_stream_draws_each_suite_about_equally(tmp_path):
     drawn = np.concatenate([stream.indices(b) for b in range(90)])  # 10 epochs of 72
     small = ds.column("episode_index")[drawn] == 3
     assert abs(small.mean() - 0.5) < 0.01
-    assert batches.BatchStream(len(ds), 8, seed=0).indices(4) == batches.BatchStream(len(ds), 8, 0, pool=np.arange(48)).indices(4)
+    assert batches.BatchStream(len(ds), 8, seed=0).indices(4) == batches.BatchStream(
+        len(ds), 8, 0, pool=np.arange(48)
+    ).indices(4)
     with pytest.raises(SystemExit, match="episode_sources"):
         batches.suite_balanced_pool(data.LeRobotDataset(write_tiny_demos(tmp_path / "bare")))

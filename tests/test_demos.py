@@ -1,6 +1,6 @@
-"""sim/demos.py + sim/scripted_expert.py + sim/task_scene.py: one real scripted demonstration of a libero_object task, read back through
-data/lerobot_dataset.py with its skill labels, and the resumable staging. One env build and one ~120-step episode,
-rendered at 64x64 to keep the test short (~40 s here)."""
+"""sim/demos.py + sim/scripted_expert.py + sim/task_scene.py: one real scripted demonstration of a
+libero_object task, read back through data/lerobot_dataset.py with its skill labels, and the resumable
+staging. One env build and one ~120-step episode, rendered at 64x64 to keep the test short (~40 s here)."""
 
 import json
 
@@ -30,8 +30,15 @@ def test_one_demo_is_recorded_and_read_back_with_skills(tmp_path):
     from data.lerobot_dataset import LeRobotDataset
 
     out = tmp_path / "demos"
-    argv = ["--suites=libero_object", "--tasks=0", "--episodes=1", "--max-attempts=2", "--workers=0",
-            "--image-size=64", f"--out={out}"]
+    argv = [
+        "--suites=libero_object",
+        "--tasks=0",
+        "--episodes=1",
+        "--max-attempts=2",
+        "--workers=0",
+        "--image-size=64",
+        f"--out={out}",
+    ]
     demos.main(argv)
     ds = LeRobotDataset(out, state_dim=8, action_dim=7)
     info = json.loads((out / "meta" / "info.json").read_text())
@@ -47,7 +54,9 @@ def test_one_demo_is_recorded_and_read_back_with_skills(tmp_path):
     actions = ds.columns["action"].reshape(T, 7)
     assert np.abs(actions).max() <= 1.0
     grip = actions[:, 6]
-    assert (grip[skill == SKILLS.index("lift")] == 1).all() and (grip[skill == SKILLS.index("approach")] == -1).all()
+    assert (grip[skill == SKILLS.index("lift")] == 1).all() and (
+        grip[skill == SKILLS.index("approach")] == -1
+    ).all()
     # the state is the robot's: the eef rises during the lift
     state = ds.columns["observation.state"].reshape(T, 8)
     lift = np.flatnonzero(skill == SKILLS.index("lift"))
@@ -74,15 +83,25 @@ def test_assemble_takes_each_tasks_own_count_of_staged_episodes(tmp_path):
     for suite, task, n in (("libero_object", 0, 3), ("libero_10", 0, 2)):
         for seed in range(n):
             T = 4
-            np.savez(staging / f"{demos.stage_name(suite, task, seed)}.npz", task=f"{suite} {task}", info="{}",
-                     **{"observation.images.image": rng.integers(0, 255, (T, 8, 8, 3), dtype=np.uint8),
-                        "observation.images.image2": rng.integers(0, 255, (T, 8, 8, 3), dtype=np.uint8),
-                        "observation.state": rng.normal(size=(T, 8)), "action": rng.normal(size=(T, 7)),
-                        "skill": np.zeros(T, dtype=np.int64)})
+            np.savez(
+                staging / f"{demos.stage_name(suite, task, seed)}.npz",
+                task=f"{suite} {task}",
+                info="{}",
+                **{
+                    "observation.images.image": rng.integers(0, 255, (T, 8, 8, 3), dtype=np.uint8),
+                    "observation.images.image2": rng.integers(0, 255, (T, 8, 8, 3), dtype=np.uint8),
+                    "observation.state": rng.normal(size=(T, 8)),
+                    "action": rng.normal(size=(T, 7)),
+                    "skill": np.zeros(T, dtype=np.int64),
+                },
+            )
     cfg = demos.DemoConfig(out=str(tmp_path / "demos"), episodes=5)
     keys = [("libero_object", 0), ("libero_10", 0)]
     demos.assemble(cfg, keys, staging, {"tasks": []}, {keys[0]: 2, keys[1]: 1})
     info = json.loads((tmp_path / "demos" / "meta" / "info.json").read_text())
-    assert info["episode_sources"] == [demos.stage_name("libero_object", 0, 0), demos.stage_name("libero_object", 0, 1),
-                                       demos.stage_name("libero_10", 0, 0)]
+    assert info["episode_sources"] == [
+        demos.stage_name("libero_object", 0, 0),
+        demos.stage_name("libero_object", 0, 1),
+        demos.stage_name("libero_10", 0, 0),
+    ]
     assert info["total_episodes"] == 3 and info["total_frames"] == 12

@@ -2,7 +2,6 @@
 and its results file, manual routing on exactly the chosen chunks, resume, crashes, refusals.
 Real env steps: 12 + 2 x 8 policy steps, plus 10 unrendered settle steps per episode."""
 
-import json
 import multiprocessing as mp
 import subprocess
 import sys
@@ -28,15 +27,27 @@ def read(path):
 
 
 def test_a_router_that_sees_the_chunk_records_every_euler_steps_expert(tmp_path):
-    """router_sees_action: a chunk's expert is the one most Euler steps used, and every step's pick is kept."""
+    """router_sees_action: a chunk's expert is the one most Euler steps used, and every step's pick is
+    kept."""
     import torch
     from policy import VLAPolicy
 
     policy = VLAPolicy.from_preset("smolvla-tiny", num_experts=4, router_sees_action=True)
     torch.nn.init.normal_(policy.router.mlp[2].weight, std=5.0)  # large logits: the steps may disagree
     policy.save_pretrained(tmp_path / "policy")
-    cmd = [sys.executable, "eval_libero.py", f"--policy={tmp_path / 'policy'}", "--suite=libero_10", "--tasks=2",
-           "--trials=1", "--max-steps=8", "--n-action-steps=4", "--workers=1", f"--out-dir={tmp_path}", "--name=run"]
+    cmd = [
+        sys.executable,
+        "eval_libero.py",
+        f"--policy={tmp_path / 'policy'}",
+        "--suite=libero_10",
+        "--tasks=2",
+        "--trials=1",
+        "--max-steps=8",
+        "--n-action-steps=4",
+        "--workers=1",
+        f"--out-dir={tmp_path}",
+        "--name=run",
+    ]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     (ep,) = read(tmp_path / "run.jsonl")[1]
@@ -49,8 +60,20 @@ def test_a_router_that_sees_the_chunk_records_every_euler_steps_expert(tmp_path)
 
 def test_real_episode_writes_results_and_resume_skips_it(tmp_path):
     """The CLI as a user runs it: one worker process, one real episode of 12 steps, a GIF; then resume."""
-    cmd = [sys.executable, "eval_libero.py", "--policy=smolvla-tiny", "--suite=libero_10", "--tasks=2", "--trials=1",
-           "--max-steps=12", "--n-action-steps=4", "--workers=1", "--video=all", f"--out-dir={tmp_path}", "--name=run"]
+    cmd = [
+        sys.executable,
+        "eval_libero.py",
+        "--policy=smolvla-tiny",
+        "--suite=libero_10",
+        "--tasks=2",
+        "--trials=1",
+        "--max-steps=12",
+        "--n-action-steps=4",
+        "--workers=1",
+        "--video=all",
+        f"--out-dir={tmp_path}",
+        "--name=run",
+    ]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     header, episodes = read(tmp_path / "run.jsonl")
@@ -67,8 +90,12 @@ def test_real_episode_writes_results_and_resume_skips_it(tmp_path):
         assert 0 <= c["expert"] < 4 and c["experts"][0] == c["expert"] and not c["forced"]
         assert len(c["probs"]) == 4 and abs(sum(c["probs"]) - 1) < 1e-3
     from PIL import Image
+
     gif = Image.open(ep["video"])
-    assert gif.n_frames == (1 + 12) // 2 + 1 and gif.size == (512, 256 + 18)  # settled frame + 12 steps, every 2nd
+    assert gif.n_frames == (1 + 12) // 2 + 1 and gif.size == (
+        512,
+        256 + 18,
+    )  # settled frame + 12 steps, every 2nd
 
     from analysis import analyze  # the results file feeds the paper's analyses as is
 
@@ -96,8 +123,19 @@ def test_forcing_changes_the_expert_on_exactly_the_chosen_chunks(tmp_path, monke
         return env, language
 
     monkeypatch.setattr(le, "make_env", make_env_that_succeeds)
-    cfg = ev.EvalConfig(policy="smolvla-tiny", suite="libero_10", tasks="2", trials=1, max_steps=8, n_action_steps=2, workers=0,
-                        force_expert=3, force_chunks="1-2", out_dir=str(tmp_path), name="forced")
+    cfg = ev.EvalConfig(
+        policy="smolvla-tiny",
+        suite="libero_10",
+        tasks="2",
+        trials=1,
+        max_steps=8,
+        n_action_steps=2,
+        workers=0,
+        force_expert=3,
+        force_chunks="1-2",
+        out_dir=str(tmp_path),
+        name="forced",
+    )
     _, episodes = read(ev.evaluate(cfg))
     by = {e["variant"]: e for e in episodes}
     free, forced = by["free"]["chunks"], by["forced"]["chunks"]
@@ -106,7 +144,9 @@ def test_forcing_changes_the_expert_on_exactly_the_chosen_chunks(tmp_path, monke
     assert by["free"]["steps"] == by["forced"]["steps"] == 7  # ... and the episode stopped there, not at 8
     assert all(not c["forced"] for c in free)
     assert [c["forced"] for c in forced] == [False, True, True, False]
-    assert all(free[i]["expert"] != 3 for i in (1, 2)), "the router itself chose E3: the test would prove nothing"
+    assert all(free[i]["expert"] != 3 for i in (1, 2)), (
+        "the router itself chose E3: the test would prove nothing"
+    )
     assert [forced[i]["expert"] for i in (1, 2)] == [3, 3]
     # same init state, same noise: identical until the first forced chunk; the router decides again after it
     assert forced[0] == free[0] and forced[1]["probs"] == free[1]["probs"]
@@ -138,8 +178,17 @@ def test_env_crash_marks_the_episode_and_the_run_goes_on(tmp_path, monkeypatch):
             pass
 
     monkeypatch.setattr(le, "EpisodeRunner", FlakyRunner)
-    cfg = ev.EvalConfig(policy="smolvla-tiny", suite="libero_10", tasks="0", trials=3, max_steps=4, n_action_steps=2, workers=0,
-                        out_dir=str(tmp_path), name="flaky")
+    cfg = ev.EvalConfig(
+        policy="smolvla-tiny",
+        suite="libero_10",
+        tasks="0",
+        trials=3,
+        max_steps=4,
+        n_action_steps=2,
+        workers=0,
+        out_dir=str(tmp_path),
+        name="flaky",
+    )
     path = ev.evaluate(cfg)
     episodes = read(path)[1]
     assert sorted(e["trial"] for e in episodes) == [0, 1, 2]
@@ -164,7 +213,9 @@ def test_a_dead_worker_process_becomes_an_error_reply():
 def test_refuses_a_checkpoint_that_does_not_fit_libero(tmp_path):
     from policy import VLAPolicy
 
-    VLAPolicy.from_preset("smolvla-tiny", num_experts=0, state_dim=6, action_dim=6).save_pretrained(tmp_path / "so100")
+    VLAPolicy.from_preset("smolvla-tiny", num_experts=0, state_dim=6, action_dim=6).save_pretrained(
+        tmp_path / "so100"
+    )
     with pytest.raises(SystemExit, match="state_dim=6, action_dim=6; LIBERO needs 8"):
         ev.load_policy(ev.EvalConfig(policy=str(tmp_path / "so100")), "cpu")
 

@@ -36,7 +36,10 @@ def test_observation_matches_dataset_convention(env, init_states):
         assert not np.array_equal(img, raw[cam])
     # rotated upright: the agentview's top rows are the grey wall, its bottom rows the wooden table;
     # robosuite's raw OpenGL image has them the other way round
-    top, bottom = frame[le.CAMERAS["agentview_image"]][:12].astype(float), frame[le.CAMERAS["agentview_image"]][-12:].astype(float)
+    top, bottom = (
+        frame[le.CAMERAS["agentview_image"]][:12].astype(float),
+        frame[le.CAMERAS["agentview_image"]][-12:].astype(float),
+    )
     warmth = lambda x: float((x[..., 0] - x[..., 2]).mean())  # wood is red-brown, the wall grey
     assert warmth(bottom) > warmth(top) + 10, (warmth(top), warmth(bottom))
 
@@ -47,14 +50,20 @@ def test_observation_matches_dataset_convention(env, init_states):
     state = frame[le.STATE_KEY]
     assert state.shape == (8,) and state.dtype == np.float32
     np.testing.assert_allclose(state[:3], raw["robot0_eef_pos"], rtol=1e-6)
-    np.testing.assert_allclose(state[3:6], quat2axisangle(raw["robot0_eef_quat"].copy()), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        state[3:6], quat2axisangle(raw["robot0_eef_quat"].copy()), rtol=1e-5, atol=1e-6
+    )
     # an independent check of the xyzw order: the axis-angle and the quaternion are the same rotation
-    np.testing.assert_allclose(Rotation.from_rotvec(state[3:6]).as_matrix(),
-                               Rotation.from_quat(raw["robot0_eef_quat"]).as_matrix(), atol=1e-5)
+    np.testing.assert_allclose(
+        Rotation.from_rotvec(state[3:6]).as_matrix(),
+        Rotation.from_quat(raw["robot0_eef_quat"]).as_matrix(),
+        atol=1e-5,
+    )
     # ... read as xyzw it is the orientation of the hand body in the simulator (MuJoCo stores wxyz)
     hand = env.env.robots[0].robot_model.eef_name
-    np.testing.assert_allclose(Rotation.from_quat(raw["robot0_eef_quat"]).as_matrix(),
-                               env.sim.data.get_body_xmat(hand), atol=1e-6)
+    np.testing.assert_allclose(
+        Rotation.from_quat(raw["robot0_eef_quat"]).as_matrix(), env.sim.data.get_body_xmat(hand), atol=1e-6
+    )
     np.testing.assert_allclose(state[6:], raw["robot0_gripper_qpos"], rtol=1e-6)
 
 
@@ -68,7 +77,9 @@ def test_settle_opens_the_gripper_and_plus_one_closes_it(env, init_states):
     gap grows from closed. Then action[6] = +1 closes them: the dataset's sign (-1 open, +1 close)."""
     le.set_cameras_enabled(env, False)  # physics only, no rendering needed
     le.reset_to_init_state(env, init_states[0], seed=0)
-    gap = lambda: float(np.abs(np.diff(env.sim.data.qpos[env.env.robots[0]._ref_gripper_joint_pos_indexes]))[0])
+    gap = lambda: float(
+        np.abs(np.diff(env.sim.data.qpos[env.env.robots[0]._ref_gripper_joint_pos_indexes]))[0]
+    )
     close = np.array([0, 0, 0, 0, 0, 0, 1.0])
     for _ in range(5):
         env.step(close)

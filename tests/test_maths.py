@@ -63,7 +63,9 @@ def test_balancing_loss_hand_computed_and_extremes():
     collapsed = make_routing([[1.0, 0, 0, 0]] * 4, k=1)
     assert load_balancing_loss(collapsed).item() == pytest.approx(E)
     # our convention divides f by k: uniform top-2 is 1 too, not k
-    u2 = Routing(torch.tensor([[0, 1], [2, 3]]), torch.full((2, 2), 0.5), torch.full((2, 4), 0.25), torch.zeros(2, 4))
+    u2 = Routing(
+        torch.tensor([[0, 1], [2, 3]]), torch.full((2, 2), 0.5), torch.full((2, 4), 0.25), torch.zeros(2, 4)
+    )
     assert load_balancing_loss(u2).item() == pytest.approx(1.0)
 
 
@@ -99,7 +101,9 @@ def test_z_loss_hand_computed():
     assert z_loss(r).item() == pytest.approx((math.log(4.0) ** 2 + math.log(8.0) ** 2) / 2, rel=1e-6)
     # shifting every logit by c shifts logsumexp by c: the loss sees the scale the softmax ignores
     shifted = r._replace(logits=logits + 1.0)
-    assert z_loss(shifted).item() == pytest.approx(((math.log(4.0) + 1) ** 2 + (math.log(8.0) + 1) ** 2) / 2, rel=1e-6)
+    assert z_loss(shifted).item() == pytest.approx(
+        ((math.log(4.0) + 1) ** 2 + (math.log(8.0) + 1) ** 2) / 2, rel=1e-6
+    )
 
 
 def test_manual_override_only_touches_forced_samples():
@@ -110,7 +114,12 @@ def test_manual_override_only_touches_forced_samples():
     with pytest.raises(ValueError, match="force_expert"):
         apply_override(idx, w, 5, num_experts=5)
     assert routing_stats(torch.tensor([0, 0, 1, 0]), 4) == pytest.approx(
-        {"experts_used": 2, "route_entropy": -(0.75 * math.log(0.75) + 0.25 * math.log(0.25)), "max_share": 0.75})
+        {
+            "experts_used": 2,
+            "route_entropy": -(0.75 * math.log(0.75) + 0.25 * math.log(0.25)),
+            "max_share": 0.75,
+        }
+    )
 
 
 def naive_expert_ffn(ffn, x, e, activation=F.silu):
@@ -119,7 +128,9 @@ def naive_expert_ffn(ffn, x, e, activation=F.silu):
     for name in ("gate", "up", "down"):
         W[name] = getattr(ffn, f"{name}_proj").weight
         if name in ffn.targets:
-            W[name] = W[name] + ffn.scale * getattr(ffn, f"lora_B_{name}")[e] @ getattr(ffn, f"lora_A_{name}")[e]
+            W[name] = (
+                W[name] + ffn.scale * getattr(ffn, f"lora_B_{name}")[e] @ getattr(ffn, f"lora_A_{name}")[e]
+            )
     return F.linear(activation(F.linear(x, W["gate"])) * F.linear(x, W["up"]), W["down"])
 
 
@@ -145,24 +156,36 @@ def test_lora_shapes_scale_and_equation_one(cls):
     for b in range(2):
         want = base[b] + sum(w2[b, j] * (naive_expert_ffn(ffn, x[b], idx2[b, j]) - base[b]) for j in range(2))
         torch.testing.assert_close(out2[b], want, atol=1e-5, rtol=1e-5)
-    with torch.no_grad():  # sampling (no graph, no autograd nodes, deltas added in place): the same values, exactly
+    with (
+        torch.no_grad()
+    ):  # sampling (no graph, no autograd nodes, deltas added in place): the same values, exactly
         assert torch.equal(ffn(x, Routing(idx, w)), out1) and torch.equal(ffn(x, Routing(idx2, w2)), out2)
-    ffn.targets = ("up", "down")  # k = 1 without gate (fused: TopOneHidden is skipped, eq. (1) through adapted())
+    ffn.targets = (
+        "up",
+        "down",
+    )  # k = 1 without gate (fused: TopOneHidden is skipped, eq. (1) through adapted())
     out3 = ffn(x, Routing(idx, w))
     with torch.no_grad():
         assert torch.equal(ffn(x, Routing(idx, w)), out3)
 
 
-@pytest.mark.parametrize("top_k,activation,targets", [
-    (1, F.silu, PROJECTIONS), (1, lambda v: F.gelu(v, approximate="tanh"), PROJECTIONS), (2, F.silu, PROJECTIONS),
-    (1, F.silu, ("up", "down"))])  # the last: k = 1 without TopOneHidden (eq. (1) as written)
+@pytest.mark.parametrize(
+    "top_k,activation,targets",
+    [
+        (1, F.silu, PROJECTIONS),
+        (1, lambda v: F.gelu(v, approximate="tanh"), PROJECTIONS),
+        (2, F.silu, PROJECTIONS),
+        (1, F.silu, ("up", "down")),
+    ],
+)  # the last: k = 1 without TopOneHidden (eq. (1) as written)
 def test_moe_gradients_are_equation_one(top_k, activation, targets):
-    """lora_moe.py (eq. (1) as written) and fast/fused_lora.py's hand-written backwards (TopOneHidden at k = 1,
-    which skips h_0; LoRADelta), each against autograd through eq. (1) by definition with merged weights: the
-    loss and every gradient, the router's (through its weights) included."""
+    """lora_moe.py (eq. (1) as written) and fast/fused_lora.py's hand-written backwards (TopOneHidden at k =
+    1, which skips h_0; LoRADelta), each against autograd through eq. (1) by definition with merged weights:
+    the loss and every gradient, the router's (through its weights) included."""
     torch.manual_seed(0)
-    ffn = LoRAMoEFFN(hidden=12, intermediate=20, num_experts=3, rank=4, alpha=8.0, targets=targets,
-                     activation=activation)
+    ffn = LoRAMoEFFN(
+        hidden=12, intermediate=20, num_experts=3, rank=4, alpha=8.0, targets=targets, activation=activation
+    )
     for name in targets:
         torch.nn.init.normal_(getattr(ffn, f"lora_B_{name}"), std=0.5)
     x, target = torch.randn(2, 5, 12), torch.randn(2, 5, 12)
@@ -177,8 +200,16 @@ def test_moe_gradients_are_equation_one(top_k, activation, targets):
             y = ffn(xg, Routing(idx, w))
         else:  # eq. (1) by definition: base + sum_e w_e (FFN_e - base), h_0 and all
             base = ffn(xg)
-            y = torch.stack([base[b] + sum(w[b, j] * (naive_expert_ffn(ffn, xg[b], idx[b, j], activation) - base[b])
-                                           for j in range(top_k)) for b in range(2)])
+            y = torch.stack(
+                [
+                    base[b]
+                    + sum(
+                        w[b, j] * (naive_expert_ffn(ffn, xg[b], idx[b, j], activation) - base[b])
+                        for j in range(top_k)
+                    )
+                    for b in range(2)
+                ]
+            )
         loss = (y - target).square().mean()
         grads.append([loss] + list(torch.autograd.grad(loss, [xg, logits] + list(ffn.parameters()))))
     assert grads[0][2].abs().sum(dim=1).min() > 0  # the router's gradient is there, on each sample
@@ -195,7 +226,9 @@ def test_router_gradient_is_exactly_zero_at_init(top_k, cls):
     torch.manual_seed(0)
     ffn = cls(hidden=48, intermediate=256, num_experts=4, rank=16)
     w = torch.full((3, top_k), 1.0 / top_k, requires_grad=True)
-    ffn(torch.randn(3, 50, 48), Routing(torch.tensor([[0, 1], [2, 3], [1, 0]])[:, :top_k], w)).square().sum().backward()
+    ffn(
+        torch.randn(3, 50, 48), Routing(torch.tensor([[0, 1], [2, 3], [1, 0]])[:, :top_k], w)
+    ).square().sum().backward()
     assert torch.equal(w.grad, torch.zeros_like(w))
 
 
@@ -204,6 +237,10 @@ def test_lora_targets_are_configurable_and_dense_has_no_extras():
     names = {n for n, _ in ffn.named_parameters()}
     assert names == {"gate_proj.weight", "up_proj.weight", "down_proj.weight", "lora_A_down", "lora_B_down"}
     dense = LoRAMoEFFN(hidden=8, intermediate=16, num_experts=0)
-    assert {n for n, _ in dense.named_parameters()} == {"gate_proj.weight", "up_proj.weight", "down_proj.weight"}
+    assert {n for n, _ in dense.named_parameters()} == {
+        "gate_proj.weight",
+        "up_proj.weight",
+        "down_proj.weight",
+    }
     with pytest.raises(ValueError, match="unknown LoRA targets"):
         LoRAMoEFFN(hidden=8, intermediate=16, num_experts=2, targets=("q",))

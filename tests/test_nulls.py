@@ -67,10 +67,12 @@ def old_nulls(labels, ch, k, rng):
     """name -> one draw of each null that issue 32 replaced (all but the first for AMI)."""
     ami = lambda idx: inf.ami(inf.contingency(labels[idx], ch.skill, k, 4))
     within = lambda: labels[inf.within_strata(ch.tbin, rng)]
-    return {"OLD_cmi_within_bin": lambda: inf.conditional_mi(within(), ch.skill, ch.tbin),
-            "OLD_ami_uniform_shift": lambda: ami(ch.circular_shifts(rng)),
-            "OLD_ami_label_swap_lagging": lambda: ami(old_label_swap(ch, rng, False)),
-            "OLD_ami_label_swap_centred": lambda: ami(old_label_swap(ch, rng, True))}
+    return {
+        "OLD_cmi_within_bin": lambda: inf.conditional_mi(within(), ch.skill, ch.tbin),
+        "OLD_ami_uniform_shift": lambda: ami(ch.circular_shifts(rng)),
+        "OLD_ami_label_swap_lagging": lambda: ami(old_label_swap(ch, rng, False)),
+        "OLD_ami_label_swap_centred": lambda: ami(old_label_swap(ch, rng, True)),
+    }
 
 
 def rejection_rates(make, reps, seed, k=4, old=(), n_episodes=EPISODES, frames=(100, 200)):
@@ -82,11 +84,15 @@ def rejection_rates(make, reps, seed, k=4, old=(), n_episodes=EPISODES, frames=(
         ch, templates = episodes(rng, n_episodes=n_episodes, frames=frames)
         labels = make(ch, templates, rng)
         nulls = al.ami_nulls(labels, ch, k, 4, DRAWS, rng)
-        p = {"ami_task_swap": nulls["null_task_swap"]["p"],
-             "ami_circular_shift": nulls["null_circular_shift"]["p"],
-             "cmi_task_swap": al.cmi_null(labels, ch, ch.tbin, DRAWS, rng)["p"]}
-        observed = {"ami": inf.ami(inf.contingency(labels, ch.skill, k, 4)),
-                    "cmi": inf.conditional_mi(labels, ch.skill, ch.tbin)}
+        p = {
+            "ami_task_swap": nulls["null_task_swap"]["p"],
+            "ami_circular_shift": nulls["null_circular_shift"]["p"],
+            "cmi_task_swap": al.cmi_null(labels, ch, ch.tbin, DRAWS, rng)["p"],
+        }
+        observed = {
+            "ami": inf.ami(inf.contingency(labels, ch.skill, k, 4)),
+            "cmi": inf.conditional_mi(labels, ch.skill, ch.tbin),
+        }
         draws = old_nulls(labels, ch, k, rng)
         for name in old:
             value = observed["cmi" if "cmi" in name else "ami"]
@@ -117,8 +123,13 @@ def test_sticky_skill_free_experts_reject_at_the_nominal_rate(stay):
 def test_the_replaced_nulls_fail_the_sticky_simulation():
     """The simulations can fail: the CMI's within-bin shuffle (it breaks the runs) rejects sticky skill-free
     experts far above 5% (100 replications at stay 0.9, episodes of 200-400 frames)."""
-    rates = rejection_rates(lambda ch, _, rng: sticky(ch, rng, 0.9), reps=100, seed=7,
-                            old=("OLD_cmi_within_bin", "OLD_ami_uniform_shift"), frames=(200, 400))
+    rates = rejection_rates(
+        lambda ch, _, rng: sticky(ch, rng, 0.9),
+        reps=100,
+        seed=7,
+        old=("OLD_cmi_within_bin", "OLD_ami_uniform_shift"),
+        frames=(200, 400),
+    )
     print(f"sticky experts, stay 0.9, old and new nulls: rejection at 5% {rates}")
     assert rates["OLD_cmi_within_bin"] > 0.5 and rates["cmi_task_swap"] <= 0.08
     assert rates["ami_circular_shift"] <= 0.08  # the uniform offset: 7-12% across seeds, printed
@@ -143,14 +154,16 @@ def test_a_clock_with_other_bin_edges_is_not_beyond_time(clock):
 def test_an_exact_task_and_phase_labelling_with_boundary_jitter_is_not_beyond_phase():
     """Labels = the task's template skill at the chunk's normalised time: all that task and phase say, nothing
     of the episode's own (jittered) boundaries. The label-sequence swaps rejected it."""
+
     def task_phase(ch, templates, rng):
         shifted = (templates + np.arange(TASKS)[:, None]).ravel()  # task t's boundaries moved into [t, t + 1)
         passed = np.searchsorted(shifted, ch.task + normalised_time(ch), side="right") - 7 * ch.task
         return passed % 4  # the template's skill: boundaries passed, skills 0-3 twice
 
     rates = rejection_rates(task_phase, reps=300, seed=21)  # 300: it was the last to leak (docs/offline.md)
-    old = rejection_rates(task_phase, reps=100, seed=22, old=("OLD_ami_label_swap_lagging",
-                                                               "OLD_ami_label_swap_centred"))
+    old = rejection_rates(
+        task_phase, reps=100, seed=22, old=("OLD_ami_label_swap_lagging", "OLD_ami_label_swap_centred")
+    )
     print(f"task + phase labelling, jitter 0.03: rejection at 5% {rates}; the old label-sequence swaps {old}")
     assert rates["ami_task_swap"] <= 0.08 and rates["cmi_task_swap"] <= 0.08
     # swapping the label sequences (the old null) rejected it: resampling a donor to the own length moves its
@@ -160,6 +173,7 @@ def test_an_exact_task_and_phase_labelling_with_boundary_jitter_is_not_beyond_ph
 
 def test_a_labelling_that_carries_skill_beyond_time_is_rejected():
     """Half the chunks labelled with their own skill (so the episode's own boundaries), half at random."""
+
     def half_skill(ch, _, rng):
         return np.where(rng.random(len(ch)) < 0.5, ch.skill, rng.integers(4, size=len(ch)))
 
@@ -179,9 +193,11 @@ def test_the_excess_over_the_nulls_reads_zero_for_sticky_labels():
         shift.append(nulls["null_circular_shift"]["excess"])
         swap.append(nulls["null_task_swap"]["excess"])
     se = lambda x: np.std(x) / np.sqrt(len(x))
-    print(f"sticky experts, stay 0.95: mean AMI {np.mean(raw):+.4f} (se {se(raw):.4f}); "
-          f"AMI - shift-null mean {np.mean(shift):+.4f} ({se(shift):.4f}); "
-          f"AMI - swap-null mean {np.mean(swap):+.4f} ({se(swap):.4f})")
+    print(
+        f"sticky experts, stay 0.95: mean AMI {np.mean(raw):+.4f} (se {se(raw):.4f}); "
+        f"AMI - shift-null mean {np.mean(shift):+.4f} ({se(shift):.4f}); "
+        f"AMI - swap-null mean {np.mean(swap):+.4f} ({se(swap):.4f})"
+    )
     assert np.mean(raw) > 4 * se(raw)  # chance is not 0 for AMI itself ...
     assert abs(np.mean(shift)) < 3 * se(shift) and abs(np.mean(swap)) < 3 * se(swap)  # ... but for the excess
 
@@ -190,8 +206,14 @@ def test_the_task_swap_reads_the_donor_at_centred_normalised_time():
     """Chunk-resolution swap (no frame-level skills): own chunk i of n reads donor chunk
     floor((2i + 1) m / (2n)); the old floor(i m / n) read the donor early on average."""
     n, m = 7, 10
-    ch = chunks.Chunks(np.r_[np.zeros(n), np.ones(m)], np.r_[np.zeros(n), np.ones(m)], np.zeros(n + m),
-                       np.r_[np.arange(n), np.arange(m)], np.r_[np.full(n, n), np.full(m, m)], 2)
+    ch = chunks.Chunks(
+        np.r_[np.zeros(n), np.ones(m)],
+        np.r_[np.zeros(n), np.ones(m)],
+        np.zeros(n + m),
+        np.r_[np.arange(n), np.arange(m)],
+        np.r_[np.full(n, n), np.full(m, m)],
+        2,
+    )
     rng = np.random.default_rng(0)
     while True:  # a draw where the two episodes swap
         idx = ch.task_swaps(rng)
@@ -209,8 +231,9 @@ def test_the_skill_swap_reads_the_donor_skill_at_the_same_normalised_time_frame_
     Swapped, own frame f of L reads the donor's frame floor((f + 1/2) L_d / L), then the majority."""
     traj = {0: np.repeat([0, 1], [5, 5]), 1: np.repeat([0, 1], [5, 15])}
     frames, lengths, eps = [0, 5, 0, 5, 10, 15], [10, 10, 20, 20, 20, 20], [0, 0, 1, 1, 1, 1]
-    skill, _ = chunks.chunk_labels(np.concatenate([traj[0], traj[1]]), np.repeat([0, 1], [10, 20]),
-                                   [0, 5, 10, 15, 20, 25], 5)
+    skill, _ = chunks.chunk_labels(
+        np.concatenate([traj[0], traj[1]]), np.repeat([0, 1], [10, 20]), [0, 5, 10, 15, 20, 25], 5
+    )
     ch = chunks.Chunks(skill, eps, [0] * 6, frames, lengths, 2, traj, 5)
     assert ch.skill.tolist() == [0, 1, 0, 1, 1, 1]
     rng = np.random.default_rng(0)

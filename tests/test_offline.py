@@ -18,7 +18,10 @@ def test_wilson_interval_known_values():
 
 
 def test_sets_parse_and_bad_ones_are_refused():
-    assert offline.parse_sets("libero_10:0,7:6;libero_object:all:4") == [("libero_10", "0,7", 6), ("libero_object", "all", 4)]
+    assert offline.parse_sets("libero_10:0,7:6;libero_object:all:4") == [
+        ("libero_10", "0,7", 6),
+        ("libero_object", "all", 4),
+    ]
     with pytest.raises(SystemExit, match="suite:tasks:count"):
         offline.parse_sets("libero_10:0,7")
 
@@ -39,9 +42,14 @@ def test_newer_decides_whether_a_stage_reruns(tmp_path):
 def test_success_table_reads_results_with_intervals(tmp_path):
     path = tmp_path / "moe_libero_object.jsonl"
     lines = [{"type": "header", "protocol": {"suite": "libero_object", "num_experts": 4}}]
-    lines += [{"type": "episode", "task_id": t, "trial": i, "variant": "free", "error": None, "success": i < t + 1}
-              for t in (0, 1) for i in range(3)]
-    lines.append({"type": "episode", "task_id": 0, "trial": 3, "variant": "free", "error": "crash", "success": False})
+    lines += [
+        {"type": "episode", "task_id": t, "trial": i, "variant": "free", "error": None, "success": i < t + 1}
+        for t in (0, 1)
+        for i in range(3)
+    ]
+    lines.append(
+        {"type": "episode", "task_id": 0, "trial": 3, "variant": "free", "error": "crash", "success": False}
+    )
     path.write_text("\n".join(json.dumps(x) for x in lines) + "\n")
     res = publish.success([("moe", path)])["moe"]["libero_object"]
     assert res["tasks"]["0"]["k"] == 1 and res["tasks"]["0"]["n"] == 3  # the errored episode is not counted
@@ -49,24 +57,38 @@ def test_success_table_reads_results_with_intervals(tmp_path):
 
 
 def test_learning_curve_reads_kept_policies_and_the_final_evaluation(tmp_path):
-    c = offline.RecipeConfig(preset="cpu", eval_sets="libero_object:all:10", steps=300, keep_every=100, curve_trials=2)
+    c = offline.RecipeConfig(
+        preset="cpu", eval_sets="libero_object:all:10", steps=300, keep_every=100, curve_trials=2
+    )
 
     def results(path, successes):  # successes[t][i]: task t, init state i
         lines = [{"type": "header", "protocol": {"suite": "libero_object"}}]
-        lines += [{"type": "episode", "task_id": t, "trial": i, "variant": "free", "error": None, "success": ok}
-                  for t, row in enumerate(successes) for i, ok in enumerate(row)]
+        lines += [
+            {"type": "episode", "task_id": t, "trial": i, "variant": "free", "error": None, "success": ok}
+            for t, row in enumerate(successes)
+            for i, ok in enumerate(row)
+        ]
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("\n".join(json.dumps(x) for x in lines) + "\n")
 
-    for step in (100, 200, 300):  # the step-300 snapshot is the final policy: evaluated by `eval`, not `curve`
+    for step in (
+        100,
+        200,
+        300,
+    ):  # the step-300 snapshot is the final policy: evaluated by `eval`, not `curve`
         (tmp_path / "moe" / "snapshots" / f"step_{step:06d}").mkdir(parents=True)
     jobs = list(offline.curve_jobs(c, tmp_path))
     assert [(j[0], j[3], j[4].name, j[6]) for j in jobs] == [
-        ("moe", 2, "curve_moe_step_000100_libero_object.jsonl", []), ("moe", 2, "curve_moe_step_000200_libero_object.jsonl", []),
-        ("moe", 2, "bf16_moe_libero_object.jsonl", ["--dtype=bf16"]), ("dense", 2, "bf16_dense_libero_object.jsonl", ["--dtype=bf16"])]
+        ("moe", 2, "curve_moe_step_000100_libero_object.jsonl", []),
+        ("moe", 2, "curve_moe_step_000200_libero_object.jsonl", []),
+        ("moe", 2, "bf16_moe_libero_object.jsonl", ["--dtype=bf16"]),
+        ("dense", 2, "bf16_dense_libero_object.jsonl", ["--dtype=bf16"]),
+    ]
     results(jobs[0][4], [[False, False]] * 2)
     results(jobs[1][4], [[True, False], [False, False]])
-    results(tmp_path / "eval" / "moe_libero_object.jsonl", [[True, True] + [False] * 8, [True] * 10])  # 4/4 on states 0, 1
+    results(
+        tmp_path / "eval" / "moe_libero_object.jsonl", [[True, True] + [False] * 8, [True] * 10]
+    )  # 4/4 on states 0, 1
     curve = publish.learning_curve(c, tmp_path)["moe"]
     assert [(p["step"], p["k"], p["n"]) for p in curve] == [(100, 0, 4), (200, 1, 4), (300, 4, 4)]
     assert curve[1]["wilson95"] == publish.wilson(1, 4)
@@ -74,12 +96,20 @@ def test_learning_curve_reads_kept_policies_and_the_final_evaluation(tmp_path):
 
 def test_bf16_effect_pairs_the_same_episodes(tmp_path):
     c = offline.RecipeConfig(preset="cpu", eval_sets="libero_object:all:10", curve_trials=2)
-    for name, rows in (("moe", [[True, False, True], [True, True, True]]), ("bf16_moe", [[True, True], [False, True]])):
+    for name, rows in (
+        ("moe", [[True, False, True], [True, True, True]]),
+        ("bf16_moe", [[True, True], [False, True]]),
+    ):
         lines = [{"type": "header", "protocol": {"suite": "libero_object"}}]
-        lines += [{"type": "episode", "task_id": t, "trial": i, "variant": "free", "error": None, "success": ok}
-                  for t, row in enumerate(rows) for i, ok in enumerate(row)]
+        lines += [
+            {"type": "episode", "task_id": t, "trial": i, "variant": "free", "error": None, "success": ok}
+            for t, row in enumerate(rows)
+            for i, ok in enumerate(row)
+        ]
         (tmp_path / "eval").mkdir(exist_ok=True)
-        (tmp_path / "eval" / f"{name}_libero_object.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+        (tmp_path / "eval" / f"{name}_libero_object.jsonl").write_text(
+            "\n".join(json.dumps(x) for x in lines) + "\n"
+        )
     e = publish.bf16_effect(c, tmp_path)
     assert list(e) == ["moe"]  # dense was not evaluated in bf16
     assert (e["moe"]["fp32"]["k"], e["moe"]["bf16"]["k"], e["moe"]["fp32"]["n"]) == (3, 3, 4)
@@ -91,16 +121,27 @@ def test_paired_outcomes_and_the_exact_mcnemar_p():
     a = {i: i < 9 for i in range(12)}  # 9 successes
     b = {i: i == 0 or i >= 9 for i in range(12)}  # 4 successes, 1 shared with a
     r = publish.paired(a, b)
-    assert (r["episodes"], r["both"], r["first_only"], r["second_only"], r["same_outcome"]) == (12, 1, 8, 3, 1)
-    assert r["mcnemar_exact_p"] == pytest.approx(2 * (1 + 11 + 55 + 165) / 2 ** 11)  # 2 P(Bin(11, 1/2) <= 3)
+    assert (r["episodes"], r["both"], r["first_only"], r["second_only"], r["same_outcome"]) == (
+        12,
+        1,
+        8,
+        3,
+        1,
+    )
+    assert r["mcnemar_exact_p"] == pytest.approx(2 * (1 + 11 + 55 + 165) / 2**11)  # 2 P(Bin(11, 1/2) <= 3)
     assert publish.paired(a, a)["mcnemar_exact_p"] == 1.0  # no discordant pair
-    assert publish.paired({i: i < 10 for i in range(10)}, {i: False for i in range(10)})["mcnemar_exact_p"] == \
-        pytest.approx(2 / 1024)
+    assert publish.paired({i: i < 10 for i in range(10)}, {i: False for i in range(10)})[
+        "mcnemar_exact_p"
+    ] == pytest.approx(2 / 1024)
 
 
 def test_train_command_carries_the_recipes_backbone_and_what_is_trained(tmp_path):
-    for preset, train, shift in (("cpu-shift", "all", 0.0625), ("cpu", "all", 0.0), ("cpu-frozen", "expert", 0.0),
-                                 ("mini", "expert", 0.0)):
+    for preset, train, shift in (
+        ("cpu-shift", "all", 0.0625),
+        ("cpu", "all", 0.0),
+        ("cpu-frozen", "expert", 0.0),
+        ("mini", "expert", 0.0),
+    ):
         c = offline.RecipeConfig(**{**offline.PRESETS[preset], "preset": preset})
         cmd = offline.train_cmd(c, tmp_path, "dense", 0)
         assert f"--train={train}" in cmd and "--backbone=smolvla-tiny" in cmd and "--num-experts=0" in cmd
@@ -113,17 +154,23 @@ def test_train_command_carries_the_recipes_backbone_and_what_is_trained(tmp_path
     assert not any(a.startswith("--router") for a in offline.train_cmd(c, tmp_path, "dense", 0))
     assert "--balance-suites" not in offline.train_cmd(c, tmp_path, "moe", 4)
     c = offline.RecipeConfig(**{**offline.PRESETS["cpu-long-state-bal"], "preset": "cpu-long-state-bal"})
-    assert all("--balance-suites" in offline.train_cmd(c, tmp_path, n, e) for n, e in (("moe", 4), ("dense", 0)))  # both
+    assert all(
+        "--balance-suites" in offline.train_cmd(c, tmp_path, n, e) for n, e in (("moe", 4), ("dense", 0))
+    )  # both
 
 
 def test_the_specialisation_target_counts_the_issues_baselines_only():
     margin = lambda lo: {"ami_diff": 0.1, "ci": [lo, 0.2], "beats": lo > 0}
     null = lambda p, mean: {"p": p, "mean": mean, "excess": 0.3 - mean}
-    m = {"ami": 0.3, "ami_ci": [0.2, 0.4], "null_circular_shift": null(0.001, 0.01),
-         "null_task_swap": null(0.001, 0.1),
-         "cmi_given_time": {"value": 0.3, "ci": [0.2, 0.4], "null_task_swap": null(0.001, 0.04)},
-         "margin_over": {b: margin(0.01) for b in ("time_quantile", "state_kmeans", "dense_kmeans")}
-         | {"init_router": margin(-0.1), "action_kmeans": margin(-0.1)}}  # reported, not targets
+    m = {
+        "ami": 0.3,
+        "ami_ci": [0.2, 0.4],
+        "null_circular_shift": null(0.001, 0.01),
+        "null_task_swap": null(0.001, 0.1),
+        "cmi_given_time": {"value": 0.3, "ci": [0.2, 0.4], "null_task_swap": null(0.001, 0.04)},
+        "margin_over": {b: margin(0.01) for b in ("time_quantile", "state_kmeans", "dense_kmeans")}
+        | {"init_router": margin(-0.1), "action_kmeans": margin(-0.1)},
+    }  # reported, not targets
     g = {"scores": {"moe": m}, "episodes": 30, "chunks": 300, "meets_size_target": True}
     assert publish.specialisation(g)["reached"]
     m["margin_over"]["state_kmeans"] = margin(-0.01)
@@ -150,17 +197,26 @@ def test_competence_is_judged_on_intervals():
     MoE 61 vs dense 64 (both 46, MoE only 15, dense only 18) has the paired interval [-14, +8]: not within
     10 points."""
     cell = lambda k, n: publish.cell([True] * k + [False] * (n - k))
-    pair = {"episodes": 100, "difference": -0.03,
-            "difference_ci95_newcombe": publish.paired_difference_ci(46, 15, 18, 21)}
+    pair = {
+        "episodes": 100,
+        "difference": -0.03,
+        "difference_ci95_newcombe": publish.paired_difference_ci(46, 15, 18, 21),
+    }
     c = publish.competence(cell(51, 100), cell(47, 100), pair)
     assert not c["moe_rate_test"]["reached"]
     assert c["moe_rate_test"]["p_one_sided_binomial"] == pytest.approx(0.460, abs=1e-3)
     assert c["moe_minus_dense"]["ci95"] == pytest.approx([-0.140, 0.081], abs=1e-3)
     assert not c["moe_minus_dense"]["non_inferior"]
     assert publish.competence(cell(61, 100), None, None)["moe_rate_test"]["reached"]  # lower bound 51.2%
-    t = publish.targets({"moe": {"libero_object": {"pooled": cell(61, 100)}},
-                         "dense": {"libero_object": {"pooled": cell(64, 100)}}}, None, None,
-                        {"libero_object": pair})["competence"]
+    t = publish.targets(
+        {
+            "moe": {"libero_object": {"pooled": cell(61, 100)}},
+            "dense": {"libero_object": {"pooled": cell(64, 100)}},
+        },
+        None,
+        None,
+        {"libero_object": pair},
+    )["competence"]
     assert t["reached_50pct_over_100_episodes"] and not t["moe_within_10_points_of_dense"]
     a = {i: i < 61 for i in range(100)}  # paired() carries it: 46 both, 15 first only, 18 second only
     b = {i: i < 46 or 61 <= i < 79 for i in range(100)}
@@ -232,36 +288,80 @@ def test_publish_reads_the_held_out_and_the_test_set_alignment(tmp_path):
     from analysis import alignment as al
     from test_alignment import write_tiny_demos
 
-    ds = write_tiny_demos(tmp_path / "ds", sources=["libero_10_task00_seed0000500", "libero_10_task07_seed0000500"])
-    report = al.align(al.AlignConfig(policy="smolvla-tiny", num_experts=4, dataset=str(ds), val_fraction=1.0,
-                                     n_action_steps=4, batch_size=4, out=str(tmp_path / "out"), device="cpu",
-                                     permutations=20, bootstrap=20))
+    ds = write_tiny_demos(
+        tmp_path / "ds", sources=["libero_10_task00_seed0000500", "libero_10_task07_seed0000500"]
+    )
+    report = al.align(
+        al.AlignConfig(
+            policy="smolvla-tiny",
+            num_experts=4,
+            dataset=str(ds),
+            val_fraction=1.0,
+            n_action_steps=4,
+            batch_size=4,
+            out=str(tmp_path / "out"),
+            device="cpu",
+            permutations=20,
+            bootstrap=20,
+        )
+    )
     t = publish.targets({}, report, report)
     assert set(t) == {"competence", "specialisation_libero_10", "specialisation_libero_10_test_set"}
-    assert t["specialisation_libero_10_test_set"]["size"] == {"episodes": 2, "chunks": 6, "meets_300_chunks_30_episodes": False}
-    doc = {"preset": "x", "command": "c", "commit": "0", "success": {}, "alignment": publish.condensed(report),
-           "alignment_test_set": publish.condensed(None)}
+    assert t["specialisation_libero_10_test_set"]["size"] == {
+        "episodes": 2,
+        "chunks": 6,
+        "meets_300_chunks_30_episodes": False,
+    }
+    doc = {
+        "preset": "x",
+        "command": "c",
+        "commit": "0",
+        "success": {},
+        "alignment": publish.condensed(report),
+        "alignment_test_set": publish.condensed(None),
+    }
     assert "Alignment, held-out, group `libero_10` (2 episodes, 6 chunks)" in publish.table_md(doc)
     assert "test set" not in publish.table_md(doc)
     doc["alignment_test_set"] = publish.condensed(report)
-    assert "Alignment, test set (recorded apart), group `libero_10` (2 episodes, 6 chunks)" in publish.table_md(doc)
-    assert "the router picks the oracle's expert for" in publish.table_md(doc)  # alignment's forced-expert losses
+    assert (
+        "Alignment, test set (recorded apart), group `libero_10` (2 episodes, 6 chunks)"
+        in publish.table_md(doc)
+    )
+    assert "the router picks the oracle's expert for" in publish.table_md(
+        doc
+    )  # alignment's forced-expert losses
     assert "oracle" in doc["alignment"]["summary"]["libero_10"]
 
 
 def test_bf16_trials_widens_the_bf16_evaluation_and_its_pairing_alone(tmp_path):
-    """bf16_trials: the final policy's bf16 episodes (and their pairing) grow; the kept policies' curve does not."""
-    c = offline.RecipeConfig(preset="cpu", eval_sets="libero_object:all:10", steps=300, keep_every=100, curve_trials=2,
-                             bf16_trials=3)
+    """bf16_trials: the final policy's bf16 episodes (and their pairing) grow; the kept policies' curve does
+    not."""
+    c = offline.RecipeConfig(
+        preset="cpu",
+        eval_sets="libero_object:all:10",
+        steps=300,
+        keep_every=100,
+        curve_trials=2,
+        bf16_trials=3,
+    )
     (tmp_path / "moe" / "snapshots" / "step_000100").mkdir(parents=True)
     jobs = list(offline.curve_jobs(c, tmp_path))
-    assert [(j[4].name, j[3]) for j in jobs] == [("curve_moe_step_000100_libero_object.jsonl", 2),
-                                                 ("bf16_moe_libero_object.jsonl", 3), ("bf16_dense_libero_object.jsonl", 3)]
+    assert [(j[4].name, j[3]) for j in jobs] == [
+        ("curve_moe_step_000100_libero_object.jsonl", 2),
+        ("bf16_moe_libero_object.jsonl", 3),
+        ("bf16_dense_libero_object.jsonl", 3),
+    ]
     for name, rows in (("moe", [[True, False, True, True]]), ("bf16_moe", [[True, False, False]])):
         lines = [{"type": "header", "protocol": {"suite": "libero_object"}}]
-        lines += [{"type": "episode", "task_id": 0, "trial": i, "variant": "free", "error": None, "success": ok}
-                  for i, ok in enumerate(rows[0])]
+        lines += [
+            {"type": "episode", "task_id": 0, "trial": i, "variant": "free", "error": None, "success": ok}
+            for i, ok in enumerate(rows[0])
+        ]
         (tmp_path / "eval").mkdir(exist_ok=True)
-        (tmp_path / "eval" / f"{name}_libero_object.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+        (tmp_path / "eval" / f"{name}_libero_object.jsonl").write_text(
+            "\n".join(json.dumps(x) for x in lines) + "\n"
+        )
     e = publish.bf16_effect(c, tmp_path)["moe"]  # init states 0..2: fp32 2/3, bf16 1/3
-    assert (e["fp32"]["k"], e["fp32"]["n"], e["bf16"]["k"]) == (2, 3, 1) and e["paired_fp32_first"]["first_only"] == 1
+    assert (e["fp32"]["k"], e["fp32"]["n"], e["bf16"]["k"]) == (2, 3, 1) and e["paired_fp32_first"][
+        "first_only"
+    ] == 1

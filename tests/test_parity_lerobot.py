@@ -35,12 +35,16 @@ def load_reference(folder: Path, hw: str):
     """-> (policy, ref tensors, the LeRobot batch lerobot saw) from a make_fixture.py folder."""
     path = folder / f"ref_{hw}.safetensors"
     ref, meta = load_file(path), safe_open(path, "pt").metadata()
-    batch = {k[3:]: v for k, v in ref.items() if k.startswith("in.") and k[3:] not in ("noise", "time")
-             and not k.endswith(".low")}
+    batch = {
+        k[3:]: v
+        for k, v in ref.items()
+        if k.startswith("in.") and k[3:] not in ("noise", "time") and not k.endswith(".low")
+    }
     for key, size in zip(CAMERAS, ((256, 256), tuple(int(x) for x in meta["image2_hw"].split("x")))):
         # make_reference.expand_image: the uint8 grid, bilinear-upsampled, is the image lerobot saw
-        batch[key] = F.interpolate(ref[f"in.{key}.low"].float() / 255.0, size=size, mode="bilinear",
-                                   align_corners=False)
+        batch[key] = F.interpolate(
+            ref[f"in.{key}.low"].float() / 255.0, size=size, mode="bilinear", align_corners=False
+        )
     batch["task"] = json.loads(meta["tasks"])
     policy = VLAPolicy.from_pretrained(str(folder / "ckpt"), vlm_model_name=str(folder / "vlm")).eval()
     return policy, ref, batch
@@ -52,8 +56,12 @@ def fresh_fixture(tmp_path_factory):
     if not LEROBOT_PYTHON:
         pytest.skip("set LEROBOT_PYTHON to a python with lerobot==0.3.2 to remake the reference")
     out = tmp_path_factory.mktemp("lerobot")
-    p = subprocess.run([LEROBOT_PYTHON, str(HERE / "lerobot_ref" / "make_fixture.py"), "--out", str(out)],
-                       capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    p = subprocess.run(
+        [LEROBOT_PYTHON, str(HERE / "lerobot_ref" / "make_fixture.py"), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )
     assert p.returncode == 0, p.stdout[-1500:] + p.stderr[-3000:]
     return out
 
@@ -64,9 +72,13 @@ def check_parity(policy, ref, batch):
     torch.testing.assert_close(inp["state"], ref["pre.state_padded"], atol=1e-6, rtol=0)
     velocities = []
     suffix_forward = policy.backbone.suffix_forward
-    policy.backbone.suffix_forward = lambda *a, **k: velocities.append(suffix_forward(*a, **k)) or velocities[-1]
+    policy.backbone.suffix_forward = lambda *a, **k: (
+        velocities.append(suffix_forward(*a, **k)) or velocities[-1]
+    )
     with torch.no_grad():
-        prefix = policy.backbone.embed_prefix(inp["images"], inp["lang_tokens"], inp["lang_mask"], inp["state"])
+        prefix = policy.backbone.embed_prefix(
+            inp["images"], inp["lang_tokens"], inp["lang_mask"], inp["state"]
+        )
         assert torch.equal(prefix.pad, ref["prefix.pad_masks"])
         torch.testing.assert_close(prefix.tokens, ref["prefix.embs"], atol=1e-5, rtol=1e-5)
         cache, _, _ = policy.backbone.prefix_forward(prefix)
@@ -83,7 +95,9 @@ def check_parity(policy, ref, batch):
     torch.testing.assert_close(velocities[0], ref["train.v_t"], atol=1e-5, rtol=1e-5)
     # lerobot 0.3.2 averages over all B*H*32 entries (pads zeroed); ours over valid entries only
     assert loss["per_element"].mean().item() == pytest.approx(ref["train.loss"].item(), rel=1e-5)
-    assert loss["fm_loss"].item() == pytest.approx(ref["train.derived.loss_masked_steps_dims7"].item(), rel=1e-5)
+    assert loss["fm_loss"].item() == pytest.approx(
+        ref["train.derived.loss_masked_steps_dims7"].item(), rel=1e-5
+    )
 
 
 @pytest.mark.parametrize("hw", LAYOUTS)  # 192x256: a non-square second camera, padded
@@ -106,9 +120,14 @@ def test_matches_stored_lerobot_reference_with_every_vlm_linear_on_onednn(monkey
 
 @pytest.mark.parametrize("hw", LAYOUTS)
 def test_fresh_lerobot_reference_equals_stored(fresh_fixture, hw):
-    stored, fresh = load_file(FIXTURE / f"ref_{hw}.safetensors"), load_file(fresh_fixture / f"ref_{hw}.safetensors")
+    stored, fresh = (
+        load_file(FIXTURE / f"ref_{hw}.safetensors"),
+        load_file(fresh_fixture / f"ref_{hw}.safetensors"),
+    )
     assert sorted(fresh) == sorted(stored)
     for k in stored:  # lerobot's own rounding moves with its venv's packages: a rebuild (2026-12-18) put
         # prefix.embs 1.05e-5 off at |x| <= 30 (3e-7 relative, image tokens scaled by sqrt(960)), v_t 1.4e-6
-        torch.testing.assert_close(fresh[k], stored[k], atol=1e-5, rtol=1e-5, msg=f"{k} moved: remake the fixture")
+        torch.testing.assert_close(
+            fresh[k], stored[k], atol=1e-5, rtol=1e-5, msg=f"{k} moved: remake the fixture"
+        )
     check_parity(*load_reference(fresh_fixture, hw))

@@ -33,8 +33,13 @@ ATOL = RTOL = 1e-4  # fp32 against fp32; the error seen is ~2e-5 at |v| ~ 5 (ups
 def regenerated(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("pi0_lerobot")
     for script, args in (("build_tiny_pi0.py", ["--out", out]), ("make_reference_pi0.py", ["--dir", out])):
-        p = subprocess.run([LEROBOT_PI0_PYTHON, script, *map(str, args)], cwd=REF_SCRIPTS, capture_output=True,
-                           text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+        p = subprocess.run(
+            [LEROBOT_PI0_PYTHON, script, *map(str, args)],
+            cwd=REF_SCRIPTS,
+            capture_output=True,
+            text=True,
+            env={**os.environ, "HF_HUB_OFFLINE": "1"},
+        )
         assert p.returncode == 0, p.stderr[-3000:]
     return out
 
@@ -46,8 +51,9 @@ def fixture_dir(request, tmp_path_factory):
 
 def load_fixture_policy(d: Path, **overrides):
     sizes = json.loads((d / "sizes.json").read_text())  # lerobot 0.3.x hard-codes them: not in ckpt/
-    return VLAPolicy.from_pretrained(str(d / "ckpt"), vlm_model_name=str(d / "tokenizer"), vlm_config=sizes,
-                                     **overrides).eval()
+    return VLAPolicy.from_pretrained(
+        str(d / "ckpt"), vlm_model_name=str(d / "tokenizer"), vlm_config=sizes, **overrides
+    ).eval()
 
 
 def fixture_backbone(d: Path, **overrides):
@@ -64,7 +70,9 @@ def euler_velocities(bb, ref, images=None, routing=None):
     """Our prefix pass + 10 cached suffix passes on lerobot's preprocessed inputs, at lerobot's times."""
     images = images or [ref["pre.image0"], ref["pre.image1"]]
     state = ref["pre.state_padded"]
-    cache, pad, _ = bb.prefix_forward(bb.embed_prefix(images, ref["pre.lang_tokens"], ref["pre.lang_masks"], state))
+    cache, pad, _ = bb.prefix_forward(
+        bb.embed_prefix(images, ref["pre.lang_tokens"], ref["pre.lang_masks"], state)
+    )
     x, vs = ref["in.noise"].clone(), []
     for s in range(ref["sample.time"].shape[1]):
         vs.append(bb.suffix_forward(bb.embed_suffix(x, ref["sample.time"][:, s], state), cache, pad, routing))
@@ -81,7 +89,10 @@ def test_matches_lerobot_pi0(fixture_dir, capsys):
     batch["task"] = json.loads(meta["tasks"])
     inputs = policy.prepare(batch, train=True)
     n = inputs["lang_tokens"].shape[1]  # we pad to the longest instruction, lerobot to max_length
-    assert torch.equal(inputs["lang_tokens"], ref["pre.lang_tokens"][:, :n]) and not ref["pre.lang_masks"][:, n:].any()
+    assert (
+        torch.equal(inputs["lang_tokens"], ref["pre.lang_tokens"][:, :n])
+        and not ref["pre.lang_masks"][:, n:].any()
+    )
     assert torch.equal(inputs["lang_mask"], ref["pre.lang_masks"][:, :n])
     assert ref["pre.lang_tokens"][0, 0] == 2  # <bos> first
     for i in range(2):  # camera 2 is 30 x 40: resized to 24 x 32 and padded at the top
@@ -90,7 +101,9 @@ def test_matches_lerobot_pi0(fixture_dir, capsys):
     torch.testing.assert_close(inputs["actions"], ref["pre.action_padded"], atol=1e-6, rtol=0)
     bb = policy.backbone
     with torch.no_grad():
-        prefix = bb.embed_prefix(inputs["images"], inputs["lang_tokens"], inputs["lang_mask"], inputs["state"])
+        prefix = bb.embed_prefix(
+            inputs["images"], inputs["lang_tokens"], inputs["lang_mask"], inputs["state"]
+        )
         Lp = prefix.tokens.shape[1]
         torch.testing.assert_close(prefix.tokens, ref["prefix.embs"][:, :Lp], atol=1e-6, rtol=1e-6)
         assert torch.equal(prefix.pad, ref["prefix.pad_masks"][:, :Lp])
@@ -100,14 +113,18 @@ def test_matches_lerobot_pi0(fixture_dir, capsys):
         assert torch.equal(pos[real], ref["prefix.position_ids"][:, :Lp][real])
         assert torch.equal(attention_mask(real, prefix.block_starts), ref["prefix.att_2d_masks"][:, :Lp, :Lp])
         mask, s_pos = bb.suffix_layout(real, ref["suffix.embs"].shape[1])  # the joint pass's suffix rows:
-        ref_rows = ref["suffix.att_2d_masks"][:, -mask.shape[1]:]  # (B, Ls, Lp_lerobot + Ls)
-        assert torch.equal(mask, torch.cat([ref_rows[:, :, :Lp], ref_rows[:, :, -mask.shape[1]:]], 2))
-        assert not ref_rows[:, :, Lp:-mask.shape[1]].any()  # lerobot's extra padding: never attended
-        assert torch.equal(s_pos, ref["suffix.position_ids"][:, -mask.shape[1]:])
-        cache, _, _ = bb.prefix_forward(prefix)  # padding tokens' K/V differ (lerobot has more of them) and are never attended to
+        ref_rows = ref["suffix.att_2d_masks"][:, -mask.shape[1] :]  # (B, Ls, Lp_lerobot + Ls)
+        assert torch.equal(mask, torch.cat([ref_rows[:, :, :Lp], ref_rows[:, :, -mask.shape[1] :]], 2))
+        assert not ref_rows[:, :, Lp : -mask.shape[1]].any()  # lerobot's extra padding: never attended
+        assert torch.equal(s_pos, ref["suffix.position_ids"][:, -mask.shape[1] :])
+        cache, _, _ = bb.prefix_forward(
+            prefix
+        )  # padding tokens' K/V differ (lerobot has more of them) and are never attended to
         for i, (k, v) in enumerate(cache):
             torch.testing.assert_close(k[real], ref[f"prefix.kv.{i}.key"][:, :Lp][real], atol=1e-5, rtol=1e-5)
-            torch.testing.assert_close(v[real], ref[f"prefix.kv.{i}.value"][:, :Lp][real], atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(
+                v[real], ref[f"prefix.kv.{i}.value"][:, :Lp][real], atol=1e-5, rtol=1e-5
+            )
     velocities, suffix_forward = [], bb.suffix_forward
     bb.suffix_forward = lambda *a, **k: velocities.append(suffix_forward(*a, **k)) or velocities[-1]
     actions, _ = policy.sample_actions(batch, noise=ref["in.noise"].clone())
@@ -129,14 +146,16 @@ def causal_actions(pad, flags):
     return attention_mask(pad, torch.ones_like(flags))
 
 
-@pytest.mark.parametrize("bug", ["swapped cameras", "no sqrt(width) on language", "causal actions", "RoPE base 1e3"])
+@pytest.mark.parametrize(
+    "bug", ["swapped cameras", "no sqrt(width) on language", "causal actions", "RoPE base 1e3"]
+)
 def test_parity_catches_injected_bugs(bug, monkeypatch):
     """The comparison above fails far outside its tolerance for each of these bugs."""
     bb = fixture_backbone(FIXTURE, rope_base=1000.0 if bug == "RoPE base 1e3" else 10000.0)
     ref, _ = reference(FIXTURE)
     images = [ref["pre.image1"], ref["pre.image0"]] if bug == "swapped cameras" else None
     if bug.startswith("no sqrt"):
-        bb.vlm.language_model.embed_tokens.weight.data /= bb.vlm_width ** 0.5
+        bb.vlm.language_model.embed_tokens.weight.data /= bb.vlm_width**0.5
     if bug == "causal actions":
         monkeypatch.setattr(pi0, "attention_mask", causal_actions)  # pi0.py builds only the suffix's mask
     v, _ = euler_velocities(bb, ref, images)
@@ -144,7 +163,8 @@ def test_parity_catches_injected_bugs(bug, monkeypatch):
 
 
 def joint_pass(bb, prefix, suffix):
-    """The reference computation: one pass over [prefix; suffix] with the full cumsum mask, as lerobot does."""
+    """The reference computation: one pass over [prefix; suffix] with the full cumsum mask, as lerobot
+    does."""
     emb, pad, flags, _ = prefix
     B, Ls, hd = suffix.shape[0], suffix.shape[1], bb.head_dim
     s_flags = torch.zeros(B, Ls, dtype=torch.bool)
@@ -154,8 +174,10 @@ def joint_pass(bb, prefix, suffix):
     pos = pad_all.long().cumsum(1) - 1
     xs = [emb, suffix]
     for layers in zip(bb.vlm.language_model.layers, bb.expert.layers):
-        qkvs = [project_qkv(l.self_attn, l.input_layernorm(x), p, bb.cfg.rope_base, hd)
-                for l, x, p in zip(layers, xs, (pos[:, :emb.shape[1]], pos[:, emb.shape[1]:]))]
+        qkvs = [
+            project_qkv(l.self_attn, l.input_layernorm(x), p, bb.cfg.rope_base, hd)
+            for l, x, p in zip(layers, xs, (pos[:, : emb.shape[1]], pos[:, emb.shape[1] :]))
+        ]
         q, k, v = (torch.cat(t, 1) for t in zip(*qkvs))
         out = attend(q, k, v, mask)
         outs = out.split([emb.shape[1], Ls], dim=1)
@@ -168,12 +190,17 @@ def test_two_pass_equals_one_joint_pass():
     bb = fixture_backbone(FIXTURE)
     ref, _ = reference(FIXTURE)
     with torch.no_grad():
-        prefix = bb.embed_prefix([ref["pre.image0"], ref["pre.image1"]], ref["pre.lang_tokens"],
-                                 ref["pre.lang_masks"], ref["pre.state_padded"])
+        prefix = bb.embed_prefix(
+            [ref["pre.image0"], ref["pre.image1"]],
+            ref["pre.lang_tokens"],
+            ref["pre.lang_masks"],
+            ref["pre.state_padded"],
+        )
         suffix = bb.embed_suffix(ref["in.noise"], ref["in.time"], ref["pre.state_padded"])
         cache, pad, _ = bb.prefix_forward(prefix)
-        torch.testing.assert_close(bb.suffix_forward(suffix, cache, pad), joint_pass(bb, prefix, suffix),
-                                   atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(
+            bb.suffix_forward(suffix, cache, pad), joint_pass(bb, prefix, suffix), atol=1e-5, rtol=1e-5
+        )
 
 
 def test_zero_init_moe_equals_dense():
@@ -189,11 +216,16 @@ def test_zero_init_moe_equals_dense():
 
 
 def test_published_sizes_parameter_counts():
-    """Our modules at the published sizes, on the meta device: lerobot's counts, without the expert lm_head."""
+    """Our modules at the published sizes, on the meta device: lerobot's counts, without the expert
+    lm_head."""
     bb = pi0.published_on_meta(num_experts=16, lora_rank=16)
     groups = pi0.parameter_groups(bb)
-    assert groups == {"siglip+projector": 414_803_696, "gemma": 2_508_531_712, "expert+projections": 314_713_120,
-                      "lora": 70_778_880}  # LoRA: 18 layers x 3 projections x 16 x 16 x (1024 + 4096)
+    assert groups == {
+        "siglip+projector": 414_803_696,
+        "gemma": 2_508_531_712,
+        "expert+projections": 314_713_120,
+        "lora": 70_778_880,
+    }  # LoRA: 18 layers x 3 projections x 16 x 16 x (1024 + 4096)
     assert sum(groups.values()) - groups["lora"] == 3_238_048_528
     assert bb.context_dim == 2048 + 1024
 
@@ -202,10 +234,12 @@ def lerobot_layouts(sd: dict) -> dict:
     """The fixture's keys (lerobot 0.3.2 under transformers >= 4.52) rewritten into the other two layouts."""
     old = {}  # lerobot/pi0 on the hub: transformers < 4.52 PaliGemma names
     for k, v in sd.items():
-        k2 = (k.replace("paligemma.model.language_model.", "paligemma.language_model.model.")
-              .replace("paligemma.model.vision_tower.", "paligemma.vision_tower.")
-              .replace("paligemma.model.multi_modal_projector.", "paligemma.multi_modal_projector.")
-              .replace("paligemma.lm_head.", "paligemma.language_model.lm_head."))
+        k2 = (
+            k.replace("paligemma.model.language_model.", "paligemma.language_model.model.")
+            .replace("paligemma.model.vision_tower.", "paligemma.vision_tower.")
+            .replace("paligemma.model.multi_modal_projector.", "paligemma.multi_modal_projector.")
+            .replace("paligemma.lm_head.", "paligemma.language_model.lm_head.")
+        )
         old[k2] = v
     new = {k.removeprefix("model."): v for k, v in sd.items()}  # lerobot >= 0.4 (lerobot/pi0_base)
     return {"0.3.2": sd, "lerobot/pi0": old, "lerobot/pi0_base": new}
@@ -220,7 +254,7 @@ def test_loads_every_lerobot_layout(tmp_path, layout, capsys):
     for name in ("sizes.json", "tokenizer"):
         (tmp_path / name).symlink_to(FIXTURE / name)
     got = load_fixture_policy(tmp_path).state_dict()
-    assert f"loaded 88/88 tensors" in capsys.readouterr().out
+    assert "loaded 88/88 tensors" in capsys.readouterr().out
     want = load_fixture_policy(FIXTURE).state_dict()
     assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
 
@@ -260,24 +294,53 @@ def test_pi0_tiny_trains_and_runs_in_libero(tmp_path):
 
     from data.writer import write_dataset
     from test_data import make_episodes
+
     root = Path(__file__).resolve().parents[1]
-    data = write_dataset(tmp_path / "data", make_episodes(lengths=(30, 20), tasks=("pick up the bowl", "open it")))
-    cmd = [sys.executable, "train.py", "--backbone", "pi0-tiny", f"--dataset={data}", "--num-experts=4", "--steps=3",
-           "--batch-size=4", "--log-every=1", "--val-every=0", f"--out-dir={tmp_path}", "--run-name=run"]
+    data = write_dataset(
+        tmp_path / "data", make_episodes(lengths=(30, 20), tasks=("pick up the bowl", "open it"))
+    )
+    cmd = [
+        sys.executable,
+        "train.py",
+        "--backbone",
+        "pi0-tiny",
+        f"--dataset={data}",
+        "--num-experts=4",
+        "--steps=3",
+        "--batch-size=4",
+        "--log-every=1",
+        "--val-every=0",
+        f"--out-dir={tmp_path}",
+        "--run-name=run",
+    ]
     p = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     assert "step 00002/3" in p.stdout and "experts 4 x rank 16" in p.stdout
-    cmd = [sys.executable, "eval_libero.py", f"--policy={tmp_path / 'run' / 'ckpt'}", "--suite=libero_10", "--tasks=2",
-           "--trials=1", "--max-steps=4", "--n-action-steps=2", "--workers=0", f"--out-dir={tmp_path}", "--name=ev"]
+    cmd = [
+        sys.executable,
+        "eval_libero.py",
+        f"--policy={tmp_path / 'run' / 'ckpt'}",
+        "--suite=libero_10",
+        "--tasks=2",
+        "--trials=1",
+        "--max-steps=4",
+        "--n-action-steps=2",
+        "--workers=0",
+        f"--out-dir={tmp_path}",
+        "--name=ev",
+    ]
     p = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     header, episode = map(json.loads, (tmp_path / "ev.jsonl").read_text().splitlines())
     assert header["protocol"]["backbone"] == "pi0-tiny" and header["protocol"]["num_experts"] == 4
-    assert episode["error"] is None and episode["steps"] == 4 and [c["t"] for c in episode["chunks"]] == [0, 2]
+    assert (
+        episode["error"] is None and episode["steps"] == 4 and [c["t"] for c in episode["chunks"]] == [0, 2]
+    )
 
 
 def test_frozen_vlm_prefix_builds_no_graph():
-    """With the VLM frozen nothing in pi0's prefix needs a gradient, so training keeps none of its activations."""
+    """With the VLM frozen nothing in pi0's prefix needs a gradient, so training keeps none of its
+    activations."""
     policy = VLAPolicy.from_preset("pi0-tiny", num_experts=4)
     assert policy.tokenizer("open the drawer")["input_ids"][0] == 2  # <bos>, as PaliGemma's tokenizer
     for name, p in policy.named_parameters():
@@ -288,15 +351,21 @@ def test_frozen_vlm_prefix_builds_no_graph():
 
 
 def test_delta_actions_wrap_the_model_exactly(batch):
-    """delta_action_dims=6 (openpi LIBERO): the model sees a - s on dims 0-5 and its output gets s added back."""
+    """delta_action_dims=6 (openpi LIBERO): the model sees a - s on dims 0-5 and its output gets s added
+    back."""
     plain = VLAPolicy.from_preset("pi0-tiny")
     delta = VLAPolicy.from_preset("pi0-tiny", delta_action_dims=6)
     noise = torch.randn(2, 50, 32, generator=torch.Generator().manual_seed(0))
-    a_plain, a_delta = plain.sample_actions(batch, noise=noise)[0], delta.sample_actions(batch, noise=noise)[0]
+    a_plain, a_delta = (
+        plain.sample_actions(batch, noise=noise)[0],
+        delta.sample_actions(batch, noise=noise)[0],
+    )
     s = batch["observation.state"][:, None]
     torch.testing.assert_close(a_delta[..., :6], a_plain[..., :6] + s[..., :6])
     torch.testing.assert_close(a_delta[..., 6:], a_plain[..., 6:])
-    shifted = (delta.prepare(batch, train=True)["actions"] - plain.prepare(batch, train=True)["actions"])[..., :7]
+    shifted = (delta.prepare(batch, train=True)["actions"] - plain.prepare(batch, train=True)["actions"])[
+        ..., :7
+    ]
     torch.testing.assert_close(shifted[..., :6], -s[..., :6].expand(-1, 50, -1))  # identity stats
     assert not shifted[..., 6].any()
     with pytest.raises(ValueError, match="delta_action_dims"):

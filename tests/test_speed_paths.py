@@ -60,7 +60,9 @@ def test_frozen_prefix_without_graph_gives_the_same_loss_and_every_gradient():
     ref_loss, ref_grads, ref_saved = loss_grads_and_saved_bytes(policy, batch, noise, time)
     assert loss == pytest.approx(ref_loss, rel=1e-6)
     trainable = {n for n, p in policy.named_parameters() if not n.startswith("backbone.vlm.")}
-    assert trainable <= set(grads) and "backbone.state_proj.weight" in grads and "router.mlp.0.weight" in grads
+    assert (
+        trainable <= set(grads) and "backbone.state_proj.weight" in grads and "router.mlp.0.weight" in grads
+    )
     for name in trainable:
         torch.testing.assert_close(grads[name], ref_grads[name], atol=1e-6, rtol=1e-5, msg=name)
     assert grads["backbone.state_proj.weight"].abs().max() > 1e-4  # W_s gets its gradient through the VLM
@@ -152,7 +154,9 @@ def ran_onednn(fn):
 def test_onednn_linear_runs_only_without_a_gradient_and_equals_f_linear():
     torch.manual_seed(0)
     plain = torch.nn.Sequential(torch.nn.Linear(512, 256), torch.nn.ReLU(), torch.nn.Linear(256, 64))
-    fast = cpu_fast_paths(torch.nn.Sequential(torch.nn.Linear(512, 256), torch.nn.ReLU(), torch.nn.Linear(256, 64)))
+    fast = cpu_fast_paths(
+        torch.nn.Sequential(torch.nn.Linear(512, 256), torch.nn.ReLU(), torch.nn.Linear(256, 64))
+    )
     fast.load_state_dict(plain.state_dict())  # the same keys
     assert isinstance(fast[0], OneDNNLinear) and not isinstance(fast[1], OneDNNLinear)
     x = torch.randn(4, 40, 512)  # 160 x 512 x 256 = 21M multiply-adds: above ONEDNN_MIN_MACS
@@ -179,6 +183,7 @@ def test_onednn_linear_runs_only_without_a_gradient_and_equals_f_linear():
 @pytest.mark.skipif(not cpu_kernels.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
 def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_transformers():
     from transformers.models.smolvlm.modeling_smolvlm import SmolVLMVisionConfig, SmolVLMVisionMLP
+
     cfg = SmolVLMVisionConfig(hidden_size=256, intermediate_size=512)  # SigLIP's gelu_pytorch_tanh
     torch.manual_seed(0)
     plain, fast = SmolVLMVisionMLP(cfg), cpu_fast_paths(SmolVLMVisionMLP(cfg))
@@ -193,7 +198,10 @@ def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_
         with torch.autocast("cpu", dtype=torch.bfloat16):
             out16, used = ran_onednn(lambda: fast(x))
             plain16 = plain(x)
-            cpu_kernels.ONEDNN_BF16, available = False, cpu_kernels.ONEDNN_BF16  # a CPU whose oneDNN has no bf16
+            cpu_kernels.ONEDNN_BF16, available = (
+                False,
+                cpu_kernels.ONEDNN_BF16,
+            )  # a CPU whose oneDNN has no bf16
             try:
                 fallback, fallback_used = ran_onednn(lambda: fast(x))
             finally:
@@ -202,7 +210,9 @@ def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_
         assert used == cpu_kernels.ONEDNN_BF16 and out16.dtype == torch.bfloat16
         fused_err, plain_err = ((o.float() - want).abs().mean() for o in (out16, plain16))
         if used:
-            assert fused_err < plain_err  # one rounding fewer than autocast's linear-then-GELU (~13% less here)
+            assert (
+                fused_err < plain_err
+            )  # one rounding fewer than autocast's linear-then-GELU (~13% less here)
         torch.testing.assert_close(out16.float(), want, atol=0.05, rtol=0.02)
     out, used = ran_onednn(lambda: fast(x).square().sum())  # weights trainable: autograd's path
     assert not used
@@ -215,27 +225,50 @@ def test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_
 @pytest.mark.skipif(not cpu_kernels.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
 @pytest.mark.parametrize("logit_std", [1.0, 8.0])  # diffuse and sharp attention
 def test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error(
-        monkeypatch, logit_std):
+    monkeypatch, logit_std
+):
     from transformers.integrations.sdpa_attention import sdpa_attention_forward
-    monkeypatch.setattr(cpu_kernels, "BF16_PRODUCTS", True)  # the path runs on any CPU (slowly without AVX512-BF16)
-    monkeypatch.setattr(cpu_kernels, "LOGITS_BLOCK", 3 * 64**2)  # 3 of the 2 x 4 heads per block: a partial last one
+
+    monkeypatch.setattr(
+        cpu_kernels, "BF16_PRODUCTS", True
+    )  # the path runs on any CPU (slowly without AVX512-BF16)
+    monkeypatch.setattr(
+        cpu_kernels, "LOGITS_BLOCK", 3 * 64**2
+    )  # 3 of the 2 x 4 heads per block: a partial last one
     torch.manual_seed(0)
     # transformers' layout, (B, H, L, d) views of (B, L, H, d); the logits 0.25 q.k have std logit_std
-    q32, k32, v32 = (torch.randn(2, 64, 4, 16).mul(s).transpose(1, 2) for s in (logit_std**0.5, logit_std**0.5, 1))
+    q32, k32, v32 = (
+        torch.randn(2, 64, 4, 16).mul(s).transpose(1, 2) for s in (logit_std**0.5, logit_std**0.5, 1)
+    )
     want = torch.nn.functional.scaled_dot_product_attention(q32, k32, v32, scale=0.25).transpose(1, 2)
     q, k, v = (t.bfloat16() for t in (q32, k32, v32))  # as a bf16 model's projections round them
-    attention = lambda module, *args: cpu_kernels.bf16_product_attention(module, *args, scaling=0.25, is_causal=False)[0]
+    attention = lambda module, *args: cpu_kernels.bf16_product_attention(
+        module, *args, scaling=0.25, is_causal=False
+    )[0]
     with torch.no_grad():
         out, ops = ran_ops(lambda: attention(None, q, k, v, None))
-        assert "baddbmm" in ops and "flash" not in ops and out.shape == (2, 64, 4, 16) and out.dtype == torch.bfloat16
+        assert (
+            "baddbmm" in ops
+            and "flash" not in ops
+            and out.shape == (2, 64, 4, 16)
+            and out.dtype == torch.bfloat16
+        )
         sdpa = lambda module, *args: sdpa_attention_forward(module, *args, scaling=0.25, is_causal=False)[0]
         flash = sdpa(None, q, k, v, None)
         ours_err, flash_err = ((o.float() - want).abs().mean().item() for o in (out, flash))
-        assert ours_err < 2.5 * flash_err, (ours_err, flash_err)  # the bf16 logits: 1.3x (std 1), 1.6x (std 8)
+        assert ours_err < 2.5 * flash_err, (
+            ours_err,
+            flash_err,
+        )  # the bf16 logits: 1.3x (std 1), 1.6x (std 8)
         mask = torch.ones(2, 1, 64, 64, dtype=torch.bool)
-        gqa = types.SimpleNamespace(num_key_value_groups=2)  # 2 K/V heads for 4 query heads, as transformers' modules
-        for module, args in ((None, (q.float(), k.float(), v.float(), None)), (None, (q, k, v, mask)),
-                             (gqa, (q, k[:, :2], v[:, :2], None))):  # fp32, a mask, GQA: SDPA, exactly
+        gqa = types.SimpleNamespace(
+            num_key_value_groups=2
+        )  # 2 K/V heads for 4 query heads, as transformers' modules
+        for module, args in (
+            (None, (q.float(), k.float(), v.float(), None)),
+            (None, (q, k, v, mask)),
+            (gqa, (q, k[:, :2], v[:, :2], None)),
+        ):  # fp32, a mask, GQA: SDPA, exactly
             assert torch.equal(attention(module, *args), sdpa(module, *args))
         monkeypatch.setattr(cpu_kernels, "BF16_PRODUCTS", False)  # a CPU without native bf16, or with AMX
         assert torch.equal(attention(None, q, k, v, None), flash)
@@ -247,11 +280,16 @@ def test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays
 @pytest.mark.skipif(not cpu_kernels.ONEDNN, reason="this torch has no oneDNN (mkldnn) CPU backend")
 def test_cpu_fast_paths_put_siglip_on_bf16_product_attention_and_its_output_stays_near_sdpa(monkeypatch):
     from transformers.models.smolvlm.modeling_smolvlm import SmolVLMVisionConfig, SmolVLMVisionTransformer
+
     monkeypatch.setattr(cpu_kernels, "BF16_PRODUCTS", True)
-    cfg = SmolVLMVisionConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4)
+    cfg = SmolVLMVisionConfig(
+        hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4
+    )
     torch.manual_seed(0)
     plain = SmolVLMVisionTransformer._from_config(cfg).encoder
-    fast = SmolVLMVisionTransformer._from_config(copy.deepcopy(cfg)).encoder  # its own config, as each backbone's
+    fast = SmolVLMVisionTransformer._from_config(
+        copy.deepcopy(cfg)
+    ).encoder  # its own config, as each backbone's
     fast.load_state_dict(plain.state_dict())
     cpu_fast_paths(fast)
     assert fast.config._attn_implementation == "bf16_products" and plain.config._attn_implementation == "sdpa"
@@ -263,4 +301,7 @@ def test_cpu_fast_paths_put_siglip_on_bf16_product_attention_and_its_output_stay
             ref16 = plain(inputs_embeds=x).last_hidden_state
     assert "baddbmm" in ops and "flash" not in ops
     ours_err, sdpa_err = ((o.float() - want).abs().mean().item() for o in (out, ref16))
-    assert ours_err < 1.5 * sdpa_err, (ours_err, sdpa_err)  # the whole encoder in bf16: other roundings dominate
+    assert ours_err < 1.5 * sdpa_err, (
+        ours_err,
+        sdpa_err,
+    )  # the whole encoder in bf16: other roundings dominate

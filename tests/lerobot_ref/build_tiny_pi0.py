@@ -11,6 +11,7 @@ DIR gets
 lerobot hard-codes the published sizes and the hub tokenizer; pi0_lerobot_patches() swaps in the tiny
 ones. Weights are re-drawn (seeded, std 0.1, norm weights 1 + N(0, 0.1)) so every weight matters.
 """
+
 import argparse
 import json
 from pathlib import Path
@@ -28,17 +29,50 @@ IMAGE_SIZE = 32
 # PaliGemma-shaped but tiny; text and expert share heads and head_dim (their q/k/v are concatenated),
 # and differ in width (64 vs 48) so a mix-up of the two is a shape error.
 PALIGEMMA = dict(
-    model_type="paligemma", projection_dim=64, hidden_size=64, pad_token_id=0, bos_token_id=2, eos_token_id=1,
-    text_config=dict(model_type="gemma", hidden_size=64, intermediate_size=128, num_hidden_layers=2,
-                     num_attention_heads=4, num_key_value_heads=1, head_dim=16, rms_norm_eps=1e-6,
-                     hidden_act="gelu_pytorch_tanh", hidden_activation="gelu_pytorch_tanh", vocab_size=None),
-    vision_config=dict(model_type="siglip_vision_model", hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-                       num_attention_heads=2, image_size=IMAGE_SIZE, patch_size=8, projection_dim=64,
-                       vision_use_head=False),
+    model_type="paligemma",
+    projection_dim=64,
+    hidden_size=64,
+    pad_token_id=0,
+    bos_token_id=2,
+    eos_token_id=1,
+    text_config=dict(
+        model_type="gemma",
+        hidden_size=64,
+        intermediate_size=128,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=1,
+        head_dim=16,
+        rms_norm_eps=1e-6,
+        hidden_act="gelu_pytorch_tanh",
+        hidden_activation="gelu_pytorch_tanh",
+        vocab_size=None,
+    ),
+    vision_config=dict(
+        model_type="siglip_vision_model",
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        image_size=IMAGE_SIZE,
+        patch_size=8,
+        projection_dim=64,
+        vision_use_head=False,
+    ),
 )
-EXPERT = dict(model_type="gemma", hidden_size=48, intermediate_size=96, num_hidden_layers=2, num_attention_heads=4,
-              num_key_value_heads=1, head_dim=16, rms_norm_eps=1e-6, hidden_act="gelu_pytorch_tanh",
-              hidden_activation="gelu_pytorch_tanh", vocab_size=None)
+EXPERT = dict(
+    model_type="gemma",
+    hidden_size=48,
+    intermediate_size=96,
+    num_hidden_layers=2,
+    num_attention_heads=4,
+    num_key_value_heads=1,
+    head_dim=16,
+    rms_norm_eps=1e-6,
+    hidden_act="gelu_pytorch_tanh",
+    hidden_activation="gelu_pytorch_tanh",
+    vocab_size=None,
+)
 PALIGEMMA_HUB_ID = "google/paligemma-3b-pt-224"  # what lerobot 0.3.2 hard-codes for the tokenizer
 
 
@@ -46,12 +80,22 @@ def build_tokenizer(vocab_size: int = 300) -> PreTrainedTokenizerFast:
     tok = Tokenizer(models.BPE())
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tok.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=["<pad>", "<eos>", "<bos>"],
-                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
+    trainer = trainers.BpeTrainer(
+        vocab_size=vocab_size,
+        special_tokens=["<pad>", "<eos>", "<bos>"],
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+        show_progress=False,
+    )
     tok.train_from_iterator([s + "\n" for s in libero_like_instructions(600)], trainer=trainer)
     tok.post_processor = processors.TemplateProcessing(single="<bos> $A", special_tokens=[("<bos>", 2)])
-    return PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="<eos>", bos_token="<bos>",
-                                   model_max_length=8192, padding_side="right")
+    return PreTrainedTokenizerFast(
+        tokenizer_object=tok,
+        pad_token="<pad>",
+        eos_token="<eos>",
+        bos_token="<bos>",
+        model_max_length=8192,
+        padding_side="right",
+    )
 
 
 def sizes(vocab_size: int) -> dict:
@@ -73,10 +117,12 @@ def pi0_lerobot_patches(tokenizer_dir: str, vocab_size: int):
 
     def tiny_init(self, *a, **k):
         orig_init(self, *a, **k)  # builds the published configs, then we replace them
-        self.paligemma_config = CONFIG_MAPPING["paligemma"](**{k2: v for k2, v in s["paligemma"].items()
-                                                               if k2 != "model_type"})
-        self.gemma_expert_config = CONFIG_MAPPING["gemma"](**{k2: v for k2, v in s["expert"].items()
-                                                              if k2 != "model_type"})
+        self.paligemma_config = CONFIG_MAPPING["paligemma"](
+            **{k2: v for k2, v in s["paligemma"].items() if k2 != "model_type"}
+        )
+        self.gemma_expert_config = CONFIG_MAPPING["gemma"](
+            **{k2: v for k2, v in s["expert"].items() if k2 != "model_type"}
+        )
 
     pwe.PaliGemmaWithExpertConfig.__init__ = tiny_init
 
@@ -94,8 +140,12 @@ def make_config():
     from lerobot.policies.pi0.configuration_pi0 import PI0Config
 
     return PI0Config(
-        device="cpu", chunk_size=50, n_action_steps=50,  # equal: 0.3.2 sizes the suffix by n_action_steps
-        num_steps=10, proj_width=EXPERT["hidden_size"], resize_imgs_with_padding=(IMAGE_SIZE, IMAGE_SIZE),
+        device="cpu",
+        chunk_size=50,
+        n_action_steps=50,  # equal: 0.3.2 sizes the suffix by n_action_steps
+        num_steps=10,
+        proj_width=EXPERT["hidden_size"],
+        resize_imgs_with_padding=(IMAGE_SIZE, IMAGE_SIZE),
         tokenizer_max_length=32,
         **libero_io(),
     )

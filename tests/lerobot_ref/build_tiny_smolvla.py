@@ -5,6 +5,7 @@ Run in the lerobot venv:
 Weights are re-drawn with a larger, seeded std so that every weight visibly moves the outputs
 (lerobot's own std-0.02 init leaves the velocity ~0.1 and the sampled actions ~ the noise).
 """
+
 import argparse
 import json
 from pathlib import Path
@@ -29,8 +30,11 @@ def libero_io() -> dict:
             "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
         },
         output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
-        normalization_mapping={"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD,
-                               "ACTION": NormalizationMode.MEAN_STD},
+        normalization_mapping={
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        },
     )
 
 

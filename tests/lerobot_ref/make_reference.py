@@ -18,6 +18,7 @@ Everything is fp32 on CPU. Tensor names in the output file:
   check.*   lerobot self-consistency: joint-pass v at t=1 vs the cached-prefix first Euler step
 The task strings, seed and versions are in the file's metadata ("tasks" is JSON).
 """
+
 import argparse
 import json
 
@@ -36,9 +37,21 @@ PAD_AFTER = 30  # sample 1's action chunk is padded from this step on
 IMAGE_GRID = 16  # camera images are upsampled from a grid 16 times coarser
 # what --fixture keeps (tests/fixtures/smolvla_lerobot): what tests/test_parity_lerobot.py compares;
 # a name ending in "." keeps every tensor under it
-FIXTURE_KEYS = ("in.", "pre.lang_tokens", "pre.lang_masks", "pre.state_padded", "prefix.embs", "prefix.pad_masks",
-                "prefix.kv.", "sample.time", "sample.v_t", "sample.actions", "train.v_t", "train.loss",
-                "train.derived.")
+FIXTURE_KEYS = (
+    "in.",
+    "pre.lang_tokens",
+    "pre.lang_masks",
+    "pre.state_padded",
+    "prefix.embs",
+    "prefix.pad_masks",
+    "prefix.kv.",
+    "sample.time",
+    "sample.v_t",
+    "sample.actions",
+    "train.v_t",
+    "train.loss",
+    "train.derived.",
+)
 
 
 def in_fixture(key: str) -> bool:
@@ -47,14 +60,18 @@ def in_fixture(key: str) -> bool:
 
 def expand_image(low: torch.Tensor, hw) -> torch.Tensor:
     """uint8 (B, 3, h, w) grid -> float (B, 3, H, W) in [0, 1]; tests/test_parity_lerobot.py repeats it."""
-    return torch.nn.functional.interpolate(low.float() / 255.0, size=tuple(hw), mode="bilinear", align_corners=False)
+    return torch.nn.functional.interpolate(
+        low.float() / 255.0, size=tuple(hw), mode="bilinear", align_corners=False
+    )
 
 
 def make_batch(seed: int, image2_hw: tuple[int, int], chunk: int, max_action_dim: int):
     g = torch.Generator().manual_seed(seed)
     b = len(TASKS)
-    lows = {k: torch.randint(0, 256, (b, 3, h // IMAGE_GRID, w // IMAGE_GRID), generator=g, dtype=torch.uint8)
-            for k, (h, w) in (("observation.images.image", (256, 256)), ("observation.images.image2", image2_hw))}
+    lows = {
+        k: torch.randint(0, 256, (b, 3, h // IMAGE_GRID, w // IMAGE_GRID), generator=g, dtype=torch.uint8)
+        for k, (h, w) in (("observation.images.image", (256, 256)), ("observation.images.image2", image2_hw))
+    }
     batch = {
         "observation.images.image": expand_image(lows["observation.images.image"], (256, 256)),
         "observation.images.image2": expand_image(lows["observation.images.image2"], image2_hw),
@@ -78,9 +95,13 @@ def main():
     ap.add_argument("--ckpt", default="tiny_smolvla_ckpt")
     ap.add_argument("--out", default="parity_ref.safetensors")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--image2-hw", default="256x256", help="HxW of the second camera (e.g. 192x256 to exercise padding)")
+    ap.add_argument(
+        "--image2-hw", default="256x256", help="HxW of the second camera (e.g. 192x256 to exercise padding)"
+    )
     ap.add_argument("--fixture", action="store_true", help="keep only FIXTURE_KEYS (the small test fixture)")
-    ap.add_argument("--pad-language-to", default=None, help="override config.pad_language_to ('longest' | 'max_length')")
+    ap.add_argument(
+        "--pad-language-to", default=None, help="override config.pad_language_to ('longest' | 'max_length')"
+    )
     args = ap.parse_args()
     image2_hw = tuple(int(x) for x in args.image2_hw.split("x"))
 
@@ -122,8 +143,13 @@ def main():
         pos = torch.cumsum(pad_m, dim=1) - 1
         out["prefix.att_2d_masks"], out["prefix.position_ids"] = att2d, pos
         (prefix_out, _), kv = model.vlm_with_expert.forward(
-            attention_mask=att2d, position_ids=pos, past_key_values=None,
-            inputs_embeds=[embs, None], use_cache=True, fill_kv_cache=True)
+            attention_mask=att2d,
+            position_ids=pos,
+            past_key_values=None,
+            inputs_embeds=[embs, None],
+            use_cache=True,
+            fill_kv_cache=True,
+        )
         out["prefix.out"] = prefix_out  # after the VLM final norm
         for li, d in kv.items():
             out[f"prefix.kv.{li}.key"] = d["key_states"]  # (B, P, KVH, D), after RoPE
@@ -157,7 +183,9 @@ def main():
 
         # --- training forward (same noise/time) ---
         captured = {}
-        hook = model.action_out_proj.register_forward_hook(lambda m, i, o: captured.__setitem__("v", o.clone()))
+        hook = model.action_out_proj.register_forward_hook(
+            lambda m, i, o: captured.__setitem__("v", o.clone())
+        )
         policy.train()
         loss, loss_dict = policy.forward(dict(batch), noise=noise.clone(), time=time.clone())
         policy.eval()
@@ -170,15 +198,28 @@ def main():
         out["train.loss"] = loss.detach().reshape(())
         valid = ~batch["action_is_pad"]
         lw = out["train.losses"] * valid[..., None]
-        out["train.derived.loss_masked_steps_all32"] = lw.mean().reshape(())  # what honouring the pad flag gives
-        out["train.derived.loss_masked_steps_dims7"] = (
-            lw[..., :7].sum() / (valid.sum() * 7)).reshape(())  # mean over valid steps and real dims
+        out["train.derived.loss_masked_steps_all32"] = lw.mean().reshape(
+            ()
+        )  # what honouring the pad flag gives
+        out["train.derived.loss_masked_steps_dims7"] = (lw[..., :7].sum() / (valid.sum() * 7)).reshape(
+            ()
+        )  # mean over valid steps and real dims
 
         # --- self-consistency: joint pass at t=1 with x_t = noise equals the first cached Euler step ---
         captured.clear()
-        hook = model.action_out_proj.register_forward_hook(lambda m, i, o: captured.__setitem__("v", o.clone()))
-        model.forward(images, img_masks, lang_tokens, lang_masks, state, actions_norm,
-                      noise=noise.clone(), time=torch.ones(len(TASKS)))
+        hook = model.action_out_proj.register_forward_hook(
+            lambda m, i, o: captured.__setitem__("v", o.clone())
+        )
+        model.forward(
+            images,
+            img_masks,
+            lang_tokens,
+            lang_masks,
+            state,
+            actions_norm,
+            noise=noise.clone(),
+            time=torch.ones(len(TASKS)),
+        )
         hook.remove()
         out["check.v_joint_t1"] = captured["v"]
 
@@ -187,11 +228,19 @@ def main():
     loss_check = abs(out["train.losses"].mean().item() - out["train.loss"].item())
     tensors = {k: v.detach().contiguous() for k, v in out.items() if not args.fixture or in_fixture(k)}
     meta = {
-        "tasks": json.dumps(TASKS), "seed": str(args.seed), "ckpt": args.ckpt, "image2_hw": args.image2_hw,
-        "image_grid": str(IMAGE_GRID), "pad_after": str(PAD_AFTER), "pad_language_to": cfg.pad_language_to,
-        "lerobot": lerobot.__version__, "transformers": transformers.__version__,
-        "torch": torch.__version__, "num_euler_steps": str(n_chunk_steps),
-        "check_joint_vs_cached_max_abs": f"{diff:.3e}", "check_select_vs_chunk_max_abs": f"{sel:.3e}",
+        "tasks": json.dumps(TASKS),
+        "seed": str(args.seed),
+        "ckpt": args.ckpt,
+        "image2_hw": args.image2_hw,
+        "image_grid": str(IMAGE_GRID),
+        "pad_after": str(PAD_AFTER),
+        "pad_language_to": cfg.pad_language_to,
+        "lerobot": lerobot.__version__,
+        "transformers": transformers.__version__,
+        "torch": torch.__version__,
+        "num_euler_steps": str(n_chunk_steps),
+        "check_joint_vs_cached_max_abs": f"{diff:.3e}",
+        "check_select_vs_chunk_max_abs": f"{sel:.3e}",
     }
     save_file(tensors, args.out, metadata=meta)
     print(json.dumps(meta, indent=1))

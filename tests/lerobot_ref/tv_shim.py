@@ -4,6 +4,7 @@ PyPI's torchvision wheel is a CUDA build whose C++ ops fail to register beside t
 ("operator torchvision::nms does not exist" at import). SmolVLA never calls a torchvision op, so
 declaring the two op schemas torchvision's Python side looks up at import time is enough.
 """
+
 import torch
 
 _LIB = torch.library.Library("torchvision", "DEF")  # kept alive for the process lifetime
