@@ -8,6 +8,8 @@ Each entry is one realistic bug (issue 8's list): (id, file, old, new, tests). `
 once in `file`: after a refactor moves the code, the runner says "pattern not found" (update the entry),
 never a false "survived". The real code must pass every entry's tests first (the baseline), else the
 run stops. A mutation is caught when at least one of its tests fails; the table says which.
+Issue 36's 12 entries (delta_adds_normalised_state .. nan_noise_accepted), run alone (2026-12-21, busy
+machine, ~14 min; stop_signal_ignored alone ~5.5 min: its test waits out a 300 s timeout): caught 12/12.
 Last full run (2026-12-20, second session, quiet, ~6 min): caught 44/44, with bf16_attention_* (layers.
 bf16_product_attention); bf16_attention_gqa_unchecked and bf16_products_unchecked, added after it, caught
 on their own. Before it (2026-12-20):
