@@ -1,4 +1,5 @@
-"""Command-line options: `--key=value` overrides for a dataclass config (nanoGPT's configurator, without exec).
+"""Command-line options: `--key=value` overrides for a dataclass config (nanoGPT's configurator, without
+exec).
 
     cfg = parse(TrainConfig, sys.argv[1:], presets={"smolvla-tiny": {...}}, doc=__doc__)
 
@@ -10,19 +11,29 @@ Unknown keys are errors; every override is printed; `-h` lists every field with 
 import ast
 import dataclasses
 import inspect
+import io
 import os
-import re
 import sys
+import textwrap
+import tokenize
 
 
 def field_comments(cls) -> dict:
-    """The `# comment` after each field in the dataclass source: the -h text (tyro reads them the same way)."""
-    out = {}
+    """The `# comment` on each field's lines in the dataclass source (its bases' too): the -h text, as tyro
+    reads it. A field the formatter wrapped, `x: int = (\n    default  # comment\n)`, keeps its comment."""
+    names, out = {f.name for f in dataclasses.fields(cls)}, {}
     for klass in reversed(cls.__mro__[:-1]):
-        for line in inspect.getsource(klass).splitlines():
-            m = re.match(r"\s+(\w+)\s*:.*?#\s*(.*)$", line)
-            if m and m.group(1) in {f.name for f in dataclasses.fields(cls)}:
-                out[m.group(1)] = m.group(2)
+        source = textwrap.dedent(inspect.getsource(klass))
+        comments = {
+            t.start[0]: t.string.lstrip("#").strip()
+            for t in tokenize.generate_tokens(io.StringIO(source).readline)
+            if t.type == tokenize.COMMENT
+        }
+        for node in ast.parse(source).body[0].body:
+            if isinstance(node, ast.AnnAssign) and getattr(node.target, "id", None) in names:
+                text = [comments[i] for i in range(node.lineno, node.end_lineno + 1) if i in comments]
+                if text:
+                    out[node.target.id] = " ".join(text)
     return out
 
 
@@ -78,8 +89,10 @@ def parse(cls, argv, presets: dict | None = None, doc: str | None = None, preset
 
 def parse_overrides(cls, argv) -> tuple[dict, dict]:
     """-> ({field: value given on the command line}, {field: default})."""
-    defaults = {f.name: (f.default if f.default is not dataclasses.MISSING else f.default_factory())
-                for f in dataclasses.fields(cls)}
+    defaults = {
+        f.name: (f.default if f.default is not dataclasses.MISSING else f.default_factory())
+        for f in dataclasses.fields(cls)
+    }
     overrides, i = {}, 0
     while i < len(argv):
         arg = argv[i]
@@ -89,7 +102,9 @@ def parse_overrides(cls, argv) -> tuple[dict, dict]:
         key = key.replace("-", "_")
         if key not in defaults:
             close = [k for k in defaults if key in k or k in key]
-            raise SystemExit(f"unknown option --{key}" + (f"; did you mean {close}?" if close else "") + " (see -h)")
+            raise SystemExit(
+                f"unknown option --{key}" + (f"; did you mean {close}?" if close else "") + " (see -h)"
+            )
         if not eq:  # `--key value`, or a bare `--flag` for a bool
             nxt = argv[i + 1] if i + 1 < len(argv) else None
             if isinstance(defaults[key], bool) and (nxt is None or nxt.startswith("--")):
@@ -116,7 +131,9 @@ def parse_ids(spec: str, n: int | None = None) -> list[int]:
         try:
             lo, hi = int(lo), int(hi or lo)
         except ValueError:
-            raise SystemExit(f"{spec!r}: ids look like 3, 0,3 or 2-5 (inclusive){' or all' if n else ''}") from None
+            raise SystemExit(
+                f"{spec!r}: ids look like 3, 0,3 or 2-5 (inclusive){' or all' if n else ''}"
+            ) from None
         if hi < lo:
             raise SystemExit(f"{spec!r}: the range {part} is empty; a range runs low-high, e.g. {hi}-{lo}")
         ids.update(range(lo, hi + 1))
@@ -131,8 +148,10 @@ def parse_map(text: str, flag: str) -> dict:
     for part in filter(None, text.split(",")):
         key, eq, value = part.partition("=")
         if not eq or not key or not value or key in out:
-            raise SystemExit(f"--{flag}={text}: pairs like DATASET_KEY=POLICY_KEY, comma-separated, each key once "
-                             f"(e.g. --{flag}=observation.images.top=observation.images.image)")
+            raise SystemExit(
+                f"--{flag}={text}: pairs like DATASET_KEY=POLICY_KEY, comma-separated, each key once "
+                f"(e.g. --{flag}=observation.images.top=observation.images.image)"
+            )
         out[key] = value
     return out
 

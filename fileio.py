@@ -21,7 +21,8 @@ MARKER = "COMPLETE"
 
 
 def read_json(path, error: type = ValueError, hint: str = "re-save or re-download it") -> dict:
-    """A JSON file; a missing one is a FileNotFoundError and a corrupt one an `error` naming the file and `hint`."""
+    """A JSON file; a missing one is a FileNotFoundError and a corrupt one an `error` naming the file and
+    `hint`."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing")
@@ -41,8 +42,12 @@ def marker(folder: Path) -> dict | None:
     try:
         return json.loads((folder / MARKER).read_text())
     except (OSError, ValueError):
-        legacy = (not folder.name.endswith((".incoming", ".old")) and (folder / "config.json").is_file()
-                  and (folder / "model.safetensors").is_file() and not (folder / MARKER).exists())
+        legacy = (
+            not folder.name.endswith((".incoming", ".old"))
+            and (folder / "config.json").is_file()
+            and (folder / "model.safetensors").is_file()
+            and not (folder / MARKER).exists()
+        )
         return {"step": None, "written_ns": folder.stat().st_mtime_ns} if legacy else None
 
 
@@ -62,7 +67,9 @@ def remove_stale(out_dir: Path):
     out_dir = Path(out_dir)
     if out_dir.parent.is_dir():
         for stale in out_dir.parent.glob(f".{out_dir.name}.*"):
-            if stale.name.startswith(tuple(f".{out_dir.name}.{kind}." for kind in ("tmp", "trash", "incoming"))):
+            if stale.name.startswith(
+                tuple(f".{out_dir.name}.{kind}." for kind in ("tmp", "trash", "incoming"))
+            ):
                 shutil.rmtree(stale, ignore_errors=True)
 
 
@@ -137,8 +144,10 @@ def lock_folder(folder: Path, what: str = "run folder"):
         f.seek(0)
         owner = f.read().strip() or "unknown"
         f.close()
-        raise SystemExit(f"{what} {folder} is in use by another process (PID {owner}, in {Path(folder) / LOCK}): "
-                         f"wait for it to end or stop it, or choose another folder (--run-name)") from None
+        raise SystemExit(
+            f"{what} {folder} is in use by another process (PID {owner}, in {Path(folder) / LOCK}): "
+            f"wait for it to end or stop it, or choose another folder (--run-name)"
+        ) from None
     f.seek(0)
     f.truncate()
     f.write(f"{os.getpid()}\n")

@@ -1,4 +1,5 @@
-"""VLAPolicy: a backbone (backbone.py's interface: SmolVLA or pi0) + the paper's router + flow matching + normalisation.
+"""VLAPolicy: a backbone (backbone.py's interface: SmolVLA or pi0) + the paper's router + flow matching +
+normalisation.
 
     batch (LeRobot keys) --prepare--> images in [-1, 1], tokens, normalised padded state
         -> backbone.embed_prefix / prefix_forward      (K, V) per VLM layer, router context c (eq. 2)
@@ -57,7 +58,9 @@ def random_shift(img: torch.Tensor, pad: int, offsets: torch.Tensor) -> torch.Te
     offsets (B, 2) = (dy, dx) in [0, 2 pad], i.e. translate image b by (dy_b - pad, dx_b - pad) pixels."""
     B, _, H, W = img.shape
     padded = F.pad(img, (pad, pad, pad, pad), mode="replicate")  # (B, 3, H + 2 pad, W + 2 pad)
-    return torch.stack([padded[b, :, y:y + H, x:x + W] for b, (y, x) in enumerate(offsets.tolist())])  # (B, 3, H, W)
+    return torch.stack(
+        [padded[b, :, y : y + H, x : x + W] for b, (y, x) in enumerate(offsets.tolist())]
+    )  # (B, 3, H, W)
 
 
 def pad_to(x: torch.Tensor, width: int) -> torch.Tensor:
@@ -68,8 +71,10 @@ def pad_to(x: torch.Tensor, width: int) -> torch.Tensor:
 def check_finite(name: str, x, shape) -> torch.Tensor:
     """A caller's noise / time: a float tensor of `shape`, finite (NaN noise would give NaN actions)."""
     if not isinstance(x, torch.Tensor) or not x.is_floating_point():
-        raise TypeError(f"{name} must be a float torch tensor of shape {tuple(shape)}, got "
-                        f"{getattr(x, 'dtype', type(x).__name__)}")
+        raise TypeError(
+            f"{name} must be a float torch tensor of shape {tuple(shape)}, got "
+            f"{getattr(x, 'dtype', type(x).__name__)}"
+        )
     if tuple(x.shape) != tuple(shape):
         raise ValueError(f"{name} has shape {tuple(x.shape)}, expected {tuple(shape)}")
     if not torch.isfinite(x).all():
@@ -81,19 +86,27 @@ class VLAPolicy(nn.Module):
     def __init__(self, config: VLAConfig, tokenizer):
         super().__init__()
         if config.vlm_config is None:
-            raise ValueError("config.vlm_config is None: build policies with VLAPolicy.from_preset / from_pretrained")
+            raise ValueError(
+                "config.vlm_config is None: build policies with VLAPolicy.from_preset / from_pretrained"
+            )
         config.vlm_config = json.loads(json.dumps(config.vlm_config))  # plain JSON types, as saved
         self.config, self.tokenizer = config, tokenizer
         if config.delta_action_dims > min(config.state_dim, config.action_dim):
-            raise ValueError(f"delta_action_dims={config.delta_action_dims} (--delta-action-dims) exceeds the state/action widths "
-                             f"({config.state_dim}, {config.action_dim}); LIBERO's openpi convention is 6")
+            raise ValueError(
+                f"delta_action_dims={config.delta_action_dims} (--delta-action-dims) exceeds the "
+                f"state/action widths ({config.state_dim}, {config.action_dim}); "
+                "LIBERO's openpi convention is 6"
+            )
         self.backbone = backbone_class(config.backbone)(config)
         if config.router_input not in ("context", "state"):
             raise ValueError(f"router_input={config.router_input!r}: context (eq. 2) or state")
         context_dim = config.max_state_dim if config.router_input == "state" else self.backbone.context_dim
         context_dim += self.backbone.action_context_dim if config.router_sees_action else 0
-        self.router = (Router(context_dim, config.num_experts, config.top_k, config.router_hidden)
-                       if config.num_experts > 0 else None)
+        self.router = (
+            Router(context_dim, config.num_experts, config.top_k, config.router_hidden)
+            if config.num_experts > 0
+            else None
+        )
         # Normalisation stats, NaN until set: using a policy without stats is an error, not a guess.
         for name, dim in (("state", config.state_dim), ("action", config.action_dim)):
             self.register_buffer(f"{name}_mean", torch.full((dim,), float("nan")))
@@ -114,10 +127,12 @@ class VLAPolicy(nn.Module):
             cfg.vlm_config = cfg.vlm_config or bb.tiny_vlm_config(len(tokenizer), **tiny_vlm)
         elif hasattr(bb, "published_vlm_config"):  # pi0: fixed sizes; the hub folder gives the tokenizer only
             from checkpoint import load_tokenizer
+
             tokenizer = load_tokenizer(cfg.vlm_model_name)
             cfg.vlm_config = cfg.vlm_config or bb.published_vlm_config()
         else:
             from checkpoint import load_vlm_config_and_tokenizer
+
             vlm_config, tokenizer = load_vlm_config_and_tokenizer(cfg.vlm_model_name)
             cfg.vlm_config = cfg.vlm_config or vlm_config
         if seed is not None:
@@ -136,16 +151,21 @@ class VLAPolicy(nn.Module):
     def from_pretrained(cls, id_or_dir: str, **overrides) -> "VLAPolicy":
         """Load a lerobot SmolVLA or pi0 checkpoint, or one of ours (folder or hub id); see checkpoint.py."""
         from checkpoint import load_pretrained
+
         return load_pretrained(cls, id_or_dir, **overrides)
 
     @classmethod
-    def load(cls, spec: str, device: str = "cpu", num_experts: int = 0, top_k: int = 1,
-             stats: dict | None = None) -> "VLAPolicy":
-        """What a --policy flag names: a checkpoint (folder or hub id), or a preset name (RANDOM weights: smoke
-        tests only; normalised with `stats`, or identity when None) -> the policy on `device`, in eval mode."""
+    def load(
+        cls, spec: str, device: str = "cpu", num_experts: int = 0, top_k: int = 1, stats: dict | None = None
+    ) -> "VLAPolicy":
+        """What a --policy flag names: a checkpoint (folder or hub id), or a preset name (RANDOM weights:
+        smoke tests only; normalised with `stats`, or identity when None) -> the policy on `device`, in eval
+        mode."""
         if spec in PRESETS:
-            print(f"--policy={spec} is a preset: RANDOM weights, {'the dataset' if stats else 'identity'} "
-                  f"normalisation (smoke test only)")
+            print(
+                f"--policy={spec} is a preset: RANDOM weights, {'the dataset' if stats else 'identity'} "
+                f"normalisation (smoke test only)"
+            )
             policy = cls.from_preset(spec, num_experts=num_experts, top_k=top_k)
             if stats is not None:
                 policy.set_normalization(stats)
@@ -156,6 +176,7 @@ class VLAPolicy(nn.Module):
     def save_pretrained(self, out_dir, weights: str = "all", init_from: str | None = None):
         """Save to a folder from_pretrained reads; weights="trainable" + init_from for small checkpoints."""
         from checkpoint import save_policy
+
         save_policy(self, out_dir, weights=weights, init_from=init_from)
 
     def set_normalization(self, stats: dict | None):
@@ -176,16 +197,23 @@ class VLAPolicy(nn.Module):
                     mean = torch.as_tensor(stats[key]["mean"], dtype=torch.float32).flatten()
                     std = torch.as_tensor(stats[key]["std"], dtype=torch.float32).flatten()
                 except (KeyError, TypeError, ValueError, RuntimeError) as e:
-                    raise ValueError(f"normalisation stats[{key!r}] must hold numeric 'mean' and 'std' lists "
-                                     f"({type(e).__name__}: {e})") from e
+                    raise ValueError(
+                        f"normalisation stats[{key!r}] must hold numeric 'mean' and 'std' lists "
+                        f"({type(e).__name__}: {e})"
+                    ) from e
                 if mean.shape != buf_mean.shape or std.shape != buf_std.shape:
-                    raise ValueError(f"{key} stats have width {mean.numel()}, the policy expects "
-                                     f"{buf_mean.numel()}: set {name}_dim or use the matching dataset's stats")
+                    raise ValueError(
+                        f"{key} stats have width {mean.numel()}, the policy expects "
+                        f"{buf_mean.numel()}: set {name}_dim or use the matching dataset's stats"
+                    )
                 if not (torch.isfinite(mean).all() and torch.isfinite(std).all()):
                     raise ValueError(f"{key} stats hold NaN or inf: compute them from finite data")
-                if (std < 0).any():  # a std is >= 0; 0 (a constant dimension) is fine: NORM_EPS keeps it finite
-                    raise ValueError(f"{key} std has negative entries {std[std < 0].tolist()} at dims "
-                                     f"{torch.nonzero(std < 0).flatten().tolist()}: a standard deviation is >= 0")
+                # a std is >= 0; 0 (a constant dimension) is fine: NORM_EPS keeps it finite
+                if (std < 0).any():
+                    raise ValueError(
+                        f"{key} std has negative entries {std[std < 0].tolist()} at dims "
+                        f"{torch.nonzero(std < 0).flatten().tolist()}: a standard deviation is >= 0"
+                    )
             new.append((buf_mean, mean, buf_std, std))
         for buf_mean, mean, buf_std, std in new:
             buf_mean.copy_(mean)
@@ -201,7 +229,11 @@ class VLAPolicy(nn.Module):
         Every key must agree on B.
         """
         cfg = self.config
-        need = list(cfg.image_keys) + ["observation.state", "task"] + (["action", "action_is_pad"] if train else [])
+        need = (
+            list(cfg.image_keys)
+            + ["observation.state", "task"]
+            + (["action", "action_is_pad"] if train else [])
+        )
         missing = [k for k in need if k not in batch]
         if missing:
             raise KeyError(f"batch lacks {missing}; a batch needs {need} (has {sorted(batch)})")
@@ -209,8 +241,10 @@ class VLAPolicy(nn.Module):
         if torch.isnan(stats).all():
             raise RuntimeError("the policy has no normalisation stats: call policy.set_normalization(stats)")
         if not torch.isfinite(stats).all():
-            raise RuntimeError("the policy's normalisation stats hold NaN or inf (from a dataset with non-finite "
-                               "values?): set finite ones with policy.set_normalization(stats)")
+            raise RuntimeError(
+                "the policy's normalisation stats hold NaN or inf (from a dataset with non-finite "
+                "values?): set finite ones with policy.set_normalization(stats)"
+            )
         device = self.state_mean.device
 
         def tensor(key):
@@ -219,14 +253,18 @@ class VLAPolicy(nn.Module):
                 try:
                     x = torch.as_tensor(x)
                 except (TypeError, ValueError, RuntimeError) as e:
-                    raise TypeError(f"{key} must be a torch tensor or numpy array, got {type(x).__name__}") from e
+                    raise TypeError(
+                        f"{key} must be a torch tensor or numpy array, got {type(x).__name__}"
+                    ) from e
             return x.to(device)
 
         state = tensor("observation.state").float()
         if state.ndim == 2 and state.shape[0] == 0:
             raise ValueError("observation.state is empty (batch size 0): pass at least one sample")
         if state.ndim != 2 or state.shape[1] != cfg.state_dim:
-            raise ValueError(f"observation.state has shape {tuple(state.shape)}, expected (B, {cfg.state_dim})")
+            raise ValueError(
+                f"observation.state has shape {tuple(state.shape)}, expected (B, {cfg.state_dim})"
+            )
         if not torch.isfinite(state).all():
             raise ValueError("observation.state holds NaN or inf; the policy needs finite states")
         B = state.shape[0]
@@ -234,51 +272,76 @@ class VLAPolicy(nn.Module):
         for key in cfg.image_keys:
             img = tensor(key)
             if img.ndim != 4 or img.shape[:2] != (B, 3) or 0 in img.shape[2:]:
-                raise ValueError(f"{key} has shape {tuple(img.shape)}, expected (B={B}, 3, H, W) with H, W >= 1, "
-                                 f"in [0, 1]")
+                raise ValueError(
+                    f"{key} has shape {tuple(img.shape)}, expected (B={B}, 3, H, W) with H, W >= 1, in [0, 1]"
+                )
             if img.dtype == torch.uint8:
                 img = img.float() / 255.0  # 0..255 -> [0, 1], documented above
             elif img.is_floating_point():
                 img = img.float()
                 if not ((img >= 0) & (img <= 1)).all():  # False for NaN too
-                    raise ValueError(f"{key} has values outside [0, 1] (min {img.min().item():.3g}, max "
-                                     f"{img.max().item():.3g}): pass floats in [0, 1] or uint8 0..255")
+                    raise ValueError(
+                        f"{key} has values outside [0, 1] (min {img.min().item():.3g}, max "
+                        f"{img.max().item():.3g}): pass floats in [0, 1] or uint8 0..255"
+                    )
             else:
                 raise TypeError(f"{key} has dtype {img.dtype}: pass float images in [0, 1] or uint8 0..255")
             images.append(resize_with_pad(img, cfg.image_size) * 2.0 - 1.0)  # (B, 3, S, S) in [-1, 1]
         tasks = [batch["task"]] if isinstance(batch["task"], str) else batch["task"]
         if not isinstance(tasks, (list, tuple)) or not all(isinstance(t, str) for t in tasks):
-            raise TypeError(f"task must be a list of B={B} instruction strings, got {type(batch['task']).__name__}")
+            raise TypeError(
+                f"task must be a list of B={B} instruction strings, got {type(batch['task']).__name__}"
+            )
         if len(tasks) != B:
             raise ValueError(f"batch has {len(tasks)} task strings for {B} states")
         for i, t in enumerate(tasks):
             try:
                 t.encode("utf-8")
             except UnicodeEncodeError as e:  # e.g. bytes decoded with errors="surrogateescape"
-                raise ValueError(f"task {i} ({t!r}) is not valid UTF-8 ({e.reason} at {e.start}): decode the "
-                                 f"instruction as UTF-8 text") from None
-        tok = self.tokenizer([t if t.endswith("\n") else t + "\n" for t in tasks], padding="longest",
-                             padding_side="right", max_length=cfg.tokenizer_max_length, truncation=True,
-                             return_tensors="pt")
+                raise ValueError(
+                    f"task {i} ({t!r}) is not valid UTF-8 ({e.reason} at {e.start}): decode the "
+                    f"instruction as UTF-8 text"
+                ) from None
+        tok = self.tokenizer(
+            [t if t.endswith("\n") else t + "\n" for t in tasks],
+            padding="longest",
+            padding_side="right",
+            max_length=cfg.tokenizer_max_length,
+            truncation=True,
+            return_tensors="pt",
+        )
         state_norm = (state - self.state_mean) / (self.state_std + NORM_EPS)  # (B, state_dim)
-        inputs = dict(images=images, lang_tokens=tok["input_ids"].to(device), raw_state=state,
-                      lang_mask=tok["attention_mask"].to(device).bool(), state=pad_to(state_norm, cfg.max_state_dim))
+        inputs = dict(
+            images=images,
+            lang_tokens=tok["input_ids"].to(device),
+            raw_state=state,
+            lang_mask=tok["attention_mask"].to(device).bool(),
+            state=pad_to(state_norm, cfg.max_state_dim),
+        )
         if train:
             action = tensor("action").float()
             if action.shape != (B, cfg.chunk_size, cfg.action_dim):
-                raise ValueError(f"action has shape {tuple(action.shape)}, expected (B, {cfg.chunk_size}, "
-                                 f"{cfg.action_dim}) with B = {B} as in observation.state")
+                raise ValueError(
+                    f"action has shape {tuple(action.shape)}, expected (B, {cfg.chunk_size}, "
+                    f"{cfg.action_dim}) with B = {B} as in observation.state"
+                )
             if not torch.isfinite(action).all():
                 raise ValueError("action holds NaN or inf; the training data must be finite")
             is_pad = tensor("action_is_pad")
             if is_pad.shape != (B, cfg.chunk_size):
-                raise ValueError(f"action_is_pad has shape {tuple(is_pad.shape)}, expected (B, {cfg.chunk_size}) "
-                                 f"with B = {B} as in observation.state")
+                raise ValueError(
+                    f"action_is_pad has shape {tuple(is_pad.shape)}, expected (B, {cfg.chunk_size}) "
+                    f"with B = {B} as in observation.state"
+                )
             if is_pad.dtype != torch.bool and not ((is_pad == 0) | (is_pad == 1)).all():
-                raise ValueError(f"action_is_pad has dtype {is_pad.dtype} with values other than 0/1: pass a bool mask")
+                raise ValueError(
+                    f"action_is_pad has dtype {is_pad.dtype} with values other than 0/1: pass a bool mask"
+                )
             if is_pad.bool().all():  # the masked loss would be 0 / 0, reported as 0: nothing would be learnt
-                raise ValueError("action_is_pad marks every action of the batch as padding: no step is left to "
-                                 "learn from (a sample needs at least its first action)")
+                raise ValueError(
+                    "action_is_pad marks every action of the batch as padding: no step is left to "
+                    "learn from (a sample needs at least its first action)"
+                )
             action = self.to_delta(action, state, sign=-1.0)  # openpi's LIBERO option (off by default)
             action = (action - self.action_mean) / (self.action_std + NORM_EPS)
             inputs["actions"] = pad_to(action, cfg.max_action_dim)  # (B, H, max_action_dim)
@@ -295,8 +358,9 @@ class VLAPolicy(nn.Module):
     def encode(self, inputs):
         """Prefix pass: returns the per-layer K/V cache, the prefix pad mask and the router context (or, with
         router_input = state, the normalised, zero-padded state)."""
-        prefix = self.backbone.embed_prefix(inputs["images"], inputs["lang_tokens"], inputs["lang_mask"],
-                                            inputs["state"])
+        prefix = self.backbone.embed_prefix(
+            inputs["images"], inputs["lang_tokens"], inputs["lang_mask"], inputs["state"]
+        )
         cache, pad, context = self.backbone.prefix_forward(prefix)
         if self.config.router_input == "state":  # the ablation: the router sees the normalised state alone
             context = inputs["state"]  # (B, max_state_dim)
@@ -313,17 +377,28 @@ class VLAPolicy(nn.Module):
         return self.router(context, force_expert)
 
     # ---- training --------------------------------------------------------------------------------
-    def forward(self, batch: dict, noise: torch.Tensor | None = None, time: torch.Tensor | None = None) -> dict:
+    def forward(
+        self, batch: dict, noise: torch.Tensor | None = None, time: torch.Tensor | None = None
+    ) -> dict:
         cfg = self.config
         inputs = self.prepare(batch, train=True)
         actions = inputs["actions"]  # (B, H, D)
         B = actions.shape[0]
-        noise = torch.randn_like(actions) if noise is None else check_finite("noise", noise, actions.shape).to(actions)
-        time = (fm.sample_time(B, device=actions.device) if time is None
-                else check_finite("time", time, (B,)).to(actions))
+        noise = (
+            torch.randn_like(actions)
+            if noise is None
+            else check_finite("noise", noise, actions.shape).to(actions)
+        )
+        time = (
+            fm.sample_time(B, device=actions.device)
+            if time is None
+            else check_finite("time", time, (B,)).to(actions)
+        )
         if not ((time >= 0) & (time <= 1)).all():
-            raise ValueError(f"time has values outside [0, 1] (min {time.min().item():.3g}, max "
-                             f"{time.max().item():.3g}): flow time runs from 0 (actions) to 1 (noise)")
+            raise ValueError(
+                f"time has values outside [0, 1] (min {time.min().item():.3g}, max "
+                f"{time.max().item():.3g}): flow time runs from 0 (actions) to 1 (noise)"
+            )
         x_t = fm.interpolate(actions, noise, time)  # (B, H, D)
         u = fm.velocity_target(actions, noise)  # (B, H, D)
         cache, pad, context = self.encode(inputs)
@@ -332,11 +407,15 @@ class VLAPolicy(nn.Module):
         v = self.backbone.suffix_forward(suffix, cache, pad, routing).float()
         valid_dim = torch.arange(cfg.max_action_dim, device=v.device) < cfg.action_dim  # (D,)
         valid = ~inputs["is_pad"][:, :, None] & valid_dim  # (B, H, D)
-        out = {"fm_loss": fm.masked_mse(v, u, valid), "routing": routing,
-               "per_element": (v - u).pow(2).detach()}  # (B, H, D), for parity checks
+        out = {
+            "fm_loss": fm.masked_mse(v, u, valid),
+            "routing": routing,
+            "per_element": (v - u).pow(2).detach(),
+        }  # (B, H, D), for parity checks
         zero = out["fm_loss"].new_zeros(())
         out["lb_loss"] = load_balancing_loss(routing) if routing else zero
-        out["z_loss"] = z_loss(routing) if routing and cfg.z_coef else zero  # off (0): no graph to run backward through
+        # off (0): no graph to run backward through
+        out["z_loss"] = z_loss(routing) if routing and cfg.z_coef else zero
         out["loss"] = out["fm_loss"] + cfg.lb_coef * out["lb_loss"] + cfg.z_coef * out["z_loss"]
         return out
 
@@ -353,7 +432,11 @@ class VLAPolicy(nn.Module):
         inputs = self.prepare(batch)
         state = inputs["state"]
         shape = (state.shape[0], cfg.chunk_size, cfg.max_action_dim)
-        noise = torch.randn(shape, device=state.device) if noise is None else check_finite("noise", noise, shape).to(state)
+        noise = (
+            torch.randn(shape, device=state.device)
+            if noise is None
+            else check_finite("noise", noise, shape).to(state)
+        )
         cache, pad, context = self.encode(inputs)
         decisions = []
 
@@ -365,8 +448,10 @@ class VLAPolicy(nn.Module):
 
         x0 = fm.euler_sample(velocity, noise, num_steps or cfg.num_steps)  # (B, H, max_action_dim)
         actions = x0[:, :, : cfg.action_dim] * self.action_std + self.action_mean  # as lerobot: no eps out
-        actions = self.to_delta(actions, inputs["raw_state"], sign=1.0)  # back to absolute (if delta_action_dims)
+        # back to absolute (if delta_action_dims)
+        actions = self.to_delta(actions, inputs["raw_state"], sign=1.0)
         if cfg.router_sees_action and decisions[0] is not None:  # every step's pick, for router.chunk_expert
-            return actions, decisions[0]._replace(steps=torch.stack([d.indices[:, 0] for d in decisions], dim=1))
+            return actions, decisions[0]._replace(
+                steps=torch.stack([d.indices[:, 0] for d in decisions], dim=1)
+            )
         return actions, decisions[0]
-

@@ -6,4 +6,5 @@ cd "$(dirname "$0")"
 VENV=${VENV:-.venv}
 bash install.sh "$VENV"
 . "$VENV/bin/activate"
+ruff check .                              # the style: pyproject.toml [tool.ruff], line length 110
 MUJOCO_GL=egl python -m pytest -q "$@"

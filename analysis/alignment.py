@@ -417,11 +417,28 @@ def cluster_within(features, sel, k, seed):
 
 
 # ------------------------------------------------------------------------------ the run
+def check_options(cfg):
+    """Refuse impossible numbers before any policy or dataset is loaded; each message names the flag."""
+    rules = [
+        ("n_action_steps", cfg.n_action_steps >= 1, ">= 1 (frames per routing decision)"),
+        ("batch_size", cfg.batch_size >= 1, ">= 1"),
+        ("max_chunks", cfg.max_chunks >= 0, ">= 0 (0 = all)"),
+        ("permutations", cfg.permutations >= 1, ">= 1"),
+        ("bootstrap", cfg.bootstrap >= 1, ">= 1"),
+        ("oracle_draws", cfg.oracle_draws >= 0, ">= 0 (0 = no oracle)"),
+        ("num_experts", cfg.num_experts >= 0, ">= 0"),
+    ]
+    bad = [f"--{k.replace('_', '-')}={getattr(cfg, k)} must be {why}" for k, ok, why in rules if not ok]
+    if bad:
+        raise SystemExit("; ".join(bad))
+
+
 def align(cfg):
     import fast
     from data.lerobot_dataset import LeRobotDataset
     from policy import VLAPolicy
 
+    check_options(cfg)
     device = cli.pick_device(cfg.device)
     ds_all = LeRobotDataset(cfg.dataset)
     names = ds_all.info.get("skill_names")

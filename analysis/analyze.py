@@ -24,6 +24,7 @@ Definitions (thresholds are options; the paper gives no numbers, these are ours)
 import json
 import os
 import sys
+import textwrap
 from dataclasses import dataclass
 
 import matplotlib
@@ -94,6 +95,19 @@ def load(path: str):
             raise SystemExit(f"{path}: episode record {i} lacks {lacking}; rewrite it with eval_libero.py")
     if not episodes:
         raise SystemExit(f"{path} holds no finished episodes yet: run (or --resume) its evaluation first")
+    num_experts = header["protocol"]["num_experts"]
+    bad = [
+        (i, c["expert"])
+        for i, e in enumerate(episodes)
+        for c in e["chunks"]
+        if c["expert"] is not None and not 0 <= c["expert"] < num_experts
+    ]
+    if bad:
+        raise SystemExit(
+            f"{path}: episode {bad[0][0]} has a chunk routed to expert {bad[0][1]}, but the header says "
+            f"num_experts={num_experts} ({f'ids 0..{num_experts - 1}' if num_experts else 'a dense run'}): "
+            "the file is not one run's"
+        )
     return header, episodes
 
 
@@ -179,8 +193,8 @@ def heatmap(
     ax.set_xlabel(xlabel)
     if ylabel:
         ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=9)
-    fig.colorbar(im, ax=ax, label=bar_label)
+    ax.set_title(textwrap.fill(title, width=int(10 * size[0])), fontsize=9)  # ~10 characters per inch
+    fig.colorbar(im, ax=ax).set_label(bar_label, labelpad=8)  # clear of the bar's tick labels
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
     plt.close(fig)

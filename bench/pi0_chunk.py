@@ -29,9 +29,8 @@ def time_published_size(threads: int = 2, batch: int = 1):
     bb = published_on_meta().to(torch.bfloat16).to_empty(device="cpu").eval()  # 6.5 GB
     for name, p in bb.named_parameters():  # norms at (1 + 0), the rest std 0.02
         p.zero_() if "norm" in name else p.normal_(0.0, 0.02)
-    pos = (
-        bb.vlm.vision_tower.vision_model.embeddings.position_ids
-    )  # a non-persistent buffer to_empty left blank
+    # a non-persistent buffer to_empty left blank
+    pos = bb.vlm.vision_tower.vision_model.embeddings.position_ids
     pos.copy_(torch.arange(pos.shape[1])[None])
     cfg = bb.cfg
     images = [torch.rand(batch, 3, 224, 224) * 2 - 1 for _ in range(2)]

@@ -3,7 +3,8 @@
     nice -n 5 python -m bench                          # CPU, everything below; JSON + markdown table
     LEROBOT_PYTHON=/path/to/python python -m bench     # + lerobot 0.3.2's SmolVLA on the same inputs
     python -m bench --device=cuda --real-batch=32      # on a GPU (bf16 autocast)
-    python -m bench --real-dtypes=fp32                 # the real size in fp32 only (a CPU without native bf16)
+    python -m bench --real-dtypes=fp32                 # the real size in fp32 only (a CPU without
+                                                       # native bf16)
 
 1. The real size: SmolVLA at SmolVLM2-500M's architecture (16 VLM layers, 2 cameras at 512 px = 2 x 64
    image tokens, 48 language tokens, state: a 177-token prefix; 50 actions), random weights, no
@@ -13,13 +14,14 @@
    With LEROBOT_PYTHON, lerobot's SmolVLA is a server in its own process (tests/lerobot_ref/), timed in
    the same rounds; the ratios (MoE / dense, ours / lerobot in fp32, our bf16 MoE / lerobot's fp32) are
    medians over sets timed back to back, the rounds plus --pairs extra sets in rotating order, each with a
-   bootstrap interval; MoE / dense per chunk also by its parts (euler_steps). SigLIP on fast/cpu_kernels.py's CPU
-   paths against torch's default, in pairs per dtype (vision_pairs). The
+   bootstrap interval; MoE / dense per chunk also by its parts (euler_steps). SigLIP on fast/cpu_kernels.py's
+   CPU paths against torch's default, in pairs per dtype (vision_pairs). The
    prefix cache: a chunk against num_steps x (prefix pass + one suffix pass), what a cache-less sampler
    pays. Peak memory: the process's peak RSS after the dense chunk + step (one policy, its AdamW state),
    as lerobot's own.
 2. smolvla-tiny (the offline preset): the FFN alone and the training step, MoE vs dense; the step as
-   bench has always timed it (VLM frozen, E=16, batch 8) and as the offline recipe trains (all, E=4, batch 16).
+   bench has always timed it (VLM frozen, E=16, batch 8) and as the offline recipe trains
+   (all, E=4, batch 16).
 3. LIBERO evaluation, env steps/s with 1 and 2 workers in adjacent pairs (python -m bench.eval_workers, a
    subprocess): the median of the pairs' ratios, with its interval.
 """
@@ -51,11 +53,27 @@ from router import Routing
 ROOT = Path(__file__).resolve().parents[1]
 # SmolVLM2-500M-Video-Instruct's architecture (its config.json, the sizes that matter for cost).
 SMOLVLM2_500M = dict(
-    vision_config=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
-                       image_size=512, patch_size=16),
-    text_config=dict(model_type="llama", hidden_size=960, intermediate_size=2560, num_hidden_layers=32,
-                     num_attention_heads=15, num_key_value_heads=5, head_dim=64, vocab_size=49280, rms_norm_eps=1e-5),
-    scale_factor=4)
+    vision_config=dict(
+        hidden_size=768,
+        intermediate_size=3072,
+        num_hidden_layers=12,
+        num_attention_heads=12,
+        image_size=512,
+        patch_size=16,
+    ),
+    text_config=dict(
+        model_type="llama",
+        hidden_size=960,
+        intermediate_size=2560,
+        num_hidden_layers=32,
+        num_attention_heads=15,
+        num_key_value_heads=5,
+        head_dim=64,
+        vocab_size=49280,
+        rms_norm_eps=1e-5,
+    ),
+    scale_factor=4,
+)
 TASK = "pick up the black bowl between the plate and the ramekin and place it on the plate"  # > 48 bytes
 
 
@@ -63,19 +81,34 @@ TASK = "pick up the black bowl between the plate and the ramekin and place it on
 class BenchConfig:
     device: str = "cpu"  # cpu | cuda
     dtype: str = "auto"  # smolvla-tiny's autocast: auto (bf16 on CUDA) | fp32 | bf16; the real size runs both
-    threads: int = 1  # CPU threads; 1 keeps ratios stable on a busy machine (a preempted thread stalls every op)
-    repeats: int = 10  # smolvla-tiny: timed repetitions (median reported; ratios: median of the paired ratios)
+    threads: int = (
+        1  # CPU threads; 1 keeps ratios stable on a busy machine (a preempted thread stalls every op)
+    )
+    repeats: int = (
+        10  # smolvla-tiny: timed repetitions (median reported; ratios: median of the paired ratios)
+    )
     batch_size: int = 8  # smolvla-tiny: samples per call
     real: bool = True  # time the real size (slow on a CPU: ~5-10 s per step)
     real_repeats: int = 2  # real size: timed rounds after one warm-up round
-    real_dtypes: str = "fp32,bf16"  # real size: fp32 alone skips bf16 (~6x slower than fp32 on a CPU without native bf16)
-    euler_pairs: int = 60  # real size: (dense, MoE) pairs of one Euler step, for MoE / dense per chunk by its parts
-    vision_pairs: int = 8  # real size, CPU: (fast/cpu_kernels.py's CPU paths, torch's default) pairs of SigLIP per dtype
-    pairs: int = 8  # real size: extra (dense, MoE[, lerobot] fp32[, MoE bf16]) chunk and step sets; ratios near 1 need more
+    real_dtypes: str = (
+        "fp32,bf16"  # real size: fp32 alone skips bf16 (~6x slower than fp32 on a CPU without native bf16)
+    )
+    euler_pairs: int = (
+        60  # real size: (dense, MoE) pairs of one Euler step, for MoE / dense per chunk by its parts
+    )
+    vision_pairs: int = (
+        8  # real size, CPU: (fast/cpu_kernels.py's CPU paths, torch's default) pairs of SigLIP per dtype
+    )
+    pairs: int = 8  # real size: extra (dense, MoE[, lerobot] fp32[, MoE bf16]) chunk/step sets
     real_batch: int = 2  # real size: training batch (the chunk uses batch 1, as in evaluation)
-    lerobot_python: str = os.environ.get("LEROBOT_PYTHON", "")  # a Python with lerobot 0.3.2: time its SmolVLA too
-    # LIBERO eval throughput per worker count ("" = skip; needs the libero extra): 1 and 2 in adjacent pairs, each side
-    eval_workers: str = "1,2,2,1,1,2,2,1"  # first in turn; the ratio: the pairs' median (one pair: 1.69-2.07 in Q-T)
+    lerobot_python: str = os.environ.get(
+        "LEROBOT_PYTHON", ""
+    )  # a Python with lerobot 0.3.2: time its SmolVLA too
+    # LIBERO eval throughput per worker count ("" = skip; needs the libero extra): 1 and 2 in adjacent pairs,
+    # each side
+    eval_workers: str = (
+        "1,2,2,1,1,2,2,1"  # first in turn; the ratio: the pairs' median (one pair: 1.69-2.07 in Q-T)
+    )
     eval_steps: int = 60  # policy steps per timed episode in the eval benchmark
     out: str = "outputs/bench"  # bench.json and bench.md go here
     part: str = ""  # internal: "real" runs the real-size timings in this process and prints JSON
@@ -83,8 +116,8 @@ class BenchConfig:
 
 @contextlib.contextmanager
 def default_matmuls():
-    """Every CPU fast path in fast/cpu_kernels.py off (OneDNNLinear, OneDNNGeluMLP, bf16_product_attention): torch's own
-    CPU matmuls (MKL's sgemm), the GELU apart, SDPA's attention."""
+    """Every CPU fast path in fast/cpu_kernels.py off (OneDNNLinear, OneDNNGeluMLP, bf16_product_attention):
+    torch's own CPU matmuls (MKL's sgemm), the GELU apart, SDPA's attention."""
     available, cpu_kernels.ONEDNN = cpu_kernels.ONEDNN, False
     try:
         yield
@@ -95,10 +128,13 @@ def default_matmuls():
 def real_batch(B: int, path: Path):
     """The inputs both implementations get: two 256x256 cameras, state, a 50-step chunk (seeded)."""
     g = torch.Generator().manual_seed(0)
-    t = {"observation.images.image": torch.rand(B, 3, 256, 256, generator=g),
-         "observation.images.image2": torch.rand(B, 3, 256, 256, generator=g),
-         "observation.state": torch.randn(B, 8, generator=g), "action": torch.randn(B, 50, 7, generator=g),
-         "action_is_pad": torch.zeros(B, 50, dtype=torch.bool)}
+    t = {
+        "observation.images.image": torch.rand(B, 3, 256, 256, generator=g),
+        "observation.images.image2": torch.rand(B, 3, 256, 256, generator=g),
+        "observation.state": torch.randn(B, 8, generator=g),
+        "action": torch.randn(B, 50, 7, generator=g),
+        "action_is_pad": torch.zeros(B, 50, dtype=torch.bool),
+    }
     save_file(t, path)
 
 
@@ -123,9 +159,12 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     t = {k: v.to(dev) for k, v in load_file(batch_file).items()}
     batch = {**t, "task": [TASK] * cfg.real_batch}
     obs = {k: v[:1] for k, v in t.items() if k.startswith("observation.")} | {"task": [TASK]}
+
     def fns(p):  # (chunk, step) callables per dtype, each step with its own AdamW on the trainable weights
         params = [q for q in p.parameters() if q.requires_grad]
-        opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.95), eps=1e-8, weight_decay=1e-10, fused=True)  # as train.py
+        opt = torch.optim.AdamW(
+            params, lr=1e-4, betas=(0.9, 0.95), eps=1e-8, weight_decay=1e-10, fused=True
+        )  # as train.py
 
         def chunk(dtype):
             with cli.autocast(dev, dtype):
@@ -145,7 +184,9 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     dense = real_policy(0, dev)
     runs = {f"dense_{d}": f for d, f in fns(dense).items()}
     runs["dense_fp32"][0](), runs["dense_fp32"][1]()  # dense alone: this peak compares with lerobot's process
-    out = {"peak_rss_mb_dense_fp32": peak_rss_mb()} | ({"peak_gpu_mb_dense_fp32": peak_gpu_mb()} if dev == "cuda" else {})
+    out = {"peak_rss_mb_dense_fp32": peak_rss_mb()} | (
+        {"peak_gpu_mb_dense_fp32": peak_gpu_mb()} if dev == "cuda" else {}
+    )
     moe = real_policy(16, dev)
     moe.backbone.vlm = dense.backbone.vlm  # one frozen VLM for both (as the paper's same start)
     moe.load_state_dict(dense.state_dict(), strict=False)
@@ -157,13 +198,16 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
         with torch.no_grad():
             inp = moe.prepare(obs)
             cache, pad, ctx = moe.encode(inp)
-            suffix = moe.backbone.embed_suffix(torch.randn(1, 50, 32, device=dev), torch.ones(1, device=dev), inp["state"])
+            suffix = moe.backbone.embed_suffix(
+                torch.randn(1, 50, 32, device=dev), torch.ones(1, device=dev), inp["state"]
+            )
             moe.backbone.suffix_forward(suffix, cache, pad, moe.route(ctx, suffix))
 
     with torch.no_grad():
         images = dense.prepare(batch)["images"]  # the step's cameras, resized and padded: [(B, 3, S, S)]
 
-    def vision():  # the step's SigLIP part, as prefix_forward runs it with the VLM frozen (transformers' modules)
+    def vision():  # the step's SigLIP part, as prefix_forward runs it with the VLM frozen (transformers'
+        # modules)
         with torch.no_grad():
             for img in images:
                 dense.backbone.vision_features(img)
@@ -179,19 +223,27 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
             s = once(fn, dev)
             times[name] += [s] if r else []
     # timed side by side: each set's name -> its run
-    names = {"dense": "dense_fp32", "moe": "moe_fp32"} | ({"lerobot": "lerobot_fp32"} if lerobot else {}) | (
-        {"moe_bf16": "moe_bf16"} if "moe_bf16" in runs else {})
+    names = (
+        {"dense": "dense_fp32", "moe": "moe_fp32"}
+        | ({"lerobot": "lerobot_fp32"} if lerobot else {})
+        | ({"moe_bf16": "moe_bf16"} if "moe_bf16" in runs else {})
+    )
     order = list(names)  # its rotations, forwards and backwards: each name in each place equally often
     orders = [order[i:] + order[:i] for i in range(len(order))]
     orders += [o[::-1] for o in orders]
     # paired sets: a slow spell (this machine's speed drifts ~20% within minutes) hits one set, not a median
     for i, w in enumerate(("chunk", "step")):
-        sets = [dict(zip(names, s)) for s in zip(*(times[f"{k}_{w}"] for k in names.values()))]  # the rounds first
+        sets = [
+            dict(zip(names, s)) for s in zip(*(times[f"{k}_{w}"] for k in names.values()))
+        ]  # the rounds first
         for j in range(cfg.pairs):  # each order in turn, so an order effect cancels (MoE always second: 1.04)
             sets.append({k: once(runs[names[k]][i], dev) for k in orders[j % len(orders)]})
         out[f"sets_{w}"] = sets  # the raw seconds, each set's keys in the order they ran
-        for a, b, key in (("moe", "dense", "moe_dense_fp32"), ("dense", "lerobot", "dense_lerobot_fp32"),
-                          ("moe_bf16", "lerobot", "moe_bf16_lerobot_fp32")):
+        for a, b, key in (
+            ("moe", "dense", "moe_dense_fp32"),
+            ("dense", "lerobot", "dense_lerobot_fp32"),
+            ("moe_bf16", "lerobot", "moe_bf16_lerobot_fp32"),
+        ):
             if a in names and b in names:
                 paired(out, f"{key}_{w}_ratio", [s[a] / s[b] for s in sets])
     euler_steps(cfg, out, dense, moe, obs)
@@ -202,10 +254,14 @@ def run_real(cfg: BenchConfig, batch_file: Path) -> dict:
     out["action_max_abs"] = a32.abs().max().item()
     if dev == "cpu":
         with default_matmuls():  # oneDNN's effect on actions: the same inputs and noise
-            out["onednn_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
+            out["onednn_action_max_abs_err"] = (
+                (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
+            )
     if "bf16" in cfg.real_dtypes.split(","):
         with cli.autocast(dev, "bf16"):  # bf16's effect on actions: the same inputs and noise
-            out["bf16_action_max_abs_err"] = (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
+            out["bf16_action_max_abs_err"] = (
+                (dense.sample_actions(obs, noise=noise)[0] - a32).abs().max().item()
+            )
     out["moe_dense_chunk_flop_ratio"] = flops(runs["moe_fp32"][0]) / flops(runs["dense_fp32"][0])
     out.update({f"{k}_s": median(v) for k, v in times.items()})
     if lerobot:  # its table cells: medians of the rounds, as ours
@@ -242,17 +298,21 @@ def euler_steps(cfg: BenchConfig, out: dict, dense: VLAPolicy, moe: VLAPolicy, o
 
 
 def vision_pairs(cfg: BenchConfig, out: dict, vision):
-    """SigLIP on fast/cpu_kernels.py's CPU paths (oneDNN linears, the fused GELU, in bf16 bf16_product_attention where
-    cpu_kernels.BF16_PRODUCTS) / on torch's default (MKL, GELU apart, SDPA), per dtype: --vision-pairs interleaved
-    pairs of the step's SigLIP (~5-10 s), each side first in turn."""
+    """SigLIP on fast/cpu_kernels.py's CPU paths (oneDNN linears, the fused GELU, in bf16
+    bf16_product_attention where cpu_kernels.BF16_PRODUCTS) / on torch's default (MKL, GELU apart, SDPA), per
+    dtype: --vision-pairs interleaved pairs of the step's SigLIP (~5-10 s), each side first in turn."""
+
     def run(dtype, default):
         with cli.autocast(cfg.device, dtype), default_matmuls() if default else contextlib.nullcontext():
             vision()
 
     out["bf16_products"] = cpu_kernels.BF16_PRODUCTS
     for dtype in cfg.real_dtypes.split(","):
-        t = alternating({"fast": lambda: run(dtype, False), "default": lambda: run(dtype, True)}, cfg.vision_pairs,
-                        cfg.device)
+        t = alternating(
+            {"fast": lambda: run(dtype, False), "default": lambda: run(dtype, True)},
+            cfg.vision_pairs,
+            cfg.device,
+        )
         paired(out, f"vision_fast_default_{dtype}_ratio", [a / b for a, b in zip(t["fast"], t["default"])])
 
 
@@ -262,16 +322,30 @@ class Lerobot:
     interleave with ours; run_real times them by the wall clock, as it times ours."""
 
     def __init__(self, cfg: BenchConfig, batch_file: Path):
-        cmd = [cfg.lerobot_python, "bench_smolvla.py", "--inputs", str(batch_file), "--task", TASK,
-               "--threads", str(cfg.threads)]  # its stderr goes where ours goes
-        self.proc = subprocess.Popen(cmd, cwd=ROOT / "tests" / "lerobot_ref", stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+        cmd = [
+            cfg.lerobot_python,
+            "bench_smolvla.py",
+            "--inputs",
+            str(batch_file),
+            "--task",
+            TASK,
+            "--threads",
+            str(cfg.threads),
+        ]  # its stderr goes where ours goes
+        self.proc = subprocess.Popen(
+            cmd,
+            cwd=ROOT / "tests" / "lerobot_ref",
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "HF_HUB_OFFLINE": "1"},
+        )
         self.info = json.loads(self.read())  # peak RSS after its warm-up chunk and step, versions
 
     def read(self) -> str:
         while line := self.proc.stdout.readline():
             if line.startswith("bench: "):  # anything else on its stdout is lerobot's own printing
-                return line[len("bench: "):]
+                return line[len("bench: ") :]
         raise SystemExit(f"lerobot benchmark failed (exit {self.proc.wait()}; its stderr is above)")
 
     def __call__(self, what: str) -> float:
@@ -295,18 +369,32 @@ def run_tiny(cfg: BenchConfig) -> dict:
         with amp:
             m(x, *args).float().square().mean().backward()
 
-    out = {"ffn_dense_s": timed(lambda: ffn_step(dense), cfg.repeats, dev),
-           "ffn_moe_s": timed(lambda: ffn_step(moe, Routing(idx, w)), cfg.repeats, dev)}
-    batch = {"observation.images.image": torch.rand(B, 3, 64, 64), "observation.images.image2": torch.rand(B, 3, 64, 64),
-             "observation.state": torch.randn(B, 8), "task": ["pick up the bowl"] * B,
-             "action": torch.randn(B, 50, 7), "action_is_pad": torch.zeros(B, 50, dtype=torch.bool)}
-    # bench's own (VLM frozen, E=16, forward + backward) and the offline recipe's (experiments/offline.py's cpu
-    # presets: the whole policy trained, E=4, batch 16, + AdamW), each as dense and as MoE
-    policies = {"step": [fast.enable(freeze_vlm(VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1))).to(dev)
-                         for e in (0, 16)],
-                "recipe_step": [fast.enable(VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1)).to(dev)
-                                for e in (0, 4)]}
-    recipe_batch = {k: torch.cat([v, v]) if torch.is_tensor(v) else v + v for k, v in batch.items()}  # batch 16
+    out = {
+        "ffn_dense_s": timed(lambda: ffn_step(dense), cfg.repeats, dev),
+        "ffn_moe_s": timed(lambda: ffn_step(moe, Routing(idx, w)), cfg.repeats, dev),
+    }
+    batch = {
+        "observation.images.image": torch.rand(B, 3, 64, 64),
+        "observation.images.image2": torch.rand(B, 3, 64, 64),
+        "observation.state": torch.randn(B, 8),
+        "task": ["pick up the bowl"] * B,
+        "action": torch.randn(B, 50, 7),
+        "action_is_pad": torch.zeros(B, 50, dtype=torch.bool),
+    }
+    # bench's own (VLM frozen, E=16, forward + backward) and the offline recipe's (experiments/offline.py's
+    # cpu presets: the whole policy trained, E=4, batch 16, + AdamW), each as dense and as MoE
+    policies = {
+        "step": [
+            fast.enable(freeze_vlm(VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1))).to(dev)
+            for e in (0, 16)
+        ],
+        "recipe_step": [
+            fast.enable(VLAPolicy.from_preset("smolvla-tiny", num_experts=e, top_k=1)).to(dev) for e in (0, 4)
+        ],
+    }
+    recipe_batch = {
+        k: torch.cat([v, v]) if torch.is_tensor(v) else v + v for k, v in batch.items()
+    }  # batch 16
     opts = {id(p): torch.optim.AdamW(p.parameters(), lr=1e-5, fused=True) for p in policies["recipe_step"]}
 
     def train_step(p, name):
@@ -316,18 +404,26 @@ def run_tiny(cfg: BenchConfig) -> dict:
             opts[id(p)].step(), opts[id(p)].zero_grad()
 
     times = {(name, i): [] for name in policies for i in (0, 1)}
-    for (name, i) in times:
+    for name, i in times:
         train_step(policies[name][i], name)
     for _ in range(cfg.repeats):  # interleaved, so load changes hit all alike
         for (name, i), t in times.items():
             t.append(once(lambda: train_step(policies[name][i], name), dev))
     for name in policies:
         paired(out, f"tiny_{name}_ratio", [m / d for d, m in zip(times[name, 0], times[name, 1])])
-        out.update({f"tiny_{name}_dense_s": median(times[name, 0]), f"tiny_{name}_moe_s": median(times[name, 1]),
-                    f"tiny_{name}_flop_ratio": flops(lambda: train_step(policies[name][1], name)) /
-                    flops(lambda: train_step(policies[name][0], name))})
+        out.update(
+            {
+                f"tiny_{name}_dense_s": median(times[name, 0]),
+                f"tiny_{name}_moe_s": median(times[name, 1]),
+                f"tiny_{name}_flop_ratio": flops(lambda: train_step(policies[name][1], name))
+                / flops(lambda: train_step(policies[name][0], name)),
+            }
+        )
     obs = {k: v[:1] for k, v in batch.items() if k.startswith("observation.")} | {"task": batch["task"][:1]}
-    chunks = ([], [])  # the recipe's dense and MoE sampling a chunk at batch 1, as the offline evaluation does
+    chunks = (
+        [],
+        [],
+    )  # the recipe's dense and MoE sampling a chunk at batch 1, as the offline evaluation does
     with torch.no_grad():
         for _ in range(cfg.repeats):
             for i in (0, 1):
@@ -337,8 +433,16 @@ def run_tiny(cfg: BenchConfig) -> dict:
 
 
 def run_eval(cfg: BenchConfig) -> list:
-    cmd = [sys.executable, "-m", "bench.eval_workers", "--policy=smolvla-tiny", "--suite=libero_10",
-           f"--workers={cfg.eval_workers}", f"--steps={cfg.eval_steps}", f"--device={cfg.device}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "bench.eval_workers",
+        "--policy=smolvla-tiny",
+        "--suite=libero_10",
+        f"--workers={cfg.eval_workers}",
+        f"--steps={cfg.eval_steps}",
+        f"--device={cfg.device}",
+    ]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": "egl"})
     if p.returncode != 0:
         raise SystemExit(f"eval benchmark failed ({' '.join(cmd)}):\n{p.stderr[-3000:]}")
@@ -355,32 +459,62 @@ def main(argv):
         raise SystemExit(f"--device={cfg.device}: cpu or cuda")
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device=cuda, but torch sees no CUDA GPU here; leave --device out for the CPU")
-    counts = {k: getattr(cfg, k) for k in ("repeats", "batch_size", "threads", "real_repeats", "euler_pairs",
-                                           "vision_pairs", "pairs", "real_batch", "eval_steps")}
+    counts = {
+        k: getattr(cfg, k)
+        for k in (
+            "repeats",
+            "batch_size",
+            "threads",
+            "real_repeats",
+            "euler_pairs",
+            "vision_pairs",
+            "pairs",
+            "real_batch",
+            "eval_steps",
+        )
+    }
     low = [f"--{k.replace('_', '-')}={v}" for k, v in counts.items() if v < 1]
     if low:  # 0 repeats would take the median of nothing (a traceback after minutes of set-up)
         raise SystemExit(f"{', '.join(low)}: each must be >= 1")
     try:
         [int(n) for n in cfg.eval_workers.split(",") if n]
     except ValueError:
-        raise SystemExit(f"--eval-workers={cfg.eval_workers}: worker counts like 1,2 (or empty to skip)") from None
-    if cfg.eval_workers and importlib.util.find_spec("libero") is None:  # found out after ~30 min of timing otherwise
-        raise SystemExit("the eval-worker benchmark needs the LIBERO simulator: pip install -e .[libero], or skip it "
-                         "with --eval-workers=")
+        raise SystemExit(
+            f"--eval-workers={cfg.eval_workers}: worker counts like 1,2 (or empty to skip)"
+        ) from None
+    if (
+        cfg.eval_workers and importlib.util.find_spec("libero") is None
+    ):  # found out after ~30 min of timing otherwise
+        raise SystemExit(
+            "the eval-worker benchmark needs the LIBERO simulator: pip install -e .[libero], or skip it "
+            "with --eval-workers="
+        )
     torch.set_num_threads(cfg.threads)
     if cfg.part == "real":
         print(json.dumps(run_real(cfg, Path(os.environ["BENCH_BATCH"]))))
         return
-    r = {"config": asdict(cfg) | {"lerobot_python": bool(cfg.lerobot_python)}, "machine": machine(cfg.device),
-         "torch": torch.__version__, "threads": cfg.threads, "load": [round(x, 1) for x in os.getloadavg()],
-         "started": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": subprocess.run(
-             ["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True, text=True).stdout.strip()}
+    r = {
+        "config": asdict(cfg) | {"lerobot_python": bool(cfg.lerobot_python)},
+        "machine": machine(cfg.device),
+        "torch": torch.__version__,
+        "threads": cfg.threads,
+        "load": [round(x, 1) for x in os.getloadavg()],
+        "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "commit": subprocess.run(
+            ["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.strip(),
+    }
     with tempfile.TemporaryDirectory() as tmp:
         batch_file = Path(tmp) / "batch.safetensors"
         real_batch(cfg.real_batch, batch_file)
         if cfg.real:  # its own process: the peak RSS is this part's alone
-            p = subprocess.run([sys.executable, "-m", "bench.speed", "--part=real", *argv], cwd=ROOT, capture_output=True,
-                               text=True, env={**os.environ, "BENCH_BATCH": str(batch_file)})
+            p = subprocess.run(
+                [sys.executable, "-m", "bench.speed", "--part=real", *argv],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                env={**os.environ, "BENCH_BATCH": str(batch_file)},
+            )
             if p.returncode != 0:
                 raise SystemExit(f"real-size benchmark failed:\n{p.stderr[-3000:]}")
             r["real"] = json.loads(p.stdout.strip().splitlines()[-1])
@@ -392,7 +526,10 @@ def main(argv):
     save(r, cfg.out)
     if cfg.eval_workers:
         r["eval"] = run_eval(cfg)
-        pairs = [sorted(r["eval"][i:i + 2], key=lambda row: row["workers"]) for i in range(0, len(r["eval"]) - 1, 2)]
+        pairs = [
+            sorted(r["eval"][i : i + 2], key=lambda row: row["workers"])
+            for i in range(0, len(r["eval"]) - 1, 2)
+        ]
         if len(pairs) > 1:  # each adjacent pair's most workers / fewest, in env steps per second
             paired(r, "eval_pairs_ratio", [b["env_steps_per_s"] / a["env_steps_per_s"] for a, b in pairs])
     r["load_end"] = [round(x, 1) for x in os.getloadavg()]

@@ -33,7 +33,8 @@ One sample (LeRobot conventions, what policy.py consumes after torch's default c
 
 Checked against lerobot itself (scripts kept outside the repo): lerobot 0.3.2's own v2.1 output and
 lerobot 0.4.4's own v3.0 output read here sample-for-sample equal to lerobot's __getitem__ (images,
-state, 50-action chunk, padding, task), and lerobot 0.4.4 reads dataset_writer.write_dataset's output the same way.
+state, 50-action chunk, padding, task), and lerobot 0.4.4 reads dataset_writer.write_dataset's output the same
+way.
 
 Speed: all numeric columns are read once into numpy; the PNG bytes of image columns are read once
 into pyarrow buffers (RAM: the size of the PNGs, shared copy-on-write with forked DataLoader workers)
@@ -61,8 +62,10 @@ CORRUPT = "the dataset is corrupt; re-download or re-write it"  # the hint of a 
 
 # Columns every LeRobot frame table carries besides the features; the writer makes them itself.
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
-INDEX_FEATURES = {k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
-                  for k in INDEX_COLUMNS}
+INDEX_FEATURES = {
+    k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+    for k in INDEX_COLUMNS
+}
 REQUIRED = ("observation.state", "action", "episode_index", "frame_index", "task_index")
 IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])  # HF datasets' Image()
 
@@ -77,36 +80,51 @@ def resolve_dataset(source: str | os.PathLike, revision: str | None = None) -> P
     path, text = Path(source).expanduser(), str(source)
     if path.exists() or os.path.isabs(text) or text.startswith((".", "~")) or text.count("/") != 1:
         if not (path / "meta" / "info.json").exists():
-            raise DatasetError(f"{path} is not a LeRobot dataset folder (no meta/info.json); "
-                               "pass the folder that contains meta/ and data/, or a hub repo id")
+            raise DatasetError(
+                f"{path} is not a LeRobot dataset folder (no meta/info.json); "
+                "pass the folder that contains meta/ and data/, or a hub repo id"
+            )
         return path
     from huggingface_hub import snapshot_download  # imported here: only hub ids need it
+
     try:
         return Path(snapshot_download(repo_id=str(source), repo_type="dataset", revision=revision))
     except Exception as e:  # offline, unknown repo, no permission: all end the same way, loudly
         raise DatasetError(
             f"no local folder {text!r}, and could not fetch the dataset {text!r} from the Hugging Face hub "
             f"({type(e).__name__}: {e}). On a machine with internet run `huggingface-cli download {text} "
-            "--repo-type dataset --local-dir DIR`, copy DIR here and pass its path instead") from e
+            "--repo-type dataset --local-dir DIR`, copy DIR here and pass its path instead"
+        ) from e
 
 
 # ------------------------------------------------------------------------------------ small helpers
 def read_parquet(path: Path, columns=None) -> pa.Table:
-    """The file's columns by row group (pq.read_table holds its buffers beside the result: 12.3 GB RSS at the peak
-    for cpu-long-state-l10's 5.5 GB, 6.5 by row group); a truncated or corrupt file is a DatasetError naming it."""
+    """The file's columns by row group (pq.read_table holds its buffers beside the result: 12.3 GB RSS at the
+    peak for cpu-long-state-l10's 5.5 GB, 6.5 by row group); a truncated or corrupt file is a DatasetError
+    naming it."""
     try:
         f = pq.ParquetFile(path)
         groups = range(f.metadata.num_row_groups)
-        return pa.concat_tables([f.read_row_group(i, columns=columns) for i in groups]) if groups else f.read(columns)
+        return (
+            pa.concat_tables([f.read_row_group(i, columns=columns) for i in groups])
+            if groups
+            else f.read(columns)
+        )
     except (pa.ArrowException, OSError) as e:
-        raise DatasetError(f"{path} is not a readable parquet file ({type(e).__name__}: {e}): it is truncated or "
-                           "corrupt; re-download or re-write the dataset") from e
+        raise DatasetError(
+            f"{path} is not a readable parquet file ({type(e).__name__}: {e}): it is truncated or "
+            "corrupt; re-download or re-write the dataset"
+        ) from e
 
 
 def _column_to_numpy(col: pa.ChunkedArray) -> np.ndarray:
     """A frame column -> (N,) or (N, d) numpy; lists may be list<> (v3) or fixed_size_list<> (v2.1)."""
     arr = col.combine_chunks()
-    if pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type):
+    if (
+        pa.types.is_list(arr.type)
+        or pa.types.is_large_list(arr.type)
+        or pa.types.is_fixed_size_list(arr.type)
+    ):
         return arr.flatten().to_numpy(zero_copy_only=False).reshape(len(arr), -1)  # (N, d)
     return arr.to_numpy(zero_copy_only=False)  # (N,)
 
@@ -139,15 +157,21 @@ def _to_chw_float(hwc: np.ndarray) -> torch.Tensor:
 def compute_stats(x: np.ndarray) -> dict[str, list]:
     """stats.json entry of one feature: mean/std/min/max over frames (axis 0) and the frame count."""
     x = x.astype(np.float64).reshape(len(x), -1)  # (N, d)
-    return {"mean": x.mean(0).tolist(), "std": x.std(0).tolist(), "min": x.min(0).tolist(),
-            "max": x.max(0).tolist(), "count": [len(x)]}
+    return {
+        "mean": x.mean(0).tolist(),
+        "std": x.std(0).tolist(),
+        "min": x.min(0).tolist(),
+        "max": x.max(0).tolist(),
+        "count": [len(x)],
+    }
 
 
 def libero_tasks(info: dict) -> dict:
-    """{suite: [task ids]} of a sim/demos.py dataset, from info.json's episode_sources ("<suite>_taskNN_seedN"),
-    {} for any other dataset: what a policy trained on it was trained on (train.py records it, eval_libero.py
-    defaults to it)."""
+    """{suite: [task ids]} of a sim/demos.py dataset, from info.json's episode_sources
+    ("<suite>_taskNN_seedN"), {} for any other dataset: what a policy trained on it was trained on (train.py
+    records it, eval_libero.py defaults to it)."""
     import re
+
     out = {}
     for source in info.get("episode_sources") or []:
         m = re.match(r"(\w+?)_task(\d+)_seed", str(source))
@@ -177,35 +201,55 @@ class LeRobotDataset(torch.utils.data.Dataset):
     skips the check. episodes: keep only these episode ids.
     """
 
-    def __init__(self, source, *, chunk_size: int = 50, image_keys=None, state_dim: int | None = None,
-                 action_dim: int | None = None, episodes=None, revision: str | None = None, rename_map=None):
+    def __init__(
+        self,
+        source,
+        *,
+        chunk_size: int = 50,
+        image_keys=None,
+        state_dim: int | None = None,
+        action_dim: int | None = None,
+        episodes=None,
+        revision: str | None = None,
+        rename_map=None,
+    ):
         self.root = resolve_dataset(source, revision)
         self.info = fileio.read_json(self.root / "meta" / "info.json", DatasetError, CORRUPT)
         if not isinstance(self.info.get("fps"), (int, float)) or not self.info["fps"] > 0:
-            raise DatasetError(f"{self.root}/meta/info.json has no valid fps (got {self.info.get('fps')!r}): a "
-                               f"LeRobot dataset records its frame rate there, e.g. \"fps\": 20")
+            raise DatasetError(
+                f"{self.root}/meta/info.json has no valid fps (got {self.info.get('fps')!r}): a "
+                f'LeRobot dataset records its frame rate there, e.g. "fps": 20'
+            )
         self.fps, self.chunk_size = self.info["fps"], chunk_size
         features = self.info.get("features", {})
         cameras = [k for k, f in features.items() if f["dtype"] in ("image", "video")]
         self.rename_map = dict(rename_map or {})
         unknown = sorted(set(self.rename_map) - set(cameras))
         if unknown:
-            raise DatasetError(f"the camera rename map names {unknown}, which dataset {self.root} does not have; "
-                               f"its cameras: {cameras}")
-        self.image_keys = tuple([self.rename_map.get(k, k) for k in cameras] if image_keys is None else image_keys)
+            raise DatasetError(
+                f"the camera rename map names {unknown}, which dataset {self.root} does not have; "
+                f"its cameras: {cameras}"
+            )
+        self.image_keys = tuple(
+            [self.rename_map.get(k, k) for k in cameras] if image_keys is None else image_keys
+        )
         source_of = {v: k for k, v in self.rename_map.items()}
         self._source = {k: source_of.get(k, k) for k in self.image_keys}  # policy camera -> dataset camera
         missing = [k for k in REQUIRED if k not in features]
         if missing:
-            raise DatasetError(f"dataset {self.root} lacks {missing} (its features: {sorted(features)}); "
-                               "write the dataset with these keys")
+            raise DatasetError(
+                f"dataset {self.root} lacks {missing} (its features: {sorted(features)}); "
+                "write the dataset with these keys"
+            )
         absent = [k for k in self.image_keys if self._source[k] not in cameras]
         if absent:
             named = {k: v for k, v in self._source.items() if k != v}
-            raise DatasetError(f"the policy reads cameras {list(self.image_keys)}, dataset {self.root} has "
-                               f"{cameras}" + (f" (renamed: {named})" if named else "") + f"; {absent} have no "
-                               f"dataset camera: map them with --rename-map=DATASET_KEY=POLICY_KEY,... (e.g. "
-                               f"--rename-map={cameras[0] if cameras else 'observation.images.top'}={absent[0]})")
+            raise DatasetError(
+                f"the policy reads cameras {list(self.image_keys)}, dataset {self.root} has "
+                f"{cameras}" + (f" (renamed: {named})" if named else "") + f"; {absent} have no "
+                f"dataset camera: map them with --rename-map=DATASET_KEY=POLICY_KEY,... (e.g. "
+                f"--rename-map={cameras[0] if cameras else 'observation.images.top'}={absent[0]})"
+            )
         self.tasks = _read_tasks(self.root)
 
         files = sorted((self.root / "data").glob("*/*.parquet"))  # chunk order, then file/episode order
@@ -221,13 +265,23 @@ class LeRobotDataset(torch.utils.data.Dataset):
         for key, want in (("observation.state", state_dim), ("action", action_dim)):
             got = self.columns[key].reshape(table.num_rows, -1).shape[1]
             if want is not None and got != want:
-                raise DatasetError(f"{key} in {self.root} is {got} wide but the policy expects {want}; "
-                                   f"use a dataset with {want}-dim {key} or build the policy for {got}")
+                raise DatasetError(
+                    f"{key} in {self.root} is {got} wide but the policy expects {want}; "
+                    f"use a dataset with {want}-dim {key} or build the policy for {got}"
+                )
         # PNG bytes stay in pyarrow buffers (no Python object per frame); one image is decoded per call.
-        self._png = {k: [pa.chunked_array([c.field(f) for c in table.column(k).chunks], type=t)
-                         for f, t in (("bytes", pa.binary()), ("path", pa.string()))] for k in pngs}
-        self._videos = {s: self._video_index(s) for s in map(self._source.get, self.image_keys)
-                        if features[s]["dtype"] == "video"}
+        self._png = {
+            k: [
+                pa.chunked_array([c.field(f) for c in table.column(k).chunks], type=t)
+                for f, t in (("bytes", pa.binary()), ("path", pa.string()))
+            ]
+            for k in pngs
+        }
+        self._videos = {
+            s: self._video_index(s)
+            for s in map(self._source.get, self.image_keys)
+            if features[s]["dtype"] == "video"
+        }
         self._containers, self._pid = {}, None  # open MP4 files, per worker process
         # Arrow's allocator keeps the buffers it freed (mimalloc): hand them back to the OS
         pa.default_memory_pool().release_unused()
@@ -236,8 +290,10 @@ class LeRobotDataset(torch.utils.data.Dataset):
         ep = self.columns["episode_index"].astype(np.int64)  # (N,)
         starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
         if len(starts) != len(np.unique(ep)):
-            raise DatasetError(f"frames of one episode are not contiguous in {self.root}/data; "
-                               "rewrite the dataset with each episode's frames in order")
+            raise DatasetError(
+                f"frames of one episode are not contiguous in {self.root}/data; "
+                "rewrite the dataset with each episode's frames in order"
+            )
         ends = np.r_[starts[1:], len(ep)]
         self._end = np.repeat(ends, ends - starts)  # (N,) one past the frame's episode end
         self._rows = np.arange(len(ep))  # the frames this view serves
@@ -255,7 +311,9 @@ class LeRobotDataset(torch.utils.data.Dataset):
         return sorted(np.unique(self.columns["episode_index"][self._rows]).tolist())
 
     def _select(self, episodes) -> np.ndarray:
-        rows = np.flatnonzero(np.isin(self.columns["episode_index"], np.asarray(list(episodes), dtype=np.int64)))
+        rows = np.flatnonzero(
+            np.isin(self.columns["episode_index"], np.asarray(list(episodes), dtype=np.int64))
+        )
         if len(rows) == 0:
             raise DatasetError(f"none of the episodes {list(episodes)[:10]} is in {self.root}")
         return rows
@@ -280,10 +338,15 @@ class LeRobotDataset(torch.utils.data.Dataset):
             for key in ("observation.state", "action"):
                 if "mean" not in self._stats.get(key, {}):
                     self._stats[key] = compute_stats(self.columns[key])
-                if not all(np.isfinite(np.asarray(self._stats[key][s], dtype=np.float64)).all() for s in ("mean", "std")):
-                    raise DatasetError(f"the {key} stats of {self.root} (meta/stats.json) hold NaN or inf: the data "
-                                       "has non-finite values; fix them and rewrite the stats, or delete "
-                                       "meta/stats.json to have them recomputed")
+                if not all(
+                    np.isfinite(np.asarray(self._stats[key][s], dtype=np.float64)).all()
+                    for s in ("mean", "std")
+                ):
+                    raise DatasetError(
+                        f"the {key} stats of {self.root} (meta/stats.json) hold NaN or inf: the data "
+                        "has non-finite values; fix them and rewrite the stats, or delete "
+                        "meta/stats.json to have them recomputed"
+                    )
         return self._stats
 
     def fingerprint(self) -> str:
@@ -326,18 +389,29 @@ class LeRobotDataset(torch.utils.data.Dataset):
         try:
             import av  # noqa: F401  PyAV: the `video` extra
         except ImportError as e:
-            raise DatasetError(f"camera {key!r} of {self.root} is stored as MP4 video; decoding it needs "
-                               "PyAV: pip install -e .[video]   (or pip install av)") from e
+            raise DatasetError(
+                f"camera {key!r} of {self.root} is stored as MP4 video; decoding it needs "
+                "PyAV: pip install -e .[video]   (or pip install av)"
+            ) from e
         fmt = self.info["video_path"]
         if (self.root / "meta" / "episodes").exists():  # v3.0: episodes share files, with an offset
-            cols = ["episode_index"] + [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp")]
+            cols = ["episode_index"] + [
+                f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp")
+            ]
             files = sorted((self.root / "meta" / "episodes").glob("*/*.parquet"))
             rows = pa.concat_tables([read_parquet(f, columns=cols) for f in files]).to_pylist()
-            return {r[cols[0]]: (self.root / fmt.format(video_key=key, chunk_index=r[cols[1]], file_index=r[cols[2]]),
-                                 float(r[cols[3]])) for r in rows}
+            return {
+                r[cols[0]]: (
+                    self.root / fmt.format(video_key=key, chunk_index=r[cols[1]], file_index=r[cols[2]]),
+                    float(r[cols[3]]),
+                )
+                for r in rows
+            }
         chunks = self.info.get("chunks_size", 1000)  # v2.1: one file per episode, starting at 0 s
-        return {e: (self.root / fmt.format(episode_chunk=e // chunks, video_key=key, episode_index=e), 0.0)
-                for e in np.unique(self.columns["episode_index"]).tolist()}
+        return {
+            e: (self.root / fmt.format(episode_chunk=e // chunks, video_key=key, episode_index=e), 0.0)
+            for e in np.unique(self.columns["episode_index"]).tolist()
+        }
 
     def _video_frame(self, key: str, row: int) -> torch.Tensor:
         import av
@@ -354,8 +428,10 @@ class LeRobotDataset(torch.utils.data.Dataset):
         for frame in container.decode(stream):  # decode forward to the frame shown at time t
             if frame.time is not None and frame.time >= t - 0.5 / self.fps:
                 return _to_chw_float(frame.to_ndarray(format="rgb24"))  # (3, H, W)
-        raise DatasetError(f"{path} has no frame at {t:.3f} s (frame {int(self.columns['frame_index'][row])}); "
-                           "the video is shorter than its parquet data: re-encode or re-download the dataset")
+        raise DatasetError(
+            f"{path} has no frame at {t:.3f} s (frame {int(self.columns['frame_index'][row])}); "
+            "the video is shorter than its parquet data: re-encode or re-download the dataset"
+        )
 
     def __getstate__(self):  # picklable for spawn-started workers: open MP4 files are not
         state = self.__dict__.copy()

@@ -22,9 +22,9 @@ class RecipeConfig:
         "context"  # the MoE's router input: context (eq. 2) | state (the state alone: an ablation)
     )
     steps: int = 4000  # optimiser steps, both runs
-    batch_size: int = 8
-    lr: float = 5e-4
-    warmup_steps: int = 100
+    batch_size: int = 8  # train.py --batch-size, both runs
+    lr: float = 5e-4  # train.py --lr (peak), both runs
+    warmup_steps: int = 100  # train.py --warmup-steps, both runs
     val_fraction: float = 0.25  # held-out episodes: validation loss and alignment
     seed: int = 0  # one seed for both runs: init, data order, noise
     random_shift: float = (
@@ -49,11 +49,11 @@ class RecipeConfig:
     eval_max_steps: int = (
         0  # policy steps per evaluation episode; 0 = the suite's budget (smoke runs lower it)
     )
-    device: str = "auto"
+    device: str = "auto"  # train.py and eval_libero.py --device: auto = cuda > mps > cpu
     test_sets: str = (
         ""  # demo sets recorded after training, other placements, every episode held out (alignment)
     )
-    stages: str = "demos,train,eval,curve,align,testset,analyze,publish"
+    stages: str = "demos,train,eval,curve,align,testset,analyze,publish"  # the stages to run, in this order
     publish: bool = True  # write experiments/results/<preset>[_seed<N>]/ (results.json, table.md, figures)
     allow_dirty: bool = False  # publish from a tree with uncommitted changes: to *_dirty files (else refused)
 

@@ -85,9 +85,8 @@ def bf16_product_attention(module, query, key, value, attention_mask, dropout=0.
     1.3-2x the flash kernel's (logit std 1 to 8; most of either is q, k and v's own bf16 rounding:
     tests/test_speed_paths.py)."""
     graph = torch.is_grad_enabled() and any(t.requires_grad for t in (query, key, value))
-    causal = (
-        getattr(module, "is_causal", True) if kwargs.get("is_causal") is None else kwargs["is_causal"]
-    )  # as SDPA
+    # as SDPA
+    causal = getattr(module, "is_causal", True) if kwargs.get("is_causal") is None else kwargs["is_causal"]
     if (
         not (ONEDNN and BF16_PRODUCTS)
         or query.device.type != "cpu"

@@ -123,9 +123,8 @@ class TopOneHidden(torch.autograd.Function):
         grad = grad_mix + grad_own  # dL/dh_e (B, T, F); only the mix's part carries w
         grad_u = grad * a  # (B, T, F)
         grad_g = activation_grad(act, p_g, grad * p_u)  # (B, T, F)
-        h_diff = (
-            h_e - act(g) * u
-        )  # (B, T, F): h_e - h_0, exactly 0 at init (B = 0; an FMA would leave its rounding)
+        # (B, T, F): h_e - h_0, exactly 0 at init (B = 0; an FMA would leave its rounding)
+        h_diff = h_e - act(g) * u
         grad_w = (grad_mix * h_diff).sum(dim=(1, 2))[:, None]  # (B, 1)
         dx_g, dA_g, dB_g, _ = delta_grads(grad_g, x, A_g, B_g, z_g, None, s)
         dx_u, dA_u, dB_u, _ = delta_grads(grad_u, x, A_u, B_u, z_u, None, s)

@@ -15,15 +15,16 @@ trial)`, `env.reset()` THEN `env.set_init_state(init_states[trial])` (the revers
 start; the per-episode seed makes an episode independent of which worker ran what before it), then
 10 settle steps of [0,0,0,0,0,0,-1] while objects fall into place, then at most SUITE_MAX_STEPS policy
 steps; success is the env's own check. Rendering is the slow part here (0.06-0.07 s per camera per step
-with Mesa's software EGL on an idle core, physics 0.013-0.05 s), so `EpisodeRunner` renders the cameras only on the steps whose
-observation is read (the last step of each executed chunk); the images are bit-identical to rendering
-every step (tests/test_libero_env.py checks it), the physics never depends on rendering.
+with Mesa's software EGL on an idle core, physics 0.013-0.05 s), so `EpisodeRunner` renders the cameras only
+on the steps whose observation is read (the last step of each executed chunk); the images are bit-identical to
+rendering every step (tests/test_libero_env.py checks it), the physics never depends on rendering.
 
 `make_env`, `reset_to_init_state`, `settle` and `convert_obs` are the small stable API that the
 demonstration generator (sim/demos.py) reuses; `EpisodeRunner` runs eval_libero.py's episodes, one per
 worker process (sim/workers.py: a crash costs one episode); filmed episodes are written by sim/video.py.
 Import needs `MUJOCO_GL=egl` on a headless Linux machine (set below if unset).
 """
+
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set before mujoco is imported
@@ -40,8 +41,17 @@ from sim.video import write_gif
 
 # Suites and their step budgets (policy steps, settle steps not counted). lerobot's values; openpi uses
 # 220 for libero_spatial. Each suite has 10 tasks (libero_90: 90) with 50 fixed init states per task.
-SUITE_MAX_STEPS = {"libero_spatial": 280, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
-CAMERAS = {"agentview_image": "observation.images.image", "robot0_eye_in_hand_image": "observation.images.image2"}
+SUITE_MAX_STEPS = {
+    "libero_spatial": 280,
+    "libero_object": 280,
+    "libero_goal": 300,
+    "libero_10": 520,
+    "libero_90": 400,
+}
+CAMERAS = {
+    "agentview_image": "observation.images.image",
+    "robot0_eye_in_hand_image": "observation.images.image2",
+}
 STATE_KEY = "observation.state"
 STATE_DIM, ACTION_DIM = 8, 7
 IMAGE_SIZE = 256  # the datasets were rendered at 256x256; 128 or 360 changes what the policy sees
@@ -52,7 +62,9 @@ SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])  # hold still, gripper open (
 def quiet_robosuite():
     """robosuite warns at import (3 lines) that it has no private macro file; we need none (make_env refuses
     one that flips the images), and every worker process would print it again."""
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)  # its handlers filter by level; the logger first
+    logging.getLogger("robosuite_logs").setLevel(
+        logging.ERROR
+    )  # its handlers filter by level; the logger first
 
 
 @functools.lru_cache(maxsize=None)
@@ -78,7 +90,8 @@ def make_env(suite_name, task_id, image_size=IMAGE_SIZE, seed=0):
     """Build the offscreen env of one task. Returns (env, language instruction).
 
     Slow (6-15 s here: model compilation and the EGL context); build once per task and reuse it for
-    every episode (each reset still rebuilds the model from XML: ~3.4 s). `env.seed` sets the placement that the next `env.reset()` draws (see reset_to_init_state).
+    every episode (each reset still rebuilds the model from XML: ~3.4 s). `env.seed` sets the placement that
+    the next `env.reset()` draws (see reset_to_init_state).
     """
     quiet_robosuite()
     import robosuite.macros
@@ -88,8 +101,10 @@ def make_env(suite_name, task_id, image_size=IMAGE_SIZE, seed=0):
     # The 180-degree rotation in convert_obs assumes robosuite's default OpenGL convention; a private
     # macros file with "opencv" would already flip the rows, and we would flip twice.
     if robosuite.macros.IMAGE_CONVENTION != "opengl":
-        raise RuntimeError(f"robosuite IMAGE_CONVENTION is {robosuite.macros.IMAGE_CONVENTION!r}; "
-                           "the LIBERO datasets were recorded with 'opengl': remove the private macros file")
+        raise RuntimeError(
+            f"robosuite IMAGE_CONVENTION is {robosuite.macros.IMAGE_CONVENTION!r}; "
+            "the LIBERO datasets were recorded with 'opengl': remove the private macros file"
+        )
     suite = get_suite(suite_name)
     task = suite.get_task(task_id)
     bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
@@ -112,7 +127,10 @@ def set_cameras_enabled(env, enabled):
         camera = observables[name]
         if camera.is_enabled() != enabled:
             camera.set_enabled(enabled)
-            camera._time_since_last_sample, camera._sampled = reference._time_since_last_sample, reference._sampled
+            camera._time_since_last_sample, camera._sampled = (
+                reference._time_since_last_sample,
+                reference._sampled,
+            )
 
 
 def reset_to_init_state(env, init_state=None, seed=None):
@@ -156,11 +174,13 @@ def quat_to_axis_angle(quat):
 
 def convert_state(raw_obs):
     """Raw env observation -> the 8-d dataset state: eef pos (3), axis-angle (3), gripper qpos (2)."""
-    state = np.concatenate([
-        raw_obs["robot0_eef_pos"],
-        quat_to_axis_angle(raw_obs["robot0_eef_quat"]),
-        raw_obs["robot0_gripper_qpos"],
-    ])
+    state = np.concatenate(
+        [
+            raw_obs["robot0_eef_pos"],
+            quat_to_axis_angle(raw_obs["robot0_eef_quat"]),
+            raw_obs["robot0_gripper_qpos"],
+        ]
+    )
     return state.astype(np.float32)  # (8,)
 
 
@@ -183,7 +203,12 @@ class EpisodeRunner:
     """
 
     def __init__(self, suite_name, seed=0, max_steps=0, image_size=IMAGE_SIZE, settle_steps=NUM_SETTLE_STEPS):
-        self.suite_name, self.seed, self.image_size, self.settle_steps = suite_name, seed, image_size, settle_steps
+        self.suite_name, self.seed, self.image_size, self.settle_steps = (
+            suite_name,
+            seed,
+            image_size,
+            settle_steps,
+        )
         self.max_steps = max_steps or SUITE_MAX_STEPS[suite_name]
         self.env, self.task_id, self.init_states = None, None, None
 

@@ -208,9 +208,8 @@ class ScriptedExpert:
         eef = self.obs["robot0_eef_pos"].copy()
         self.hang = eef[2] - self.scene.box(obj)[0][2]  # how far the object hangs below the eef
         self.offset = eef - self.scene.pos(obj)  # eef relative to the object's body
-        self.carry_speed = (
-            0.6 if any(k in obj for k in RIM_OBJECTS) or tall else 1.0
-        )  # these grips slip if jerked
+        # these grips slip if jerked
+        self.carry_speed = 0.6 if any(k in obj for k in RIM_OBJECTS) or tall else 1.0
         yield from self.move(
             "lift", eef + [0, 0, self.rng.uniform(0.10, 0.14)], 1, tol=0.015, speed=self.carry_speed
         )
@@ -272,9 +271,8 @@ class ScriptedExpert:
             if wide > 1.3 * narrow:
                 turn = wrap_yaw(np.arctan2(slot_axis[1], slot_axis[0]) - obj_yaw)
                 c, s = np.cos(turn), np.sin(turn)
-                self.offset[:2] = (
-                    np.array([[c, -s], [s, c]]) @ self.offset[:2]
-                )  # the grip turns with the wrist
+                # the grip turns with the wrist
+                self.offset[:2] = np.array([[c, -s], [s, c]]) @ self.offset[:2]
                 self.set_yaw(self.yaw + turn)
         xy = self.place_xy(obj, target, rest, inside) + self.offset[:2]  # eef over the object's destination
         eef = self.obs["robot0_eef_pos"]

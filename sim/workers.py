@@ -4,7 +4,8 @@ costs one episode, not the run. workers=0 runs the env in this process (InlineWo
 
     workers = make_workers(n, suite_name=..., seed=..., max_steps=...)   # sim.libero_env.EpisodeRunner kwargs
     w.send("start", (task_id, trial, video_path)) / w.send("chunk", (actions, label))
-    for w in wait_ready(busy, timeout, gather): reply = w.recv()          # {"frame", "done", ...} or {"error"}
+    for w in wait_ready(busy, timeout, gather): reply = w.recv()          # {"frame", "done", ...}
+                                                                          # or {"error"}
 """
 
 import contextlib
@@ -111,7 +112,12 @@ class ProcessWorker:
 
 # One thread per env process, for Mesa's llvmpipe rasteriser (LP_NUM_THREADS) and any BLAS/OpenMP pool:
 # n workers on n cores then use n threads, not n x cores threads that preempt each other mid-frame.
-WORKER_THREADS = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+WORKER_THREADS = {
+    "LP_NUM_THREADS": "1",
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+}
 
 
 @contextlib.contextmanager

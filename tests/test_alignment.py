@@ -493,3 +493,11 @@ def test_kmeans_baselines_are_fit_within_the_group_they_are_scored_on():
     for s in (0, 1):
         labels = al.cluster_within({"state_kmeans": state}, suite == s, 2, 0)["state_kmeans"]
         assert labels.shape == (50,) and score(labels, s) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("flag", ["n_action_steps=0", "batch_size=0", "permutations=0", "bootstrap=-1"])
+def test_impossible_alignment_numbers_are_refused_before_any_work(flag, tmp_path):
+    key, value = flag.split("=")
+    cfg = al.AlignConfig(dataset=str(tmp_path / "missing"), **{key: int(value)})
+    with pytest.raises(SystemExit, match=f"--{key.replace('_', '-')}={value} must be"):
+        al.align(cfg)  # before the (missing) dataset is opened

@@ -121,3 +121,36 @@ def test_imports_nothing_of_the_model():
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
+
+
+def test_an_expert_id_beyond_the_headers_experts_is_refused(tmp_path):
+    """A chunk routed to expert 4 of a 4-expert run (or any expert of a dense one) is not that run's file."""
+    import pytest
+
+    for num_experts, expert in ((4, 4), (4, -2), (0, 0)):
+        path = write(
+            tmp_path / f"bad{num_experts}{expert}.jsonl",
+            [header(num_experts, "p"), episode(0, 0, [expert], True)],
+        )
+        with pytest.raises(
+            SystemExit, match=f"expert {expert}, but the header says num_experts={num_experts}"
+        ):
+            analyze.load(path)
+    analyze.load(write(tmp_path / "good.jsonl", [header(4, "p"), episode(0, 0, [0, 3, None], True)]))
+
+
+def test_the_frequency_figure_keeps_a_long_title_inside_it(tmp_path):
+    """A title longer than the figure is wrapped, not clipped (quickstart_frequency.png's was cut)."""
+    import matplotlib.pyplot as plt
+
+    seen = []
+    real = plt.Figure.savefig
+    plt.Figure.savefig = lambda fig, *a, **k: (seen.append(fig.axes[0].get_title()), real(fig, *a, **k))[1]
+    try:
+        title = "expert selection frequency per task, preset cpu-long seed 0, held-out demonstrations"
+        analyze.plot_frequency(
+            np.full((2, 4), 0.25), [("libero_10", 0), ("libero_10", 1)], [8, 8], tmp_path / "f.png", title
+        )
+    finally:
+        plt.Figure.savefig = real
+    assert "\n" in seen[0] and seen[0].replace("\n", " ") == title

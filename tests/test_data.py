@@ -273,7 +273,9 @@ def test_missing_key_wrong_width_and_empty_are_clear_errors(tmp_path, episodes):
     no_state = [{k: v for k, v in e.items() if k != "observation.state"} for e in episodes]
     with pytest.raises(DatasetError, match=r"lacks \['observation.state'\]"):
         LeRobotDataset(write_dataset(tmp_path / "a", no_state))
-    with pytest.raises(DatasetError, match=r"reads cameras \['observation.images.wrist'\].*have no dataset camera"):
+    with pytest.raises(
+        DatasetError, match=r"reads cameras \['observation.images.wrist'\].*have no dataset camera"
+    ):
         LeRobotDataset(write_dataset(tmp_path / "b", episodes), image_keys=["observation.images.wrist"])
     with pytest.raises(DatasetError, match="observation.state .* is 8 wide but the policy expects 9"):
         LeRobotDataset(tmp_path / "b", state_dim=9)

@@ -1,11 +1,12 @@
 """lerobot_export.py: our policies as lerobot 0.3.2 checkpoints that lerobot's own from_pretrained loads.
 
 The stored references (tests/fixtures/lerobot_export/ref.safetensors and ref_pi0.safetensors, made by
-tests/lerobot_ref/export_reference.py) hold lerobot's actions for the export of a tiny MoE policy of ours, SmolVLA
-(expert 2 merged in) and pi0 (expert 1); every run rebuilds those policies (seeded, no stored weights), exports
-them again and compares their forced-expert actions. With LEROBOT_PYTHON / LEROBOT_PI0_PYTHON naming the
-lerobot 0.3.2 venvs (tests/lerobot_ref/README.md) the references are made afresh too. The round trips of
-the lerobot-written fixtures (tests/fixtures/smolvla_lerobot, pi0_lerobot) check the key maps both ways.
+tests/lerobot_ref/export_reference.py) hold lerobot's actions for the export of a tiny MoE policy of ours,
+SmolVLA (expert 2 merged in) and pi0 (expert 1); every run rebuilds those policies (seeded, no stored
+weights), exports them again and compares their forced-expert actions. With LEROBOT_PYTHON /
+LEROBOT_PI0_PYTHON naming the lerobot 0.3.2 venvs (tests/lerobot_ref/README.md) the references are made afresh
+too. The round trips of the lerobot-written fixtures (tests/fixtures/smolvla_lerobot, pi0_lerobot) check the
+key maps both ways.
 """
 
 import json
@@ -28,7 +29,9 @@ sys.path.insert(0, str(HERE / "lerobot_ref"))
 import export_reference as ref_maker  # noqa: E402
 
 LEROBOT_PYTHON = os.environ.get("LEROBOT_PYTHON")
-LEROBOT_PI0_PYTHON = os.environ.get("LEROBOT_PI0_PYTHON")  # lerobot 0.3.2 + transformers 4.53 (tests/lerobot_ref)
+LEROBOT_PI0_PYTHON = os.environ.get(
+    "LEROBOT_PI0_PYTHON"
+)  # lerobot 0.3.2 + transformers 4.53 (tests/lerobot_ref)
 REF = HERE / "fixtures" / "lerobot_export" / "ref.safetensors"
 REFS = {"smolvla": REF, "pi0": HERE / "fixtures" / "lerobot_export" / "ref_pi0.safetensors"}
 BUILD = {"smolvla": ref_maker.build_ours, "pi0": ref_maker.build_ours_pi0}
@@ -39,7 +42,9 @@ def our_actions_against(path: Path, family: str = "smolvla"):
     """-> (our forced-expert actions, lerobot's) on the reference's inputs."""
     ref, meta = load_file(path), safe_open(path, "pt").metadata()
     policy = BUILD[family]()
-    assert repr(ref_maker.checksum(policy)) == meta["ours_checksum"], "build_ours() changed: remake the reference"
+    assert repr(ref_maker.checksum(policy)) == meta["ours_checksum"], (
+        "build_ours() changed: remake the reference"
+    )
     batch = ref_maker.our_batch(ref) | {"task": json.loads(meta["tasks"])}
     actions, _ = policy.sample_actions(batch, noise=ref["in.noise"].clone(), force_expert=int(meta["expert"]))
     return actions, ref["lerobot.actions"], policy, batch, ref
@@ -56,8 +61,8 @@ def test_lerobot_runs_our_export_as_we_do(family):
 
 @pytest.mark.parametrize("family", ["smolvla", "pi0"])
 def test_todays_export_is_the_one_lerobot_ran(tmp_path, family):
-    """Export build_ours() now: the same tensors (to float rounding: the merge's matmul), config and vlm/ files
-    as the export lerobot loaded when the reference was made."""
+    """Export build_ours() now: the same tensors (to float rounding: the merge's matmul), config and vlm/
+    files as the export lerobot loaded when the reference was made."""
     meta = safe_open(REFS[family], "pt").metadata()
     stored = json.loads(meta["export"])
     out = lerobot_export.export(BUILD[family](), tmp_path / "export", expert=int(meta["expert"]))
@@ -98,14 +103,17 @@ def test_smolvla_fixture_round_trip_gives_back_lerobots_file(tmp_path):
     theirs, ours, out = exported_round_trip(SMOLVLA, tmp_path, vlm_model_name=str(SMOLVLA / "vlm"))
     assert sorted(ours) == sorted(theirs)
     for k in theirs:
-        want = torch.zeros_like(theirs[k]) if k == lerobot_export.SMOLVLA_LM_HEAD else theirs[k]  # unused: zeros
+        # unused: zeros
+        want = torch.zeros_like(theirs[k]) if k == lerobot_export.SMOLVLA_LM_HEAD else theirs[k]
         assert torch.equal(ours[k], want), k
     cfg_theirs = json.loads((SMOLVLA / "ckpt" / "config.json").read_text())
     cfg_ours = json.loads((out / "config.json").read_text())
     differ = {k for k in cfg_theirs.keys() | cfg_ours.keys() if cfg_theirs.get(k) != cfg_ours.get(k)}
     assert differ == {"vlm_model_name", "input_features"}  # a folder beside the export; our input size
     assert cfg_ours["vlm_model_name"] == str((out / "vlm").resolve())
-    assert sorted(p.name for p in (out / "vlm").iterdir()) == sorted(p.name for p in (SMOLVLA / "vlm").iterdir())
+    assert sorted(p.name for p in (out / "vlm").iterdir()) == sorted(
+        p.name for p in (SMOLVLA / "vlm").iterdir()
+    )
     # and back: our loader reads the export as it read lerobot's file
     again = VLAPolicy.from_pretrained(str(out))
     first = VLAPolicy.from_pretrained(str(SMOLVLA / "ckpt"), vlm_model_name=str(SMOLVLA / "vlm"))
@@ -114,12 +122,18 @@ def test_smolvla_fixture_round_trip_gives_back_lerobots_file(tmp_path):
 
 def test_pi0_fixture_round_trip_gives_back_lerobots_file(tmp_path):
     sizes = json.loads((PI0 / "sizes.json").read_text())
-    theirs, ours, out = exported_round_trip(PI0, tmp_path, vlm_model_name=str(PI0 / "tokenizer"), vlm_config=sizes)
-    assert sorted(set(theirs) - set(ours)) == ["model.paligemma_with_expert.gemma_expert.lm_head.weight"]  # unused
+    theirs, ours, out = exported_round_trip(
+        PI0, tmp_path, vlm_model_name=str(PI0 / "tokenizer"), vlm_config=sizes
+    )
+    assert sorted(set(theirs) - set(ours)) == [
+        "model.paligemma_with_expert.gemma_expert.lm_head.weight"
+    ]  # unused
     assert set(ours) <= set(theirs) and all(torch.equal(ours[k], theirs[k]) for k in ours)
     cfg_theirs = json.loads((PI0 / "ckpt" / "config.json").read_text())
     cfg_ours = json.loads((out / "config.json").read_text())
-    assert {k for k in cfg_theirs.keys() | cfg_ours.keys() if cfg_theirs.get(k) != cfg_ours.get(k)} == {"input_features"}
+    assert {k for k in cfg_theirs.keys() | cfg_ours.keys() if cfg_theirs.get(k) != cfg_ours.get(k)} == {
+        "input_features"
+    }
 
 
 def test_moe_without_a_forced_expert_and_lerobot_less_options_are_refused(tmp_path):
@@ -143,34 +157,55 @@ def test_moe_without_a_forced_expert_and_lerobot_less_options_are_refused(tmp_pa
 def test_command_line_export_of_a_checkpoint_of_ours(tmp_path):
     policy = ref_maker.build_ours()
     policy.save_pretrained(tmp_path / "ckpt")
-    cmd = [sys.executable, "-m", "checkpoint", "export", "--to", "lerobot", str(tmp_path / "ckpt"), str(tmp_path / "out")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "checkpoint",
+        "export",
+        "--to",
+        "lerobot",
+        str(tmp_path / "ckpt"),
+        str(tmp_path / "out"),
+    ]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert p.returncode != 0 and "pass --expert=E" in p.stderr and not (tmp_path / "out").exists()
     p = subprocess.run(cmd + ["--expert=2"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     lerobot_export.export(policy, tmp_path / "direct", expert=2)
-    a, b = load_file(tmp_path / "out" / "model.safetensors"), load_file(tmp_path / "direct" / "model.safetensors")
+    a, b = (
+        load_file(tmp_path / "out" / "model.safetensors"),
+        load_file(tmp_path / "direct" / "model.safetensors"),
+    )
     assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
     assert json.loads((tmp_path / "out" / "config.json").read_text())["type"] == "smolvla"
 
 
-@pytest.mark.skipif(not LEROBOT_PYTHON, reason="set LEROBOT_PYTHON to a python with lerobot==0.3.2 to re-check live")
+@pytest.mark.skipif(
+    not LEROBOT_PYTHON, reason="set LEROBOT_PYTHON to a python with lerobot==0.3.2 to re-check live"
+)
 def test_fresh_lerobot_run_of_the_export_equals_the_stored_one(tmp_path):
     fresh = ref_maker.make(tmp_path, LEROBOT_PYTHON)
     stored, new = load_file(REF), load_file(fresh)
     assert sorted(stored) == sorted(new)
     for k in stored:
-        torch.testing.assert_close(new[k], stored[k], atol=1e-5, rtol=1e-5, msg=f"{k} moved: remake the fixture")
+        torch.testing.assert_close(
+            new[k], stored[k], atol=1e-5, rtol=1e-5, msg=f"{k} moved: remake the fixture"
+        )
     ours, theirs, *_ = our_actions_against(fresh)
     assert (ours - theirs).abs().max() <= 1e-5
 
 
-@pytest.mark.skipif(not LEROBOT_PI0_PYTHON, reason="set LEROBOT_PI0_PYTHON (lerobot 0.3.2 + transformers 4.53) to re-check live")
+@pytest.mark.skipif(
+    not LEROBOT_PI0_PYTHON,
+    reason="set LEROBOT_PI0_PYTHON (lerobot 0.3.2 + transformers 4.53) to re-check live",
+)
 def test_fresh_lerobot_pi0_run_of_the_export_equals_the_stored_one(tmp_path):
     fresh = ref_maker.make(tmp_path, LEROBOT_PI0_PYTHON, pi0=True)
     stored, new = load_file(REFS["pi0"]), load_file(fresh)
     assert sorted(stored) == sorted(new)
     for k in stored:
-        torch.testing.assert_close(new[k], stored[k], atol=1e-5, rtol=1e-5, msg=f"{k} moved: remake the fixture")
+        torch.testing.assert_close(
+            new[k], stored[k], atol=1e-5, rtol=1e-5, msg=f"{k} moved: remake the fixture"
+        )
     ours, theirs, *_ = our_actions_against(fresh, "pi0")
     assert (ours - theirs).abs().max() <= 1e-5

@@ -33,7 +33,9 @@ def test_every_state_a_kill_can_leave_resolves_to_the_newest_complete_checkpoint
     save(1)
     save(2)
     assert step_of(out) == 2 and sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
-    (tmp_path / "ckpt").rename(tmp_path / "ckpt.old")  # killed after ckpt -> ckpt.old, before incoming -> ckpt
+    (tmp_path / "ckpt").rename(
+        tmp_path / "ckpt.old"
+    )  # killed after ckpt -> ckpt.old, before incoming -> ckpt
     swap_in(tmp_path / "scratch", lambda d: (d / "step.txt").write_text("3"), step=3)
     (tmp_path / "scratch").rename(tmp_path / "ckpt.incoming")
     assert step_of(newest_complete(out)) == 3

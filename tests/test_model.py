@@ -7,7 +7,6 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from layers import attend, attention_mask, project_qkv, rope
-from conftest import make_batch
 from policy import VLAPolicy, random_shift
 from router import chunk_expert
 
@@ -57,7 +56,9 @@ def joint_velocity(policy, batch, x_t, t, routing):
     xs = bb.embed_suffix(x_t, t, inp["state"])
     xp, B, Lp, H = prefix.tokens, prefix.tokens.shape[0], prefix.tokens.shape[1], xs.shape[1]
     pad_all = torch.cat([prefix.pad, torch.ones(B, H, dtype=torch.bool)], 1)
-    mask = attention_mask(pad_all, torch.cat([prefix.block_starts, torch.ones(B, H, dtype=torch.bool)], 1))  # (B, L, L)
+    mask = attention_mask(
+        pad_all, torch.cat([prefix.block_starts, torch.ones(B, H, dtype=torch.bool)], 1)
+    )  # (B, L, L)
     pos = pad_all.long().cumsum(1) - 1
     pp, ps = pos[:, :Lp], pos[:, Lp:]
     for vl, el in zip(bb.vlm.text_model.layers, bb.expert.layers):
@@ -151,8 +152,12 @@ def test_force_expert_changes_routing_and_actions(batch):
 def test_save_load_round_trip(tmp_path, batch):
     policy = tiny(num_experts=4, top_k=2)
     torch.nn.init.normal_(policy.backbone.expert.layers[1].mlp.lora_B_gate, std=0.5)
-    policy.set_normalization({"observation.state": {"mean": torch.randn(8), "std": torch.rand(8) + 0.5},
-                              "action": {"mean": torch.randn(7), "std": torch.rand(7) + 0.5}})
+    policy.set_normalization(
+        {
+            "observation.state": {"mean": torch.randn(8), "std": torch.rand(8) + 0.5},
+            "action": {"mean": torch.randn(7), "std": torch.rand(7) + 0.5},
+        }
+    )
     noise, _ = fixed_noise_time()
     want, _ = policy.sample_actions(batch, noise=noise)
     policy.save_pretrained(tmp_path / "full")
@@ -176,8 +181,9 @@ def test_tiny16_preset_gives_16_tokens_per_camera_and_round_trips(tmp_path, batc
     for name in ("smolvla-tiny", "smolvla-tiny16"):
         policy = VLAPolicy.from_preset(name, num_experts=4)
         inputs = policy.prepare(batch)
-        prefix = policy.backbone.embed_prefix(inputs["images"], inputs["lang_tokens"], inputs["lang_mask"],
-                                              inputs["state"])
+        prefix = policy.backbone.embed_prefix(
+            inputs["images"], inputs["lang_tokens"], inputs["lang_mask"], inputs["state"]
+        )
         lengths[name] = prefix.tokens.shape[1]
     assert lengths["smolvla-tiny16"] - lengths["smolvla-tiny"] == 2 * (16 - 4)  # two cameras
     noise, _ = fixed_noise_time()
@@ -203,8 +209,10 @@ def test_stats_survive_a_trainable_only_save(tmp_path, batch):
     base = tiny(num_experts=4)
     base.save_pretrained(tmp_path / "base")  # identity stats
     policy = VLAPolicy.from_pretrained(str(tmp_path / "base"))
-    stats = {"observation.state": {"mean": torch.randn(8), "std": torch.rand(8) + 0.5},
-             "action": {"mean": torch.randn(7), "std": torch.rand(7) + 0.5}}
+    stats = {
+        "observation.state": {"mean": torch.randn(8), "std": torch.rand(8) + 0.5},
+        "action": {"mean": torch.randn(7), "std": torch.rand(7) + 0.5},
+    }
     policy.set_normalization(stats)
     for p in policy.backbone.vlm.parameters():
         p.requires_grad_(False)
@@ -213,7 +221,9 @@ def test_stats_survive_a_trainable_only_save(tmp_path, batch):
     for name in ("state_mean", "state_std", "action_mean", "action_std"):
         torch.testing.assert_close(getattr(loaded, name), getattr(policy, name), atol=0, rtol=0)
     noise, _ = fixed_noise_time()
-    torch.testing.assert_close(loaded.sample_actions(batch, noise=noise)[0], policy.sample_actions(batch, noise=noise)[0])
+    torch.testing.assert_close(
+        loaded.sample_actions(batch, noise=noise)[0], policy.sample_actions(batch, noise=noise)[0]
+    )
 
 
 def test_bad_batches_say_what_is_wrong(batch):
@@ -230,8 +240,12 @@ def test_bad_batches_say_what_is_wrong(batch):
     with pytest.raises(RuntimeError, match="set_normalization"):
         policy.sample_actions(batch)
     with pytest.raises(ValueError, match="width 6"):
-        policy.set_normalization({"observation.state": {"mean": [0] * 6, "std": [1] * 6},
-                                  "action": {"mean": [0] * 7, "std": [1] * 7}})
+        policy.set_normalization(
+            {
+                "observation.state": {"mean": [0] * 6, "std": [1] * 6},
+                "action": {"mean": [0] * 7, "std": [1] * 7},
+            }
+        )
 
 
 def test_bad_checkpoints_say_what_to_change(tmp_path):
@@ -253,8 +267,9 @@ def test_bad_checkpoints_say_what_to_change(tmp_path):
     lerobot_dir, vlm_dir = tmp_path / "lr", tmp_path / "vlm"
     lerobot_dir.mkdir(), vlm_dir.mkdir()
     (vlm_dir / "config.json").write_text(json.dumps(policy.config.vlm_config))
-    (lerobot_dir / "config.json").write_text(json.dumps({"type": "smolvla", "vlm_model_name": str(vlm_dir),
-                                                         "num_vlm_layers": 2}))
+    (lerobot_dir / "config.json").write_text(
+        json.dumps({"type": "smolvla", "vlm_model_name": str(vlm_dir), "num_vlm_layers": 2})
+    )
     with pytest.raises(RuntimeError, match="tokenizer"):
         VLAPolicy.from_pretrained(str(lerobot_dir))
 
@@ -264,15 +279,33 @@ def test_published_smolvla_shapes_give_the_published_trainable_count():
     from transformers import SmolVLMConfig
     from backbone import VLAConfig
     from smolvla import SmolVLABackbone
+
     vlm = SmolVLMConfig(
-        vision_config=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
-                           image_size=512, patch_size=16),
-        text_config=dict(model_type="llama", hidden_size=960, intermediate_size=2560, num_hidden_layers=32,
-                         num_attention_heads=15, num_key_value_heads=5, head_dim=64, vocab_size=49280),
-        scale_factor=4).to_dict()
+        vision_config=dict(
+            hidden_size=768,
+            intermediate_size=3072,
+            num_hidden_layers=12,
+            num_attention_heads=12,
+            image_size=512,
+            patch_size=16,
+        ),
+        text_config=dict(
+            model_type="llama",
+            hidden_size=960,
+            intermediate_size=2560,
+            num_hidden_layers=32,
+            num_attention_heads=15,
+            num_key_value_heads=5,
+            head_dim=64,
+            vocab_size=49280,
+        ),
+        scale_factor=4,
+    ).to_dict()
     with torch.device("meta"):
         bb = SmolVLABackbone(VLAConfig(vlm_config=vlm, num_experts=16, lora_rank=16))
-    trainable = sum(p.numel() for n, p in bb.named_parameters() if not n.startswith("vlm.") and ".lora_" not in n)
+    trainable = sum(
+        p.numel() for n, p in bb.named_parameters() if not n.startswith("vlm.") and ".lora_" not in n
+    )
     assert trainable == 99_880_992  # SmolVLA's expert + projections, as lerobot reports it
     lora = sum(p.numel() for n, p in bb.named_parameters() if ".lora_" in n)
     assert lora == 16 * 16 * 16 * 3 * (720 + 2048)  # layers x experts x rank x (gate, up, down) x (in + out)
@@ -284,16 +317,25 @@ def test_published_smolvla_shapes_give_the_published_trainable_count():
 def write_lerobot_layout(policy, root, stats_layout="buffers", compiled=False):
     """Our tiny policy written the way lerobot saves SmolVLA: its key names, its config, a VLM folder."""
     from transformers import SmolVLMConfig
-    ours_to_theirs = (("backbone.vlm.", "model.vlm_with_expert.vlm.model."),
-                      ("backbone.expert.", "model.vlm_with_expert.lm_expert."), ("backbone.", "model."))
+
+    ours_to_theirs = (
+        ("backbone.vlm.", "model.vlm_with_expert.vlm.model."),
+        ("backbone.expert.", "model.vlm_with_expert.lm_expert."),
+        ("backbone.", "model."),
+    )
     sd = {}
     for k, v in policy.state_dict().items():
         for ours, theirs in ours_to_theirs:
             if k.startswith(ours):
-                sd[(theirs.replace("model.", "model._orig_mod.", 1) if compiled else theirs) + k[len(ours):]] = v
+                sd[
+                    (theirs.replace("model.", "model._orig_mod.", 1) if compiled else theirs) + k[len(ours) :]
+                ] = v
                 break
     sd["model.vlm_with_expert.vlm.lm_head.weight"] = torch.zeros(3, 64)  # stored by lerobot, unused
-    stats = {"observation_state": (policy.state_mean, policy.state_std), "action": (policy.action_mean, policy.action_std)}
+    stats = {
+        "observation_state": (policy.state_mean, policy.state_std),
+        "action": (policy.action_mean, policy.action_std),
+    }
     if stats_layout == "buffers":  # lerobot <= 0.3
         for name, (m, s) in stats.items():
             prefix = "normalize_inputs" if name.startswith("observation") else "normalize_targets"
@@ -301,25 +343,45 @@ def write_lerobot_layout(policy, root, stats_layout="buffers", compiled=False):
     root.mkdir()
     save_file({k: v.contiguous() for k, v in sd.items()}, root / "model.safetensors")
     if stats_layout == "processor":  # lerobot >= 0.4
-        save_file({f"{n.replace('_', '.', 1) if n.startswith('observation') else n}.{s}": t
-                   for n, (m, sd_) in stats.items() for s, t in (("mean", m), ("std", sd_))},
-                  root / "policy_preprocessor_step_3_normalizer_processor.safetensors")
+        save_file(
+            {
+                f"{n.replace('_', '.', 1) if n.startswith('observation') else n}.{s}": t
+                for n, (m, sd_) in stats.items()
+                for s, t in (("mean", m), ("std", sd_))
+            },
+            root / "policy_preprocessor_step_3_normalizer_processor.safetensors",
+        )
     vlm = root / "vlm"
     SmolVLMConfig(**policy.config.vlm_config).save_pretrained(vlm)
     policy.tokenizer.save_pretrained(vlm)
-    cfg = dict(type="smolvla", vlm_model_name=str(vlm), num_vlm_layers=2, resize_imgs_with_padding=[64, 64],
-               chunk_size=50, num_steps=10, max_state_dim=32, max_action_dim=32, tokenizer_max_length=48,
-               attention_mode="cross_attn", self_attn_every_n_layers=2, expert_width_multiplier=0.75,
-               input_features={"observation.state": {"type": "STATE", "shape": [8]}},
-               output_features={"action": {"type": "ACTION", "shape": [7]}})
+    cfg = dict(
+        type="smolvla",
+        vlm_model_name=str(vlm),
+        num_vlm_layers=2,
+        resize_imgs_with_padding=[64, 64],
+        chunk_size=50,
+        num_steps=10,
+        max_state_dim=32,
+        max_action_dim=32,
+        tokenizer_max_length=48,
+        attention_mode="cross_attn",
+        self_attn_every_n_layers=2,
+        expert_width_multiplier=0.75,
+        input_features={"observation.state": {"type": "STATE", "shape": [8]}},
+        output_features={"action": {"type": "ACTION", "shape": [7]}},
+    )
     (root / "config.json").write_text(json.dumps(cfg))
 
 
 @pytest.mark.parametrize("stats_layout,compiled", [("buffers", False), ("processor", True)])
 def test_loads_lerobot_checkpoint_layouts(tmp_path, batch, stats_layout, compiled, capsys):
     policy = tiny(num_experts=0)
-    policy.set_normalization({"observation.state": {"mean": torch.randn(8), "std": torch.rand(8) + 0.5},
-                              "action": {"mean": torch.randn(7), "std": torch.rand(7) + 0.5}})
+    policy.set_normalization(
+        {
+            "observation.state": {"mean": torch.randn(8), "std": torch.rand(8) + 0.5},
+            "action": {"mean": torch.randn(7), "std": torch.rand(7) + 0.5},
+        }
+    )
     write_lerobot_layout(policy, tmp_path / "lr", stats_layout, compiled)
     noise, _ = fixed_noise_time()
     want, _ = policy.sample_actions(batch, noise=noise)
@@ -330,7 +392,9 @@ def test_loads_lerobot_checkpoint_layouts(tmp_path, batch, stats_layout, compile
     assert routing.indices.shape == (2, 2)
     torch.testing.assert_close(got, want, atol=1e-6, rtol=0)  # zero-init experts: the published policy
     sd = load_file(tmp_path / "lr" / "model.safetensors")
-    save_file({**sd, "model.vlm_with_expert.extra.weight": torch.zeros(1)}, tmp_path / "lr" / "model.safetensors")
+    save_file(
+        {**sd, "model.vlm_with_expert.extra.weight": torch.zeros(1)}, tmp_path / "lr" / "model.safetensors"
+    )
     with pytest.raises(KeyError, match="not in smolvla.LEROBOT_KEY_MAP"):
         VLAPolicy.from_pretrained(str(tmp_path / "lr"))
 
@@ -352,10 +416,14 @@ def test_router_can_see_the_noised_chunk(batch):
     assert len(contexts) == policy.config.num_steps == 10
     assert all((c[:, -48:] - contexts[0][:, -48:]).abs().max() > 1e-4 for c in contexts[1:])
     torch.testing.assert_close(routing.probs, policy.router(contexts[0]).probs)
-    steps = torch.stack([policy.router(c).indices[:, 0] for c in contexts], dim=1)  # (2, 10) every step's pick
+    steps = torch.stack(
+        [policy.router(c).indices[:, 0] for c in contexts], dim=1
+    )  # (2, 10) every step's pick
     assert torch.equal(routing.steps, steps)
     # the chunk's expert: the one most steps used, the lowest id on a tie
-    assert chunk_expert(routing._replace(steps=torch.tensor([[2, 1, 1, 2, 1], [3, 0, 0, 3, 2]]))).tolist() == [1, 0]
+    assert chunk_expert(
+        routing._replace(steps=torch.tensor([[2, 1, 1, 2, 1], [3, 0, 0, 3, 2]]))
+    ).tolist() == [1, 0]
     # without it, once per chunk
     plain, calls = tiny(num_experts=4), []
     hook = plain.router.register_forward_hook(lambda m, args, out: calls.append(1))
@@ -385,8 +453,12 @@ def test_constant_state_dimension_normalises_to_finite_values(batch):
     policy = tiny(num_experts=4)
     std = torch.ones(8)
     std[7] = 0.0
-    policy.set_normalization({"observation.state": {"mean": torch.full((8,), 0.5), "std": std},
-                              "action": {"mean": torch.zeros(7), "std": torch.ones(7)}})
+    policy.set_normalization(
+        {
+            "observation.state": {"mean": torch.full((8,), 0.5), "std": std},
+            "action": {"mean": torch.zeros(7), "std": torch.ones(7)},
+        }
+    )
     state = batch["observation.state"].clone()
     state[:, 7] = 0.5  # the dimension's one value
     const = {**batch, "observation.state": state}
@@ -419,8 +491,12 @@ def test_constant_action_dimension_normalises_to_finite_values(batch):
     policy = tiny(num_experts=4)
     std = torch.ones(7)
     std[6] = 0.0
-    policy.set_normalization({"observation.state": {"mean": torch.zeros(8), "std": torch.ones(8)},
-                              "action": {"mean": torch.full((7,), -1.0), "std": std}})
+    policy.set_normalization(
+        {
+            "observation.state": {"mean": torch.zeros(8), "std": torch.ones(8)},
+            "action": {"mean": torch.full((7,), -1.0), "std": std},
+        }
+    )
     action = batch["action"].clone()
     action[..., 6] = -1.0  # the dimension's one value
     const = {**batch, "action": action}
@@ -434,14 +510,19 @@ def test_constant_action_dimension_normalises_to_finite_values(batch):
 def test_delta_actions_add_back_the_raw_state_under_real_stats(batch):
     """delta_action_dims: the model learns a - s on dims 0-5 of the RAW state s, and sampling adds the raw s
     back (not the normalised one: with identity stats the two are equal and a swap would go unseen)."""
-    stats = {"observation.state": {"mean": torch.linspace(-1, 1, 8), "std": torch.linspace(0.5, 3, 8)},
-             "action": {"mean": torch.full((7,), 0.2), "std": torch.full((7,), 0.7)}}
+    stats = {
+        "observation.state": {"mean": torch.linspace(-1, 1, 8), "std": torch.linspace(0.5, 3, 8)},
+        "action": {"mean": torch.full((7,), 0.2), "std": torch.full((7,), 0.7)},
+    }
     plain, delta = tiny(num_experts=2), tiny(num_experts=2, delta_action_dims=6)
     plain.set_normalization(stats)
     delta.set_normalization(stats)
     noise, time = fixed_noise_time()
     s = batch["observation.state"][:, None, :6]  # (B, 1, 6) raw
-    a_plain, a_delta = plain.sample_actions(batch, noise=noise)[0], delta.sample_actions(batch, noise=noise)[0]
+    a_plain, a_delta = (
+        plain.sample_actions(batch, noise=noise)[0],
+        delta.sample_actions(batch, noise=noise)[0],
+    )
     torch.testing.assert_close(a_delta[..., :6], a_plain[..., :6] + s)
     torch.testing.assert_close(a_delta[..., 6:], a_plain[..., 6:])
     shifted = delta.prepare(batch, train=True)["actions"] - plain.prepare(batch, train=True)["actions"]

@@ -1,4 +1,5 @@
-"""lerobot 0.3.2's own actions for an exported checkpoint (runs in the lerobot venv; export_reference.py calls it).
+"""lerobot 0.3.2's own actions for an exported checkpoint (runs in the lerobot venv; export_reference.py calls
+it).
 
     python lerobot_export_actions.py --ckpt EXPORT --inputs in.safetensors --out actions.safetensors
     python lerobot_export_actions.py --pi0-fixture ../fixtures/pi0_lerobot --ckpt EXPORT ...   # pi0 venv
@@ -10,6 +11,7 @@ head is not written and is the only one allowed to be missing), and runs predict
 tiny sizes and tokenizer of tests/fixtures/pi0_lerobot are patched in (build_tiny_pi0.pi0_lerobot_patches) and
 lerobot's bf16 casts made no-ops (make_reference_pi0.Fp32Torch), as for that fixture.
 """
+
 import argparse
 import json
 
@@ -22,9 +24,10 @@ from safetensors.torch import load_file, save_file
 import lerobot
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-PI0_EMBED = "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"  # tied to lm_head
+PI0_EMBED = (
+    "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"  # tied to lm_head
+)
 PI0_UNWRITTEN = {"model.paligemma_with_expert.gemma_expert.lm_head.weight", PI0_EMBED}
-
 
 
 def main():
@@ -32,7 +35,9 @@ def main():
     ap.add_argument("--ckpt", required=True)
     ap.add_argument("--inputs", required=True)
     ap.add_argument("--out", required=True)
-    ap.add_argument("--pi0-fixture", default="", help="a pi0 export: the fixture folder with sizes.json, tokenizer/")
+    ap.add_argument(
+        "--pi0-fixture", default="", help="a pi0 export: the fixture folder with sizes.json, tokenizer/"
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.pi0_fixture:
@@ -40,9 +45,13 @@ def main():
 
         from build_tiny_pi0 import pi0_lerobot_patches
         from make_reference_pi0 import Fp32Torch
+
         sizes = json.loads((Path(args.pi0_fixture) / "sizes.json").read_text())
-        pi0_lerobot_patches(str(Path(args.pi0_fixture) / "tokenizer"), sizes["paligemma"]["text_config"]["vocab_size"])
+        pi0_lerobot_patches(
+            str(Path(args.pi0_fixture) / "tokenizer"), sizes["paligemma"]["text_config"]["vocab_size"]
+        )
         from lerobot.policies.pi0 import modeling_pi0, paligemma_with_expert
+
         for mod in (modeling_pi0, paligemma_with_expert):
             mod.torch = Fp32Torch()
         policy = modeling_pi0.PI0Policy.from_pretrained(args.ckpt).eval()
@@ -66,13 +75,20 @@ def main():
     batch["task"] = tasks
     with torch.no_grad():
         policy.reset()
-        if args.pi0_fixture:  # 0.3.2's pi0 takes noise only in select_action, and queues the rest of the chunk
+        if (
+            args.pi0_fixture
+        ):  # 0.3.2's pi0 takes noise only in select_action, and queues the rest of the chunk
             first = policy.select_action(batch, noise=inputs["in.noise"].clone())
             actions = torch.stack([first, *policy._action_queue], dim=1)  # (B, 50, A)
         else:
             actions = policy.predict_action_chunk(batch, noise=inputs["in.noise"].clone())
-    meta = {"lerobot": lerobot.__version__, "transformers": transformers.__version__, "torch": torch.__version__,
-            "tensors_loaded": str(len(stored)), "not_in_export": json.dumps(sorted(set(own) - set(stored)))}
+    meta = {
+        "lerobot": lerobot.__version__,
+        "transformers": transformers.__version__,
+        "torch": torch.__version__,
+        "tensors_loaded": str(len(stored)),
+        "not_in_export": json.dumps(sorted(set(own) - set(stored))),
+    }
     save_file({"lerobot.actions": actions.contiguous()}, args.out, metadata=meta)
     print(json.dumps(meta), "actions", tuple(actions.shape), f"|a| mean {actions.abs().mean().item():.3f}")
 
