@@ -29,10 +29,10 @@ class WorkersConfig:
     dtype: str = "auto"  # auto | fp32 | bf16, as eval_libero.py
 
 
-def bench_workers(cfg: EvalConfig, counts: list[int], steps: int) -> list[dict]:
+def bench_workers(cfg: EvalConfig, counts: list[int], policy_steps: int) -> list[dict]:
     """Env steps/s (all workers together) of the full loop, policy calls included, per worker count.
 
-    Per count n: 2n episodes of task 0, `steps` policy steps each (a random policy never succeeds
+    Per count n: 2n episodes of task 0, `policy_steps` policy steps each (a random policy never succeeds
     early). Each worker's first episode builds its env (~15 s, not what we measure); the window runs
     from the first start to the last end of the other n episodes. Env steps = settle + policy steps.
     The policy waits for every worker at each round (batch_wait 600 s), so the n timed episodes run side
@@ -53,7 +53,7 @@ def bench_workers(cfg: EvalConfig, counts: list[int], steps: int) -> list[dict]:
             policy,
             jobs,
             n,
-            steps,
+            policy_steps,
             lambda rec: ends.append((time.time(), rec)),
             device,
             progress=False,
@@ -62,22 +62,23 @@ def bench_workers(cfg: EvalConfig, counts: list[int], steps: int) -> list[dict]:
             raise SystemExit(f"bench: an episode failed: {[rec['error'] for _, rec in ends if rec['error']]}")
         measured = [(end, rec) for end, rec in ends if rec["trial"] >= max(n, 1)]
         seconds = max(end for end, _ in measured) - min(end - rec["wall_s"] for end, rec in measured)
-        steps = sum(rec["steps"] + le.NUM_SETTLE_STEPS for _, rec in measured)
+        env_steps = sum(rec["steps"] + le.NUM_SETTLE_STEPS for _, rec in measured)
         t0 = min(end - rec["wall_s"] for end, rec in ends)
         rows.append(
             {
                 "workers": n,
-                "env_steps": steps,
+                "env_steps": env_steps,
                 "seconds": round(seconds, 2),
                 "timed_episodes_s": [
                     (round(end - rec["wall_s"] - t0, 1), round(end - t0, 1)) for end, rec in measured
                 ],
-                "env_steps_per_s": round(steps / seconds, 2),
+                "env_steps_per_s": round(env_steps / seconds, 2),
                 "policy_calls": stats["policy_calls"],
                 "policy_s_per_call": round(stats["policy_s"] / max(stats["policy_calls"], 1), 3),
             }
         )
-        print(f"workers {n}: {steps} env steps in {seconds:.1f} s = {steps / seconds:.2f} env steps/s")
+        rate = env_steps / seconds
+        print(f"workers {n}: {env_steps} env steps in {seconds:.1f} s = {rate:.2f} env steps/s")
     for r in rows:
         r["speedup"] = round(r["env_steps_per_s"] / rows[0]["env_steps_per_s"], 2)
     print(

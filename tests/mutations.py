@@ -27,6 +27,21 @@ MODEL = "tests/test_model.py"
 BAD = "tests/test_bad_inputs.py"
 
 MUTATIONS = [
+    # ---- analysis/mutual_information.py: the p rule and the purity axes (issue 36's list) ----
+    (
+        "p_value_without_plus_one",
+        "analysis/mutual_information.py",
+        '"p": float((1 + (null >= observed - 1e-12).sum()) / (1 + len(null))),',
+        '"p": float((null >= observed - 1e-12).sum() / len(null)),',
+        ["tests/test_alignment.py::test_the_permutation_p_counts_the_observation_and_ties_against_it"],
+    ),
+    (
+        "purity_over_the_wrong_axis",
+        "analysis/mutual_information.py",
+        "return float(table.max(1).sum() / table.sum())",
+        "return float(table.max(0).sum() / table.sum())",
+        ["tests/test_alignment.py::test_purity_reads_experts_and_inverse_purity_reads_skills"],
+    ),
     # ---- caught only by the lerobot parity test before the fixture was stored ----
     (
         "image_sqrt_d",

@@ -501,3 +501,16 @@ def test_impossible_alignment_numbers_are_refused_before_any_work(flag, tmp_path
     cfg = al.AlignConfig(dataset=str(tmp_path / "missing"), **{key: int(value)})
     with pytest.raises(SystemExit, match=f"--{key.replace('_', '-')}={value} must be"):
         al.align(cfg)  # before the (missing) dataset is opened
+
+
+def test_purity_reads_experts_and_inverse_purity_reads_skills():
+    """An asymmetric table tells the axes apart: both experts' chunks are all skill 0."""
+    t = np.array([[3, 0], [3, 0]])  # rows experts, columns skills
+    assert inf.purity(t) == 1.0  # each expert's majority skill covers all its chunks
+    assert inf.inverse_purity(t) == 0.5  # skill 0's majority expert holds 3 of its 6 chunks
+
+
+def test_the_permutation_p_counts_the_observation_and_ties_against_it():
+    """p = (1 + #{null >= observed}) / (1 + N): never 0, and a tie counts as at least as extreme."""
+    assert inf.null_summary(5.0, [0.0, 1.0, 2.0])["p"] == pytest.approx(1 / 4)
+    assert inf.null_summary(2.0, [2.0, 2.0, 0.0])["p"] == pytest.approx(3 / 4)

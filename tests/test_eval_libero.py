@@ -226,3 +226,12 @@ def test_cli_and_id_parsing():
         ev.parse_ids("10", 10)
     with pytest.raises(SystemExit, match="unknown option --trails"):
         ev.main(["--trails=3"])
+
+
+def test_the_worker_benchmark_runs_each_count_for_the_same_policy_steps():
+    """bench.eval_workers: every count's timed episodes run --steps policy steps (one count's result once
+    leaked into the next count's step budget)."""
+    from bench.eval_workers import bench_workers
+
+    rows = bench_workers(ev.EvalConfig(policy="smolvla-tiny", suite="libero_10", n_action_steps=2), [1, 1], 4)
+    assert [r["env_steps"] for r in rows] == [4 + le.NUM_SETTLE_STEPS] * 2
