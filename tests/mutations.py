@@ -9,7 +9,8 @@ refactor moves the code, the runner says "pattern not found" (update the entry),
 The real code must pass every entry's tests first (the baseline), else the run stops. A mutation is caught
 when at least one of its tests fails; the table says which. The entries follow the code: the plain maths
 (lora_moe.py, layers.py, ...) and its fast drop-ins (fast/) each have their own. The last full run's result
-is in the commit that made it (git log -- tests/mutations.py).
+is in the commit that made it (git log -- tests/mutations.py). Last full run (2026-12-21, after the
+redesign, split over three processes after one shared baseline): caught 66/66.
 """
 
 import argparse
