@@ -113,7 +113,13 @@ import flow_matching as fm  # noqa: E402
 from backbone import MOE_OPTIONS, PRESETS, is_tiny  # noqa: E402
 from checkpoint import backbone_of, find_checkpoint, load_weights, save_checkpoint  # noqa: E402
 from data.batches import BatchStream, ResizedFrames, suite_balanced_pool  # noqa: E402
-from data.lerobot_dataset import CORRUPT, DatasetError, LeRobotDataset, libero_tasks, resolve_dataset  # noqa: E402
+from data.lerobot_dataset import (  # noqa: E402
+    CORRUPT,
+    DatasetError,
+    LeRobotDataset,
+    libero_tasks,
+    resolve_dataset,
+)
 from fileio import read_json  # noqa: E402
 from policy import VLAPolicy, random_shift, resize_with_pad  # noqa: E402
 from router import routing_stats  # noqa: E402

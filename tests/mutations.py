@@ -292,7 +292,8 @@ MUTATIONS = [
         "_linear_pointwise(x, self.weight, self.bias,",
         "_linear_pointwise(x, self.weight, None,",
         [
-            "tests/test_parity_lerobot.py::test_matches_stored_lerobot_reference_with_every_vlm_linear_on_onednn"
+            "tests/test_parity_lerobot.py::"
+            "test_matches_stored_lerobot_reference_with_every_vlm_linear_on_onednn"
         ],
     ),
     (
@@ -301,8 +302,10 @@ MUTATIONS = [
         '"gelu", [], "tanh")',
         '"none", [], "")',
         [
-            "tests/test_speed_paths.py::test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_transformers",
-            "tests/test_parity_lerobot.py::test_matches_stored_lerobot_reference_with_every_vlm_linear_on_onednn",
+            "tests/test_speed_paths.py::"
+            "test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_transformers",
+            "tests/test_parity_lerobot.py::"
+            "test_matches_stored_lerobot_reference_with_every_vlm_linear_on_onednn",
         ],
     ),
     (
@@ -311,7 +314,8 @@ MUTATIONS = [
         "bf16 = autocast_bf16 and ONEDNN_BF16 and",
         "bf16 = autocast_bf16 and",
         [
-            "tests/test_speed_paths.py::test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_transformers"
+            "tests/test_speed_paths.py::"
+            "test_siglip_mlp_fuses_its_gelu_on_onednn_only_without_a_gradient_and_equals_transformers"
         ],
     ),
     (
@@ -320,7 +324,8 @@ MUTATIONS = [
         "beta=0, alpha=scaling\n",
         "beta=0, alpha=1.0\n",
         [
-            "tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
+            "tests/test_speed_paths.py::"
+            "test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
         ],
     ),
     (
@@ -329,7 +334,8 @@ MUTATIONS = [
         "range(0, batch * heads, step)",
         "range(0, batch * heads - step, step)",
         [
-            "tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
+            "tests/test_speed_paths.py::"
+            "test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
         ],
     ),
     (
@@ -338,7 +344,8 @@ MUTATIONS = [
         "        or query.dtype != torch.bfloat16\n        or graph\n",
         "        or query.dtype != torch.bfloat16\n",
         [
-            "tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
+            "tests/test_speed_paths.py::"
+            "test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
         ],
     ),
     (
@@ -347,7 +354,8 @@ MUTATIONS = [
         "        or key.shape != query.shape\n",
         "",
         [
-            "tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
+            "tests/test_speed_paths.py::"
+            "test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
         ],
     ),
     (
@@ -356,7 +364,8 @@ MUTATIONS = [
         "        not (ONEDNN and BF16_PRODUCTS)\n",
         "        not ONEDNN\n",
         [
-            "tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
+            "tests/test_speed_paths.py::"
+            "test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
         ],
     ),
     (
@@ -365,7 +374,8 @@ MUTATIONS = [
         "        or attention_mask is not None\n        or dropout\n",
         "        or dropout\n",
         [
-            "tests/test_speed_paths.py::test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
+            "tests/test_speed_paths.py::"
+            "test_bf16_product_attention_blocks_heads_runs_only_where_it_should_and_stays_near_flash_error"
         ],
     ),
     (
@@ -382,7 +392,8 @@ MUTATIONS = [
         "    if True:\n        return routing.indices[:, 0]",
         [
             f"{MODEL}::test_router_can_see_the_noised_chunk",
-            "tests/test_alignment.py::test_a_router_that_sees_the_chunk_is_scored_by_the_expert_most_steps_used",
+            "tests/test_alignment.py::"
+            "test_a_router_that_sees_the_chunk_is_scored_by_the_expert_most_steps_used",
         ],
     ),
     (
@@ -455,7 +466,8 @@ MUTATIONS = [
         "return Path(max(complete)[1]) if complete else None",
         "return Path(complete[0][1]) if complete else None",
         [
-            "tests/test_kill_resume.py::test_a_kill_between_marking_incoming_and_moving_ckpt_aside_resumes_from_the_newer_one"
+            "tests/test_kill_resume.py::"
+            "test_a_kill_between_marking_incoming_and_moving_ckpt_aside_resumes_from_the_newer_one"
         ],
     ),
     (
@@ -464,7 +476,8 @@ MUTATIONS = [
         "fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)",
         "fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)",
         [
-            "tests/test_train.py::test_two_trainings_on_one_folder_one_runs_and_a_killed_owner_leaves_a_lock_resume_takes"
+            "tests/test_train.py::"
+            "test_two_trainings_on_one_folder_one_runs_and_a_killed_owner_leaves_a_lock_resume_takes"
         ],
     ),
     (
