@@ -107,7 +107,7 @@ PRESETS = {
     ),
     # pi0: sizes from pi0.published_vlm_config (lerobot hard-codes them); vlm_model_name gives the tokenizer
     "pi0": dict(vlm_model_name="google/paligemma-3b-pt-224", num_vlm_layers=18, image_size=224),
-    "pi0-tiny": dict(vlm_model_name=None, num_vlm_layers=2, image_size=32),
+    "pi0-tiny": dict(vlm_model_name=None, num_vlm_layers=2, image_size=64),  # 16 tokens per camera
 }
 BACKBONES = {
     "smolvla": "smolvla.SmolVLABackbone",

@@ -97,9 +97,9 @@ def published_vlm_config() -> dict:
     )  # Gemma-300M
 
 
-def tiny_vlm_config(vocab_size: int) -> dict:
-    """pi0 at CPU size, the same structure: 2 layers, 4 query heads / 1 KV head of 16, 16 patches per
-    image."""
+def tiny_vlm_config(vocab_size: int, image_size: int = 64, patch_size: int = 16) -> dict:
+    """pi0 at CPU size, the same structure: 2 layers, 4 query heads / 1 KV head of 16, (image_size /
+    patch_size)^2 patches per image: 16 at 64 px, smolvla-tiny's input (docs/pi0.md, "pi0-tiny")."""
     return vlm_config(
         text=gemma(
             hidden_size=64,
@@ -116,8 +116,8 @@ def tiny_vlm_config(vocab_size: int) -> dict:
             intermediate_size=64,
             num_hidden_layers=2,
             num_attention_heads=2,
-            image_size=32,
-            patch_size=8,
+            image_size=image_size,
+            patch_size=patch_size,
             vision_use_head=False,
         ),
         expert=gemma(
@@ -151,6 +151,9 @@ def byte_tokenizer_with_bos():
 
 def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
     return F.gelu(x, approximate="tanh")  # GeGLU's gate activation (Gemma's gelu_pytorch_tanh)
+
+
+gelu_tanh.gelu_approximate = "tanh"  # fast/fused_lora.py takes aten's closed-form backward for it
 
 
 class Pi0Backbone(nn.Module):

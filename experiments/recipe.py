@@ -147,6 +147,16 @@ PRESETS = {
         random_shift=0.0625,
         demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:18",
     ),
+    # cpu-long on the paper's main backbone: pi0-tiny (PaliGemma + Gemma expert at CPU size, 64 px, 16 tokens
+    # per camera), the same demos, steps, evaluation and test set (issue 34, docs/offline.md "pi0-tiny")
+    "cpu-long-pi0": dict(
+        CPU_SCALE,
+        steps=30000,
+        keep_every=10000,
+        test_sets="libero_10:0,2,3,6,7:6",
+        random_shift=0.0625,
+        backbone="pi0-tiny",
+    ),
     # its predecessor: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000 steps
     # (libero_object: MoE 50/100, dense 46/100; cpu: 37/100, 18/100)
     "cpu-shift": dict(

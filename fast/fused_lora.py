@@ -49,9 +49,12 @@ def delta_grads(grad, x, A, B, z, w, scale):
 
 
 def activation_grad(activation, pre, grad):
-    """grad * act'(pre): aten's closed form for SiLU; any other activation by autograd on the one op."""
+    """grad * act'(pre): aten's closed form for SiLU and tanh-GELU; any other activation by autograd on the
+    one op."""
     if activation is F.silu:
         return torch.ops.aten.silu_backward(grad, pre)
+    if getattr(activation, "gelu_approximate", None) == "tanh":  # pi0's gelu_tanh
+        return torch.ops.aten.gelu_backward(grad, pre, approximate="tanh")
     with torch.enable_grad():
         p = pre.detach().requires_grad_()
         return torch.autograd.grad(activation(p), p, grad)[0]

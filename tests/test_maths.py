@@ -10,6 +10,7 @@ import flow_matching as fm
 from fast.fused_lora import FusedLoRAMoEFFN
 from lora_moe import PROJECTIONS, LoRAMoEFFN
 from router import Router, Routing, apply_override, load_balancing_loss, routing_stats, z_loss
+from pi0 import gelu_tanh
 
 
 def test_euler_is_exact_on_constant_velocity():
@@ -173,7 +174,7 @@ def test_lora_shapes_scale_and_equation_one(cls):
     "top_k,activation,targets",
     [
         (1, F.silu, PROJECTIONS),
-        (1, lambda v: F.gelu(v, approximate="tanh"), PROJECTIONS),
+        (1, gelu_tanh, PROJECTIONS),  # pi0's GeGLU: fast/fused_lora.py's closed-form backward
         (2, F.silu, PROJECTIONS),
         (1, F.silu, ("up", "down")),
     ],
