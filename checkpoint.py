@@ -397,7 +397,9 @@ def _load_ours(cls, folder: Path, meta: dict, overrides: dict):
     cfg_dict = {**meta["config"], **overrides}
     base = None
     if meta.get("init_from"):  # a trainable-only checkpoint: start from its base, then overwrite
-        base = load_pretrained(cls, meta["init_from"], **{k: cfg_dict[k] for k in MOE_KEYS if k in cfg_dict})
+        # at the recorded sizes: a lerobot pi0 checkpoint carries none (pi0.published_vlm_config otherwise)
+        keys = MOE_KEYS + ("vlm_config",)
+        base = load_pretrained(cls, meta["init_from"], **{k: cfg_dict[k] for k in keys if k in cfg_dict})
     cfg = config_from_dict(cfg_dict)
     from transformers import AutoTokenizer
 

@@ -147,12 +147,13 @@ PRESETS = {
         random_shift=0.0625,
         demo_sets="libero_object:all:12;libero_10:0,2,3,6,7:18",
     ),
-    # cpu-long on the paper's main backbone: pi0-tiny (PaliGemma + Gemma expert at CPU size, 64 px, 16 tokens
-    # per camera), the same demos, steps, evaluation and test set (issue 34, docs/offline.md "pi0-tiny")
-    "cpu-long-pi0": dict(
+    # cpu-shift on the paper's main backbone: pi0-tiny (PaliGemma + Gemma expert at CPU size, 64 px, 16 tokens
+    # per camera), the same demos, steps, evaluation and test set as cpu-shift's smolvla-tiny (issue 34,
+    # docs/offline.md "pi0-tiny"); cpu-shift's 15000 steps, not cpu-long's 30000, to fit one session here
+    "cpu-shift-pi0": dict(
         CPU_SCALE,
-        steps=30000,
-        keep_every=10000,
+        steps=15000,
+        keep_every=5000,
         test_sets="libero_10:0,2,3,6,7:6",
         random_shift=0.0625,
         backbone="pi0-tiny",
