@@ -3,13 +3,16 @@
     python -m analysis.analyze --results=outputs/eval/libero_10-moe.jsonl
     python -m analysis.analyze --results=outputs/eval/libero_10-moe.jsonl,outputs/eval/libero_10-dense.jsonl
     python -m analysis.analyze --results=outputs/eval/libero_10-moe-force3c4-6.jsonl --timelines=3
+    python -m analysis.analyze --results=outputs/eval/libero_10-moe.jsonl --interventions=runs/interventions
 
 Per MoE results file, in out_dir:
     <name>_frequency.png   per-task selection frequency of every expert (Fig. 3 as a heatmap)
     <name>_timelines.png   episodes drawn as expert timelines, one colour per expert (Fig. 2); a
                            forced rollout is drawn under its free twin, forced chunks hatched (Sec. 4.4)
 and for all files together summary.md (printed too) + summary.json: the expert roles, the success
-table MoE vs dense per task and suite, and the manual-routing pairs.
+table MoE vs dense per task and suite, the manual-routing pairs, and the three closed-loop intervention
+tests (analysis/interventions.py) where an interventions_summary.json or interventions.jsonl is given
+(--interventions) or lies beside a results file.
 
 Definitions (thresholds are options; the paper gives no numbers, these are ours):
     frequency f[t, e] = share of task t's routing decisions that picked expert e (top-k: each of the k
@@ -34,6 +37,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import cli
+from analysis import interventions
 from sim import video
 
 
@@ -47,6 +51,8 @@ class AnalyzeConfig:
     )
     reusable_min_tasks: int = 3  # firing on at least this many tasks = reusable; 1 to this-1 = task-specific
     timelines: int = 1  # episodes per task drawn as timelines (forced/free pairs are all drawn)
+    interventions: str = ""  # interventions_summary.json, interventions.jsonl or their folder; "" = beside
+    # the results files (analysis/interventions.py's three tests)
 
 
 def read_results(path: str):
@@ -83,6 +89,10 @@ def load(path: str):
     except UnicodeDecodeError:
         raise SystemExit(f"{path} is not text: is it an eval_libero.py results file (JSON lines)?") from None
     if header is None:
+        with open(path) as f:
+            first = f.readline()
+        if '"interventions"' in first:
+            raise SystemExit(f"{path} is an interventions results file: pass it as --interventions={path}")
         raise SystemExit(f"{path} has no header line: is it an eval_libero.py results file?")
     lacking = [k for k in PROTOCOL_FIELDS if k not in header.get("protocol", {})]
     if lacking:
@@ -428,6 +438,20 @@ def analyze(cfg: AnalyzeConfig) -> dict:
             md.append("")
         summary["runs"].append(run)
     md += ["## Success rate (%, free episodes)", "", summary["success_table"], ""]
+    found, where = interventions.find_summary(
+        cfg.interventions, [os.path.dirname(os.path.abspath(p)) for p in paths]
+    )
+    if found:  # Q4: do the experts cause their skills? (the closed-loop branching runs)
+        summary["interventions"] = {
+            "file": where,
+            **{k: found[k] for k in interventions.HEADLINE if k in found},
+        }
+        md += [
+            f"## Closed-loop interventions ({where})",
+            "",
+            "    " + "\n    ".join(interventions.lines(found)),
+            "",
+        ]
     with open(os.path.join(out_dir, "summary.md"), "w") as f:
         f.write("\n".join(md))
     with open(os.path.join(out_dir, "summary.json"), "w") as f:

@@ -45,6 +45,7 @@ import cli
 from analysis.mutual_information import interval, null_summary
 from experiments.publish import paired
 
+HEADLINE = ("sizes", "home_skills", "experts_differ", "skills_transfer", "recovery")  # what analyze.py keeps
 P_RULE = "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)"
 
 
@@ -538,6 +539,42 @@ def lines(summary):
         )
     out.append(f"  p: permutation {P_RULE}; McNemar two-sided; intervals 95%, episode bootstrap")
     return out
+
+
+def find_summary(spec, folders):
+    """analysis/analyze.py's --interventions -> (summary or None, where from). spec: an
+    interventions_summary.json, an interventions.jsonl (analysed here with the defaults: no home skills, so
+    tests 2 and 3 wait for --alignment), or a folder; "" looks in `folders` (the eval results' folders). In a
+    folder the summary is read when it is newer than the results file beside it, else the results are
+    analysed again with the options the summary was made with."""
+    if spec.endswith((".json", ".jsonl")) and not os.path.isfile(spec):
+        raise SystemExit(f"--interventions={spec} does not exist; pass a summary, a results file or a folder")
+    if spec.endswith(".json"):
+        from fileio import read_json
+
+        return read_json(spec, SystemExit, "re-run python -m analysis.interventions"), spec
+    if spec.endswith(".jsonl"):
+        return analyse(InterventionsConfig(results=spec, out=os.path.dirname(os.path.abspath(spec)))), spec
+    for folder in [spec] if spec else folders:
+        summary, results = (
+            os.path.join(folder, n) for n in ("interventions_summary.json", "interventions.jsonl")
+        )
+        fresh = os.path.isfile(summary) and (
+            not os.path.isfile(results) or os.path.getmtime(summary) >= os.path.getmtime(results)
+        )
+        if fresh or not os.path.isfile(results):
+            if os.path.isfile(summary):
+                return find_summary(summary, [])
+            continue
+        if os.path.isfile(summary):  # stale: the run went on since; re-run it with the options it had
+            old = find_summary(summary, [])[0].get("config", {})
+            return analyse(InterventionsConfig(**old | {"results": results, "out": folder})), results
+        return find_summary(results, [])
+    if spec:
+        raise SystemExit(
+            f"--interventions={spec}: no interventions_summary.json or interventions.jsonl in it"
+        )
+    return None, None
 
 
 def check_options(cfg):

@@ -59,22 +59,23 @@ def episode(key, task, points):
     }
 
 
-def simulate(rng, effect=0.0, episodes=20, points=4, tasks=2):
-    """Episode records: at each branch point the state draws a skill distribution p_b (Dirichlet(0.5): some
-    states nearly decide the skill, some do not) that drifts along the episode; every expert's branch draws
-    its skill from p_b, except that with probability `effect` expert e makes its home skill."""
-    out = []
+def simulate(rng, effect=0.0, episodes=20, points=4, tasks=2, concentration=0.1):
+    """Episode records in the schema. At each branch point the state has a skill distribution p_b, drifting
+    along the episode (Dirichlet(concentration) draws: most states all but decide the skill, as a restored
+    state with the same noise does); every expert's branch draws its skill from p_b, except that with
+    probability `effect` expert e makes its home skill. The router picks, 6 times in 10, the expert whose
+    home is the state's likeliest skill (routing follows the phase), else any expert."""
+    out, alpha = [], np.full(len(SKILLS), concentration)
     for i in range(episodes):
-        p = rng.dirichlet(np.full(len(SKILLS), 0.5))
-        pts = []
+        p, pts = rng.dirichlet(alpha), []
         for _ in range(points):
-            p = 0.5 * p + 0.5 * rng.dirichlet(
-                np.full(len(SKILLS), 0.5)
-            )  # the state drifts within the episode
+            p = 0.3 * p + 0.7 * rng.dirichlet(alpha)  # the state drifts within the episode
             drawn = np.searchsorted(np.cumsum(p) / p.sum(), rng.random(E))  # (E,) a skill id per branch
             home = rng.random(E) < effect
             skills = [HOMES[e] if home[e] else SKILLS[min(drawn[e], len(SKILLS) - 1)] for e in range(E)]
-            pts.append((int(rng.integers(E)), False, [branch(e, s) for e, s in enumerate(skills)]))
+            likeliest = SKILLS[int(p.argmax())]
+            router = HOMES.index(likeliest) if likeliest in HOMES and rng.random() < 0.6 else rng.integers(E)
+            pts.append((int(router), False, [branch(e, s) for e, s in enumerate(skills)]))
         out.append(episode(f"libero_object/{i % tasks}/{i}", i % tasks, pts))
     return out
 
@@ -274,3 +275,34 @@ def test_bad_inputs_say_what_to_change(tmp_path):
         iv.analyse(iv.InterventionsConfig(results=path, alignment="a.json", home_skills="grasp"))
     with pytest.raises(SystemExit, match="--alignment=.* does not exist"):
         iv.analyse(iv.InterventionsConfig(results=path, alignment=str(tmp_path / "none.json")))
+
+
+def test_analyze_reports_the_three_tests_beside_its_results(tmp_path):
+    """analysis/analyze.py finds the interventions beside an eval results file: a fresh summary is read, a
+    stale one (the run went on) is made again with the options it was made with."""
+    import os
+
+    from analysis import analyze
+    from test_analyze import episode as eval_episode
+    from test_analyze import header as eval_header
+
+    results = write(
+        tmp_path / "moe.jsonl", [eval_header(4, "runs/moe/ckpt"), eval_episode(0, 0, [0, 1], True)]
+    )
+    path = write(tmp_path / "interventions.jsonl", [header()] + simulate(np.random.default_rng(0), 0.6, 6))
+    with pytest.raises(SystemExit, match="pass it as --interventions="):
+        analyze.load(path)
+    iv.analyse(
+        iv.InterventionsConfig(results=path, home_skills=",".join(HOMES), permutations=50, bootstrap=20)
+    )
+    summary = tmp_path / "interventions_summary.json"
+    os.utime(path, (0, 0))  # the summary is newer: read as it is
+    before = summary.stat().st_mtime_ns
+    out = analyze.analyze(analyze.AnalyzeConfig(results=results, out_dir=str(tmp_path / "a")))
+    assert out["interventions"]["skills_transfer"]["homes"] == HOMES and summary.stat().st_mtime_ns == before
+    assert "2 skills transfer: pooled D" in (tmp_path / "a" / "summary.md").read_text()
+    os.utime(summary, (0, 0))  # now the results are newer: analysed again with --home-skills and 50 draws
+    out = analyze.analyze(analyze.AnalyzeConfig(results=results, out_dir=str(tmp_path / "a")))
+    s = json.loads(summary.read_text())
+    assert s["config"]["permutations"] == 50 and s["home_skills"]["source"] == "--home-skills"
+    assert out["interventions"]["experts_differ"]["mi"]["n"] == 50
