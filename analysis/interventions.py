@@ -150,6 +150,11 @@ def tabulate(header, episodes, path="results", extra_names=()):
             ]
             if lacking:
                 raise SystemExit(f"{path}: episode {ep['episode']} branch point {j} lacks {lacking[:3]}")
+            if not 0 <= bp["router_expert"] < E:
+                raise SystemExit(
+                    f"{path}: episode {ep['episode']} branch point {j} has router_expert "
+                    f"{bp['router_expert']}, but the header says num_experts={E}: not one run's file"
+                )
             by = {br["expert"]: br for br in bp["branches"]}
             if (
                 sorted(by) != list(range(E))
@@ -483,8 +488,10 @@ def plot_transfer(per_expert, path, title):
 
 
 # ------------------------------------------------------------------------------ report
-def fmt_ci(ci):
-    return "[-, -]" if ci[0] is None else f"[{ci[0]:.3f}, {ci[1]:.3f}]"
+def fmt_ci(ci, f=".3f"):
+    """[lo, hi] -> "[lo, hi]"; [x, lo, hi] -> "x [lo, hi]"."""
+    text = "[-, -]" if ci[-2] is None else f"[{ci[-2]:{f}}, {ci[-1]:{f}}]"
+    return f"{ci[0]:{f}} {text}" if len(ci) == 3 else text
 
 
 def lines(summary):
@@ -496,18 +503,15 @@ def lines(summary):
         summary["recovery"],
     )
     m, st = t1["mi"], t1["state_alone"]
+    share = lambda x: "-" if x is None else f"{x:.0%}"  # noqa: E731
     out = [
         f"interventions: {s['episodes']} episodes, {s['branch_points']} branch points, E={s['experts']}",
         f"  1 experts differ: I(E;S) {m['observed']:.3f} nats {fmt_ci(m['ci'])} (within-branch-point null "
         f"mean {m['mean']:.3f}, p {m['p']:.4f}, N={m['n']}); "
-        f"I(E;S|task) {t1['cmi_given_task']['observed']:.3f} "
-        f"(p {t1['cmi_given_task']['p']:.4f}); branches disagree at {t1['disagree_share']:.0%} "
-        f"{fmt_ci(t1['disagree_share_ci'])} of branch points; state alone explains "
-        + (f"{st['share_explained_by_state']:.0%}" if st["share_explained_by_state"] is not None else "-")
-        + " of H(S) "
-        + (
-            f"{st['h_skill']:.3f}, the expert {st['share_explained_by_expert']:.0%}" if st["h_skill"] else "0"
-        ),
+        f"I(E;S|task) {t1['cmi_given_task']['observed']:.3f} (p {t1['cmi_given_task']['p']:.4f}); "
+        f"branches disagree at {fmt_ci([t1['disagree_share'], *t1['disagree_share_ci']], '.0%')} of branch "
+        f"points; of H(S) = {st['h_skill']:.3f} nats the state alone explains "
+        f"{share(st['share_explained_by_state'])}, the expert {share(st['share_explained_by_expert'])}",
     ]
     if t2 is None:
         out.append("  2 skills transfer: no home skills (pass --alignment or --home-skills)")
@@ -518,7 +522,7 @@ def lines(summary):
             f"{p['pairs']} (expert, branch point) pairs, p {p['p']:.4f}; "
             + "; ".join(
                 f"E{r['expert']}({r['home']}) {r['rate_forced']:.2f} vs {r['rate_others']:.2f}, "
-                f"p {r['p']:.3f}"
+                f"p {r['p']:.4f}"
                 for r in t2["per_expert"]
                 if "difference" in r
             )
