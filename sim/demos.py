@@ -92,10 +92,12 @@ def stage_name(suite, task_id, seed):
 
 
 # ------------------------------------------------------------------------------ one episode
-def record_episode(env, seed, max_steps, noise, render=True):
+def record_episode(env, seed, max_steps, noise, render=True, observer=None):
     """Run the expert from the placement of `seed`; return (episode dict or None, info dict).
 
     The episode dict holds per-frame arrays in dataset form: frame t is the observation before action t.
+    observer: optional f(env) called after the settle steps, returning g(action, skill) that is called
+    after every env.step (sim/skill_detector.py's calibration watches the physics through it).
     """
     from sim import libero_env as le
     from sim.scripted_expert import ScriptedExpert, Unsupported
@@ -107,6 +109,7 @@ def record_episode(env, seed, max_steps, noise, render=True):
     expert = ScriptedExpert(env, np.random.default_rng(seed), noise=noise)
     sim_states, states, actions, skills, first_success = [], [], [], [], None
     plan = expert.plan(raw)
+    watch = observer(env) if observer is not None else None
     try:
         skill, action = next(plan)
         while len(actions) < max_steps:
@@ -115,6 +118,8 @@ def record_episode(env, seed, max_steps, noise, render=True):
             actions.append(np.clip(action, -1, 1).astype(np.float32))
             skills.append(skill)
             raw, _, done, _ = env.step(actions[-1].astype(np.float64))
+            if watch is not None:
+                watch(actions[-1], skill)
             first_success = len(actions) if done and first_success is None else first_success
             skill, action = plan.send(raw)
     except StopIteration:  # the plan is finished
