@@ -85,6 +85,7 @@ class Rules:
     reach: float = 0.04  # eef within this distance of an articulated item's body: at the handle, m
     turn: float = 0.01  # wrist rotation per step that counts as turning, rad
     joint: float = 5e-4  # joint motion per step (m or rad) that counts as the joint moving
+    lift_xy: float = 0.02  # a lift stays within this xy distance of where the fingers closed, m
 
 
 PICK_HELD = tuple(SKILL_ID[k] for k in ("grasp", "lift", "transport", "place"))
@@ -114,26 +115,33 @@ def rules(F, r=Rules()):
         return out
     e = F[:, C["ex"] : C["ez"] + 1]  # (T, 3)
     o = F[:, C["ox"] : C["oz"] + 1]  # (T, 3)
-    prev, closed = SKILL_ID["approach"], False  # closed: commanded shut since the fingers were last open
+    prev, closed, released = SKILL_ID["approach"], False, False
+    grasp_xy = e[0, :2]  # where the eef was when the fingers last closed (a lift goes straight up from it)
     for t in range(T):
-        f = F[t]
-        v = (e[t] - e[max(t - 2, 0)]) / max(min(t, 2), 1)  # (3,) eef velocity, m/step
+        f, back = F[t], F[max(t - 2, 0)]
+        n = max(min(t, 2), 1)
+        v = (e[t] - e[max(t - 2, 0)]) / n  # (3,) eef velocity, m/step
         speed, vxy, vz = np.linalg.norm(v), np.linalg.norm(v[:2]), v[2]
         dw = f[C["width"]] - F[max(t - 1, 0), C["width"]]
-        djq = abs(f[C["jq"]] - F[max(t - 2, 0), C["jq"]]) / max(min(t, 2), 1)
-        dobj = np.linalg.norm(o[t] - o[max(t - 2, 0)]) / max(min(t, 2), 1)
+        djq = abs(f[C["jq"]] - back[C["jq"]]) / n
+        dobj = np.linalg.norm(o[t] - o[max(t - 2, 0)]) / n
         kind, touch, width = int(f[C["kind"]]), f[C["touch"]], f[C["width"]]
-        # heading for the item: the velocity points at it (a point 5 cm above a pick item's top)
-        aim = o[t] + ([0, 0, 0.05] if kind == PICK else 0)
-        to = aim - e[t]
-        heading = v @ to > 0.3 * speed * np.linalg.norm(to) if kind != NONE else False
+        if t and f[C["item"]] != F[t - 1, C["item"]]:
+            released = False  # a new item: what was let go is done
+        # heading for the item: the eef's distance to its box, or to its body in the table plane, shrinks
+        same, eps = f[C["item"]] == back[C["item"]], 0.5 * r.v_still * n
+        closer_xy = (
+            np.linalg.norm(e[t, :2] - o[t, :2]) < np.linalg.norm(e[max(t - 2, 0), :2] - o[t, :2]) - eps
+        )
+        heading = kind != NONE and (not same or f[C["dist"]] < back[C["dist"]] - eps or closer_xy)
+        # closed: commanded shut since the fingers were last open and still (release lasts until then)
         if f[C["cmd"]] > 0:
-            closed = True
-        elif width > r.w_open:
+            closed, released = True, False
+        elif width > r.w_open and abs(dw) < r.dw:
             closed = False
         if f[C["cmd"]] > 0:
             closing = dw < -r.dw and width > r.w_empty
-            held = touch >= 2 and width > r.w_empty
+            in_hand = touch >= 1 and width > r.w_empty  # one finger may lose contact while placing
             if kind in (CLOSE, PUSH):
                 moving = touch > 0 or djq > r.joint or (kind == PUSH and dobj > r.v_still and touch > 0)
                 label = SKILL_ID["close" if kind == CLOSE else "push"] if moving else None
@@ -141,24 +149,26 @@ def rules(F, r=Rules()):
                     label = SKILL_ID["approach" if heading else "retract"]
             elif closing:
                 label = SKILL_ID["grasp"]
-            elif held and kind == PICK:
+            elif in_hand and kind == PICK:
                 if speed < r.v_still and prev in PICK_HELD:
                     label = prev  # a pause while holding (the fingers settling)
                 elif f[C["goal"]] < r.near and vz < r.v_still:
                     label = SKILL_ID["place"]
-                elif vz > vxy:
+                elif vz > r.v_still and np.linalg.norm(e[t, :2] - grasp_xy) < r.lift_xy:
                     label = SKILL_ID["lift"]
                 else:
                     label = SKILL_ID["transport"]
-            elif held and kind == OPEN:
+            elif in_hand and kind == OPEN:
                 label = SKILL_ID["open"]
-            elif held and kind == TURN:
+            elif in_hand and kind == TURN:
                 label = SKILL_ID["turn"]
             else:
                 label = SKILL_ID["approach" if heading else "retract"]
         else:
             if closed:
                 label = SKILL_ID["release"]
+            elif released:
+                label = SKILL_ID["retract"]
             elif (
                 kind == PICK
                 and f[C["over"]] > 0
@@ -172,6 +182,9 @@ def rules(F, r=Rules()):
                 label = SKILL_ID["approach" if heading else "retract"]
         if speed < r.v_still and label in (SKILL_ID["approach"], SKILL_ID["retract"]):
             label = prev  # a still arm: no new motion skill
+        if label == SKILL_ID["grasp"]:
+            grasp_xy = e[t, :2]
+        released = released or label == SKILL_ID["release"]
         out[t] = prev = label
     return out
 
@@ -382,7 +395,7 @@ class SkillDetector:
 class CalibrateConfig:
     calibrate: bool = False  # run the calibration (the only thing this script does)
     sets: str = "libero_object:all;libero_10:0,2,3,6,7"  # suite:tasks; ';' between sets
-    episodes: int = 2  # fresh placements per task in each seed set (tune, held-out)
+    episodes: int = 1  # fresh placements per task in each seed set (tune, held-out): 2 x 15 tasks
     tune_seed: int = 50_000  # sim/demos.py --seed of the tuning placements
     heldout_seed: int = 60_000  # sim/demos.py --seed of the held-out placements
     n_action_steps: int = 10  # chunk length, as the policy replans
@@ -606,6 +619,7 @@ def calibrate(cfg, argv):
     ]
     out["versions"] = package_versions()
     out["wall_seconds_recording_this_run"] = wall
+    out["wall_seconds_all_episodes"] = sum(i.get("seconds", 0.0) for i in infos)  # each recorded once
     tmp = cfg.out + ".tmp"
     Path(tmp).write_text(json.dumps(out, indent=1))
     os.replace(tmp, cfg.out)

@@ -58,10 +58,13 @@ def test_rules_label_an_idealised_pick_and_place():
     assert (chunk_majorities(got, 5) == chunk_majorities(want, 5)).mean() >= 0.9
 
 
-def test_rules_are_causal_and_a_missed_grasp_is_seen():
+def test_rules_are_causal_and_see_holding_and_a_missed_grasp():
     F, want = synthetic_pick()
-    full = rules(F)
-    assert all((rules(F[:t]) == full[:t]).all() for t in (5, 17, 30, len(F) - 3))  # later rows change nothing
+    full, rng = rules(F), np.random.default_rng(0)
+    for t in range(3, len(F) - 3):  # other rows after t (the eef jumping about) change nothing before t
+        G = F.copy()
+        G[t:, C["ex"] : C["ez"] + 1] += rng.normal(0, 0.05, (len(F) - t, 3))
+        assert (rules(G)[:t] == full[:t]).all() and (rules(F[:t]) == full[:t]).all(), t
     # a detector over rows alone (no env): the grasp's fingers close onto nothing (aperture to 0, no touch)
     det = SkillDetector.__new__(SkillDetector)
     det.rules, det.rows = Rules(), list(F)
@@ -71,6 +74,19 @@ def test_rules_are_causal_and_a_missed_grasp_is_seen():
     miss[closing, C["touch"]], miss[closing, C["width"]] = 0, 0.0
     det.rows = list(miss)
     assert det.missed_grasp(0, len(F)) and not det.missed_grasp(0, closing[0])
+    # holding: both fingers on the item with the gripper commanded shut, nothing less
+    lifting = F[want == SKILL_ID["lift"]][-1]
+    for touch, cmd, width, held in (
+        (2, 1, 0.04, True),
+        (1, 1, 0.04, False),
+        (0, 1, 0.04, False),
+        (2, -1, 0.04, False),
+        (2, 1, 0.0, False),
+    ):
+        row = lifting.copy()
+        row[C["touch"]], row[C["cmd"]], row[C["width"]] = touch, cmd, width
+        det.rows = [row]
+        assert det.holding() == held, (touch, cmd, width)
 
 
 @pytest.fixture(scope="module")
