@@ -115,7 +115,7 @@ def rules(F, r=Rules()):
         return out
     e = F[:, C["ex"] : C["ez"] + 1]  # (T, 3)
     o = F[:, C["ox"] : C["oz"] + 1]  # (T, 3)
-    prev, closed, released = SKILL_ID["approach"], False, False
+    prev, closed, released = SKILL_ID["approach"], False, -2  # released: the item let go of (-2: none)
     grasp_xy = e[0, :2]  # where the eef was when the fingers last closed (a lift goes straight up from it)
     for t in range(T):
         f, back = F[t], F[max(t - 2, 0)]
@@ -126,8 +126,6 @@ def rules(F, r=Rules()):
         djq = abs(f[C["jq"]] - back[C["jq"]]) / n
         dobj = np.linalg.norm(o[t] - o[max(t - 2, 0)]) / n
         kind, touch, width = int(f[C["kind"]]), f[C["touch"]], f[C["width"]]
-        if t and f[C["item"]] != F[t - 1, C["item"]]:
-            released = False  # a new item: what was let go is done
         # heading for the item: the eef's distance to its box, or to its body in the table plane, shrinks
         same, eps = f[C["item"]] == back[C["item"]], 0.5 * r.v_still * n
         closer_xy = (
@@ -136,7 +134,7 @@ def rules(F, r=Rules()):
         heading = kind != NONE and (not same or f[C["dist"]] < back[C["dist"]] - eps or closer_xy)
         # closed: commanded shut since the fingers were last open and still (release lasts until then)
         if f[C["cmd"]] > 0:
-            closed, released = True, False
+            closed, released = True, -2
         elif width > r.w_open and abs(dw) < r.dw:
             closed = False
         if f[C["cmd"]] > 0:
@@ -167,8 +165,8 @@ def rules(F, r=Rules()):
         else:
             if closed:
                 label = SKILL_ID["release"]
-            elif released:
-                label = SKILL_ID["retract"]
+            elif released == f[C["item"]]:
+                label = SKILL_ID["retract"]  # away from what was just let go (another item: approach it)
             elif (
                 kind == PICK
                 and f[C["over"]] > 0
@@ -184,7 +182,8 @@ def rules(F, r=Rules()):
             label = prev  # a still arm: no new motion skill
         if label == SKILL_ID["grasp"]:
             grasp_xy = e[t, :2]
-        released = released or label == SKILL_ID["release"]
+        if label == SKILL_ID["release"] and prev != label:
+            released = f[C["item"]]
         out[t] = prev = label
     return out
 
