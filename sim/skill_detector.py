@@ -402,6 +402,7 @@ class CalibrateConfig:
     staging: str = "runs/skill_detector_calib"  # one .npz per episode (features, scripted skills): resumable
     out: str = "docs/skill_detector.json"  # the report; the confusion heatmap beside it (_confusion.png)
     tune: bool = True  # grid-search a few thresholds on the tuning set (else: the Rules defaults)
+    record: bool = True  # false: score only what is staged, and list the episodes still missing
 
 
 def _record(cfg, suite, task_id, seed, path):
@@ -580,7 +581,7 @@ def calibrate(cfg, argv):
 
     os.makedirs(cfg.staging, exist_ok=True)
     eps = _episodes(cfg)
-    todo = [e for e in eps if not e[4].exists()]
+    todo = [e for e in eps if not e[4].exists()] if cfg.record else []
     t0 = time.time()
     try:
         for name, suite, t, seed, path in tqdm(todo, desc="calibration episodes", unit="ep"):
@@ -590,8 +591,11 @@ def calibrate(cfg, argv):
             _ENV.pop("env").close()
     wall = time.time() - t0
     data = {"tune": [], "heldout": []}
-    infos = []
+    infos, missing = [], []
     for name, suite, t, seed, path in eps:
+        if not path.exists():
+            missing.append({"set": name, "suite": suite, "task": t, "seed": seed})
+            continue
         with np.load(path) as z:
             info = json.loads(str(z["info"]))
             infos.append({**info, "set": name})
@@ -616,6 +620,7 @@ def calibrate(cfg, argv):
     out["episodes"] = [
         {k: i.get(k) for k in ("set", "suite", "task", "seed", "steps", "success")} for i in infos
     ]
+    out["missing_episodes"] = missing  # not recorded yet (--record=false): rerun without it to finish
     out["versions"] = package_versions()
     out["wall_seconds_recording_this_run"] = wall
     out["wall_seconds_all_episodes"] = sum(i.get("seconds", 0.0) for i in infos)  # each recorded once
