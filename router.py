@@ -10,7 +10,7 @@
 
 Top-1 pitfall: with k = 1 the renormalised weight is p_e / p_e = 1 whatever the logits, so the
 flow-matching loss sends no gradient into the router and only the balancing loss trains it. Our fix is
-a straight-through weight for k = 1: w = 1 + p_e - stopgrad(p_e). Its value is exactly 1 (the forward
+a straight-through weight for k = 1: w = (p_e - stopgrad(p_e)) + 1. Its value is exactly 1 (the forward
 pass is the renormalised one, weights still sum to 1) while dL/dlogits = dL/dw * dp_e/dlogits, the
 gradient Switch Transformer gets by scaling with the raw probability. For k >= 2 the renormalised
 weights already depend on the logits and are used as they are.
@@ -79,7 +79,10 @@ class Router(nn.Module):
         probs = logits.softmax(dim=-1)  # (B, E)
         top_p, indices = probs.topk(self.top_k, dim=-1)  # (B, k), (B, k)
         if self.top_k == 1:
-            weights = 1.0 + top_p - top_p.detach()  # straight-through: value 1, gradient of p_e
+            # straight-through: value exactly 1, gradient of p_e. (p - p) + 1 is 1.0 bit for bit; 1 + p - p is
+            # not (1 - 2^-24 for a quarter of p's), and forcing the router's own pick (weight 1.0) must
+            # repeat the free rollout bit for bit (experiments/interventions.py)
+            weights = top_p - top_p.detach() + 1.0
         else:
             weights = top_p / top_p.sum(dim=-1, keepdim=True)  # (B, k) renormalised
         if force_expert is not None:

@@ -95,6 +95,22 @@ def test_topk_and_renormalised_weights():
     torch.testing.assert_close(r1.weights, torch.ones(7, 1))  # renormalised top-1 weight is 1 exactly
 
 
+def test_top1_straight_through_weight_is_one_bit_for_bit():
+    """The top-1 weight equals a forced expert's 1.0 exactly (not 1 - 2^-24): forcing the router's own pick
+    repeats the free rollout bit for bit. Its gradient is still dp_e/dlogits."""
+    torch.manual_seed(0)
+    router = Router(context_dim=6, num_experts=4, top_k=1)
+    torch.nn.init.normal_(router.mlp[2].weight, std=3.0)  # spread-out probabilities
+    r = router(torch.randn(4096, 6))
+    assert torch.equal(r.weights, torch.ones(4096, 1))
+    logits = torch.randn(3, 4, requires_grad=True)
+    p = logits.softmax(-1)
+    top = p.topk(1, dim=-1).values
+    (top - top.detach() + 1.0).sum().backward()
+    want = torch.autograd.grad(logits.softmax(-1).topk(1, dim=-1).values.sum(), logits)[0]
+    torch.testing.assert_close(logits.grad, want)
+
+
 def test_z_loss_hand_computed():
     # logsumexp([0, ln 3]) = ln 4; logsumexp([ln 2, ln 2, ln 4]) = ln 8; mean of the squares
     logits = torch.tensor([[0.0, math.log(3.0), -math.inf], [math.log(2.0), math.log(2.0), math.log(4.0)]])
