@@ -127,7 +127,7 @@ def swap_in(out_dir: Path, write, step=None):
 LOCK = "run.lock"
 
 
-def lock_folder(folder: Path, what: str = "run folder"):
+def lock_folder(folder: Path, what: str = "run folder", flag: str = "--run-name"):
     """Own `folder` for this process's life: an exclusive flock on folder/run.lock, which holds our PID.
 
     The OS drops the lock when the process ends, however it ends (kill -9 too), so a lock left by a dead
@@ -146,7 +146,7 @@ def lock_folder(folder: Path, what: str = "run folder"):
         f.close()
         raise SystemExit(
             f"{what} {folder} is in use by another process (PID {owner}, in {Path(folder) / LOCK}): "
-            f"wait for it to end or stop it, or choose another folder (--run-name)"
+            f"wait for it to end or stop it, or choose another folder ({flag})"
         ) from None
     f.seek(0)
     f.truncate()
