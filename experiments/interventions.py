@@ -156,7 +156,7 @@ def protocol(cfg, policy_cfg, jobs) -> dict:
 def protocol_changes(old: dict, new: dict) -> dict:
     """{field: (old, new)} of what differs; the command may (workers, film), the platform line may too."""
     out = {}
-    for k in sorted(set(old) | set(new) - {"command"}):
+    for k in sorted((set(old) | set(new)) - {"command"}):
         a, b = old.get(k), new.get(k)
         if k == "versions":
             a, b = ({p: (v or {}).get(p) for p in SIM_AND_MODEL_PACKAGES} for v in (a, b))
