@@ -4,10 +4,16 @@ After restore(env, snap), stepping the env with the same actions gives bit-ident
 simulator states to the continuation from the moment of the snapshot, however many other steps ran in
 between (tests/test_snapshot.py). What a step reads, and so what a snapshot holds:
 
-    MuJoCo's mjData, all of it (copy.copy = mj_copyData): qpos, qvel, act, ctrl, time, the solver's warm
-        start qacc_warmstart, AND the derived quantities (xpos, contacts, sensordata, ...). The derived ones
-        matter: robosuite reads its observations right after mj_step, whose positions are the ones computed
-        BEFORE the last integration; mj_setState + mj_forward would recompute them at the new qpos instead.
+    MuJoCo's mjData, restored IN PLACE into the live MjData (others hold it: the skill detector reads
+        `sim.data._data` directly, so swapping in a new object would leave them reading a stale one):
+        mj_setState with mjSTATE_INTEGRATION (qpos, qvel, act, ctrl, time, the solver's warm start
+        qacc_warmstart, applied forces, mocap, eq_active, userdata, plugin state: all a step reads,
+        since every robosuite step begins with mj_forward), then every model-sized array of a full copy
+        (copy.copy = mj_copyData) taken at the snapshot: the derived quantities (xpos, site_xpos,
+        sensordata, ...) as they were. They matter to whoever reads them before the next step: robosuite's
+        observations are read right after mj_step, whose positions are the ones computed BEFORE the last
+        integration, and mj_forward would recompute them at the new qpos. Contacts and constraint rows
+        (sized by ncon, nefc) are not copied back: the next mj_forward recomputes them.
     model.site_rgba: LIBERO toggles the alpha of visual sites (a stove's flame) in the model each step
     the robosuite env's counters and caches: timestep (done = timestep >= horizon, 1000 in LIBERO: a
         branch's steps must not count), cur_time, done, _obs_cache (sensor values shared within a step)
@@ -26,6 +32,7 @@ skips pieces, which is how the test shows each one is needed.
 
 import copy
 
+import mujoco
 import numpy as np
 
 PIECES = (
@@ -39,6 +46,11 @@ PIECES = (
     "observables",
     "objects",
 )
+
+
+def _array_fields(data) -> tuple:
+    """The numpy-array fields of a MuJoCo MjData (qpos ... xquat, 148 in MuJoCo 3.3)."""
+    return tuple(n for n in dir(data) if not n.startswith("_") and isinstance(getattr(data, n), np.ndarray))
 
 
 def _is_data(value) -> bool:
@@ -78,6 +90,7 @@ def _objects(env):
     }
 
 
+INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)  # everything mj_step reads (MuJoCo's docs)
 ENV_FIELDS = ("timestep", "cur_time", "done", "_obs_cache")  # the robosuite env's step bookkeeping
 
 
@@ -85,8 +98,12 @@ def snapshot(env) -> dict:
     """Everything the env's next steps depend on (module docstring). Cheap: ~1 MB, a few ms."""
     inner, sim = env.env, env.env.sim
     objs = _objects(env)
+    m, d = sim.model._model, sim.data._data
+    state = np.empty(mujoco.mj_stateSize(m, INTEGRATION))
+    mujoco.mj_getState(m, d, state, INTEGRATION)
     snap = {
-        "mjdata": copy.copy(sim.data._data),  # mujoco.MjData.__copy__ = mj_copyData: every field
+        "mjstate": state,  # what the physics reads
+        "mjdata": copy.copy(d),  # mujoco.MjData.__copy__ = mj_copyData: every field, derived ones too
         "site_rgba": np.array(sim.model.site_rgba),
         "env": [{k: copy.deepcopy(getattr(inner, k)) for k in ENV_FIELDS}],
         "objects": {
@@ -109,13 +126,16 @@ def restore(env, snap: dict, leave_out: tuple = ()):
         raise ValueError(f"leave_out={sorted(unknown)}: pieces are {PIECES}")
     inner, sim = env.env, env.env.sim
     if "mjdata" not in leave_out:
-        live_warmstart = np.array(sim.data._data.qacc_warmstart)
-        # A fresh copy replaces the raw MjData behind robosuite's wrapper: every reader (controllers,
-        # observables, the renderer) reaches it through sim.data._data. Copying field by field in place would
-        # miss the variable-size arrays (contacts, constraint rows).
-        sim.data._data = copy.copy(snap["mjdata"])
+        m, d = sim.model._model, sim.data._data
+        live_warmstart = np.array(d.qacc_warmstart)
+        mujoco.mj_setState(m, d, snap["mjstate"], INTEGRATION)
+        saved = snap["mjdata"]
+        for name in _array_fields(saved):
+            live = getattr(d, name)
+            if live.shape == getattr(saved, name).shape:  # arena-sized ones (contacts, efc_*) may differ
+                live[...] = getattr(saved, name)
         if "warmstart" in leave_out:
-            sim.data._data.qacc_warmstart[:] = live_warmstart
+            d.qacc_warmstart[:] = live_warmstart
     if "site_rgba" not in leave_out:
         sim.model.site_rgba[:] = snap["site_rgba"]
     if "env" not in leave_out:

@@ -23,15 +23,15 @@ class StandInDetector:
     "grasp" while the gripper command closes, else "approach"; never holding. Rows: eef position."""
 
     def __init__(self, env):
-        self.rows, self.ids = [self.eef(env)], []
+        # Like the real detector, it keeps the raw MjData: a restore must update it in place
+        self.d, self.site = env.env.sim.data._data, env.env.robots[0].eef_site_id
+        self.rows, self.ids = [self.eef()], []
 
-    @staticmethod
-    def eef(env):
-        robot = env.env.robots[0]
-        return np.array(env.env.sim.data.site_xpos[robot.eef_site_id])  # (3,)
+    def eef(self):
+        return np.array(self.d.site_xpos[self.site])  # (3,)
 
     def observe(self, env, action):
-        self.rows.append(self.eef(env))
+        self.rows.append(self.eef())
         self.ids.append(SKILL_ID["grasp"] if action[6] > 0 else SKILL_ID["approach"])
 
     def labels(self):
@@ -146,6 +146,7 @@ def test_results_file_has_the_schema(ran):
             assert set(b["motion"]) == {"eef", "object", "gripper"} and len(b["motion"]["eef"]) == 3
             assert isinstance(b["holding_after"], bool)
             assert b["success"] is False and b["steps"] == 20  # run to the end of the budget
+            assert np.abs(b["motion"]["eef"]).max() > 1e-4  # the detector saw the restored, moving arm
     # the film of the first branch point: the free rollout and each forced expert
     films = sorted(f.name for f in (out / "films").iterdir())
     assert films == [f"libero_object_t00_trial00_c00_{w}.gif" for w in ("E0", "E1", "free")]

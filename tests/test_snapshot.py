@@ -76,8 +76,13 @@ def test_restore_repeats_the_continuation_bit_for_bit_after_another_branch(env):
     third = run(env, actions)
     assert differences(first, third) == set()
     # the restore is itself exact: a snapshot taken right after it equals the saved one, piece by piece
+    raw = env.env.sim.data._data
+    view = raw.site_xpos  # (nsite, 3), a view into the live MjData
     restore(env, snap)
     assert_same_snapshot(snapshot(env), snap)
+    # ... and in place: whoever holds the MjData (the skill detector does) sees the restored state
+    assert env.env.sim.data._data is raw
+    np.testing.assert_array_equal(view, snap["mjdata"].site_xpos)
 
 
 def assert_same_snapshot(a, b):
