@@ -331,11 +331,10 @@ class ScriptedExpert:
     def _joint(self, name):
         """(joint id, its world axis, qpos) of the joint a BDDL region or object refers to."""
         e = self.scene.e
-        obj = e.object_sites_dict.get(name) or e.get_object(name)
-        joints = getattr(obj, "joints", None) or []
-        if len(joints) != 1:
-            raise Unsupported(f"{name} has joints {joints}; expected exactly one")
-        j = e.sim.model.joint_name2id(joints[0])
+        try:
+            j = self.scene.joint(name)
+        except ValueError as err:
+            raise Unsupported(str(err)) from None
         return j, self.scene.d.xaxis[j].copy(), float(e.sim.data.qpos[e.sim.model.jnt_qposadr[j]])
 
     def drawer(self, region, opening):

@@ -207,13 +207,8 @@ class SkillDetector:
     # ------------------------------------------------------------------ the goal's items
     def _joint(self, name):
         """(qpos address, body id) of the one joint of a BDDL region's or fixture's object."""
-        e = self.scene.e
-        obj = e.object_sites_dict.get(name) or e.get_object(name)
-        joints = getattr(obj, "joints", None) or []
-        if len(joints) != 1:
-            raise ValueError(f"{name} has joints {joints}; the detector expects exactly one")
-        j = e.sim.model.joint_name2id(joints[0])
-        return int(e.sim.model.jnt_qposadr[j]), int(self.scene.m.jnt_bodyid[j])
+        j = self.scene.joint(name)
+        return int(self.scene.e.sim.model.jnt_qposadr[j]), int(self.scene.m.jnt_bodyid[j])
 
     def _items(self, env):
         """The goal as items [{kind, name, body, geoms, target, qadr, done()}], in the expert's order."""

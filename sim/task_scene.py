@@ -36,6 +36,14 @@ class Scene:
             if inside[m.geom_bodyid[g]] and (m.geom_contype[g] or m.geom_conaffinity[g])
         ]  # visual geoms collide with nothing
 
+    def joint(self, name):
+        """The id of the one joint of a BDDL region's or fixture's object (drawer slide, knob hinge)."""
+        obj = self.e.object_sites_dict.get(name) or self.e.get_object(name)
+        joints = getattr(obj, "joints", None) or []
+        if len(joints) != 1:
+            raise ValueError(f"{name} has joints {joints}; expected exactly one")
+        return self.e.sim.model.joint_name2id(joints[0])
+
     def geoms(self, name):
         """Collision geoms of an object or fixture."""
         if name not in self._geoms:
