@@ -44,10 +44,12 @@ from tqdm import tqdm
 
 import cli
 from eval_libero import SIM_AND_MODEL_PACKAGES, check_fits_libero, noise_seed, package_versions, to_batch
+from experiments.publish import git_commit
 from experiments.recipe import parse_sets
 from router import chunk_expert
 from sim import libero_env as le
 from sim import snapshot as sim_snapshot
+from sim.skill_detector import Rules
 from sim.video import write_gif
 
 RESULTS = "interventions.jsonl"
@@ -148,7 +150,9 @@ def protocol(cfg, policy_cfg, jobs) -> dict:
         "settle_steps": le.NUM_SETTLE_STEPS,
         "image_size": le.IMAGE_SIZE,
         "dtype": cfg.dtype,
+        "detector_rules": dataclasses.asdict(Rules()),  # sim/skill_detector's thresholds (calibrated)
         "versions": package_versions(),
+        "commit": git_commit(),  # of the run's first invocation: a resume under another commit is allowed
         "command": " ".join(["python -m experiments.interventions", *sys.argv[1:]]),
     }
 
@@ -156,7 +160,7 @@ def protocol(cfg, policy_cfg, jobs) -> dict:
 def protocol_changes(old: dict, new: dict) -> dict:
     """{field: (old, new)} of what differs; the command may (workers, film), the platform line may too."""
     out = {}
-    for k in sorted((set(old) | set(new)) - {"command"}):
+    for k in sorted((set(old) | set(new)) - {"command", "commit"}):
         a, b = old.get(k), new.get(k)
         if k == "versions":
             a, b = ({p: (v or {}).get(p) for p in SIM_AND_MODEL_PACKAGES} for v in (a, b))

@@ -78,10 +78,10 @@ class Rules:
 
     w_open: float = 0.07  # aperture above which the gripper counts as open, m
     w_empty: float = 0.004  # aperture below which closed fingers hold nothing, m
-    dw: float = 4e-4  # aperture change per step that counts as the fingers moving, m
-    v_still: float = 0.002  # eef speed below which the arm counts as still, m/step
-    near: float = 0.03  # item within this xy distance of its target: placing, m
-    descend: float = 0.12  # over the item and within this height of its top: descending to grasp, m
+    dw: float = 1.5e-3  # aperture change per step that counts as the fingers moving, m
+    v_still: float = 0.001  # eef speed below which the arm counts as still, m/step
+    near: float = 0.05  # item within this xy distance of its target: placing, m
+    descend: float = 0.06  # over the item and within this height of its top: descending to grasp, m
     reach: float = 0.04  # eef within this distance of an articulated item's body: at the handle, m
     turn: float = 0.01  # wrist rotation per step that counts as turning, rad
     joint: float = 5e-4  # joint motion per step (m or rad) that counts as the joint moving
@@ -227,7 +227,13 @@ class SkillDetector:
                 if pred == "in" and site is not None and getattr(site, "joints", None):
                     qadr, body = self._joint(target)
                     st = e.object_states_dict[target]
-                    items.append(dict(kind=OPEN, prio=0, name=target, body=body, qadr=qadr, done=st.is_open))
+                    # opened for the "in" goal: done once open, and stays done once the object is in (then
+                    # the drawer may be closed again)
+
+                    def opened(st=st, met=met):
+                        return bool(st.is_open() or met())
+
+                    items.append(dict(kind=OPEN, prio=0, name=target, body=body, qadr=qadr, done=opened))
                 items.append(
                     dict(
                         kind=PUSH if push else PICK,
@@ -289,10 +295,11 @@ class SkillDetector:
         width = float(qpos[0] - qpos[1])
         touches = [self._touch(it["geoms"]) for it in self.items]
         pos = np.array([d.xpos[it["body"]] for it in self.items]).reshape(-1, 3)
-        # the current item: one the fingers touch, else the first whose goal is not met
-        cur = next((i for i, k in enumerate(touches) if k > 0), None)
-        if cur is None:
-            cur = next((i for i, it in enumerate(self.items) if not it["done"]()), None)
+        # the current item: one the fingers touch, else the first whose goal is not met; a touched pending
+        # one first, since one body can be two items (a drawer opened for "in", then closed)
+        touched = [i for i, k in enumerate(touches) if k > 0]
+        pending = [i for i, it in enumerate(self.items) if not it["done"]()]
+        cur = next((i for i in touched if i in pending), (touched + pending + [None])[0])
         row = np.zeros(len(COLUMNS))
         row[C["cmd"]], row[C["width"]], row[C["ex"] : C["ez"] + 1], row[C["rot"]] = action[6], width, eef, rot
         row[C["item"]], row[C["goal"]] = -1, np.nan
