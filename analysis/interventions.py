@@ -43,7 +43,7 @@ import numpy as np
 
 import cli
 from analysis.mutual_information import interval, null_summary
-from experiments.publish import paired
+from analysis.proportions import paired
 
 HEADLINE = ("sizes", "home_skills", "experts_differ", "skills_transfer", "recovery")  # what analyze.py keeps
 P_RULE = "one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)"

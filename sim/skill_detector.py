@@ -517,7 +517,7 @@ def tune(eps, n):
 
 def report_block(truth, det, k):
     """Agreement (Wilson 95%), per-skill precision/recall with their n, and the confusion matrix."""
-    from experiments.publish import wilson
+    from analysis.proportions import wilson
 
     S = len(SKILLS)
     conf = np.bincount(truth * S + det, minlength=S * S).reshape(S, S)  # rows: scripted, columns: detected

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from analysis import mutual_information as inf
-from experiments import publish
+from analysis import proportions
 
 metrics = pytest.importorskip("sklearn.metrics")
 stats = pytest.importorskip("scipy.stats")
@@ -41,7 +41,7 @@ def test_mi_nmi_ami_match_sklearn():
 def test_wilson_matches_scipy():
     for k, n in [(0, 10), (5, 10), (10, 10), (51, 100), (61, 100), (3, 500), (377, 500)]:
         ci = stats.binomtest(k, n).proportion_ci(0.95, method="wilson")
-        assert publish.wilson(k, n) == pytest.approx([ci.low, ci.high], abs=1e-12)
+        assert proportions.wilson(k, n) == pytest.approx([ci.low, ci.high], abs=1e-12)
 
 
 def test_exact_mcnemar_and_the_one_sided_binomial_match_scipy():
@@ -51,10 +51,10 @@ def test_exact_mcnemar_and_the_one_sided_binomial_match_scipy():
         x = rng.random(n) < 0.7
         y = np.where(rng.random(n) < 0.6, x, rng.random(n) < 0.5)
         a, b = dict(enumerate(x.tolist())), dict(enumerate(y.tolist()))
-        r = publish.paired(a, b)
+        r = proportions.paired(a, b)
         d = r["first_only"] + r["second_only"]
         want = stats.binomtest(r["first_only"], d, 0.5).pvalue if d else 1.0
         assert r["mcnemar_exact_p"] == pytest.approx(want, abs=1e-12)
     for k, n in [(51, 100), (60, 100), (0, 5), (5, 5)]:
         want = stats.binomtest(k, n, 0.5, "greater").pvalue
-        assert publish.binomial_upper_p(k, n) == pytest.approx(want, abs=1e-12)
+        assert proportions.binomial_upper_p(k, n) == pytest.approx(want, abs=1e-12)

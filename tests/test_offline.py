@@ -5,15 +5,16 @@ import json
 import numpy as np
 import pytest
 
+from analysis import proportions
 from experiments import offline, publish
 
 
 def test_wilson_interval_known_values():
     # Wilson 1927 / Agresti & Coull 1998: 0/10 -> [0, 0.2775], 5/10 -> [0.2366, 0.7634], 10/10 -> [0.7225, 1]
-    assert publish.wilson(0, 10) == pytest.approx([0.0, 0.2775], abs=1e-4)
-    assert publish.wilson(5, 10) == pytest.approx([0.2366, 0.7634], abs=1e-4)
-    assert publish.wilson(10, 10) == pytest.approx([0.7225, 1.0], abs=1e-4)
-    lo, hi = publish.wilson(81, 100)
+    assert proportions.wilson(0, 10) == pytest.approx([0.0, 0.2775], abs=1e-4)
+    assert proportions.wilson(5, 10) == pytest.approx([0.2366, 0.7634], abs=1e-4)
+    assert proportions.wilson(10, 10) == pytest.approx([0.7225, 1.0], abs=1e-4)
+    lo, hi = proportions.wilson(81, 100)
     assert lo < 0.81 < hi and hi - lo < 0.16
 
 
@@ -53,7 +54,7 @@ def test_success_table_reads_results_with_intervals(tmp_path):
     path.write_text("\n".join(json.dumps(x) for x in lines) + "\n")
     res = publish.success([("moe", path)])["moe"]["libero_object"]
     assert res["tasks"]["0"]["k"] == 1 and res["tasks"]["0"]["n"] == 3  # the errored episode is not counted
-    assert res["pooled"] == {"k": 3, "n": 6, "rate": 0.5, "wilson95": publish.wilson(3, 6)}
+    assert res["pooled"] == {"k": 3, "n": 6, "rate": 0.5, "wilson95": proportions.wilson(3, 6)}
 
 
 def test_learning_curve_reads_kept_policies_and_the_final_evaluation(tmp_path):
@@ -91,7 +92,7 @@ def test_learning_curve_reads_kept_policies_and_the_final_evaluation(tmp_path):
     )  # 4/4 on states 0, 1
     curve = publish.learning_curve(c, tmp_path)["moe"]
     assert [(p["step"], p["k"], p["n"]) for p in curve] == [(100, 0, 4), (200, 1, 4), (300, 4, 4)]
-    assert curve[1]["wilson95"] == publish.wilson(1, 4)
+    assert curve[1]["wilson95"] == proportions.wilson(1, 4)
 
 
 def test_bf16_effect_pairs_the_same_episodes(tmp_path):
@@ -120,7 +121,7 @@ def test_bf16_effect_pairs_the_same_episodes(tmp_path):
 def test_paired_outcomes_and_the_exact_mcnemar_p():
     a = {i: i < 9 for i in range(12)}  # 9 successes
     b = {i: i == 0 or i >= 9 for i in range(12)}  # 4 successes, 1 shared with a
-    r = publish.paired(a, b)
+    r = proportions.paired(a, b)
     assert (r["episodes"], r["both"], r["first_only"], r["second_only"], r["same_outcome"]) == (
         12,
         1,
@@ -129,8 +130,8 @@ def test_paired_outcomes_and_the_exact_mcnemar_p():
         1,
     )
     assert r["mcnemar_exact_p"] == pytest.approx(2 * (1 + 11 + 55 + 165) / 2**11)  # 2 P(Bin(11, 1/2) <= 3)
-    assert publish.paired(a, a)["mcnemar_exact_p"] == 1.0  # no discordant pair
-    assert publish.paired({i: i < 10 for i in range(10)}, {i: False for i in range(10)})[
+    assert proportions.paired(a, a)["mcnemar_exact_p"] == 1.0  # no discordant pair
+    assert proportions.paired({i: i < 10 for i in range(10)}, {i: False for i in range(10)})[
         "mcnemar_exact_p"
     ] == pytest.approx(2 / 1024)
 
@@ -186,21 +187,21 @@ def test_the_specialisation_target_counts_the_issues_baselines_only():
 def test_wilson_uses_the_exact_normal_quantile():
     from statistics import NormalDist
 
-    assert publish.Z95 == pytest.approx(NormalDist().inv_cdf(0.975), abs=1e-15)
-    exact = publish.wilson(51, 100, z=NormalDist().inv_cdf(0.975))
-    assert publish.wilson(51, 100) == pytest.approx(exact, abs=1e-15)
-    assert publish.wilson(51, 100) != publish.wilson(51, 100, z=1.96)
+    assert proportions.Z95 == pytest.approx(NormalDist().inv_cdf(0.975), abs=1e-15)
+    exact = proportions.wilson(51, 100, z=NormalDist().inv_cdf(0.975))
+    assert proportions.wilson(51, 100) == pytest.approx(exact, abs=1e-15)
+    assert proportions.wilson(51, 100) != proportions.wilson(51, 100, z=1.96)
 
 
 def test_competence_is_judged_on_intervals():
     """Issue 32's numbers: 51/100 does not show >= 50% (lower bound 41.3%, one-sided p = 0.46); the re-run's
     MoE 61 vs dense 64 (both 46, MoE only 15, dense only 18) has the paired interval [-14, +8]: not within
     10 points."""
-    cell = lambda k, n: publish.cell([True] * k + [False] * (n - k))
+    cell = lambda k, n: proportions.cell([True] * k + [False] * (n - k))
     pair = {
         "episodes": 100,
         "difference": -0.03,
-        "difference_ci95_newcombe": publish.paired_difference_ci(46, 15, 18, 21),
+        "difference_ci95_newcombe": proportions.paired_difference_ci(46, 15, 18, 21),
     }
     c = publish.competence(cell(51, 100), cell(47, 100), pair)
     assert not c["moe_rate_test"]["reached"]
@@ -220,7 +221,7 @@ def test_competence_is_judged_on_intervals():
     assert t["reached_50pct_over_100_episodes"] and not t["moe_within_10_points_of_dense"]
     a = {i: i < 61 for i in range(100)}  # paired() carries it: 46 both, 15 first only, 18 second only
     b = {i: i < 46 or 61 <= i < 79 for i in range(100)}
-    r = publish.paired(a, b)
+    r = proportions.paired(a, b)
     assert (r["both"], r["first_only"], r["second_only"]) == (46, 15, 18)
     assert r["difference"] == pytest.approx(-0.03)
     assert r["difference_ci95_newcombe"] == pair["difference_ci95_newcombe"]
@@ -232,29 +233,30 @@ def test_the_paired_interval_covers_at_about_95_percent():
     rng = np.random.default_rng(0)
     probs = [0.45, 0.15, 0.18, 0.22]  # both, first only, second only, neither: p1 - p2 = -0.03
     tables = rng.multinomial(100, probs, size=2000)
-    cis = np.array([publish.paired_difference_ci(*t) for t in tables])
+    cis = np.array([proportions.paired_difference_ci(*t) for t in tables])
     cover = ((cis[:, 0] <= -0.03) & (-0.03 <= cis[:, 1])).mean()
     print(f"paired 95% interval coverage at 100 pairs: {cover:.3f}")
     assert 0.93 <= cover <= 0.97
     # no discordant pair at p1 = p2 = 1/2: phi = 1 and a zero-width interval (the docstring says so)
-    assert publish.paired_difference_ci(50, 0, 0, 50) == pytest.approx([0.0, 0.0], abs=1e-9)
-    assert publish.paired_difference_ci(0, 0, 0, 0) == [-1.0, 1.0]
+    assert proportions.paired_difference_ci(50, 0, 0, 50) == pytest.approx([0.0, 0.0], abs=1e-9)
+    assert proportions.paired_difference_ci(0, 0, 0, 0) == [-1.0, 1.0]
 
 
 def test_episodes_a_claim_needs():
     """Power: the first n at which a true rate clears the Wilson lower bound >= 50% w.p. 0.8, checked by
     simulation; and the normal-approximation pairs for non-inferiority at -10 points."""
-    n = publish.episodes_for_rate(0.6)
-    assert publish.rate_power(n, 0.6) >= 0.8 and all(publish.rate_power(m, 0.6) < 0.8 for m in range(1, n))
+    n = proportions.episodes_for_rate(0.6)
+    assert proportions.rate_power(n, 0.6) >= 0.8
+    assert all(proportions.rate_power(m, 0.6) < 0.8 for m in range(1, n))
     rng = np.random.default_rng(0)
     k = rng.binomial(n, 0.6, size=20000)
-    simulated = np.mean([publish.wilson(int(x), n)[0] >= 0.5 for x in k])
-    assert simulated == pytest.approx(publish.rate_power(n, 0.6), abs=0.01)
-    assert publish.episodes_for_rate(0.5) is None and publish.rate_power(500, 0.563) >= 0.8
-    pairs = publish.episodes_for_paired_margin(0.0, 0.33)
+    simulated = np.mean([proportions.wilson(int(x), n)[0] >= 0.5 for x in k])
+    assert simulated == pytest.approx(proportions.rate_power(n, 0.6), abs=0.01)
+    assert proportions.episodes_for_rate(0.5) is None and proportions.rate_power(500, 0.563) >= 0.8
+    pairs = proportions.episodes_for_paired_margin(0.0, 0.33)
     assert 240 <= pairs <= 280  # (1.96 + 0.84)^2 0.33 / 0.1^2 = 259
-    assert publish.episodes_for_paired_margin(-0.10, 0.33) is None
-    need = lambda difference: publish.episodes_for_paired_margin(difference, 0.33)
+    assert proportions.episodes_for_paired_margin(-0.10, 0.33) is None
+    need = lambda difference: proportions.episodes_for_paired_margin(difference, 0.33)
     assert need(-0.03) > 500 > need(-0.02)  # 500 pairs show -10 at 80% power down to a true -2.8 points
 
 
