@@ -19,9 +19,10 @@ its majority skill under the router on held-out demos (analysis/alignment.py's c
                        d_e(b) = 1[S[b, e] = h_e] - mean_{e' != e} 1[S[b, e'] = h_e], D_e = mean_b d_e(b):
                        e forced vs the other experts forced at the same states. Per expert and pooled over
                        every (e, b) pair. Null: the same within-branch-point permutation.
-    3 recovery         at branch points after a detected missed grasp: holding_after (and success where it
-                       was run to the end) of the grasp expert's branch vs the free branch (e_r), paired on
-                       the state; exact McNemar and Newcombe's paired interval (experiments/publish.paired).
+    3 recovery         at branch points after a detected missed grasp, the item not held now: holding_after
+                       (and success where it was run to the end) of the grasp expert's branch vs the free
+                       branch (e_r), paired on the state; exact McNemar and Newcombe's paired interval
+                       (analysis/proportions.paired).
                        A branch point where the router already picked the grasp expert is a tie.
 Sidedness: permutation p one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N) (null_summary);
 McNemar two-sided. Intervals 95%, bootstrap over EPISODES (all of an episode's branch points together: its
@@ -178,7 +179,11 @@ def tabulate(header, episodes, path="results", extra_names=()):
             [[np.nan if br["success"] is None else float(br["success"]) for br in b] for *_, b in rows]
         ),
         router=np.array([bp["router_expert"] for _, _, bp, _ in rows]),
-        missed=np.array([bool(bp["missed_grasp_before"]) for _, _, bp, _ in rows]),
+        # a recovery opportunity: a grasp was missed earlier and the item is not held now (a later grasp that
+        # held is no miss to recover from)
+        missed=np.array(
+            [bool(bp["missed_grasp_before"]) and not bp.get("holding", False) for _, _, bp, _ in rows]
+        ),
         episode=np.array([i for i, *_ in rows]),
         task=np.array([k for _, k, *_ in rows]),
         names=names,

@@ -50,10 +50,10 @@ def episode(key, task, points):
                 "router_expert": r,
                 "probs": [1 / E] * E,
                 "missed_grasp_before": m,
-                "holding": False,
+                "holding": bool(held),
                 "branches": b,
             }
-            for j, (r, m, b) in enumerate(points)
+            for j, (r, m, b, *held) in enumerate(points)
         ],
         "error": None,
     }
@@ -156,6 +156,7 @@ def recovery_file(discordant_grasp=8, discordant_free=2, ties_router=3, ties_oth
             ]
             pts.append((router, True, b))
     pts.append((0, False, [branch(e, "lift", holding=True) for e in range(E)]))  # no missed grasp: left out
+    pts.append((0, True, [branch(e, "lift", holding=True) for e in range(E)], True))  # missed, then held: out
     return [episode(f"libero_object/0/{i}", 0, pts[i::5]) for i in range(5)]
 
 
