@@ -38,6 +38,7 @@ and interventions_transfer.png. docs/interventions.md, "The three tests", has th
 import json
 import os
 import sys
+from pathlib import Path
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -444,6 +445,56 @@ def recovery(br, grasp, why, boots, few):
 
 
 # ------------------------------------------------------------------------------ figures
+def film_labels(episodes, forced_chunks):
+    """{film prefix: {"free" | "E<e>": text}}: what the skill detector named in each filmed rollout's forced
+    chunks (experiments/interventions.py's film names), drawn on the strips."""
+    out = {}
+    for ep in episodes:
+        free = {c["chunk"]: c["skill"] for c in ep.get("free", {}).get("chunks", [])}
+        for bp in ep.get("branch_points", []):
+            c = bp["chunk"]
+            key = f"{ep['suite']}_t{ep['task_id']:02d}_trial{ep['trial']:02d}_c{c:02d}"
+            skills = [free.get(k, "?") for k in range(c, c + forced_chunks)]
+            out[key] = {"free": f"free (router E{bp['router_expert']}): {', '.join(skills)}"}
+            for br in bp["branches"]:
+                out[key][f"E{br['expert']}"] = f"E{br['expert']} forced: {', '.join(br['skills'])}"
+    return out
+
+
+def film_strips(films, out, labels=None, frames=5, scale=0.6):
+    """<films>/<prefix>_{free,E0,E1,...}.gif (experiments/interventions.py --film) -> <out>/strip_<prefix>.png
+    per branch point: one row per rollout (the free one, then each forced expert), `frames` frames evenly
+    spaced over the forced chunks, the agent-view half of each at `scale` (its banner names the active
+    expert), labels[prefix][row] (film_labels: the detected skills) written under each row's first frame."""
+    from PIL import Image, ImageDraw
+
+    groups = {}
+    for p in sorted(Path(films).glob("*.gif")):
+        prefix, _, who = p.stem.rpartition("_")
+        groups.setdefault(prefix, {})[who] = p
+    written = []
+    for prefix, gifs in groups.items():
+        rows = []
+        for who in ["free"] + sorted((w for w in gifs if w != "free"), key=lambda w: int(w[1:])):
+            im, tiles = Image.open(gifs[who]), []
+            for k in np.linspace(0, im.n_frames - 1, frames).round().astype(int):
+                im.seek(int(k))
+                f = im.convert("RGB")
+                w, h = f.size
+                tiles.append(f.crop((0, 0, w // 2, h)).resize((round(w / 2 * scale), round(h * scale))))
+            row = Image.fromarray(np.concatenate([np.asarray(t) for t in tiles], 1))  # (h', frames w', 3)
+            text = (labels or {}).get(prefix, {}).get(who)
+            if text:
+                d = ImageDraw.Draw(row)
+                d.rectangle((0, row.height - 14, 8 + 6 * len(text), row.height), fill=(0, 0, 0))
+                d.text((4, row.height - 13), text, fill=(255, 255, 255))
+            rows.append(np.asarray(row))
+        path = os.path.join(out, f"strip_{prefix}.png")
+        Image.fromarray(np.concatenate(rows, 0)).save(path)
+        written.append(path)
+    return written
+
+
 def plot_heatmap(table, names, path, title):
     """P(detected skill | forced expert): row-normalised, counts written in the cells (alignment's style)."""
     from analysis.analyze import heatmap
@@ -644,7 +695,8 @@ def analyse(cfg):
         os.makedirs(out, exist_ok=True)
     except OSError as e:
         raise SystemExit(f"--out={out}: cannot create it ({e.strerror or e}); choose a writable folder")
-    name = os.path.basename(str(summary["protocol"].get("policy", "")).rstrip("/")) or "policy"
+    proto = summary["protocol"]
+    name = f"{proto.get('backbone', 'policy')}, {proto.get('router_input', '?')} router"
     m = summary["experts_differ"]["mi"]
     summary["figures"] = {"heatmap": os.path.join(out, "interventions_heatmap.png")}
     plot_heatmap(
@@ -659,6 +711,10 @@ def analyse(cfg):
         f"{name}: home skill when forced vs others at the same states",
     ):
         summary["figures"]["transfer"] = os.path.join(out, "interventions_transfer.png")
+    films = os.path.join(os.path.dirname(os.path.abspath(cfg.results)), "films")
+    if os.path.isdir(films):
+        labels = film_labels(episodes, int(proto.get("forced_chunks", 1)))
+        summary["figures"]["strips"] = film_strips(films, out, labels)
     tmp = os.path.join(out, "interventions_summary.json.tmp")
     with open(tmp, "w") as f:
         json.dump(summary, f, indent=1)

@@ -250,6 +250,13 @@ def test_the_command_writes_the_summary_and_figures(tmp_path):
         },
     }
     (tmp_path / "alignment.json").write_text(json.dumps(align))
+    from PIL import Image
+
+    (tmp_path / "films").mkdir()  # --film's GIFs of the first episode's first branch point: free + E experts
+    prefix = f"libero_object_t{rec[0]['task_id']:02d}_trial{rec[0]['trial']:02d}_c00"
+    for who in ["free"] + [f"E{e}" for e in range(E)]:
+        frames = [Image.new("RGB", (40, 20), (30 * k, 0, 0)) for k in range(4)]
+        frames[0].save(tmp_path / "films" / f"{prefix}_{who}.gif", save_all=True, append_images=frames[1:])
     cfg = iv.InterventionsConfig(
         results=path, alignment=str(tmp_path / "alignment.json"), permutations=200, bootstrap=100
     )
@@ -261,6 +268,10 @@ def test_the_command_writes_the_summary_and_figures(tmp_path):
     assert (tmp_path / "interventions_heatmap.png").stat().st_size > 0
     assert (tmp_path / "interventions_transfer.png").stat().st_size > 0
     assert any("McNemar" in line for line in iv.lines(s))
+    (strip,) = s["figures"]["strips"]  # one row per rollout, 5 frames of the agent-view (left) half each
+    assert strip.endswith(f"strip_{prefix}.png") and Image.open(strip).size == (5 * 12, (E + 1) * 12)
+    labels = iv.film_labels(rec[:1], forced_chunks=1)[prefix]
+    assert labels["E1"] == f"E1 forced: {rec[0]['branch_points'][0]['branches'][1]['skills'][0]}"
 
 
 def test_bad_inputs_say_what_to_change(tmp_path):
