@@ -49,7 +49,7 @@ from experiments.recipe import parse_sets
 from router import chunk_expert
 from sim import libero_env as le
 from sim import snapshot as sim_snapshot
-from sim.skill_detector import Rules
+from sim.skill_detector import Rules, SkillDetector
 from sim.video import write_gif
 
 RESULTS = "interventions.jsonl"
@@ -169,16 +169,6 @@ def protocol_changes(old: dict, new: dict) -> dict:
     return out
 
 
-def detector_class():
-    try:
-        from sim.skill_detector import SkillDetector
-    except ImportError as e:
-        raise SystemExit(
-            f"sim/skill_detector.py is not importable ({e}): it is issue 33's skill detector"
-        ) from e
-    return SkillDetector
-
-
 def load_policy(cfg, device: str):
     """--policy -> the MoE policy (fast drop-ins on), refused when dense or not LIBERO-shaped."""
     import fast
@@ -212,7 +202,6 @@ class Brancher:
         self.cfg, self.policy, self.device = cfg, policy, device
         self.amp = cli.autocast(device, cfg.dtype)
         self.runners = {}  # suite -> le.EpisodeRunner (env lifecycle, reset + settle)
-        self.Detector = detector_class()
         le.quiet_robosuite()
         from sim.scripted_expert import SKILLS  # imports robosuite
 
@@ -295,7 +284,7 @@ class Brancher:
         runner = self.runner(job["suite"])
         frame = runner.start(job["task_id"], job["trial"])["frame"]  # reset to init state `trial` + settle
         env, language, max_steps = runner.env, runner.language, runner.max_steps
-        det = self.Detector(env)
+        det = SkillDetector(env)
         gen = torch.Generator().manual_seed(noise_seed(cfg.seed, job["task_id"], job["trial"]))
         t0, steps, done, chunks, points, free_films = time.time(), 0, False, [], [], []
         while not done and steps < max_steps:
@@ -480,7 +469,6 @@ def run(cfg: InterventionsConfig, trace=None) -> Path:
 
     check_options(cfg)
     jobs = episode_jobs(cfg)
-    detector_class()  # refused now, not in every worker
     device = cli.pick_device(cfg.device) if cfg.workers == 0 else "cpu"
     policy = load_policy(cfg, device)
     out = Path(cfg.out)

@@ -4,8 +4,6 @@ the results file's schema, the router's own pick repeating the free rollout bit 
 and the refusals. About 100 env steps in one process (--workers=0)."""
 
 import json
-import sys
-import types
 
 import numpy as np
 import pytest
@@ -15,60 +13,7 @@ from conftest import require
 
 require("libero.libero", "libero")
 from experiments import interventions as iv  # noqa: E402
-from sim.scripted_expert import SKILL_ID, SKILLS  # noqa: E402
-
-
-class StandInDetector:
-    """sim/skill_detector.SkillDetector's interface (issue 33) with trivial rules, until that module lands:
-    "grasp" while the gripper command closes, else "approach"; never holding. Rows: eef position."""
-
-    def __init__(self, env):
-        # Like the real detector, it keeps the raw MjData: a restore must update it in place
-        self.d, self.site = env.env.sim.data._data, env.env.robots[0].eef_site_id
-        self.rows, self.ids = [self.eef()], []
-
-    def eef(self):
-        return np.array(self.d.site_xpos[self.site])  # (3,)
-
-    def observe(self, env, action):
-        self.rows.append(self.eef())
-        self.ids.append(SKILL_ID["grasp"] if action[6] > 0 else SKILL_ID["approach"])
-
-    def labels(self):
-        return np.array(self.ids, dtype=int)
-
-    def chunk_skill(self, start, end):
-        return int(np.bincount(self.ids[start:end], minlength=len(SKILLS)).argmax())
-
-    def holding(self):
-        return False
-
-    def missed_grasp(self, start, end):
-        return False
-
-    def motion(self, start, end):
-        return {"eef": self.rows[end] - self.rows[start], "object": [0.0, 0.0, 0.0], "gripper": 0.0}
-
-    def snapshot(self):
-        return len(self.ids)
-
-    def restore(self, n):
-        del self.rows[n + 1 :], self.ids[n:]
-
-
-@pytest.fixture(scope="module")
-def detector():
-    """The real detector when it is importable, else the stand-in (put where the command imports it)."""
-    try:
-        import sim.skill_detector  # noqa: F401
-
-        stand_in = False
-    except ImportError:
-        stand_in = True
-        sys.modules["sim.skill_detector"] = types.SimpleNamespace(SkillDetector=StandInDetector)
-    yield
-    if stand_in:
-        del sys.modules["sim.skill_detector"]
+from sim.scripted_expert import SKILLS  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +48,7 @@ def config(checkpoints, out, **kw):
 
 
 @pytest.fixture(scope="module")
-def ran(detector, checkpoints, tmp_path_factory):
+def ran(checkpoints, tmp_path_factory):
     out = tmp_path_factory.mktemp("iv")
     trace = []
     path = iv.run(config(checkpoints, out), trace=trace)
@@ -183,7 +128,7 @@ def test_rerun_skips_the_finished_episode_and_a_changed_protocol_is_refused(ran,
     assert path.read_text() == before
 
 
-def test_dense_checkpoint_and_bad_options_are_refused(detector, checkpoints, tmp_path):
+def test_dense_checkpoint_and_bad_options_are_refused(checkpoints, tmp_path):
     with pytest.raises(SystemExit, match="dense .* no experts to force"):
         iv.run(config(checkpoints, tmp_path / "d", policy=str(checkpoints / "dense")))
     with pytest.raises(SystemExit, match="--forced-chunks=3"):
