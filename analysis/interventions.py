@@ -63,6 +63,8 @@ class InterventionsConfig:
     bootstrap: int = 2000  # resamples of whole episodes for the 95% intervals
     seed: int = 0  # permutations and bootstrap
     few: int = 10  # test 3 with fewer missed-grasp branch points than this is flagged as anecdotal
+    films: str = ""  # experiments/interventions.py --film's GIFs; "" = films/ beside the results file
+    strips: int = 3  # frame strips of at most this many filmed branch points (most distinct skills first)
 
 
 # ------------------------------------------------------------------------------ reading the results
@@ -461,20 +463,26 @@ def film_labels(episodes, forced_chunks):
     return out
 
 
-def film_strips(films, out, labels=None, frames=5, scale=0.6):
+def film_strips(films, out, labels=None, most=None, frames=5, scale=0.6):
     """<films>/<prefix>_{free,E0,E1,...}.gif (experiments/interventions.py --film) -> <out>/strip_<prefix>.png
     per branch point: one row per rollout (the free one, then each forced expert), `frames` frames evenly
     spaced over the forced chunks, the agent-view half of each at `scale` (its banner names the active
-    expert), labels[prefix][row] (film_labels: the detected skills) written under each row's first frame."""
+    expert), labels[prefix][row] (film_labels: the detected skills) written under each row's first frame;
+    `most` strips at most, the branch points whose rollouts name the most distinct skills first."""
     from PIL import Image, ImageDraw
 
     groups = {}
     for p in sorted(Path(films).glob("*.gif")):
         prefix, _, who = p.stem.rpartition("_")
         groups.setdefault(prefix, {})[who] = p
+    labels = labels or {}
+
+    def distinct(prefix):  # skills named by its rollouts (labels: "who: skill, skill")
+        return len({x.split(": ", 1)[-1] for x in labels.get(prefix, {}).values()})
+
     written = []
-    for prefix, gifs in groups.items():
-        rows = []
+    for prefix in sorted(groups, key=lambda p: (-distinct(p), p))[:most]:
+        gifs, rows = groups[prefix], []
         for who in ["free"] + sorted((w for w in gifs if w != "free"), key=lambda w: int(w[1:])):
             im, tiles = Image.open(gifs[who]), []
             for k in np.linspace(0, im.n_frames - 1, frames).round().astype(int):
@@ -483,7 +491,7 @@ def film_strips(films, out, labels=None, frames=5, scale=0.6):
                 w, h = f.size
                 tiles.append(f.crop((0, 0, w // 2, h)).resize((round(w / 2 * scale), round(h * scale))))
             row = Image.fromarray(np.concatenate([np.asarray(t) for t in tiles], 1))  # (h', frames w', 3)
-            text = (labels or {}).get(prefix, {}).get(who)
+            text = labels.get(prefix, {}).get(who)
             if text:
                 d = ImageDraw.Draw(row)
                 d.rectangle((0, row.height - 14, 8 + 6 * len(text), row.height), fill=(0, 0, 0))
@@ -711,10 +719,10 @@ def analyse(cfg):
         f"{name}: home skill when forced vs others at the same states",
     ):
         summary["figures"]["transfer"] = os.path.join(out, "interventions_transfer.png")
-    films = os.path.join(os.path.dirname(os.path.abspath(cfg.results)), "films")
-    if os.path.isdir(films):
+    films = cfg.films or os.path.join(os.path.dirname(os.path.abspath(cfg.results)), "films")
+    if os.path.isdir(films) and cfg.strips:
         labels = film_labels(episodes, int(proto.get("forced_chunks", 1)))
-        summary["figures"]["strips"] = film_strips(films, out, labels)
+        summary["figures"]["strips"] = film_strips(films, out, labels, cfg.strips)
     tmp = os.path.join(out, "interventions_summary.json.tmp")
     with open(tmp, "w") as f:
         json.dump(summary, f, indent=1)

@@ -270,6 +270,7 @@ def test_the_command_writes_the_summary_and_figures(tmp_path):
     assert any("McNemar" in line for line in iv.lines(s))
     (strip,) = s["figures"]["strips"]  # one row per rollout, 5 frames of the agent-view (left) half each
     assert strip.endswith(f"strip_{prefix}.png") and Image.open(strip).size == (5 * 12, (E + 1) * 12)
+    assert iv.film_strips(tmp_path / "films", tmp_path, most=0) == []  # --strips=0: none
     labels = iv.film_labels(rec[:1], forced_chunks=1)[prefix]
     assert labels["E1"] == f"E1 forced: {rec[0]['branch_points'][0]['branches'][1]['skills'][0]}"
 
