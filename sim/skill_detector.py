@@ -6,7 +6,7 @@ person watching would: is the gripper closing, is the object in both fingers, is
 down onto its target, is the drawer sliding, the knob turning. No learning; the thresholds in `Rules` were
 calibrated against the scripted expert's own labels (sim/scripted_expert.py), on placements it never saw:
 
-    MUJOCO_GL=egl nice -n 19 python -m sim.skill_detector --calibrate   # ~20 min here; resumes
+    MUJOCO_GL=egl python -m sim.skill_detector --calibrate   # 30 episodes, ~5 min on a free core; resumes
     -> docs/skill_detector.json (agreement, Wilson 95%, precision/recall, confusion)
        docs/skill_detector_confusion.png (the held-out chunks' confusion matrix)
 
@@ -21,9 +21,11 @@ does them (open a drawer first, then turn a knob, then pick-and-place or push, c
     (In obj region) / (On obj target)   pick item: obj, its target's position      ("push ..." -> push item)
     (Open region) / (Close region)      drawer item: the drawer's sliding body and joint
     (Turnon fixture)                    knob item: the knob's body and hinge
-    (In obj drawer_region), closed      an open item first (the expert opens it before it places)
+    (In obj drawer_region), closed      an open item first (the expert opens it before it places); done
+                                        once open, and stays done once obj is in
 
-The current item: one the fingers touch (held or being worked on), else the first whose goal is not met.
+The current item: one the fingers touch (held or being worked on; a pending one first, as a drawer can be
+both the one to open and the one to close), else the first whose goal is not met.
 One feature row per step (columns in COLUMNS): gripper command and aperture, eef position and wrist turn,
 finger contacts with the item, where the eef is relative to the item's box, the item's distance to its
 target, its joint position. `rules` turns the rows into labels, causally (step t reads rows <= t), so a
