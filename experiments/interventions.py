@@ -3,13 +3,13 @@ command: at chosen chunks of a free LIBERO rollout, the env is saved exactly and
 forced on the next chunk(s) from the same state with the same flow noise; the detected skills, the motion
 and (run to the end) the success of each branch go to <out>/interventions.jsonl.
 
+    # docs/interventions.md's runs: 45 episodes, <= 8 branch points each, 2 chunks forced (~1 h on 2 cores)
     MUJOCO_GL=egl python -m experiments.interventions --policy=RUN/moe/ckpt --out=runs/interventions
-    MUJOCO_GL=egl python -m experiments.interventions --policy=RUN/moe/ckpt --out=DIR \\
-        --suites='libero_object:all:2;libero_10:0,2,3,6,7:4' --branch-every=2 --forced-chunks=1 \\
-        --to-end=true --workers=2 --film=3
-    # CPU smoke run: one episode, 20 steps, two branch points, branches stopped after the forced chunk
+    # every branch run on to success or the budget (success measured; 10-20x the CPU)
+    MUJOCO_GL=egl python -m experiments.interventions --policy=RUN/moe/ckpt --out=DIR --to-end=true
+    # CPU smoke run: one episode, 20 steps, two branch points
     MUJOCO_GL=egl python -m experiments.interventions --policy=RUN/moe/ckpt --out=/tmp/iv \\
-        --suites=libero_object:0:1 --max-steps=20 --branch-every=1 --max-branch-points=2 --to-end=false
+        --suites=libero_object:0:1 --max-steps=20 --branch-every=1 --max-branch-points=2
     # on a GPU, in this process: --workers=0 --device=cuda
 Interrupted? Run the same command again: finished episodes are skipped (errored ones rerun).
 
@@ -59,17 +59,18 @@ RESULTS = "interventions.jsonl"
 class InterventionsConfig:
     policy: str = ""  # a MoE checkpoint folder or hub id (a preset name: random init, smoke tests only)
     out: str = ""  # results folder: interventions.jsonl, films/
-    suites: str = "libero_object:all:2;libero_10:0,2,3,6,7:4"  # suite:tasks:trials sets, ';' between
+    suites: str = "libero_object:all:2;libero_10:0,2,3,6,7:5"  # suite:tasks:trials sets, ';' between
     branch_every: int = 2  # branch at chunks 0, k, 2k, ... of the free rollout
     max_branch_points: int = 8  # at most this many branch points per episode
-    forced_chunks: int = 1  # chunks forced per branch: 1 (c) or 2 (c and c+1)
-    to_end: bool = True  # run each branch to success or the step budget; false: stop after the forced chunks
+    forced_chunks: int = 2  # chunks forced per branch: 1 (c) or 2 (c and c+1: time to close on an object)
+    to_end: bool = False  # true: run each branch on to success or the budget (10-20x the CPU); false: stop
+    # after the forced chunks (success not measured)
     n_action_steps: int = 10  # actions executed per chunk (eval_libero's protocol)
     num_steps: int = 0  # flow-matching Euler steps per chunk; 0 = the policy's
     seed: int = 7  # env seed seed+trial, noise seed eval_libero.noise_seed(seed, task, trial)
     max_steps: int = 0  # policy steps per episode and branch; 0 = the suite's budget (tests lower it)
     workers: int = 2  # episode processes (CPU, one thread each); 0 = in this process (--device applies)
-    film: int = 0  # GIFs of the first N branch points of each suite's first episode (free + each expert)
+    film: int = 3  # GIFs of the first N branch points of each suite's first episode (free + each expert)
     device: str = "auto"  # --workers=0 only: auto = cuda > mps > cpu; the worker processes use the CPU
     dtype: str = "auto"  # auto (bf16 autocast on CUDA, fp32 elsewhere) | fp32 | bf16
     num_experts: int = 4  # presets only: E; a checkpoint brings its own

@@ -43,6 +43,8 @@ def config(checkpoints, out, **kw):
         workers=0,
         device="cpu",
         film=1,
+        forced_chunks=1,
+        to_end=True,
     )
     return iv.InterventionsConfig(**{**base, **kw})
 
