@@ -63,8 +63,7 @@ class InterventionsConfig:
     branch_every: int = 2  # branch at chunks 0, k, 2k, ... of the free rollout
     max_branch_points: int = 8  # at most this many branch points per episode
     forced_chunks: int = 2  # chunks forced per branch: 1 (c) or 2 (c and c+1: time to close on an object)
-    to_end: bool = False  # true: run each branch on to success or the budget (10-20x the CPU); false: stop
-    # after the forced chunks (success not measured)
+    to_end: bool = False  # true: branches go on to success or the budget (10-20x the CPU); false: stop
     n_action_steps: int = 10  # actions executed per chunk (eval_libero's protocol)
     num_steps: int = 0  # flow-matching Euler steps per chunk; 0 = the policy's
     seed: int = 7  # env seed seed+trial, noise seed eval_libero.noise_seed(seed, task, trial)
