@@ -158,17 +158,6 @@ PRESETS = {
         random_shift=0.0625,
         backbone="pi0-tiny",
     ),
-    # cpu-shift-pi0 with the state-only router (issue 33: the interventions' second policy, beside the context
-    # router): the same demos, dense run and test set, so it reuses cpu-shift-pi0's folders
-    "cpu-shift-pi0-state": dict(
-        CPU_SCALE,
-        steps=15000,
-        keep_every=5000,
-        test_sets="libero_10:0,2,3,6,7:6",
-        random_shift=0.0625,
-        backbone="pi0-tiny",
-        router_input="state",
-    ),
     # its predecessor: cpu + random-shift augmentation (DrQ, up to 4 px of the 64 px input) and 15000 steps
     # (libero_object: MoE 50/100, dense 46/100; cpu: 37/100, 18/100)
     "cpu-shift": dict(
@@ -194,6 +183,10 @@ PRESETS = {
         warmup_steps=500,
     ),
 }
+
+# cpu-shift-pi0 with the state-only router (issue 33: the interventions' second policy, beside the context
+# router): the same demos, dense run and test set, so it can reuse cpu-shift-pi0's folders
+PRESETS["cpu-shift-pi0-state"] = dict(PRESETS["cpu-shift-pi0"], router_input="state")
 
 
 def parse_sets(spec):
