@@ -146,7 +146,8 @@ def tabulate(header, episodes, path="results", extra_names=()):
     tasks = sorted({(e["suite"], e["task_id"]) for e in episodes})
     for i, ep in enumerate(episodes):
         for j, bp in enumerate(ep.get("branch_points", [])):
-            lacking = [k for k in ("router_expert", "missed_grasp_before", "branches") if k not in bp] or [
+            need = ("router_expert", "missed_grasp_before", "holding", "branches")
+            lacking = [k for k in need if k not in bp] or [
                 f"branches[{n}].{k}"
                 for n, br in enumerate(bp["branches"])
                 for k in BRANCH_FIELDS
@@ -184,9 +185,7 @@ def tabulate(header, episodes, path="results", extra_names=()):
         router=np.array([bp["router_expert"] for _, _, bp, _ in rows]),
         # a recovery opportunity: a grasp was missed earlier and the item is not held now (a later grasp that
         # held is no miss to recover from)
-        missed=np.array(
-            [bool(bp["missed_grasp_before"]) and not bp.get("holding", False) for _, _, bp, _ in rows]
-        ),
+        missed=np.array([bool(bp["missed_grasp_before"]) and not bp["holding"] for _, _, bp, _ in rows]),
         episode=np.array([i for i, *_ in rows]),
         task=np.array([k for _, k, *_ in rows]),
         names=names,

@@ -300,8 +300,10 @@ class SkillDetector:
         # the current item: one the fingers touch, else the first whose goal is not met; a touched pending
         # one first, since one body can be two items (a drawer opened for "in", then closed)
         touched = [i for i, k in enumerate(touches) if k > 0]
-        pending = [i for i, it in enumerate(self.items) if not it["done"]()]
-        cur = next((i for i in touched if i in pending), (touched + pending + [None])[0])
+        pending = (i for i, it in enumerate(self.items) if not it["done"]())  # lazy: this runs every step
+        cur = next((i for i in touched if not self.items[i]["done"]()), None)
+        if cur is None:
+            cur = touched[0] if touched else next(pending, None)
         row = np.zeros(len(COLUMNS))
         row[C["cmd"]], row[C["width"]], row[C["ex"] : C["ez"] + 1], row[C["rot"]] = action[6], width, eef, rot
         row[C["item"]], row[C["goal"]] = -1, np.nan
