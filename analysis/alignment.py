@@ -51,7 +51,10 @@ on both suites at once, its clusters go to telling the suites apart (libero_10 g
 95% intervals: bootstrap over resamples of whole held-out episodes, centred on the estimate
 (information.interval). Every number is reported for all held-out chunks and per suite (libero_10's two-object
 tasks are where skill is not time). Writes <out>/alignment.json, <out>/contingency_<group>.png (P(expert |
-skill)) and <out>/usage_per_task.png (expert selection frequency per task on the held-out chunks).
+skill)), <out>/usage_per_task.png (expert selection frequency per task on the held-out chunks) and
+<out>/chunks.npz: the routed chunks (each chunk's skill, episode, every assignment and feature matrix), which
+--chunks re-scores without the policy or the dataset, for a changed statistic:
+    python -m analysis.alignment --chunks=experiments/results/cpu-long/chunks_test.npz --out=outputs/rescored
 With top-k > 1 the top-1 expert is used. Rollouts are not scored: they have no script, so no skill labels.
 """
 
@@ -129,6 +132,7 @@ class AlignConfig:
     device: str = "auto"  # auto = cuda > mps > cpu
     dtype: str = "auto"  # auto (bf16 autocast on CUDA, fp32 elsewhere) | fp32 | bf16 (autocast, any device)
     oracle_draws: int = 4  # MoE: (noise, time) pairs per chunk for each forced expert's loss (0 = no oracle)
+    chunks: str = ""  # re-score a saved <out>/chunks.npz: no policy, no dataset (routing flags ignored)
 
 
 def frames(ds, rows, keys) -> dict:
@@ -416,7 +420,6 @@ def cluster_within(features, sel, k, seed):
     return {name: kmeans(zscore(x[sel]), k, seed) for name, x in features.items()}
 
 
-# ------------------------------------------------------------------------------ the run
 def check_options(cfg):
     """Refuse impossible numbers before any policy or dataset is loaded; each message names the flag."""
     rules = [
@@ -433,12 +436,82 @@ def check_options(cfg):
         raise SystemExit("; ".join(bad))
 
 
-def align(cfg):
+# ------------------------------------------------------------------------------ the routed chunks
+CHUNKS_VERSION = 1  # chunks.npz's layout
+
+
+@dataclass
+class Routed:
+    """What scoring needs, with no policy and no dataset: each chunk's skill and episode structure, every
+    assignment and every feature matrix to k-means, the forced losses. Written beside alignment.json as
+    chunks.npz (Routed.save) and re-scored by --chunks: a changed statistic or null re-scores a published run
+    without its checkpoints or demonstrations."""
+
+    chunks: Chunks
+    crosses: np.ndarray  # (N,) the chunk's frames hold more than one skill
+    suite: np.ndarray  # (N,) str: the episode's suite ("all" without sim/demos.py sources)
+    task_id: np.ndarray  # (N,) the task's id in its suite (the dataset's task index without sources)
+    assignments: dict  # name -> (N,) int labels (moe, init_router, oracle, time_quantile, random)
+    clustered: dict  # name -> (N, D) features, k-means'd within each group when scored
+    losses: np.ndarray | None  # (N, E + 1) forced-expert losses (alignment.forced_losses), or None
+    meta: dict  # skill_names, split, num_experts, policy, config of the routing run
+
+    def save(self, path):
+        ch = self.chunks
+        eps = ch.episode[ch.start]  # (n_ep,) in chunk order
+        arrays = {
+            "meta": np.array(json.dumps(self.meta | {"version": CHUNKS_VERSION})),
+            **{n: getattr(ch, n) for n in ("skill", "episode", "task", "frame", "length")},
+            "bins_steps": np.array([ch.bins, ch.steps]),
+            "traj_episode": eps,
+            "traj_length": np.array([len(ch.frame_skill[e]) for e in eps]),
+            "traj_skill": np.concatenate([np.asarray(ch.frame_skill[e]) for e in eps]),
+            "crosses": self.crosses,
+            "suite": self.suite.astype(str),
+            "task_id": self.task_id,
+            **{f"assign:{n}": a for n, a in self.assignments.items()},
+            **{f"feature:{n}": x for n, x in self.clustered.items()},
+            **({"losses": self.losses} if self.losses is not None else {}),
+        }
+        tmp = str(path) + ".tmp.npz"
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, path)  # atomic: no torn file
+
+    @staticmethod
+    def load(path):
+        if not os.path.isfile(path):
+            raise SystemExit(f"--chunks={path} does not exist (analysis/alignment.py writes out/chunks.npz)")
+        z = np.load(path, allow_pickle=False)
+        meta = json.loads(str(z["meta"]))
+        if meta.get("version") != CHUNKS_VERSION:
+            raise SystemExit(
+                f"--chunks={path} has layout version {meta.get('version')}, this code reads "
+                f"{CHUNKS_VERSION}: re-run analysis/alignment.py on the policy to write it again"
+            )
+        lengths = z["traj_length"]
+        traj = dict(zip(z["traj_episode"].tolist(), np.split(z["traj_skill"], np.cumsum(lengths)[:-1])))
+        bins, steps = z["bins_steps"].tolist()
+        ch = Chunks(z["skill"], z["episode"], z["task"], z["frame"], z["length"], bins, traj, steps)
+        pick = lambda tag: {k.split(":", 1)[1]: z[k] for k in z.files if k.startswith(tag + ":")}
+        return Routed(
+            ch,
+            z["crosses"],
+            z["suite"],
+            z["task_id"],
+            pick("assign"),
+            pick("feature"),
+            z["losses"] if "losses" in z.files else None,
+            meta,
+        )
+
+
+def route(cfg):
+    """Teacher-forced routing of cfg.policy on the chunks of cfg.dataset's held-out (or test) episodes, with
+    every baseline's labels or features -> Routed."""
     import fast
     from data.lerobot_dataset import LeRobotDataset
     from policy import VLAPolicy
 
-    check_options(cfg)
     device = cli.pick_device(cfg.device)
     ds_all = LeRobotDataset(cfg.dataset)
     names = ds_all.info.get("skill_names")
@@ -448,7 +521,6 @@ def align(cfg):
             "make one with sim/demos.py"
         )
     val_ids, split = held_out_episodes(cfg, ds_all)
-    os.makedirs(cfg.out, exist_ok=True)
     policy = fast.enable(VLAPolicy.load(cfg.policy, device, cfg.num_experts, cfg.top_k, ds_all.stats))
     ds_all.chunk_size = policy.config.chunk_size
     ds = ds_all.select_episodes(val_ids)
@@ -508,25 +580,31 @@ def align(cfg):
             policy, ds, positions, cfg.batch_size, cfg.oracle_draws, cfg.seed, device, cfg.dtype
         )
         assignments["oracle"] = losses[:, :E].argmin(1)  # the best-fitting expert per chunk
-    # groups: all chunks, and each suite alone (sim/demos.py names every episode's source
-    # "<suite>_taskNN_...")
+    # sim/demos.py names every episode's source "<suite>_taskNN_..."
     sources = ds_all.info.get("episode_sources")
     suite = np.array([sources[e].split("_task")[0] if sources else "all" for e in ch.episode])
-    task_key = [
-        (sources[e].split("_task")[0], int(sources[e].split("_task")[1][:2]))
-        if sources
-        else ("dataset", int(t))
-        for e, t in zip(ch.episode, ch.task)
-    ]  # (suite, task id in the suite) per chunk
-    suites = list(np.unique(suite)) if sources else []
-    groups = {
-        s: suite == s for s in suites
-    }  # one suite: its name is the group ("all" would be the same chunks)
+    task_id = np.array(
+        [int(sources[e].split("_task")[1][:2]) if sources else int(t) for e, t in zip(ch.episode, ch.task)]
+    )
+    meta = dict(skill_names=names, split=split, num_experts=E, policy=cfg.policy, config=asdict(cfg))
+    return Routed(ch, crosses, suite, task_id, assignments, clustered, losses, meta)
+
+
+def score_routed(cfg, r):
+    """Every assignment of Routed r scored per group (all chunks, and each suite alone) -> the report, written
+    to <cfg.out>/alignment.json with the heatmaps and the per-task usage figure."""
+    ch, names, E = r.chunks, r.meta["skill_names"], r.meta["num_experts"]
+    S, k = len(names), ch.bins
+    experts, losses = r.assignments.get("moe"), r.losses
+    suites = list(np.unique(r.suite))
+    groups = {s: r.suite == s for s in suites}  # one suite: its name is the group ("all" would repeat it)
     if len(suites) != 1:
         groups = {"all": np.ones(len(ch), bool), **groups}
+    rescore = ("chunks", "out", "seed", "permutations", "bootstrap")  # what a re-score sets
+    config = r.meta["config"] | ({n: getattr(cfg, n) for n in rescore} if cfg.chunks else {})
     report = {
-        "config": asdict(cfg),
-        "split": split,
+        "config": config,
+        "split": r.meta["split"],
         "skill_names": names,
         "num_experts": E,
         "protocol": {
@@ -548,7 +626,7 @@ def align(cfg):
         sub = ch.subset(sel)
         scored = score_group(
             sub,
-            {n: a[sel] for n, a in assignments.items()} | cluster_within(clustered, sel, k, cfg.seed),
+            {n: a[sel] for n, a in r.assignments.items()} | cluster_within(r.clustered, sel, k, cfg.seed),
             k,
             S,
             cfg,
@@ -557,7 +635,7 @@ def align(cfg):
         report["groups"][g] = {
             "episodes": n_ep,
             "chunks": int(sel.sum()),
-            "share_crossing_skill_boundary": float(crosses[sel].mean()),
+            "share_crossing_skill_boundary": float(r.crosses[sel].mean()),
             "meets_size_target": bool(sel.sum() >= 300 and n_ep >= 30),
             "skill_counts": np.bincount(sub.skill, minlength=S).tolist(),
             "scores": scored,
@@ -570,13 +648,12 @@ def align(cfg):
                 "oracle": float(L[:, :E].min(1).mean()),
                 "per_expert": L[:, :E].mean(0).tolist(),
                 "router_picks_oracle": float((experts[sel] == L[:, :E].argmin(1)).mean()),
-                "draws": cfg.oracle_draws,
+                "draws": r.meta["config"]["oracle_draws"],
             }
-    if (
-        experts is not None
-    ):  # per-task expert usage on the held-out demonstrations (analysis/analyze.py's figure)
+    if experts is not None:  # per-task expert usage on the held-out demos (analysis/analyze.py's figure)
         from analysis.analyze import plot_frequency
 
+        task_key = [("dataset" if s == "all" else str(s), int(t)) for s, t in zip(r.suite, r.task_id)]
         tasks = sorted(set(task_key))
         row = np.array([tasks.index(t) for t in task_key])
         picks = contingency(row, experts, len(tasks), E)  # (T, E) chunks
@@ -593,35 +670,36 @@ def align(cfg):
             os.path.join(cfg.out, "usage_per_task.png"),
             "held-out demos: expert use",
         )
+
     main_key = "moe" if experts is not None else "features_kmeans"
     report["summary"] = {
-        g: {n: summarise(r) for n, r in rg["scores"].items()} for g, rg in report["groups"].items()
+        g: {n: summarise(s) for n, s in rg["scores"].items()} for g, rg in report["groups"].items()
     }
     for g, rg in report["groups"].items():
         print(
             f"[{g}] {rg['episodes']} episodes, {rg['chunks']} chunks, "
             f"{rg['share_crossing_skill_boundary']:.0%} cross a skill boundary"
         )
-        for n, r in report["summary"][g].items():
+        for n, s in report["summary"][g].items():
             print(
-                f"  {n:<14} AMI {r['ami']:.3f} [{r['ami_ci'][0]:.3f}, {r['ami_ci'][1]:.3f}] "
-                f"(over shift null {r['ami_excess_shift']:+.3f}, "
-                f"over swap null {r['ami_excess_swap']:+.3f})  NMI {r['nmi']:.3f}  "
-                f"NMI(task) {r['nmi_task']:.3f}  "
-                f"p_shift {r['p_shift']:.3f}  p_swap {r['p_task_swap']:.3f}  "
-                f"CMI {r['cmi']:.3f} [{r['cmi_ci'][0]:.3f}, {r['cmi_ci'][1]:.3f}] "
-                f"(swap null {r['cmi_null_mean']:.3f}, p {r['p_cmi']:.3f})  CMI|state {r['cmi_state']:.3f} "
-                f"(null {r['cmi_state_null_mean']:.3f}, p {r['p_cmi_state']:.3f})"
+                f"  {n:<14} AMI {s['ami']:.3f} [{s['ami_ci'][0]:.3f}, {s['ami_ci'][1]:.3f}] "
+                f"(over shift null {s['ami_excess_shift']:+.3f}, "
+                f"over swap null {s['ami_excess_swap']:+.3f})  NMI {s['nmi']:.3f}  "
+                f"NMI(task) {s['nmi_task']:.3f}  "
+                f"p_shift {s['p_shift']:.3f}  p_swap {s['p_task_swap']:.3f}  "
+                f"CMI {s['cmi']:.3f} [{s['cmi_ci'][0]:.3f}, {s['cmi_ci'][1]:.3f}] "
+                f"(swap null {s['cmi_null_mean']:.3f}, p {s['p_cmi']:.3f})  CMI|state {s['cmi_state']:.3f} "
+                f"(null {s['cmi_state_null_mean']:.3f}, p {s['p_cmi_state']:.3f})"
             )
         print("  p: one-sided (upper tail), p = (1 + #{null >= observed}) / (1 + N)")
-        r = rg["scores"][main_key]
+        m = rg["scores"][main_key]
         plot_contingency(
-            r["contingency"],
+            m["contingency"],
             names,
             os.path.join(cfg.out, f"contingency_{g}.png"),
-            f"{os.path.basename(cfg.policy.rstrip('/'))} [{g}]: {main_key} AMI {r['ami']:.2f} "
+            f"{os.path.basename(r.meta['policy'].rstrip('/'))} [{g}]: {main_key} AMI {m['ami']:.2f} "
             f"(time bins {rg['scores']['time_quantile']['ami']:.2f}), "
-            f"p_shift {r['null_circular_shift']['p']:.3f}",
+            f"p_shift {m['null_circular_shift']['p']:.3f}",
         )
     tmp = os.path.join(cfg.out, "alignment.json.tmp")
     with open(tmp, "w") as f:
@@ -629,6 +707,17 @@ def align(cfg):
     os.replace(tmp, os.path.join(cfg.out, "alignment.json"))  # atomic: no torn report
     print(f"wrote {cfg.out}/alignment.json and contingency_*.png")
     return report
+
+
+# ------------------------------------------------------------------------------ the run
+def align(cfg):
+    """Route (or, with --chunks, read a saved routing) and score it."""
+    check_options(cfg)
+    routed = Routed.load(cfg.chunks) if cfg.chunks else route(cfg)
+    os.makedirs(cfg.out, exist_ok=True)
+    if not cfg.chunks:
+        routed.save(os.path.join(cfg.out, "chunks.npz"))
+    return score_routed(cfg, routed)
 
 
 if __name__ == "__main__":

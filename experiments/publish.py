@@ -542,6 +542,11 @@ def publish(c, out, argv, timing):
             out / "alignment" / "usage_per_task.png",
             ROOT / figures["moe_expert_usage_per_task_heldout_demos"],
         )
+    chunks = {}  # the routed chunks: a changed statistic re-scores this run (analysis/alignment.py --chunks)
+    for folder, name in (("alignment", "chunks_heldout.npz"), ("alignment_test", "chunks_test.npz")):
+        if (out / folder / "chunks.npz").exists():
+            chunks[folder] = f"{prefix}/{name}"
+            shutil.copy(out / folder / "chunks.npz", ROOT / chunks[folder])
     freq = out / "analysis" / "moe_libero_object_frequency.png"
     if freq.exists():
         figures["moe_expert_usage_per_task_rollouts"] = f"{prefix}/frequency.png"
@@ -572,6 +577,7 @@ def publish(c, out, argv, timing):
         and {"note": "training episodes: in-sample, not a held-out result", "summary": in_sample["summary"]},
         "targets": targets(res, align, test, pairs),
         "figures": figures,
+        "routed_chunks": chunks,
     }
     (run_dir / "table.md").write_text(table_md(doc))
     tmp = run_dir / "results.json.tmp"

@@ -418,6 +418,20 @@ MUTATIONS = [
         ["tests/test_alignment.py::test_forced_losses_are_each_forced_experts_flow_matching_loss"],
     ),
     (
+        "routed_chunks_drop_the_losses",
+        "analysis/alignment.py",
+        '**({"losses": self.losses} if self.losses is not None else {}),',
+        "**{},",
+        ["tests/test_alignment.py::test_a_saved_routing_rescores_to_the_same_report_without_the_policy"],
+    ),
+    (
+        "routed_chunks_lose_the_frame_skills",
+        "analysis/alignment.py",
+        "bins, traj, steps)",
+        "bins, None, steps)",
+        ["tests/test_alignment.py::test_a_saved_routing_rescores_to_the_same_report_without_the_policy"],
+    ),
+    (
         "suite_pool_unbalanced",
         "data/batches.py",
         "np.rint(counts.max() / counts)",

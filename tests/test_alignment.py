@@ -286,20 +286,23 @@ def test_a_test_set_is_scored_whole_only_when_it_shares_no_episode_with_training
         al.held_out_episodes(cfg(unnamed.root), unnamed)
 
 
-def write_tiny_demos(path, episodes=2, T=12, sources=None):
+def write_tiny_demos(path, episodes=2, T=12, sources=None, tasks=None, skills=None):
+    """Episodes of T frames, skills 0, 1, 2 in equal thirds (or `skills`: one array each, its length the
+    episode's), one task each (or `tasks`: one string each)."""
     from data.writer import write_dataset
 
     rng = np.random.default_rng(0)
+    skills = skills or [np.repeat([0, 1, 2], T // 3)] * episodes
     eps = [
         {
-            "task": f"task {i}",
-            "observation.images.image": rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
-            "observation.images.image2": rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
-            "observation.state": rng.normal(size=(T, 8)).astype(np.float32),
-            "action": rng.uniform(-1, 1, (T, 7)).astype(np.float32),
-            "skill": np.repeat([0, 1, 2], T // 3),
+            "task": tasks[i] if tasks else f"task {i}",
+            "observation.images.image": rng.integers(0, 255, (len(k), 32, 32, 3), dtype=np.uint8),
+            "observation.images.image2": rng.integers(0, 255, (len(k), 32, 32, 3), dtype=np.uint8),
+            "observation.state": rng.normal(size=(len(k), 8)).astype(np.float32),
+            "action": rng.uniform(-1, 1, (len(k), 7)).astype(np.float32),
+            "skill": k,
         }
-        for i in range(episodes)
+        for i, k in enumerate(skills)
     ]
     write_dataset(
         path,
@@ -345,6 +348,46 @@ def test_align_runs_the_router_on_a_demo_dataset(tmp_path):
     usage = saved["usage_per_task"]  # no episode_sources: tasks by dataset task index
     assert usage["tasks"] == [["dataset", 0], ["dataset", 1]] and usage["chunks"] == [3, 3]
     assert np.allclose(np.sum(usage["frequency"], 1), 1.0, atol=1e-3)  # rounded to 4 places
+
+
+def test_a_saved_routing_rescores_to_the_same_report_without_the_policy(tmp_path, monkeypatch):
+    """align writes chunks.npz; --chunks re-scores it with no policy or dataset (both moved away) to the same
+    groups and summary, the two suites' groups, the oracle, the k-means features and the task swaps' frame
+    resolution included (two episodes per task, skill boundaries off the chunk grid)."""
+    keys = [(s, t, i) for s in ("libero_10", "libero_object") for t in (0, 1) for i in (0, 1)]
+    runs = np.random.default_rng(1).integers(2, 7, (len(keys), 3))  # frames of skills 0, 1, 2: 6-18 each
+    skills = [np.repeat([0, 1, 2], r) for r in runs]
+    ds = write_tiny_demos(
+        tmp_path / "ds",
+        episodes=len(keys),
+        sources=[f"{s}_task0{t}_seed{i}" for s, t, i in keys],
+        tasks=[f"{s} {t}" for s, t, _ in keys],
+        skills=skills,
+    )
+    cfg = dict(dataset=str(ds), val_fraction=1.0, n_action_steps=4, batch_size=4, device="cpu")
+    cfg |= dict(permutations=30, bootstrap=30, oracle_draws=1)
+    first = al.align(al.AlignConfig(policy="smolvla-tiny", out=str(tmp_path / "a"), **cfg))
+    (tmp_path / "ds").rename(tmp_path / "gone")
+    monkeypatch.setattr(al, "route", lambda cfg: pytest.fail("a re-score must not route"))
+    saved = str(tmp_path / "a" / "chunks.npz")
+    again = al.align(al.AlignConfig(chunks=saved, out=str(tmp_path / "b"), **cfg))
+    assert set(first["groups"]) == {"all", "libero_10", "libero_object"}
+    assert "oracle" in first["summary"]["all"]
+    assert again["groups"] == json.loads(json.dumps(first["groups"]))  # exactly: every null and interval
+    assert again["summary"] == json.loads(json.dumps(first["summary"]))
+    assert again["usage_per_task"] == first["usage_per_task"]
+    assert again["config"]["chunks"] == saved and again["config"]["policy"] == "smolvla-tiny"
+    moved = al.align(al.AlignConfig(chunks=saved, out=str(tmp_path / "c"), **cfg | {"seed": 1}))
+    assert moved["summary"]["all"]["moe"]["ami"] == first["summary"]["all"]["moe"]["ami"]  # same labels
+    assert moved["summary"]["all"]["moe"]["ami_ci"] != first["summary"]["all"]["moe"]["ami_ci"]  # new draws
+
+
+def test_a_missing_or_foreign_chunks_file_is_refused(tmp_path):
+    with pytest.raises(SystemExit, match="does not exist"):
+        al.align(al.AlignConfig(chunks=str(tmp_path / "none.npz"), out=str(tmp_path / "o")))
+    np.savez(tmp_path / "old.npz", meta=np.array(json.dumps({"version": 0})))
+    with pytest.raises(SystemExit, match="layout version 0"):
+        al.align(al.AlignConfig(chunks=str(tmp_path / "old.npz"), out=str(tmp_path / "o")))
 
 
 def test_a_router_that_sees_the_chunk_is_scored_by_the_expert_most_steps_used(tmp_path, monkeypatch):

@@ -335,6 +335,36 @@ def test_publish_reads_the_held_out_and_the_test_set_alignment(tmp_path):
     assert "oracle" in doc["alignment"]["summary"]["libero_10"]
 
 
+def test_publish_commits_the_routed_chunks_beside_the_numbers(tmp_path, monkeypatch):
+    """The results folder gets each alignment's chunks.npz, so a changed statistic re-scores the run."""
+    from analysis import alignment as al
+    from test_alignment import write_tiny_demos
+
+    ds = write_tiny_demos(tmp_path / "ds", sources=["libero_10_task00_seed0", "libero_10_task07_seed0"])
+    run = tmp_path / "run"
+    for folder in ("alignment", "alignment_test"):
+        cfg = dict(dataset=str(ds), val_fraction=1.0, n_action_steps=4, device="cpu", out=str(run / folder))
+        al.align(al.AlignConfig(policy="smolvla-tiny", permutations=5, bootstrap=5, **cfg))
+    monkeypatch.setattr(publish, "ROOT", tmp_path)
+    monkeypatch.setattr(publish, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(publish, "git_commit", lambda: "0" * 40)
+    monkeypatch.setattr(publish, "record_suffix", lambda allow_dirty: "")  # a clean tree
+    doc = publish.publish(offline.RecipeConfig(preset="cpu-long"), run, [], {})
+    assert doc["routed_chunks"] == {
+        "alignment": "results/cpu-long/chunks_heldout.npz",
+        "alignment_test": "results/cpu-long/chunks_test.npz",
+    }
+    again = al.align(
+        al.AlignConfig(
+            chunks=str(tmp_path / doc["routed_chunks"]["alignment_test"]), out=str(tmp_path / "re")
+        )
+    )
+    assert (
+        again["summary"]["libero_10"]["moe"]["ami"]
+        == doc["alignment_test_set"]["summary"]["libero_10"]["moe"]["ami"]
+    )
+
+
 def test_bf16_trials_widens_the_bf16_evaluation_and_its_pairing_alone(tmp_path):
     """bf16_trials: the final policy's bf16 episodes (and their pairing) grow; the kept policies' curve does
     not."""
