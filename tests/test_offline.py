@@ -1,6 +1,7 @@
 """experiments/: the recipe's set parsing, its stage skipping, and the Wilson intervals it publishes."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -342,9 +343,9 @@ def test_publish_commits_the_routed_chunks_beside_the_numbers(tmp_path, monkeypa
 
     ds = write_tiny_demos(tmp_path / "ds", sources=["libero_10_task00_seed0", "libero_10_task07_seed0"])
     run = tmp_path / "run"
-    for folder in ("alignment", "alignment_test"):
-        cfg = dict(dataset=str(ds), val_fraction=1.0, n_action_steps=4, device="cpu", out=str(run / folder))
-        al.align(al.AlignConfig(policy="smolvla-tiny", permutations=5, bootstrap=5, **cfg))
+    cfg = dict(dataset=str(ds), val_fraction=1.0, n_action_steps=4, device="cpu", out=str(run / "alignment"))
+    al.align(al.AlignConfig(policy="smolvla-tiny", permutations=5, bootstrap=5, oracle_draws=0, **cfg))
+    shutil.copytree(run / "alignment", run / "alignment_test")  # the test set's folder: the same layout
     monkeypatch.setattr(publish, "ROOT", tmp_path)
     monkeypatch.setattr(publish, "RESULTS", tmp_path / "results")
     monkeypatch.setattr(publish, "git_commit", lambda: "0" * 40)
