@@ -1,6 +1,6 @@
 """Every bad input a user can give gets a clear error (the file or flag, what is wrong, what to do), and
-invalid numbers are refused before any work starts. One parametrised case per input; the README's
-troubleshooting section lists them with their messages. All in-process and fast: no training step runs.
+invalid numbers are refused before any work starts. One parametrised case per input; docs/errors.md
+lists them with their messages. All in-process and fast: no training step runs.
 (Read-only filesystems take the same path as an output folder under a file; as root, the one the tests
 run as here, chmod cannot make a folder read-only, so that case is checked by hand.)"""
 
