@@ -1,5 +1,5 @@
 """File I/O that loses nothing: atomic checkpoint folders (one swap, a completeness marker written last,
-recovery after a kill), and JSON reads whose errors name the file.
+recovery after a kill), files written in one rename, and JSON reads whose errors name the file.
 
 A checkpoint folder X is complete when X/COMPLETE exists; it is written last, after every other file
 is flushed to disk. A save goes:   write .X.tmp.* -> mark COMPLETE -> rename to X.incoming
@@ -30,6 +30,15 @@ def read_json(path, error: type = ValueError, hint: str = "re-save or re-downloa
         return json.loads(path.read_text())
     except (ValueError, OSError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
         raise error(f"{path} is not valid JSON ({e}): it is truncated or corrupt; {hint}") from e
+
+
+def write_text(path, text: str):
+    """Write a file in one rename (a temp file beside it, then os.replace): a kill leaves the old file or
+    the new one, never a torn one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def marker(folder: Path) -> dict | None:

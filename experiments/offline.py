@@ -24,11 +24,13 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
 
 import cli
+from fileio import write_text
 from experiments.recipe import (  # noqa: F401 (PRESETS, RecipeConfig: the recipe's names, read from here too)
     PRESETS,
     TEST_SEED_OFFSET,
@@ -271,6 +273,29 @@ STAGES = {
 }
 
 
+def timed(name, timing, path, stage, every=60.0):
+    """Run stage(), adding its seconds to timing[name] (summed over resumed sessions) and writing them to path
+    every `every` seconds while it runs, so a driver killed inside a stage loses at most that much of it."""
+    base, t0, done = timing.get(name, 0.0), time.time(), threading.Event()
+
+    def save():
+        timing[name] = base + time.time() - t0
+        write_text(path, json.dumps(timing, indent=1))
+
+    def tick():
+        while not done.wait(every):
+            save()
+
+    ticker = threading.Thread(target=tick, daemon=True)
+    ticker.start()
+    try:
+        stage()
+    finally:  # a failed stage's seconds were spent too: a resumed run adds to them
+        done.set()
+        ticker.join()
+        save()
+
+
 def main(argv):
     c = cli.parse(RecipeConfig, argv, presets=PRESETS, doc=__doc__, preset_key="preset")
     out = Path(c.out or ROOT / "runs" / f"offline-{c.preset}").resolve()
@@ -294,10 +319,7 @@ def main(argv):
         if name not in STAGES:
             raise SystemExit(f"unknown stage {name!r}; stages are {list(STAGES)} and publish")
         print(f"== {name}", flush=True)
-        t0 = time.time()
-        STAGES[name](c, out, out / "recipe.log")
-        timing[name] = timing.get(name, 0.0) + time.time() - t0  # summed over resumed sessions
-        timing_path.write_text(json.dumps(timing, indent=1))
+        timed(name, timing, timing_path, lambda: STAGES[name](c, out, out / "recipe.log"))
 
 
 if __name__ == "__main__":

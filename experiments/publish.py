@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fileio import write_text
 from analysis.proportions import binomial_upper_p, cell, paired
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -579,9 +580,7 @@ def publish(c, out, argv, timing):
         "figures": figures,
         "routed_chunks": chunks,
     }
-    (run_dir / "table.md").write_text(table_md(doc))
-    tmp = run_dir / "results.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, run_dir / "results.json")  # atomic: no torn results file
+    write_text(run_dir / "table.md", table_md(doc))
+    write_text(run_dir / "results.json", json.dumps(doc, indent=1))  # atomic: no torn results file
     print(f"wrote {prefix}/results.json and {len(figures)} figures")
     return doc

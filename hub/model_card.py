@@ -11,9 +11,10 @@
 from_pretrained never reads the card: config.json stays the one source of the policy; the card is for people.
 """
 
-import os
 import re
 from pathlib import Path
+
+from fileio import write_text
 
 # licences of the published starts (their hub cards); a start not listed leaves the licence out
 BASE_LICENSES = {
@@ -154,6 +155,4 @@ def add_evaluation(folder, table: str, source: str):
     head, rest = text.split(EVAL_BEGIN, 1)
     tail = rest.split(EVAL_END, 1)[1]
     body = f"LIBERO success rate, % (successes / episodes), from `{source}`:\n\n{table}"
-    tmp = path.with_name(f".README.md.{os.getpid()}")
-    tmp.write_text(head + EVAL_BEGIN + "\n" + body + "\n" + EVAL_END + tail)
-    os.replace(tmp, path)
+    write_text(path, head + EVAL_BEGIN + "\n" + body + "\n" + EVAL_END + tail)

@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fileio import write_text
 from sim.scripted_expert import SKILL_ID, SKILLS
 from sim.task_scene import Scene
 
@@ -630,9 +631,7 @@ def calibrate(cfg, argv):
     out["versions"] = package_versions()
     out["wall_seconds_recording_this_run"] = wall
     out["wall_seconds_all_episodes"] = sum(i.get("seconds", 0.0) for i in infos)  # each recorded once
-    tmp = cfg.out + ".tmp"
-    Path(tmp).write_text(json.dumps(out, indent=1))
-    os.replace(tmp, cfg.out)
+    write_text(cfg.out, json.dumps(out, indent=1))
     h = out["heldout"]["chunks"]
     plot_confusion(
         h["confusion"],

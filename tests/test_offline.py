@@ -41,6 +41,23 @@ def test_newer_decides_whether_a_stage_reruns(tmp_path):
     assert not offline.newer([b], [a])
 
 
+def test_a_stages_time_is_on_disk_while_it_runs_and_after_it_fails(tmp_path):
+    """A driver killed inside a stage keeps the seconds it ran (stage_seconds.json, summed over sessions)."""
+    import time
+
+    path, timing, seen = tmp_path / "stage_seconds.json", {"train": 10.0}, []
+
+    def stage():
+        time.sleep(0.35)
+        seen.append(json.loads(path.read_text())["train"])  # what a kill now would leave
+        raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError, match="killed"):
+        offline.timed("train", timing, path, stage, every=0.1)
+    assert 10.2 <= seen[0] < 10.35  # written mid-stage, on top of the earlier sessions' 10 s
+    assert json.loads(path.read_text())["train"] >= 10.35 and not list(tmp_path.glob(".*tmp"))
+
+
 def test_success_table_reads_results_with_intervals(tmp_path):
     path = tmp_path / "moe_libero_object.jsonl"
     lines = [{"type": "header", "protocol": {"suite": "libero_object", "num_experts": 4}}]
