@@ -66,6 +66,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 import cli
+from fileio import write_text
 from analysis.mutual_information import (
     ami,
     conditional_mi,
@@ -701,10 +702,7 @@ def score_routed(cfg, r):
             f"(time bins {rg['scores']['time_quantile']['ami']:.2f}), "
             f"p_shift {m['null_circular_shift']['p']:.3f}",
         )
-    tmp = os.path.join(cfg.out, "alignment.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(report, f, indent=1)
-    os.replace(tmp, os.path.join(cfg.out, "alignment.json"))  # atomic: no torn report
+    write_text(os.path.join(cfg.out, "alignment.json"), json.dumps(report, indent=1))
     print(f"wrote {cfg.out}/alignment.json and contingency_*.png")
     return report
 

@@ -44,6 +44,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 import cli
+from fileio import write_text
 from analysis.mutual_information import interval, null_summary
 from analysis.proportions import paired
 
@@ -722,10 +723,7 @@ def analyse(cfg):
     if os.path.isdir(films) and cfg.strips:
         labels = film_labels(episodes, int(proto.get("forced_chunks", 1)))
         summary["figures"]["strips"] = film_strips(films, out, labels, cfg.strips)
-    tmp = os.path.join(out, "interventions_summary.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=1)
-    os.replace(tmp, os.path.join(out, "interventions_summary.json"))  # atomic: no torn summary
+    write_text(os.path.join(out, "interventions_summary.json"), json.dumps(summary, indent=1))
     print("\n".join(lines(summary)))
     print(f"wrote {out}/interventions_summary.json and the PNGs")
     return summary

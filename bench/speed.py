@@ -45,6 +45,7 @@ import fast
 from fast import cpu_kernels
 from backbone import VLAConfig
 from bench.report import markdown
+from fileio import write_text
 from fast.fused_lora import FusedLoRAMoEFFN
 from bench.timing import alternating, flops, machine, median, once, paired, peak_gpu_mb, peak_rss_mb, timed
 from policy import VLAPolicy, byte_tokenizer
@@ -542,8 +543,7 @@ def save(r: dict, out: str) -> str:
     os.makedirs(out, exist_ok=True)
     table = markdown(r)
     for name, text in (("bench.json", json.dumps(r, indent=1)), ("bench.md", table)):
-        (Path(out) / f"{name}.tmp").write_text(text)
-        os.replace(Path(out) / f"{name}.tmp", Path(out) / name)
+        write_text(Path(out) / name, text)
     return table
 
 

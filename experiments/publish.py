@@ -581,6 +581,6 @@ def publish(c, out, argv, timing):
         "routed_chunks": chunks,
     }
     write_text(run_dir / "table.md", table_md(doc))
-    write_text(run_dir / "results.json", json.dumps(doc, indent=1))  # atomic: no torn results file
+    write_text(run_dir / "results.json", json.dumps(doc, indent=1))
     print(f"wrote {prefix}/results.json and {len(figures)} figures")
     return doc

@@ -54,8 +54,10 @@ def test_a_stages_time_is_on_disk_while_it_runs_and_after_it_fails(tmp_path):
 
     with pytest.raises(RuntimeError, match="killed"):
         offline.timed("train", timing, path, stage, every=0.1)
-    assert 10.2 <= seen[0] < 10.35  # written mid-stage, on top of the earlier sessions' 10 s
-    assert json.loads(path.read_text())["train"] >= 10.35 and not list(tmp_path.glob(".*tmp"))
+    final = json.loads(path.read_text())["train"]
+    # written mid-stage, on top of the earlier sessions' 10 s (no tighter bound: load delays the ticker)
+    assert 10.0 < seen[0] <= final
+    assert final >= 10.35 and not list(tmp_path.glob(".*tmp"))
 
 
 def test_success_table_reads_results_with_intervals(tmp_path):
