@@ -27,6 +27,7 @@ batching.
 """
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -336,6 +337,25 @@ def run_episodes(cfg, policy, jobs, n_workers, max_steps, on_done, device, progr
     return stats
 
 
+def weights_sha1(policy) -> str:
+    """sha1 of every parameter and buffer (name, dtype, bytes): a results file names the weights behind its
+    episodes, so a moved run folder resumes and other weights at the same path do not."""
+    h = hashlib.sha1()
+    for name, t in sorted(policy.state_dict().items()):
+        h.update(f"{name} {t.dtype} {tuple(t.shape)}".encode())
+        h.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def protocol_changes(old: dict, new: dict) -> dict:
+    """{key: (old, new)} where a results file's protocol and this run's differ in what a resume must keep.
+    More tasks or trials is fine; the weights must match, not their path. A file from before the weights'
+    fingerprint (no weights_sha1) must name the same --policy."""
+    free = {"tasks", "trials", "policy" if "weights_sha1" in old else "weights_sha1"}
+    keys = (set(old) | set(new)) - free
+    return {k: (old.get(k), new.get(k)) for k in sorted(keys) if old.get(k) != new.get(k)}
+
+
 def protocol(cfg: EvalConfig, policy, max_steps: int, tasks: list) -> dict:
     policy_cfg = policy.config
     return {
@@ -352,6 +372,7 @@ def protocol(cfg: EvalConfig, policy, max_steps: int, tasks: list) -> dict:
         "force_expert": cfg.force_expert,
         "force_chunks": parse_ids(cfg.force_chunks) if cfg.force_expert >= 0 else [],
         "policy": cfg.policy,
+        "weights_sha1": weights_sha1(policy),
         "dtype": cfg.dtype,
         "backbone": policy_cfg.backbone,
         "num_experts": policy_cfg.num_experts,
@@ -391,11 +412,13 @@ def evaluate(cfg: EvalConfig) -> str:
         raise SystemExit(f"{path} exists: pass --resume to continue it, or choose another --name")
     if os.path.exists(path):
         header, done = read_results(path)
-        same = lambda p: {k: v for k, v in p.items() if k not in ("tasks", "trials")}  # more episodes is fine
-        if header is None or same(header["protocol"]) != same(proto):
+        if header is None:
+            raise SystemExit(f"{path} has no header: it is not a results file; choose another --name")
+        changes = protocol_changes(header["protocol"], proto)
+        if changes:
             raise SystemExit(
-                f"{path} was written with another protocol ({header and header['protocol']}); "
-                "resume with the same options or choose another --name"
+                f"{path} was written with another protocol (file, now: {changes}); "
+                "resume with the same options and weights or choose another --name"
             )
         changed = {
             k: (header["versions"].get(k), v)

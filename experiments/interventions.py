@@ -43,7 +43,14 @@ import torch
 from tqdm import tqdm
 
 import cli
-from eval_libero import SIM_AND_MODEL_PACKAGES, check_fits_libero, noise_seed, package_versions, to_batch
+from eval_libero import (
+    SIM_AND_MODEL_PACKAGES,
+    check_fits_libero,
+    noise_seed,
+    package_versions,
+    to_batch,
+    weights_sha1,
+)
 from experiments.publish import git_commit
 from experiments.recipe import parse_sets
 from router import chunk_expert
@@ -126,10 +133,11 @@ def branch_rule(cfg) -> str:
     )
 
 
-def protocol(cfg, policy_cfg, jobs) -> dict:
-    sets = parse_sets(cfg.suites)
+def protocol(cfg, policy, jobs) -> dict:
+    sets, policy_cfg = parse_sets(cfg.suites), policy.config
     return {
         "policy": cfg.policy,
+        "weights_sha1": weights_sha1(policy),  # what a resume must match: the weights, not their path
         "backbone": policy_cfg.backbone,
         "num_experts": policy_cfg.num_experts,
         "top_k": policy_cfg.top_k,
@@ -158,9 +166,11 @@ def protocol(cfg, policy_cfg, jobs) -> dict:
 
 
 def protocol_changes(old: dict, new: dict) -> dict:
-    """{field: (old, new)} of what differs; the command may (workers, film), the platform line may too."""
-    out = {}
-    for k in sorted((set(old) | set(new)) - {"command", "commit"}):
+    """{field: (old, new)} of what differs; the command may (workers, film), the platform line may too, and
+    the policy's path where the weights' fingerprint is recorded (a file from before it must name the same
+    --policy)."""
+    out, free = {}, {"command", "commit", "policy" if "weights_sha1" in old else "weights_sha1"}
+    for k in sorted((set(old) | set(new)) - free):
         a, b = old.get(k), new.get(k)
         if k == "versions":
             a, b = ({p: (v or {}).get(p) for p in SIM_AND_MODEL_PACKAGES} for v in (a, b))
@@ -477,7 +487,7 @@ def run(cfg: InterventionsConfig, trace=None) -> Path:
     except OSError as e:
         raise SystemExit(f"--out={cfg.out}: cannot create it ({e.strerror or e}); choose a writable folder")
     _lock = lock_folder(out, "interventions folder", "--out")  # noqa: F841 (held until this process ends)
-    path, proto = out / RESULTS, protocol(cfg, policy.config, jobs)
+    path, proto = out / RESULTS, protocol(cfg, policy, jobs)
     finished = {}
     if path.exists():
         header, finished = read_existing(path)

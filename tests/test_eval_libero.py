@@ -153,33 +153,34 @@ def test_forcing_changes_the_expert_on_exactly_the_chosen_chunks(tmp_path, monke
     assert forced[3]["expert"] == int(np.argmax(forced[3]["probs"]))
 
 
-def test_env_crash_marks_the_episode_and_the_run_goes_on(tmp_path, monkeypatch):
-    """A stand-in runner (no MuJoCo) whose env raises on trial 1: that episode is an error, the others
-    are written, and --resume runs only the errored one again."""
-    crash = {"on": True}
+class StandInRunner:
+    """le.EpisodeRunner without MuJoCo: black frames, 4 steps an episode; its env raises on trial 1 while
+    CRASH["on"]."""
 
-    class FlakyRunner:
-        def __init__(self, **kwargs):
-            self.steps = 0
+    CRASH = {"on": True}
 
-        def start(self, task_id, trial, video_path=None):
-            self.trial, self.steps = trial, 0
-            frame = {k: np.zeros((256, 256, 3), np.uint8) for k in le.CAMERAS.values()}
-            self.frame = {**frame, le.STATE_KEY: np.zeros(8, np.float32)}
-            return {"frame": self.frame, "done": False, "success": False, "steps": 0}
+    def __init__(self, **kwargs):
+        self.steps = 0
 
-        def run_chunk(self, actions, label=None):
-            if self.trial == 1 and crash["on"]:
-                raise RuntimeError("MuJoCo exploded")
-            self.steps += len(actions)
-            return {"frame": self.frame, "done": self.steps >= 4, "success": False, "steps": self.steps}
+    def start(self, task_id, trial, video_path=None):
+        self.trial, self.steps = trial, 0
+        frame = {k: np.zeros((256, 256, 3), np.uint8) for k in le.CAMERAS.values()}
+        self.frame = {**frame, le.STATE_KEY: np.zeros(8, np.float32)}
+        return {"frame": self.frame, "done": False, "success": False, "steps": 0}
 
-        def close(self):
-            pass
+    def run_chunk(self, actions, label=None):
+        if self.trial == 1 and self.CRASH["on"]:
+            raise RuntimeError("MuJoCo exploded")
+        self.steps += len(actions)
+        return {"frame": self.frame, "done": self.steps >= 4, "success": False, "steps": self.steps}
 
-    monkeypatch.setattr(le, "EpisodeRunner", FlakyRunner)
-    cfg = ev.EvalConfig(
-        policy="smolvla-tiny",
+    def close(self):
+        pass
+
+
+def stand_in_config(tmp_path, policy, **over):
+    return ev.EvalConfig(
+        policy=str(policy),
         suite="libero_10",
         tasks="0",
         trials=3,
@@ -188,16 +189,62 @@ def test_env_crash_marks_the_episode_and_the_run_goes_on(tmp_path, monkeypatch):
         workers=0,
         out_dir=str(tmp_path),
         name="flaky",
+        **over,
     )
-    path = ev.evaluate(cfg)
+
+
+def test_env_crash_marks_the_episode_and_the_run_goes_on(tmp_path, monkeypatch):
+    """A stand-in runner (no MuJoCo) whose env raises on trial 1: that episode is an error, the others
+    are written, and --resume runs only the errored one again."""
+    from policy import VLAPolicy
+
+    VLAPolicy.from_preset("smolvla-tiny", num_experts=4).save_pretrained(tmp_path / "ckpt")
+    monkeypatch.setattr(le, "EpisodeRunner", StandInRunner)
+    monkeypatch.setitem(StandInRunner.CRASH, "on", True)
+    path = ev.evaluate(stand_in_config(tmp_path, tmp_path / "ckpt"))
     episodes = read(path)[1]
     assert sorted(e["trial"] for e in episodes) == [0, 1, 2]
     (bad,) = [e for e in episodes if e["error"]]
     assert bad["trial"] == 1 and "MuJoCo exploded" in bad["error"]
-    crash["on"] = False
-    ev.evaluate(ev.EvalConfig(**{**cfg.__dict__, "resume": True}))
+    StandInRunner.CRASH["on"] = False
+    ev.evaluate(stand_in_config(tmp_path, tmp_path / "ckpt", resume=True))
     episodes = read(path)[1]
     assert len(episodes) == 4 and [e["error"] for e in episodes if e["trial"] == 1] == [bad["error"], None]
+
+
+def test_resume_follows_the_weights_not_their_path(tmp_path, monkeypatch):
+    """A results file names its policy's weights (weights_sha1): the checkpoint moved to another folder
+    resumes it; other weights at the original path are refused with the field that differs."""
+    import shutil
+
+    import torch
+    from policy import VLAPolicy
+
+    VLAPolicy.from_preset("smolvla-tiny", num_experts=4).save_pretrained(tmp_path / "ckpt")
+    monkeypatch.setattr(le, "EpisodeRunner", StandInRunner)
+    monkeypatch.setitem(StandInRunner.CRASH, "on", True)
+    path = ev.evaluate(stand_in_config(tmp_path, tmp_path / "ckpt"))  # trial 1 errors
+    sha = read(path)[0]["protocol"]["weights_sha1"]
+    shutil.move(tmp_path / "ckpt", tmp_path / "moved")
+    StandInRunner.CRASH["on"] = False
+    ev.evaluate(stand_in_config(tmp_path, tmp_path / "moved", resume=True))
+    assert [e["error"] for e in read(path)[1]].count(None) == 3  # the errored one ran again
+
+    other = VLAPolicy.from_pretrained(tmp_path / "moved")
+    with torch.no_grad():
+        other.router.mlp[2].weight.add_(1e-3)
+    other.save_pretrained(tmp_path / "ckpt")
+    with pytest.raises(SystemExit, match=f"weights_sha1.*'{sha}'"):
+        ev.evaluate(stand_in_config(tmp_path, tmp_path / "ckpt", resume=True))
+    assert len(read(path)[1]) == 4  # nothing written by the refused runs
+
+
+def test_a_file_from_before_the_fingerprint_resumes_only_under_its_path():
+    old = {"policy": "runs/moe/ckpt", "suite": "libero_10", "tasks": [0], "trials": 3}
+    assert ev.protocol_changes(old, {**old, "weights_sha1": "ab", "tasks": [0, 1], "trials": 50}) == {}
+    assert ev.protocol_changes(old, {**old, "policy": "elsewhere", "weights_sha1": "ab"}) == {
+        "policy": ("runs/moe/ckpt", "elsewhere")
+    }
 
 
 def test_a_dead_worker_process_becomes_an_error_reply():

@@ -119,10 +119,14 @@ def test_the_router_pick_repeats_the_free_rollout_and_the_other_expert_does_not(
 
 
 def test_rerun_skips_the_finished_episode_and_a_changed_protocol_is_refused(ran, checkpoints, capsys):
+    """The same weights resume from another folder (the protocol records their sha1, not only the path)."""
+    import shutil
+
     out, path, _ = ran
     before = path.read_text()
+    moved = shutil.copytree(checkpoints / "moe", checkpoints / "moe_moved", dirs_exist_ok=True)
     trace = []
-    iv.run(config(checkpoints, out), trace=trace)
+    iv.run(config(checkpoints, out, policy=str(moved)), trace=trace)
     assert path.read_text() == before and trace == []  # nothing ran
     assert "resume: 1 finished episodes kept" in capsys.readouterr().out
     with pytest.raises(SystemExit, match=r"another protocol: forced_chunks: 1 there, 2 now"):
