@@ -193,28 +193,10 @@ def stand_in_config(tmp_path, policy, **over):
     )
 
 
-def test_env_crash_marks_the_episode_and_the_run_goes_on(tmp_path, monkeypatch):
-    """A stand-in runner (no MuJoCo) whose env raises on trial 1: that episode is an error, the others
-    are written, and --resume runs only the errored one again."""
-    from policy import VLAPolicy
-
-    VLAPolicy.from_preset("smolvla-tiny", num_experts=4).save_pretrained(tmp_path / "ckpt")
-    monkeypatch.setattr(le, "EpisodeRunner", StandInRunner)
-    monkeypatch.setitem(StandInRunner.CRASH, "on", True)
-    path = ev.evaluate(stand_in_config(tmp_path, tmp_path / "ckpt"))
-    episodes = read(path)[1]
-    assert sorted(e["trial"] for e in episodes) == [0, 1, 2]
-    (bad,) = [e for e in episodes if e["error"]]
-    assert bad["trial"] == 1 and "MuJoCo exploded" in bad["error"]
-    StandInRunner.CRASH["on"] = False
-    ev.evaluate(stand_in_config(tmp_path, tmp_path / "ckpt", resume=True))
-    episodes = read(path)[1]
-    assert len(episodes) == 4 and [e["error"] for e in episodes if e["trial"] == 1] == [bad["error"], None]
-
-
-def test_resume_follows_the_weights_not_their_path(tmp_path, monkeypatch):
-    """A results file names its policy's weights (weights_sha1): the checkpoint moved to another folder
-    resumes it; other weights at the original path are refused with the field that differs."""
+def test_env_crash_marks_the_episode_and_resume_follows_the_weights(tmp_path, monkeypatch):
+    """A stand-in runner (no MuJoCo) whose env raises on trial 1: that episode is an error, the others are
+    written, and --resume runs only the errored one again, from the checkpoint's new folder (the file names
+    the weights, weights_sha1, not only their path); other weights at the old path are refused."""
     import shutil
 
     import torch
@@ -223,20 +205,25 @@ def test_resume_follows_the_weights_not_their_path(tmp_path, monkeypatch):
     VLAPolicy.from_preset("smolvla-tiny", num_experts=4).save_pretrained(tmp_path / "ckpt")
     monkeypatch.setattr(le, "EpisodeRunner", StandInRunner)
     monkeypatch.setitem(StandInRunner.CRASH, "on", True)
-    path = ev.evaluate(stand_in_config(tmp_path, tmp_path / "ckpt"))  # trial 1 errors
-    sha = read(path)[0]["protocol"]["weights_sha1"]
+    path = ev.evaluate(stand_in_config(tmp_path, tmp_path / "ckpt"))
+    header, episodes = read(path)
+    assert sorted(e["trial"] for e in episodes) == [0, 1, 2]
+    (bad,) = [e for e in episodes if e["error"]]
+    assert bad["trial"] == 1 and "MuJoCo exploded" in bad["error"]
+
     shutil.move(tmp_path / "ckpt", tmp_path / "moved")
     StandInRunner.CRASH["on"] = False
     ev.evaluate(stand_in_config(tmp_path, tmp_path / "moved", resume=True))
-    assert [e["error"] for e in read(path)[1]].count(None) == 3  # the errored one ran again
+    episodes = read(path)[1]
+    assert len(episodes) == 4 and [e["error"] for e in episodes if e["trial"] == 1] == [bad["error"], None]
 
     other = VLAPolicy.from_pretrained(tmp_path / "moved")
     with torch.no_grad():
         other.router.mlp[2].weight.add_(1e-3)
     other.save_pretrained(tmp_path / "ckpt")
-    with pytest.raises(SystemExit, match=f"weights_sha1.*'{sha}'"):
+    with pytest.raises(SystemExit, match=f"weights_sha1.*'{header['protocol']['weights_sha1']}'"):
         ev.evaluate(stand_in_config(tmp_path, tmp_path / "ckpt", resume=True))
-    assert len(read(path)[1]) == 4  # nothing written by the refused runs
+    assert len(read(path)[1]) == 4  # nothing written by the refused run
 
 
 def test_a_file_from_before_the_fingerprint_resumes_only_under_its_path():
