@@ -280,6 +280,16 @@ def test_episodes_a_claim_needs():
     assert need(-0.03) > 500 > need(-0.02)  # 500 pairs show -10 at 80% power down to a true -2.8 points
 
 
+def test_every_published_record_from_uncommitted_code_says_so_in_its_name():
+    """experiments/results/: a results.json whose commit has uncommitted changes lives in a *_dirty folder,
+    and only such a one does (the rule publish.record_suffix keeps for new records, held for the old)."""
+    records = sorted(publish.RESULTS.glob("*/results.json"))
+    assert len(records) >= 10
+    for f in records:
+        dirty = "uncommitted" in json.loads(f.read_text())["commit"]
+        assert dirty == f.parent.name.endswith("_dirty"), f
+
+
 def test_publishing_refuses_a_dirty_tree_unless_allowed(tmp_path, monkeypatch):
     import subprocess
 
