@@ -347,11 +347,16 @@ def weights_sha1(policy) -> str:
     return h.hexdigest()[:16]
 
 
+def free_policy_key(old: dict) -> str:
+    """The policy key a resume may change: its path where the file records the weights' sha1; a file from
+    before the fingerprint (no weights_sha1) must name the same --policy."""
+    return "policy" if "weights_sha1" in old else "weights_sha1"
+
+
 def protocol_changes(old: dict, new: dict) -> dict:
     """{key: (old, new)} where a results file's protocol and this run's differ in what a resume must keep.
-    More tasks or trials is fine; the weights must match, not their path. A file from before the weights'
-    fingerprint (no weights_sha1) must name the same --policy."""
-    free = {"tasks", "trials", "policy" if "weights_sha1" in old else "weights_sha1"}
+    More tasks or trials is fine; the weights must match, not their path (free_policy_key)."""
+    free = {"tasks", "trials", free_policy_key(old)}
     keys = (set(old) | set(new)) - free
     return {k: (old.get(k), new.get(k)) for k in sorted(keys) if old.get(k) != new.get(k)}
 

@@ -46,6 +46,7 @@ import cli
 from eval_libero import (
     SIM_AND_MODEL_PACKAGES,
     check_fits_libero,
+    free_policy_key,
     noise_seed,
     package_versions,
     to_batch,
@@ -167,9 +168,8 @@ def protocol(cfg, policy, jobs) -> dict:
 
 def protocol_changes(old: dict, new: dict) -> dict:
     """{field: (old, new)} of what differs; the command may (workers, film), the platform line may too, and
-    the policy's path where the weights' fingerprint is recorded (a file from before it must name the same
-    --policy)."""
-    out, free = {}, {"command", "commit", "policy" if "weights_sha1" in old else "weights_sha1"}
+    the policy's path where the weights' sha1 is recorded (eval_libero.free_policy_key)."""
+    out, free = {}, {"command", "commit", free_policy_key(old)}
     for k in sorted((set(old) | set(new)) - free):
         a, b = old.get(k), new.get(k)
         if k == "versions":

@@ -153,33 +153,38 @@ def test_forcing_changes_the_expert_on_exactly_the_chosen_chunks(tmp_path, monke
     assert forced[3]["expert"] == int(np.argmax(forced[3]["probs"]))
 
 
-class StandInRunner:
-    """le.EpisodeRunner without MuJoCo: black frames, 4 steps an episode; its env raises on trial 1 while
-    CRASH["on"]."""
+def test_env_crash_marks_the_episode_and_resume_follows_the_weights(tmp_path, monkeypatch):
+    """A stand-in runner (no MuJoCo) whose env raises on trial 1: that episode is an error, the others are
+    written, and --resume runs only the errored one again, from the checkpoint's new folder (the file names
+    the weights, weights_sha1, not only their path); other weights at the old path are refused."""
+    import shutil
 
-    CRASH = {"on": True}
+    import torch
+    from policy import VLAPolicy
 
-    def __init__(self, **kwargs):
-        self.steps = 0
+    crash = {"on": True}
 
-    def start(self, task_id, trial, video_path=None):
-        self.trial, self.steps = trial, 0
-        frame = {k: np.zeros((256, 256, 3), np.uint8) for k in le.CAMERAS.values()}
-        self.frame = {**frame, le.STATE_KEY: np.zeros(8, np.float32)}
-        return {"frame": self.frame, "done": False, "success": False, "steps": 0}
+    class FlakyRunner:
+        def __init__(self, **kwargs):
+            self.steps = 0
 
-    def run_chunk(self, actions, label=None):
-        if self.trial == 1 and self.CRASH["on"]:
-            raise RuntimeError("MuJoCo exploded")
-        self.steps += len(actions)
-        return {"frame": self.frame, "done": self.steps >= 4, "success": False, "steps": self.steps}
+        def start(self, task_id, trial, video_path=None):
+            self.trial, self.steps = trial, 0
+            frame = {k: np.zeros((256, 256, 3), np.uint8) for k in le.CAMERAS.values()}
+            self.frame = {**frame, le.STATE_KEY: np.zeros(8, np.float32)}
+            return {"frame": self.frame, "done": False, "success": False, "steps": 0}
 
-    def close(self):
-        pass
+        def run_chunk(self, actions, label=None):
+            if self.trial == 1 and crash["on"]:
+                raise RuntimeError("MuJoCo exploded")
+            self.steps += len(actions)
+            return {"frame": self.frame, "done": self.steps >= 4, "success": False, "steps": self.steps}
 
+        def close(self):
+            pass
 
-def stand_in_config(tmp_path, policy, **over):
-    return ev.EvalConfig(
+    monkeypatch.setattr(le, "EpisodeRunner", FlakyRunner)
+    cfg = lambda policy, **over: ev.EvalConfig(
         policy=str(policy),
         suite="libero_10",
         tasks="0",
@@ -191,29 +196,16 @@ def stand_in_config(tmp_path, policy, **over):
         name="flaky",
         **over,
     )
-
-
-def test_env_crash_marks_the_episode_and_resume_follows_the_weights(tmp_path, monkeypatch):
-    """A stand-in runner (no MuJoCo) whose env raises on trial 1: that episode is an error, the others are
-    written, and --resume runs only the errored one again, from the checkpoint's new folder (the file names
-    the weights, weights_sha1, not only their path); other weights at the old path are refused."""
-    import shutil
-
-    import torch
-    from policy import VLAPolicy
-
     VLAPolicy.from_preset("smolvla-tiny", num_experts=4).save_pretrained(tmp_path / "ckpt")
-    monkeypatch.setattr(le, "EpisodeRunner", StandInRunner)
-    monkeypatch.setitem(StandInRunner.CRASH, "on", True)
-    path = ev.evaluate(stand_in_config(tmp_path, tmp_path / "ckpt"))
+    path = ev.evaluate(cfg(tmp_path / "ckpt"))
     header, episodes = read(path)
     assert sorted(e["trial"] for e in episodes) == [0, 1, 2]
     (bad,) = [e for e in episodes if e["error"]]
     assert bad["trial"] == 1 and "MuJoCo exploded" in bad["error"]
 
     shutil.move(tmp_path / "ckpt", tmp_path / "moved")
-    StandInRunner.CRASH["on"] = False
-    ev.evaluate(stand_in_config(tmp_path, tmp_path / "moved", resume=True))
+    crash["on"] = False
+    ev.evaluate(cfg(tmp_path / "moved", resume=True))
     episodes = read(path)[1]
     assert len(episodes) == 4 and [e["error"] for e in episodes if e["trial"] == 1] == [bad["error"], None]
 
@@ -222,7 +214,7 @@ def test_env_crash_marks_the_episode_and_resume_follows_the_weights(tmp_path, mo
         other.router.mlp[2].weight.add_(1e-3)
     other.save_pretrained(tmp_path / "ckpt")
     with pytest.raises(SystemExit, match=f"weights_sha1.*'{header['protocol']['weights_sha1']}'"):
-        ev.evaluate(stand_in_config(tmp_path, tmp_path / "ckpt", resume=True))
+        ev.evaluate(cfg(tmp_path / "ckpt", resume=True))
     assert len(read(path)[1]) == 4  # nothing written by the refused run
 
 
